@@ -1,0 +1,44 @@
+# Two commands do all set-up on a fresh machine with Python 3.11:
+#   make demo   the main job (for now: the IK benchmark)
+#   make test   the test suite
+# Both create .venv on first use.
+
+PYTHON ?= python3.11
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+
+# Every process that imports rclpy stays on this machine (no multicast out of it).
+export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
+export ROS_LOG_DIR := $(CURDIR)/.ros_log
+# Small matrices: BLAS threads only add noise.
+export OMP_NUM_THREADS := 1
+export OPENBLAS_NUM_THREADS := 1
+
+PACKAGES := iiwa_ik_node sim_bridge stiffness_node
+
+.PHONY: demo test bench bench-peers venv clean
+
+venv: $(STAMP)
+
+$(STAMP): requirements.txt $(foreach p,$(PACKAGES),$(p)/setup.py)
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade "pip<26.3"
+	$(PY) -m pip install --quiet -r requirements.txt
+	$(PY) -m pip install --quiet --no-deps --no-build-isolation $(foreach p,$(PACKAGES),-e ./$(p))
+	touch $@
+
+test: $(STAMP)
+	$(PY) -m pytest
+
+demo: bench
+
+bench: $(STAMP)
+	$(PY) benchmarks/ik_bench.py
+
+# optional peers (roboticstoolbox-python, TRAC-IK) for the IK benchmark
+bench-peers: $(STAMP)
+	$(PY) -m pip install --quiet -r requirements-bench.txt
+
+clean:
+	rm -rf $(VENV) .ros_log build install log .pytest_cache

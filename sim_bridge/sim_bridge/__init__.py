@@ -1,0 +1,1 @@
+"""Simulated iiwa with an FRI-like session, safety layer and a human-limb impedance model."""

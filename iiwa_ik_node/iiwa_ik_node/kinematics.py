@@ -1,0 +1,258 @@
+"""Kinematics of the KUKA LBR iiwa 14 R820: DH model, forward kinematics, Jacobians, elbow point.
+
+Conventions
+-----------
+* Standard Denavit-Hartenberg as in the thesis (Table 2.1): ``T_i = Rz(q_i) Tz(d_i) Tx(a_i) Rx(alpha_i)``,
+  ``T_base_ee = T_1 ... T_7``. Joint ``i`` turns about the z axis of frame ``i - 1``.
+* Frame 0 is the robot base ``iiwa_link_0``; frame 7 is the flange plus the tool length ``L_EE``
+  along its z axis (``iiwa_link_ee``). ``q = 0`` is the arm straight up.
+* Angles in radians, lengths in metres (REP 103). The numerical core imports no rclpy.
+* Joint angles here are in the *DH convention of the thesis table*. KUKA's controller, its URDF and
+  every joint topic of this project use *KUKA's convention*; :func:`kuka_from_dh` and
+  :func:`dh_from_kuka` convert (see :data:`KUKA_JOINT_SIGN`).
+
+The hot functions are compiled with numba (``cache=True``): a pure-numpy FK + Jacobian costs about
+35 us here, the compiled one about 1 us, which is what lets a Python node solve IK every FRI cycle
+(see ``benchmarks/README.md``).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numba
+import numpy as np
+from numpy.typing import NDArray
+
+N_JOINTS = 7
+JOINT_NAMES: tuple[str, ...] = tuple(f"iiwa_joint_{i + 1}" for i in range(N_JOINTS))
+BASE_FRAME = "iiwa_link_0"
+EE_FRAME = "iiwa_link_ee"
+ELBOW_FRAME_INDEX = 3  # the elbow point is the origin of DH frame 3 (on the axis of joint 4)
+
+# One row per joint: a [m], alpha [deg], d [m], joint limit +- [deg] (Table 5.1),
+# velocity limit [deg/s] (KUKA LBR iiwa 14 R820 data sheet).
+IIWA14_DH_TABLE = np.array(
+    [
+        # a    alpha   d       limit  v_max
+        [0.0, 90.0, 0.36, 170.0, 85.0],
+        [0.0, -90.0, 0.0, 120.0, 85.0],
+        [0.0, -90.0, 0.42, 170.0, 100.0],
+        [0.0, 90.0, 0.0, 120.0, 75.0],
+        [0.0, 90.0, 0.40, 170.0, 130.0],
+        [0.0, -90.0, 0.0, 120.0, 135.0],
+        [0.0, 0.0, 0.1199, 175.0, 135.0],
+    ]
+)
+
+# Sign s_i with q_dh_i = s_i * q_kuka_i (no offsets: both conventions have the arm straight up at 0).
+KUKA_JOINT_SIGN = np.array([1.0, -1.0, 1.0, -1.0, 1.0, -1.0, 1.0])
+KUKA_JOINT_SIGN.flags.writeable = False
+
+
+def _frozen(values) -> NDArray[np.float64]:
+    array = np.array(values, dtype=np.float64)
+    array.flags.writeable = False
+    return array
+
+
+@dataclass(frozen=True, eq=False)  # identity hash: models are shared, never compared by value
+class RobotModel:
+    """Immutable DH model of a 7-joint serial arm with joint position and velocity limits.
+
+    Attributes
+    ----------
+    a, alpha, d : (7,) arrays
+        DH parameters [m, rad, m]; ``d[6]`` includes the tool length.
+    q_min, q_max : (7,) arrays
+        Joint limits [rad] (already shrunk by any margin the model was built with).
+    v_max : (7,) array
+        Joint velocity limits [rad/s].
+    tool_length_m : float
+        Tool length ``L_EE`` added to ``d[6]``.
+    """
+
+    a: NDArray[np.float64]
+    alpha: NDArray[np.float64]
+    d: NDArray[np.float64]
+    q_min: NDArray[np.float64]
+    q_max: NDArray[np.float64]
+    v_max: NDArray[np.float64]
+    tool_length_m: float = 0.0
+    name: str = "iiwa14"
+    cos_alpha: NDArray[np.float64] = field(init=False, repr=False)
+    sin_alpha: NDArray[np.float64] = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        for name in ("a", "alpha", "d", "q_min", "q_max", "v_max"):
+            array = _frozen(getattr(self, name))
+            if array.shape != (N_JOINTS,):
+                raise ValueError(f"{name} must have shape ({N_JOINTS},), got {array.shape}")
+            object.__setattr__(self, name, array)
+        if not np.all(self.q_min < self.q_max):
+            raise ValueError(f"joint limits must satisfy q_min < q_max, got {self.q_min=} {self.q_max=}")
+        if not np.all(self.v_max > 0):
+            raise ValueError(f"velocity limits must be positive, got {self.v_max=}")
+        # exact zeros for the +-90 deg twists keep q = 0 poses exact
+        object.__setattr__(self, "cos_alpha", _frozen(np.round(np.cos(self.alpha), 15)))
+        object.__setattr__(self, "sin_alpha", _frozen(np.round(np.sin(self.alpha), 15)))
+
+    def within_limits(self, q: NDArray[np.float64], slack: float = 0.0) -> bool:
+        """True if every joint of ``q`` lies within the limits (plus ``slack`` rad)."""
+        q = np.asarray(q, dtype=np.float64)
+        return bool(np.all(q >= self.q_min - slack) and np.all(q <= self.q_max + slack))
+
+    def clip(self, q: NDArray[np.float64]) -> NDArray[np.float64]:
+        """``q`` clamped into the joint limits."""
+        return np.clip(np.asarray(q, dtype=np.float64), self.q_min, self.q_max)
+
+
+def iiwa14_model(tool_length_m: float = 0.0, limit_margin_rad: float = 0.0) -> RobotModel:
+    """The iiwa 14 R820 of the thesis with a tool of ``tool_length_m`` and limits shrunk by a margin."""
+    if not math.isfinite(tool_length_m) or tool_length_m < 0.0:
+        raise ValueError(f"{tool_length_m=} must be finite and >= 0")
+    table = IIWA14_DH_TABLE
+    limit = np.deg2rad(table[:, 3])
+    if not (math.isfinite(limit_margin_rad) and 0.0 <= limit_margin_rad < float(limit.min())):
+        raise ValueError(f"{limit_margin_rad=} must be in [0, {float(limit.min()):.3f}) rad")
+    d = table[:, 2].copy()
+    d[-1] += tool_length_m
+    return RobotModel(
+        a=table[:, 0],
+        alpha=np.deg2rad(table[:, 1]),
+        d=d,
+        q_min=-(limit - limit_margin_rad),
+        q_max=limit - limit_margin_rad,
+        v_max=np.deg2rad(table[:, 4]),
+        tool_length_m=float(tool_length_m),
+    )
+
+
+IIWA14 = iiwa14_model()
+
+
+def kuka_from_dh(q_dh: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Joint angles in KUKA's convention (topics, controller, URDF) from the thesis DH convention."""
+    return np.asarray(q_dh, dtype=np.float64) * KUKA_JOINT_SIGN
+
+
+def dh_from_kuka(q_kuka: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Joint angles in the thesis DH convention from KUKA's convention."""
+    return np.asarray(q_kuka, dtype=np.float64) * KUKA_JOINT_SIGN
+
+
+# ----------------------------------------------------------------------------------------------
+# Compiled kernels. They take the model's arrays, not the model, so numba sees plain arrays.
+# ----------------------------------------------------------------------------------------------
+@numba.njit(cache=True, fastmath=False)
+def _frames_kernel(q, a, cos_alpha, sin_alpha, d, frames):
+    """Fill ``frames`` (8, 4, 4) with the base-to-frame-i transforms, i = 0..7."""
+    for r in range(4):
+        for c in range(4):
+            frames[0, r, c] = 1.0 if r == c else 0.0
+    for i in range(N_JOINTS):
+        ct = math.cos(q[i])
+        st = math.sin(q[i])
+        ca = cos_alpha[i]
+        sa = sin_alpha[i]
+        # link transform Rz(q) Tz(d) Tx(a) Rx(alpha): columns x, y, z, origin
+        l00, l01, l02, l03 = ct, -st * ca, st * sa, a[i] * ct
+        l10, l11, l12, l13 = st, ct * ca, -ct * sa, a[i] * st
+        l21, l22, l23 = sa, ca, d[i]
+        for r in range(3):
+            p0 = frames[i, r, 0]
+            p1 = frames[i, r, 1]
+            p2 = frames[i, r, 2]
+            frames[i + 1, r, 0] = p0 * l00 + p1 * l10
+            frames[i + 1, r, 1] = p0 * l01 + p1 * l11 + p2 * l21
+            frames[i + 1, r, 2] = p0 * l02 + p1 * l12 + p2 * l22
+            frames[i + 1, r, 3] = p0 * l03 + p1 * l13 + p2 * l23 + frames[i, r, 3]
+        frames[i + 1, 3, 0] = 0.0
+        frames[i + 1, 3, 1] = 0.0
+        frames[i + 1, 3, 2] = 0.0
+        frames[i + 1, 3, 3] = 1.0
+
+
+@numba.njit(cache=True)
+def _point_jacobian_kernel(frames, point, n_moving, out):
+    """Columns ``z_{i} x (point - o_{i})`` for joints 0..n_moving-1 (linear velocity), zero after."""
+    for i in range(N_JOINTS):
+        if i < n_moving:
+            zx, zy, zz = frames[i, 0, 2], frames[i, 1, 2], frames[i, 2, 2]
+            rx = point[0] - frames[i, 0, 3]
+            ry = point[1] - frames[i, 1, 3]
+            rz = point[2] - frames[i, 2, 3]
+            out[0, i] = zy * rz - zz * ry
+            out[1, i] = zz * rx - zx * rz
+            out[2, i] = zx * ry - zy * rx
+        else:
+            out[0, i] = 0.0
+            out[1, i] = 0.0
+            out[2, i] = 0.0
+
+
+@numba.njit(cache=True)
+def _geometric_jacobian_kernel(frames, out):
+    """6x7 geometric Jacobian of frame 7 in the base frame, rows (linear, angular)."""
+    p = frames[N_JOINTS, :3, 3]
+    _point_jacobian_kernel(frames, p, N_JOINTS, out[:3])
+    for i in range(N_JOINTS):
+        for r in range(3):
+            out[3 + r, i] = frames[i, r, 2]
+
+
+def _as_joint_vector(q) -> NDArray[np.float64]:
+    q = np.asarray(q, dtype=np.float64)
+    if q.shape != (N_JOINTS,):
+        raise ValueError(f"q must have shape ({N_JOINTS},), got {q.shape}")
+    return q
+
+
+def frame_transforms(q: NDArray[np.float64], model: RobotModel = IIWA14) -> NDArray[np.float64]:
+    """(8, 4, 4) poses of DH frames 0..7 in the base frame for DH joint angles ``q`` [rad]."""
+    frames = np.empty((N_JOINTS + 1, 4, 4))
+    _frames_kernel(_as_joint_vector(q), model.a, model.cos_alpha, model.sin_alpha, model.d, frames)
+    return frames
+
+
+def forward_kinematics(q: NDArray[np.float64], model: RobotModel = IIWA14) -> NDArray[np.float64]:
+    """4x4 pose ``T_base_ee`` of frame 7 (flange + tool) for DH joint angles ``q`` [rad]."""
+    return frame_transforms(q, model)[N_JOINTS]
+
+
+def geometric_jacobian(q: NDArray[np.float64], model: RobotModel = IIWA14) -> NDArray[np.float64]:
+    """6x7 geometric Jacobian of the end effector in the base frame: rows (v [m/rad], w [rad/rad])."""
+    jacobian = np.empty((6, N_JOINTS))
+    _geometric_jacobian_kernel(frame_transforms(q, model), jacobian)
+    return jacobian
+
+
+def elbow_position(q: NDArray[np.float64], model: RobotModel = IIWA14) -> NDArray[np.float64]:
+    """Elbow point [m] in the base frame: the origin of frame 3, on the axis of joint 4.
+
+    For this zero-offset arm it depends on q1 and q2 only (thesis eq. 3.21)."""
+    return frame_transforms(q, model)[ELBOW_FRAME_INDEX, :3, 3].copy()
+
+
+def elbow_jacobian(q: NDArray[np.float64], model: RobotModel = IIWA14) -> NDArray[np.float64]:
+    """3x7 Jacobian of :func:`elbow_position`; only the columns of joints 1-2 are non-zero
+    (joint 3 turns about the upper-arm axis, which passes through the elbow)."""
+    frames = frame_transforms(q, model)
+    jacobian = np.empty((3, N_JOINTS))
+    _point_jacobian_kernel(frames, frames[ELBOW_FRAME_INDEX, :3, 3].copy(), ELBOW_FRAME_INDEX, jacobian)
+    return jacobian
+
+
+def rotation_angle(R: NDArray[np.float64]) -> float:
+    """Angle [rad] of a rotation matrix, accurate near 0 and pi (atan2 of sin and cos)."""
+    sin_2 = math.sqrt((R[2, 1] - R[1, 2]) ** 2 + (R[0, 2] - R[2, 0]) ** 2 + (R[1, 0] - R[0, 1]) ** 2)
+    cos_2 = R[0, 0] + R[1, 1] + R[2, 2] - 1.0
+    return math.atan2(sin_2, cos_2)
+
+
+def pose_error(T: NDArray[np.float64], T_target: NDArray[np.float64]) -> tuple[float, float]:
+    """(position error [m], rotation error [rad]) between two 4x4 poses.
+
+    The rotation error is the geodesic angle of ``R_target^T R``."""
+    position_error = float(np.linalg.norm(T[:3, 3] - T_target[:3, 3]))
+    return position_error, rotation_angle(T_target[:3, :3].T @ T[:3, :3])

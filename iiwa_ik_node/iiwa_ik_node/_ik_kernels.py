@@ -13,7 +13,7 @@ import math
 import numba
 import numpy as np
 
-from .kinematics import ELBOW_FRAME_INDEX, N_JOINTS, _frames_kernel
+from .kinematics import ELBOW_FRAME_INDEX, ELBOW_MOVING_JOINTS, N_JOINTS, _frames_kernel
 
 N_POSE_ROWS = 12
 N_ROWS = N_POSE_ROWS + 3
@@ -56,7 +56,7 @@ def evaluate(q, a, cos_alpha, sin_alpha, d, T_target, elbow_target, sqrt_w_posit
         elbow_sq += diff * diff
         residual[N_POSE_ROWS + r] = sqrt_w_elbow * diff
     for i in range(N_JOINTS):
-        if i < k:
+        if i < ELBOW_MOVING_JOINTS:
             zx, zy, zz = frames[i, 0, 2], frames[i, 1, 2], frames[i, 2, 2]
             vx = frames[k, 0, 3] - frames[i, 0, 3]
             vy = frames[k, 1, 3] - frames[i, 1, 3]

@@ -9,7 +9,16 @@ Conventions
 * Angles in radians, lengths in metres (REP 103). The numerical core imports no rclpy.
 * Joint angles here are in the *DH convention of the thesis table*. KUKA's controller, its URDF and
   every joint topic of this project use *KUKA's convention*; :func:`kuka_from_dh` and
-  :func:`dh_from_kuka` convert (see :data:`KUKA_JOINT_SIGN`).
+  :func:`dh_from_kuka` convert. ``q_dh = KUKA_JOINT_SIGN * q_kuka`` with signs
+  ``[1, -1, 1, -1, 1, -1, 1]`` and no offsets: with the thesis's alpha signs joints 2, 4 and 6 turn
+  the other way than on the robot (positive A2 and A6 tilt the arm towards base +x, positive A4
+  towards -x). The base ``iiwa_link_0`` is DH frame 0. KUKA's flange ``iiwa_link_ee`` lies
+  0.126 m past the wrist centre, the thesis's frame 7 0.1199 m:
+  ``T_base_ee(URDF, q_kuka) = forward_kinematics(dh_from_kuka(q_kuka)) @ T_FLANGE_DH_TO_URDF``
+  with ``T_FLANGE_DH_TO_URDF = Tz(0.0061 m)`` (a tool length of 0.0061 m puts frame 7 on KUKA's
+  flange). Checked against an iiwa 14 URDF in ``tests/test_kuka_convention.py``. The thesis's
+  elbow formula (eq. 3.21) holds for KUKA's q1, q2; with DH angles the elbow is
+  ``[-l2 s2 c1, -l2 s2 s1, l1 + l2 c2]``.
 
 The hot functions are compiled with numba (``cache=True``): a pure-numpy FK + Jacobian costs about
 35 us here, the compiled one about 1 us, which is what lets a Python node solve IK every FRI cycle
@@ -29,6 +38,7 @@ JOINT_NAMES: tuple[str, ...] = tuple(f"iiwa_joint_{i + 1}" for i in range(N_JOIN
 BASE_FRAME = "iiwa_link_0"
 EE_FRAME = "iiwa_link_ee"
 ELBOW_FRAME_INDEX = 3  # the elbow point is the origin of DH frame 3 (on the axis of joint 4)
+ELBOW_MOVING_JOINTS = 2  # only q1, q2 move it: joint 3 turns about the upper arm, through the elbow
 
 # One row per joint: a [m], alpha [deg], d [m], joint limit +- [deg] (Table 5.1),
 # velocity limit [deg/s] (KUKA LBR iiwa 14 R820 data sheet).
@@ -48,6 +58,10 @@ IIWA14_DH_TABLE = np.array(
 # Sign s_i with q_dh_i = s_i * q_kuka_i (no offsets: both conventions have the arm straight up at 0).
 KUKA_JOINT_SIGN = np.array([1.0, -1.0, 1.0, -1.0, 1.0, -1.0, 1.0])
 KUKA_JOINT_SIGN.flags.writeable = False
+# Pose of KUKA's flange link iiwa_link_ee in DH frame 7 (tool length 0): 0.126 m - 0.1199 m along z.
+T_FLANGE_DH_TO_URDF = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0061],
+                                [0.0, 0.0, 0.0, 1.0]])
+T_FLANGE_DH_TO_URDF.flags.writeable = False
 
 
 def _frozen(values) -> NDArray[np.float64]:
@@ -239,7 +253,7 @@ def elbow_jacobian(q: NDArray[np.float64], model: RobotModel = IIWA14) -> NDArra
     (joint 3 turns about the upper-arm axis, which passes through the elbow)."""
     frames = frame_transforms(q, model)
     jacobian = np.empty((3, N_JOINTS))
-    _point_jacobian_kernel(frames, frames[ELBOW_FRAME_INDEX, :3, 3].copy(), ELBOW_FRAME_INDEX, jacobian)
+    _point_jacobian_kernel(frames, frames[ELBOW_FRAME_INDEX, :3, 3].copy(), ELBOW_MOVING_JOINTS, jacobian)
     return jacobian
 
 

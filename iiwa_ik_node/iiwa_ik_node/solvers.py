@@ -12,7 +12,8 @@ with ``W`` diagonal: ``weights.position`` on the 3 position entries, ``weights.o
 * ``lm``: damped least squares ``(J^T W J + lambda^2 I) dq = J^T W e`` (eq. 3.6-3.8) with the
   thesis's damping rule (eq. 3.9): try ``lambda / nu``, then ``lambda``, then ``lambda nu^w`` with
   the smallest ``w`` that decreases phi; stopped by ``phi <= phi_max`` (eq. 3.10).
-* ``bfgs``: quasi-Newton with the inverse-Hessian update (eq. 3.13-3.18), ``H_0 = I``, and either
+* ``bfgs``: quasi-Newton with the inverse-Hessian update (eq. 3.13-3.18), ``H_0 = I`` as in the
+  thesis or (default) the inverse Gauss-Newton Hessian, and either
   Armijo backtracking (eq. 3.19, as in the thesis) or a strong-Wolfe line search (eq. 3.19-3.20,
   the thesis's future work); stopped by ``|grad phi| <= epsilon`` (eq. 3.12).
 
@@ -70,6 +71,16 @@ class Reason(str, Enum):
     NON_FINITE = "non_finite"
 
 
+class InitialHessian(str, Enum):
+    """BFGS's H_0 (and H after a change of the joints held by limits)."""
+
+    IDENTITY = "identity"  # the thesis
+    GAUSS_NEWTON = "gauss_newton"  # (J^T W J + mu I)^-1: the structure of a least-squares problem
+
+
+GAUSS_NEWTON_REGULARISATION = 1e-6  # mu as a fraction of trace(J^T W J): J^T W J has rank 6 of 7
+
+
 class LineSearch(str, Enum):
     """BFGS line search."""
 
@@ -108,8 +119,10 @@ class IKOptions:
     lm_phi_max, lm_nu, lm_lambda0 : eq. 3.10 and 3.9; ``lm_lambda_max`` ends a run-away damping.
     bfgs_epsilon, bfgs_alpha0, bfgs_beta, bfgs_c1, bfgs_c2 : eq. 3.12, 3.19, 3.20.
     bfgs_line_search : ``wolfe`` or ``armijo``.
-    bfgs_scale_initial_hessian : scale ``H_0 = I`` by ``y^T s / y^T y`` before the first update
-        (Nocedal and Wright eq. 6.20); the thesis keeps ``H_0 = I``.
+    bfgs_initial_hessian : ``gauss_newton`` (default) starts from ``(J^T W J + mu I)^-1``;
+        ``identity`` is the thesis's ``H_0 = I``.
+    bfgs_scale_initial_hessian : with ``identity``, scale ``H_0`` by ``y^T s / y^T y`` before the
+        first update (Nocedal and Wright eq. 6.20); the thesis keeps ``H_0 = I``.
     elbow_ftol : with an elbow target, stop when phi decreases by less than this fraction.
     restarts : random restarts (seeds uniform within the limits) after a failed local search.
     time_budget_s : wall-clock budget for the restarts (None: no limit).
@@ -132,6 +145,7 @@ class IKOptions:
     bfgs_c2: float = 0.9
     bfgs_line_search: LineSearch = LineSearch.WOLFE
     bfgs_scale_initial_hessian: bool = True
+    bfgs_initial_hessian: InitialHessian = InitialHessian.GAUSS_NEWTON
     elbow_ftol: float = 1e-10
     restarts: int = 0
     time_budget_s: float | None = None
@@ -139,6 +153,7 @@ class IKOptions:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "bfgs_line_search", LineSearch(self.bfgs_line_search))
+        object.__setattr__(self, "bfgs_initial_hessian", InitialHessian(self.bfgs_initial_hessian))
         if not (isinstance(self.max_iterations, int) and self.max_iterations >= 1):
             raise ValueError(f"max_iterations={self.max_iterations!r} must be an integer >= 1")
         if not (isinstance(self.restarts, int) and self.restarts >= 0):
@@ -164,7 +179,7 @@ class IKOptions:
         alpha_0 1, beta 0.5, c1 1e-4 with Armijo backtracking and H_0 = I."""
         values = dict(nr_epsilon=1e-12, lm_phi_max=1e-20, lm_nu=1.1, lm_lambda0=5e-5, bfgs_epsilon=1e-12,
                       bfgs_alpha0=1.0, bfgs_beta=0.5, bfgs_c1=1e-4, bfgs_line_search=LineSearch.ARMIJO,
-                      bfgs_scale_initial_hessian=False)
+                      bfgs_scale_initial_hessian=False, bfgs_initial_hessian=InitialHessian.IDENTITY)
         values.update(overrides)
         return cls(**values)
 
@@ -348,19 +363,46 @@ class _BFGS(_LocalSearch):
     method = Method.BFGS
 
     def start(self, point: _Point) -> None:
-        self.H = np.eye(N_JOINTS)
+        self.scale = 1.0
         self.updates = 0
+        self.held = np.zeros(N_JOINTS, dtype=bool)
         self.g = np.empty(N_JOINTS)
         kernels.gradient(point.jacobian, point.residual, self.g)
+        self._reset_hessian(point)
 
-    def _free_direction(self, q, g) -> NDArray[np.float64]:
-        """Quasi-Newton direction over the joints not held by a limit (projected gradient)."""
-        held = ((q >= self.q_max) & (g < 0)) | ((q <= self.q_min) & (g > 0))
-        if not held.any():
-            return -(self.H @ g)
-        p = np.zeros(N_JOINTS)
-        free = ~held
-        p[free] = -(self.H[np.ix_(free, free)] @ g[free])
+    def _reset_hessian(self, point: _Point) -> None:
+        """H_0: the identity (thesis, scaled after the first step) or the inverse Gauss-Newton
+        Hessian (J^T J + mu I)^-1 of the free joints at the current point."""
+        self.updates = 0
+        if self.options.bfgs_initial_hessian is InitialHessian.IDENTITY:
+            self.H = np.eye(N_JOINTS) * self.scale
+            return
+        free = ~self.held
+        J = point.jacobian[:, free]
+        B = J.T @ J
+        B[np.diag_indices_from(B)] += GAUSS_NEWTON_REGULARISATION * max(float(np.trace(B)), 1e-12)
+        self.H = np.eye(N_JOINTS)
+        self.H[np.ix_(free, free)] = np.linalg.inv(B)
+
+    def _free_direction(self, point: _Point, g) -> NDArray[np.float64]:
+        """Quasi-Newton direction over the joints not held by a limit (projected BFGS).
+
+        A joint is held when it sits on a limit and the gradient, or the direction, pushes it
+        outwards. When the held set changes, H restarts: the inverse Hessian of the full problem
+        says nothing about the reduced one. Held joints get no step, and the updates only see the
+        free joints, so H stays block-diagonal between free and held joints."""
+        q = point.q
+        at_upper, at_lower = q >= self.q_max, q <= self.q_min
+        held = (at_upper & (g < 0)) | (at_lower & (g > 0))
+        for _ in range(N_JOINTS):
+            if not np.array_equal(held, self.held):
+                self.held = held
+                self._reset_hessian(point)
+            p = -(self.H @ np.where(held, 0.0, g))
+            outwards = (at_upper & (p > 0)) | (at_lower & (p < 0))
+            if not outwards.any():
+                return p
+            held = held | outwards
         return p
 
     def _max_step(self, q, p) -> float:
@@ -372,11 +414,11 @@ class _BFGS(_LocalSearch):
     def step(self, point: _Point) -> _Point:
         options = self.options
         g = self.g
-        p = self._free_direction(point.q, g)
+        p = self._free_direction(point, g)
         slope = float(g @ p)
-        if not slope < 0.0:  # H lost positive definiteness: restart from steepest descent
-            self.H = np.eye(N_JOINTS)
-            p = self._free_direction(point.q, g)
+        if not slope < 0.0:  # H lost positive definiteness: restart it
+            self._reset_hessian(point)
+            p = self._free_direction(point, g)
             slope = float(g @ p)
             if not slope < 0.0:
                 raise _StopSearch(Reason.LINE_SEARCH_FAILED)
@@ -386,11 +428,13 @@ class _BFGS(_LocalSearch):
         else:
             new_point, g_new = self._armijo(point, p, slope, alpha_max)
         s = new_point.q - point.q
-        y = g_new - g
+        y = np.where(self.held, 0.0, g_new - g)
         ys = float(y @ s)
         if ys > 1e-300:  # curvature condition; Armijo alone does not guarantee it
-            if self.updates == 0 and options.bfgs_scale_initial_hessian:
-                self.H = np.eye(N_JOINTS) * (ys / float(y @ y))
+            if (self.updates == 0 and options.bfgs_scale_initial_hessian
+                    and options.bfgs_initial_hessian is InitialHessian.IDENTITY):
+                self.scale = ys / float(y @ y)
+                self.H = np.eye(N_JOINTS) * self.scale
             rho = 1.0 / ys
             Hy = self.H @ y
             # eq. 3.17 expanded: (I - rho s y^T) H (I - rho y s^T) + rho s s^T

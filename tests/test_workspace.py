@@ -1,0 +1,45 @@
+"""The colcon workspace builds the three ament_python packages as a ROS 2 machine would."""
+import configparser
+import os
+import subprocess
+import sys
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = ["iiwa_ik_node", "sim_bridge", "stiffness_node"]
+
+
+@pytest.mark.parametrize("package", PACKAGES)
+def test_ament_python_layout(package):
+    root = ROOT / package
+    manifest = ET.parse(root / "package.xml").getroot()
+    assert manifest.get("format") == "3"
+    assert manifest.findtext("name") == package
+    assert manifest.find("export/build_type").text == "ament_python"
+    assert (root / "resource" / package).is_file()
+    config = configparser.ConfigParser()
+    config.read(root / "setup.cfg")
+    assert config["develop"]["script_dir"] == f"$base/lib/{package}"
+    assert config["install"]["install_scripts"] == f"$base/lib/{package}"
+    link = ROOT / "ros2_ws" / "src" / package
+    assert link.is_symlink() and not os.path.isabs(os.readlink(link))
+    assert link.resolve() == root
+
+
+def test_colcon_build(tmp_path):
+    colcon = Path(sys.executable).parent / "colcon"
+    env = dict(os.environ, COLCON_HOME=str(tmp_path / "colcon_home"))
+    completed = subprocess.run(
+        [str(colcon), "--log-base", str(tmp_path / "log"), "build", "--base-paths", str(ROOT / "ros2_ws" / "src"),
+         "--build-base", str(tmp_path / "build"), "--install-base", str(tmp_path / "install")],
+        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=240)
+    assert completed.returncode == 0, completed.stdout + completed.stderr
+    install = tmp_path / "install"
+    for package in PACKAGES:
+        assert (install / package / "share" / "ament_index" / "resource_index" / "packages" / package).exists()
+        assert (install / package / "share" / package / "package.xml").exists()
+    site = next((install / "iiwa_ik_node" / "lib").glob("python3*/site-packages"))
+    assert (site / "iiwa_ik_node" / "kinematics.py").exists()

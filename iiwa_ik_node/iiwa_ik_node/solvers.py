@@ -125,7 +125,8 @@ class IKOptions:
         first update (Nocedal and Wright eq. 6.20); the thesis keeps ``H_0 = I``.
     elbow_ftol : with an elbow target, stop when phi decreases by less than this fraction.
     restarts : random restarts (seeds uniform within the limits) after a failed local search.
-    time_budget_s : wall-clock budget for the restarts (None: no limit).
+    time_budget_s : wall-clock budget of the whole solve, restarts included (None: no limit);
+        checked between iterations.
     restart_seed : seed of the restart generator (restarts are reproducible).
     """
 
@@ -254,9 +255,10 @@ class _LocalSearch:
 
     method: Method
 
-    def __init__(self, problem: _Problem, options: IKOptions):
+    def __init__(self, problem: _Problem, options: IKOptions, deadline: float | None = None):
         self.problem = problem
         self.options = options
+        self.deadline = deadline  # time.perf_counter() value that ends the search
         self.q_min = problem.model.q_min
         self.q_max = problem.model.q_max
 
@@ -274,6 +276,8 @@ class _LocalSearch:
                 return point, iteration, Reason.NON_FINITE
             if options.stop_at_tolerance and not has_elbow and self.pose_within_tolerance(point):
                 return point, iteration, Reason.CONVERGED
+            if self.deadline is not None and time.perf_counter() >= self.deadline:
+                return point, iteration, Reason.TIME_BUDGET
             try:
                 new_point = self.step(point)
             except _StopSearch as stop:
@@ -546,7 +550,7 @@ class IKSolver:
         deadline = None if options.time_budget_s is None else time.perf_counter() + options.time_budget_s
         problem = _Problem(model, T_target, elbow, self.weights)
         q0 = np.clip(q_seed, model.q_min, model.q_max)
-        point, iterations, reason = self._search(problem, options).run(q0)
+        point, iterations, reason = self._search(problem, options, deadline).run(q0)
         point, reason = self._finish(problem, point, reason)
         best, best_reason, total = point, reason, iterations
         restarts = 0
@@ -557,7 +561,8 @@ class IKSolver:
                 break
             restarts += 1
             rng = rng if rng is not None else np.random.default_rng(options.restart_seed)
-            point, iterations, reason = self._search(problem, options).run(rng.uniform(model.q_min, model.q_max))
+            point, iterations, reason = self._search(problem, options, deadline).run(
+                rng.uniform(model.q_min, model.q_max))
             point, reason = self._finish(problem, point, reason)
             total += iterations
             if self._successful(point) or point.phi < best.phi:

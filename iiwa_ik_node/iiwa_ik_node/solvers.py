@@ -39,6 +39,7 @@ import time
 from dataclasses import dataclass, fields, replace
 from enum import Enum
 from functools import lru_cache
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -175,12 +176,13 @@ class IKOptions:
             raise ValueError(f"time_budget_s={self.time_budget_s!r} must be > 0 or None")
 
     @classmethod
-    def thesis(cls, **overrides) -> "IKOptions":
+    def thesis(cls, **overrides: Any) -> "IKOptions":
         """Table 5.2: NR eps 1e-12; LM phi_max 1e-20, nu 1.1, lambda_0 5e-5; BFGS eps 1e-12,
         alpha_0 1, beta 0.5, c1 1e-4 with Armijo backtracking and H_0 = I."""
-        values = dict(nr_epsilon=1e-12, lm_phi_max=1e-20, lm_nu=1.1, lm_lambda0=5e-5, bfgs_epsilon=1e-12,
-                      bfgs_alpha0=1.0, bfgs_beta=0.5, bfgs_c1=1e-4, bfgs_line_search=LineSearch.ARMIJO,
-                      bfgs_scale_initial_hessian=False, bfgs_initial_hessian=InitialHessian.IDENTITY)
+        values: dict[str, Any] = dict(nr_epsilon=1e-12, lm_phi_max=1e-20, lm_nu=1.1, lm_lambda0=5e-5, bfgs_epsilon=1e-12,
+                                      bfgs_alpha0=1.0, bfgs_beta=0.5, bfgs_c1=1e-4,
+                                      bfgs_line_search=LineSearch.ARMIJO, bfgs_scale_initial_hessian=False,
+                                      bfgs_initial_hessian=InitialHessian.IDENTITY)
         values.update(overrides)
         return cls(**values)
 

@@ -169,19 +169,90 @@ class TestElbowTarget:
         np.testing.assert_allclose(result.q, self.q_true, atol=1e-9)
 
 
-def test_lm_damping_follows_the_thesis_rule():
-    """eq. 3.9: every step that decreases phi with lambda / nu keeps lambda / nu."""
-    options = S.IKOptions.thesis()
-    q_true, q_seed, T = cold_cases(1, seed=15, perturb_deg=2.0)[0]
-    problem = S._Problem(MODEL, T, None, S.IKWeights())
-    search = S._LevenbergMarquardt(problem, options)
-    point = problem.evaluate(q_seed)
-    search.start(point)
-    for k in range(1, 4):
-        new_point = search.step(point)
-        assert new_point.phi < point.phi
-        assert search.damping == pytest.approx(options.lm_lambda0 / options.lm_nu ** k)
-        point = new_point
+class ThesisReference:
+    """Plain numpy transcriptions of the thesis's algorithms (ch. 3), an oracle for the compiled
+    searches on cases that never touch a joint limit. Residual e = vec(T_d[:3, :] - T(q)[:3, :]),
+    phi = 1/2 e^T e, J = d vec(T[:3, :]) / dq built from the geometric Jacobian."""
+
+    def __init__(self, T_target):
+        self.T_target = T_target
+
+    def residual_jacobian(self, q):
+        T = K.forward_kinematics(q)
+        Jg = K.geometric_jacobian(q)
+        e = (self.T_target[:3, :] - T[:3, :]).ravel()
+        J = np.empty((3, 4, 7))
+        for i in range(7):
+            w = Jg[3:, i]
+            W = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
+            J[:, :3, i] = W @ T[:3, :3]
+            J[:, 3, i] = Jg[:3, i]
+        return e, J.reshape(12, 7)
+
+    def phi(self, q):
+        e, _ = self.residual_jacobian(q)
+        return 0.5 * e @ e
+
+    def nr(self, q, iterations):
+        for _ in range(iterations):
+            e, J = self.residual_jacobian(q)
+            q = q + np.linalg.pinv(J) @ e  # eq. 3.1-3.3
+        return q
+
+    def lm(self, q, iterations, lam, nu):
+        for _ in range(iterations):
+            e, J = self.residual_jacobian(q)
+            phi = 0.5 * e @ e
+            candidate = lam / nu  # eq. 3.9: lambda / nu, then lambda, then lambda nu^w
+            while True:
+                delta = np.linalg.solve(J.T @ J + candidate ** 2 * np.eye(7), J.T @ e)  # eq. 3.7
+                if self.phi(q + delta) <= phi:
+                    q, lam = q + delta, candidate
+                    break
+                candidate *= nu
+        return q
+
+    def bfgs_armijo(self, q, iterations, alpha0, beta, c1):
+        H = np.eye(7)
+        e, J = self.residual_jacobian(q)
+        g = -J.T @ e
+        for _ in range(iterations):
+            p = -H @ g  # eq. 3.13
+            alpha = alpha0
+            while self.phi(q + alpha * p) > self.phi(q) + c1 * alpha * g @ p:  # eq. 3.19
+                alpha *= beta
+            s = alpha * p
+            q = q + s
+            e, J = self.residual_jacobian(q)
+            y = -J.T @ e - g
+            g = g + y
+            rho = 1.0 / (y @ s)  # eq. 3.15-3.18
+            H = (np.eye(7) - rho * np.outer(s, y)) @ H @ (np.eye(7) - rho * np.outer(y, s)) + rho * np.outer(s, s)
+        return q
+
+
+@pytest.mark.parametrize("method, overrides", [
+    ("nr", {}), ("lm", {}), ("bfgs", {}),
+    ("lm", {"lm_lambda0": 0.3, "lm_nu": 3.0}),  # a damping large enough for the rule to matter
+])
+def test_iterates_follow_the_thesis_equations(method, overrides):
+    """Iterate by iterate, the compiled searches with Table 5.2's parameters take the steps of a
+    plain transcription of eq. 3.1-3.19 (far from the limits, where the methods coincide)."""
+    q_true = np.deg2rad([30, 50, -20, -60, 40, 50, 10])
+    T = K.forward_kinematics(q_true)
+    q_seed = q_true + np.deg2rad([8, -6, 7, 5, -9, 6, -4])
+    reference = ThesisReference(T)
+    thesis = S.IKOptions.thesis(**overrides)
+    for iterations in range(1, 5):
+        options = S.IKOptions.thesis(max_iterations=iterations, stop_at_tolerance=False, **overrides)
+        q = S.IKSolver(method, options).solve(T, q_seed).q
+        if method == "nr":
+            expected = reference.nr(q_seed, iterations)
+        elif method == "lm":
+            expected = reference.lm(q_seed, iterations, thesis.lm_lambda0, thesis.lm_nu)
+        else:
+            expected = reference.bfgs_armijo(q_seed, iterations, thesis.bfgs_alpha0, thesis.bfgs_beta, thesis.bfgs_c1)
+        np.testing.assert_allclose(q, expected, atol=1e-9, err_msg=f"{method} after {iterations} iterations")
 
 
 @pytest.mark.parametrize("line_search", ["armijo", "wolfe"])

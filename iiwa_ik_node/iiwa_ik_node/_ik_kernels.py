@@ -200,3 +200,434 @@ def pose_defect(T):
            - T[0, 1] * (T[1, 0] * T[2, 2] - T[1, 2] * T[2, 0])
            + T[0, 2] * (T[1, 0] * T[2, 1] - T[1, 1] * T[2, 0]))
     return defect if det > 0.0 else math.inf
+
+
+# ----------------------------------------------------------------------------------------------
+# Whole local searches. One compiled call per search keeps a warm solve at a few microseconds;
+# the Python layer (solvers.py) owns restarts, time budgets, the elbow polish and the results.
+# ----------------------------------------------------------------------------------------------
+# settings vector (float64), built once per solver by solvers.IKSolver
+(S_MAX_ITERATIONS, S_POSITION_TOLERANCE, S_ROTATION_TOLERANCE, S_STOP_AT_TOLERANCE, S_HAS_ELBOW,
+ S_ELBOW_FTOL, S_STALL_WINDOW, S_STALL_RATIO, S_NR_EPSILON, S_LM_PHI_MAX, S_LM_NU, S_LM_LAMBDA0,
+ S_LM_LAMBDA_MAX, S_BFGS_EPSILON, S_BFGS_ALPHA0, S_BFGS_BETA, S_BFGS_C1, S_BFGS_C2, S_BFGS_WOLFE,
+ S_BFGS_SCALE_H0, S_BFGS_GAUSS_NEWTON_H0, N_SETTINGS) = range(22)
+
+# stop reasons (solvers.Reason lists them in this order)
+R_CONVERGED, R_METHOD_CRITERION, R_MAX_ITERATIONS, R_STALLED, R_LINE_SEARCH_FAILED, R_NON_FINITE = range(6)
+
+GAUSS_NEWTON_REGULARISATION = 1e-6  # mu / trace(J^T W J) for BFGS's H_0: J^T W J has rank 6 of 7
+
+
+@numba.njit(cache=True)
+def _evaluate_into(q, model, T_target, elbow_target, sqrt_w, frames, residual, jacobian, errors):
+    return evaluate(q, model[0], model[1], model[2], model[3], T_target, elbow_target, sqrt_w[0], sqrt_w[1],
+                    sqrt_w[2], frames, residual, jacobian, errors)
+
+
+@numba.njit(cache=True)
+def _early_stop(iteration, phi, errors, phi_history, settings):
+    """Checks before a step: non-finite, within tolerance, stalled. -1 to go on."""
+    if not math.isfinite(phi):
+        return R_NON_FINITE
+    has_elbow = settings[S_HAS_ELBOW] != 0.0
+    if (settings[S_STOP_AT_TOLERANCE] != 0.0 and not has_elbow
+            and errors[0] < settings[S_POSITION_TOLERANCE] and errors[1] < settings[S_ROTATION_TOLERANCE]):
+        return R_CONVERGED
+    phi_history[iteration] = phi
+    window = int(settings[S_STALL_WINDOW])
+    # stalled: less than the required decrease over the last `window` iterations (a local minimum,
+    # often with joints pinned on their limits); a restart is the better use of the time
+    if window > 0 and not has_elbow and iteration >= window:
+        if phi > settings[S_STALL_RATIO] * phi_history[iteration - window]:
+            return R_STALLED
+    return -1
+
+
+@numba.njit(cache=True)
+def _elbow_settled(phi_old, phi_new, settings):
+    return settings[S_HAS_ELBOW] != 0.0 and phi_old - phi_new <= settings[S_ELBOW_FTOL] * phi_old
+
+
+@numba.njit(cache=True)
+def lm_search(q0, model, T_target, elbow_target, sqrt_w, settings, q_out, errors_out):
+    """Levenberg-Marquardt (eq. 3.6-3.10) with the damping rule of eq. 3.9, within the limits.
+
+    ``model`` is the (6, 7) stack a, cos(alpha), sin(alpha), d, q_min, q_max. Writes the last
+    iterate to ``q_out`` and its errors to ``errors_out``; returns (iterations, reason, phi).
+    """
+    q_min, q_max = model[4], model[5]
+    frames = np.empty((N_JOINTS + 1, 4, 4))
+    q, q_trial = q0.copy(), np.empty(N_JOINTS)
+    r, J, err = np.empty(N_ROWS), np.empty((N_ROWS, N_JOINTS)), np.empty(3)
+    r_t, J_t, err_t = np.empty(N_ROWS), np.empty((N_ROWS, N_JOINTS)), np.empty(3)
+    max_iterations = int(settings[S_MAX_ITERATIONS])
+    phi_history = np.empty(max_iterations + 1)
+    nu, lam, lam_max = settings[S_LM_NU], settings[S_LM_LAMBDA0], settings[S_LM_LAMBDA_MAX]
+    phi = _evaluate_into(q, model, T_target, elbow_target, sqrt_w, frames, r, J, err)
+    iterations, reason = max_iterations, R_MAX_ITERATIONS
+    for iteration in range(max_iterations):
+        stop = _early_stop(iteration, phi, err, phi_history, settings)
+        if stop >= 0:
+            iterations, reason = iteration, stop
+            break
+        # eq. 3.9: lambda / nu if it decreases phi, else lambda, else lambda nu^w (smallest w)
+        phi_t = math.inf
+        accepted = False
+        candidate = lam / nu  # then lam, lam nu, lam nu^2, ...
+        while candidate <= lam_max:
+            if bounded_damped_step(J, r, candidate * candidate, q, q_min, q_max, q_trial):
+                phi_t = _evaluate_into(q_trial, model, T_target, elbow_target, sqrt_w, frames, r_t, J_t, err_t)
+                if phi_t <= phi:
+                    accepted = True
+                    lam = candidate
+                    break
+            candidate *= nu
+        if not accepted:
+            iterations, reason = iteration, R_STALLED
+            break
+        done = phi_t <= settings[S_LM_PHI_MAX]  # eq. 3.10
+        settled = _elbow_settled(phi, phi_t, settings)
+        q, q_trial = q_trial, q
+        r, r_t = r_t, r
+        J, J_t = J_t, J
+        err, err_t = err_t, err
+        phi = phi_t
+        if done:
+            iterations, reason = iteration + 1, R_METHOD_CRITERION
+            break
+        if settled:
+            iterations, reason = iteration + 1, R_CONVERGED
+            break
+    else:
+        if (settings[S_STOP_AT_TOLERANCE] != 0.0 and settings[S_HAS_ELBOW] == 0.0
+                and err[0] < settings[S_POSITION_TOLERANCE] and err[1] < settings[S_ROTATION_TOLERANCE]):
+            reason = R_CONVERGED
+    q_out[:] = q
+    errors_out[:] = err
+    return iterations, reason, phi
+
+
+@numba.njit(cache=True)
+def _clip_into(x, q_min, q_max, out):
+    for i in range(N_JOINTS):
+        out[i] = q_max[i] if x[i] > q_max[i] else (q_min[i] if x[i] < q_min[i] else x[i])
+
+
+@numba.njit(cache=True)
+def nr_search(q0, model, T_target, elbow_target, sqrt_w, settings, q_out, errors_out):
+    """Newton-Raphson: full minimum-norm steps J^+ e (eq. 3.1-3.3), stop rule eq. 3.4.
+
+    The 15x7 Jacobian has rank 6 at most (7 joints, 6-D pose), so ``J^+`` is the SVD
+    pseudo-inverse. Joints on a limit whose step points outwards are frozen (their column
+    removed) and the step solved again. Same interface as :func:`lm_search`.
+    """
+    q_min, q_max = model[4], model[5]
+    frames = np.empty((N_JOINTS + 1, 4, 4))
+    q, q_trial = q0.copy(), np.empty(N_JOINTS)
+    r, J, err = np.empty(N_ROWS), np.empty((N_ROWS, N_JOINTS)), np.empty(3)
+    r_t, J_t, err_t = np.empty(N_ROWS), np.empty((N_ROWS, N_JOINTS)), np.empty(3)
+    J_free, delta, x = np.empty((N_ROWS, N_JOINTS)), np.empty(N_JOINTS), np.empty(N_JOINTS)
+    free = np.empty(N_JOINTS, dtype=np.bool_)
+    max_iterations = int(settings[S_MAX_ITERATIONS])
+    phi_history = np.empty(max_iterations + 1)
+    target_scale = 0.0
+    for row in range(3):
+        for c in range(4):
+            target_scale += T_target[row, c] * T_target[row, c]
+    target_scale = math.sqrt(target_scale)
+    phi = _evaluate_into(q, model, T_target, elbow_target, sqrt_w, frames, r, J, err)
+    iterations, reason = max_iterations, R_MAX_ITERATIONS
+    for iteration in range(max_iterations):
+        stop = _early_stop(iteration, phi, err, phi_history, settings)
+        if stop >= 0:
+            iterations, reason = iteration, stop
+            break
+        free[:] = True
+        for _ in range(N_JOINTS):
+            for row in range(N_ROWS):
+                for i in range(N_JOINTS):
+                    J_free[row, i] = J[row, i] if free[i] else 0.0
+            delta[:] = np.linalg.lstsq(J_free, r, rcond=1e-12)[0]  # zero columns get 0
+            changed = False
+            for i in range(N_JOINTS):
+                if free[i] and ((q[i] >= q_max[i] and delta[i] > 0.0) or (q[i] <= q_min[i] and delta[i] < 0.0)):
+                    free[i] = False
+                    changed = True
+            if not changed:
+                break
+        for i in range(N_JOINTS):
+            x[i] = q[i] + delta[i]
+        _clip_into(x, q_min, q_max, q_trial)
+        phi_t = _evaluate_into(q_trial, model, T_target, elbow_target, sqrt_w, frames, r_t, J_t, err_t)
+        # eq. 3.4: |T(q_k) - T(q_k+1)| / |T(q_k)| <= eps over the 12 pose entries
+        change = 0.0
+        for row in range(N_POSE_ROWS):
+            change += (r[row] - r_t[row]) ** 2
+        done = math.sqrt(change) <= settings[S_NR_EPSILON] * target_scale
+        settled = _elbow_settled(phi, phi_t, settings)
+        q, q_trial = q_trial, q
+        r, r_t = r_t, r
+        J, J_t = J_t, J
+        err, err_t = err_t, err
+        phi = phi_t
+        if done:
+            iterations, reason = iteration + 1, R_METHOD_CRITERION
+            break
+        if settled:
+            iterations, reason = iteration + 1, R_CONVERGED
+            break
+    else:
+        if (settings[S_STOP_AT_TOLERANCE] != 0.0 and settings[S_HAS_ELBOW] == 0.0
+                and err[0] < settings[S_POSITION_TOLERANCE] and err[1] < settings[S_ROTATION_TOLERANCE]):
+            reason = R_CONVERGED
+    q_out[:] = q
+    errors_out[:] = err
+    return iterations, reason, phi
+
+
+@numba.njit(cache=True)
+def _bfgs_trial(q, p, alpha, model, T_target, elbow_target, sqrt_w, frames, q_t, r_t, J_t, err_t, g_t, last):
+    """Evaluate phi and its gradient at clip(q + alpha p) into the trial buffers."""
+    for i in range(N_JOINTS):
+        x = q[i] + alpha * p[i]
+        q_t[i] = model[5, i] if x > model[5, i] else (model[4, i] if x < model[4, i] else x)
+    phi = _evaluate_into(q_t, model, T_target, elbow_target, sqrt_w, frames, r_t, J_t, err_t)
+    gradient(J_t, r_t, g_t)
+    last[0] = alpha
+    last[1] = phi
+    return phi
+
+
+@numba.njit(cache=True)
+def _dot(x, y):
+    s = 0.0
+    for i in range(x.shape[0]):
+        s += x[i] * y[i]
+    return s
+
+
+@numba.njit(cache=True)
+def _armijo(q, p, phi0, slope, alpha_max, settings, model, T_target, elbow_target, sqrt_w, frames,
+            q_t, r_t, J_t, err_t, g_t, last):
+    """Backtracking alpha <- beta alpha until eq. 3.19 holds; the accepted alpha, or -1."""
+    alpha = min(settings[S_BFGS_ALPHA0], alpha_max)
+    while alpha > 1e-16:
+        phi = _bfgs_trial(q, p, alpha, model, T_target, elbow_target, sqrt_w, frames, q_t, r_t, J_t, err_t, g_t, last)
+        if phi <= phi0 + settings[S_BFGS_C1] * alpha * slope:
+            return alpha
+        alpha *= settings[S_BFGS_BETA]
+    return -1.0
+
+
+@numba.njit(cache=True)
+def _wolfe(q, p, phi0, slope, alpha_max, settings, model, T_target, elbow_target, sqrt_w, frames,
+           q_t, r_t, J_t, err_t, g_t, last):
+    """Strong Wolfe conditions, eq. 3.19-3.20 (Nocedal and Wright alg. 3.5 and 3.6), alpha <= alpha_max."""
+    c1, c2 = settings[S_BFGS_C1], settings[S_BFGS_C2]
+    a_prev, phi_prev, dphi_prev = 0.0, phi0, slope
+    alpha = min(settings[S_BFGS_ALPHA0], alpha_max)
+    a_lo = a_hi = phi_lo = phi_hi = dphi_lo = 0.0
+    bracketed = False
+    for i in range(20):
+        phi = _bfgs_trial(q, p, alpha, model, T_target, elbow_target, sqrt_w, frames, q_t, r_t, J_t, err_t, g_t, last)
+        dphi = _dot(g_t, p)
+        if phi > phi0 + c1 * alpha * slope or (i > 0 and phi >= phi_prev):
+            a_lo, phi_lo, dphi_lo, a_hi, phi_hi = a_prev, phi_prev, dphi_prev, alpha, phi
+            bracketed = True
+            break
+        if abs(dphi) <= -c2 * slope:
+            return alpha
+        if dphi >= 0.0:
+            a_lo, phi_lo, dphi_lo, a_hi, phi_hi = alpha, phi, dphi, a_prev, phi_prev
+            bracketed = True
+            break
+        if alpha >= alpha_max:  # the minimum along p lies beyond the first joint limit
+            return alpha
+        a_prev, phi_prev, dphi_prev = alpha, phi, dphi
+        alpha = min(2.0 * alpha, alpha_max)
+    if not bracketed:
+        return a_prev if a_prev > 0.0 else -1.0
+    for _ in range(30):  # zoom
+        width = a_hi - a_lo
+        curvature = 2.0 * (phi_hi - phi_lo - dphi_lo * width)
+        alpha = a_lo - dphi_lo * width * width / curvature if curvature > 0.0 else a_lo + 0.5 * width
+        lo, hi = min(a_lo, a_hi), max(a_lo, a_hi)
+        if not (lo + 0.1 * (hi - lo) <= alpha <= hi - 0.1 * (hi - lo)):
+            alpha = 0.5 * (a_lo + a_hi)
+        phi = _bfgs_trial(q, p, alpha, model, T_target, elbow_target, sqrt_w, frames, q_t, r_t, J_t, err_t, g_t, last)
+        dphi = _dot(g_t, p)
+        if phi > phi0 + c1 * alpha * slope or phi >= phi_lo:
+            a_hi, phi_hi = alpha, phi
+        else:
+            if abs(dphi) <= -c2 * slope:
+                return alpha
+            if dphi * (a_hi - a_lo) >= 0.0:
+                a_hi, phi_hi = a_lo, phi_lo
+            a_lo, phi_lo, dphi_lo = alpha, phi, dphi
+        if abs(a_hi - a_lo) < 1e-16:
+            break
+    return a_lo if a_lo > 0.0 and phi_lo < phi0 else -1.0
+
+
+@numba.njit(cache=True)
+def _reset_inverse_hessian(H, J, held, gauss_newton, scale):
+    """H_0: the scaled identity (thesis) or (J_f^T J_f + mu I)^-1 on the free joints; held joints
+    get an identity block, decoupled from the free ones."""
+    for i in range(N_JOINTS):
+        for j in range(N_JOINTS):
+            H[i, j] = (scale if not gauss_newton else 1.0) if i == j else 0.0
+    if not gauss_newton:
+        return
+    n_free = 0
+    index = np.empty(N_JOINTS, dtype=np.int64)
+    for i in range(N_JOINTS):
+        if not held[i]:
+            index[n_free] = i
+            n_free += 1
+    if n_free == 0:
+        return
+    B = np.empty((n_free, n_free))
+    trace = 0.0
+    for a in range(n_free):
+        for b in range(n_free):
+            s = 0.0
+            for row in range(N_ROWS):
+                s += J[row, index[a]] * J[row, index[b]]
+            B[a, b] = s
+        trace += B[a, a]
+    mu = GAUSS_NEWTON_REGULARISATION * max(trace, 1e-12)
+    for a in range(n_free):
+        B[a, a] += mu
+    B_inv = np.linalg.inv(B)
+    for a in range(n_free):
+        for b in range(n_free):
+            H[index[a], index[b]] = B_inv[a, b]
+
+
+@numba.njit(cache=True)
+def bfgs_search(q0, model, T_target, elbow_target, sqrt_w, settings, q_out, errors_out):
+    """Projected BFGS (eq. 3.13-3.18) with Armijo (eq. 3.19) or strong-Wolfe line searches.
+
+    A joint is held when it sits on a limit and the gradient, or the direction, pushes it
+    outwards; held joints do not move, the updates see only the free joints, and H restarts
+    whenever the held set changes (the inverse Hessian of the full problem says nothing about
+    the reduced one). Steps are capped at the first limit. Same interface as :func:`lm_search`.
+    """
+    q_min, q_max = model[4], model[5]
+    frames = np.empty((N_JOINTS + 1, 4, 4))
+    q, q_t = q0.copy(), np.empty(N_JOINTS)
+    r, J, err, g = np.empty(N_ROWS), np.empty((N_ROWS, N_JOINTS)), np.empty(3), np.empty(N_JOINTS)
+    r_t, J_t, err_t, g_t = np.empty(N_ROWS), np.empty((N_ROWS, N_JOINTS)), np.empty(3), np.empty(N_JOINTS)
+    H, p, y = np.empty((N_JOINTS, N_JOINTS)), np.empty(N_JOINTS), np.empty(N_JOINTS)
+    held, held_new = np.zeros(N_JOINTS, dtype=np.bool_), np.zeros(N_JOINTS, dtype=np.bool_)
+    last = np.empty(2)
+    gauss_newton = settings[S_BFGS_GAUSS_NEWTON_H0] != 0.0
+    wolfe = settings[S_BFGS_WOLFE] != 0.0
+    max_iterations = int(settings[S_MAX_ITERATIONS])
+    phi_history = np.empty(max_iterations + 1)
+    scale = 1.0
+    updates = 0
+    phi = _evaluate_into(q, model, T_target, elbow_target, sqrt_w, frames, r, J, err)
+    gradient(J, r, g)
+    _reset_inverse_hessian(H, J, held, gauss_newton, scale)
+    iterations, reason = max_iterations, R_MAX_ITERATIONS
+    for iteration in range(max_iterations):
+        stop = _early_stop(iteration, phi, err, phi_history, settings)
+        if stop >= 0:
+            iterations, reason = iteration, stop
+            break
+        # direction over the free joints
+        slope = 0.0
+        for attempt in range(2):
+            for i in range(N_JOINTS):
+                held_new[i] = (q[i] >= q_max[i] and g[i] < 0.0) or (q[i] <= q_min[i] and g[i] > 0.0)
+            for _ in range(N_JOINTS):
+                changed = False
+                for i in range(N_JOINTS):
+                    if held_new[i] != held[i]:
+                        changed = True
+                    held[i] = held_new[i]
+                if changed or attempt == 1:
+                    _reset_inverse_hessian(H, J, held, gauss_newton, scale)
+                    updates = 0
+                outwards = False
+                for i in range(N_JOINTS):
+                    s = 0.0
+                    for j in range(N_JOINTS):
+                        if not held[j]:
+                            s -= H[i, j] * g[j]
+                    p[i] = s
+                    if (q[i] >= q_max[i] and s > 0.0) or (q[i] <= q_min[i] and s < 0.0):
+                        held_new[i] = True
+                        outwards = True
+                if not outwards:
+                    break
+            slope = _dot(g, p)
+            if slope < 0.0:
+                break
+        if not slope < 0.0:
+            iterations, reason = iteration, R_LINE_SEARCH_FAILED
+            break
+        alpha_max = math.inf
+        for i in range(N_JOINTS):
+            if p[i] > 0.0:
+                alpha_max = min(alpha_max, (q_max[i] - q[i]) / p[i])
+            elif p[i] < 0.0:
+                alpha_max = min(alpha_max, (q_min[i] - q[i]) / p[i])
+        if wolfe:
+            alpha = _wolfe(q, p, phi, slope, alpha_max, settings, model, T_target, elbow_target, sqrt_w, frames,
+                           q_t, r_t, J_t, err_t, g_t, last)
+        else:
+            alpha = _armijo(q, p, phi, slope, alpha_max, settings, model, T_target, elbow_target, sqrt_w, frames,
+                            q_t, r_t, J_t, err_t, g_t, last)
+        if alpha <= 0.0:
+            iterations, reason = iteration, R_LINE_SEARCH_FAILED
+            break
+        if last[0] != alpha:
+            _bfgs_trial(q, p, alpha, model, T_target, elbow_target, sqrt_w, frames, q_t, r_t, J_t, err_t, g_t, last)
+        phi_t = last[1]
+        # inverse-Hessian update, eq. 3.15-3.18, on the free joints
+        ys = 0.0
+        yy = 0.0
+        for i in range(N_JOINTS):
+            y[i] = 0.0 if held[i] else g_t[i] - g[i]
+            ys += y[i] * (q_t[i] - q[i])
+            yy += y[i] * y[i]
+        if ys > 1e-300:  # the curvature condition (Armijo alone does not guarantee it)
+            if updates == 0 and not gauss_newton and settings[S_BFGS_SCALE_H0] != 0.0:
+                scale = ys / yy
+                _reset_inverse_hessian(H, J, held, gauss_newton, scale)
+            rho = 1.0 / ys
+            Hy = H @ y
+            yHy = _dot(y, Hy)
+            for i in range(N_JOINTS):
+                si = q_t[i] - q[i]
+                for j in range(N_JOINTS):
+                    sj = q_t[j] - q[j]
+                    # (I - rho s y^T) H (I - rho y s^T) + rho s s^T, expanded
+                    H[i, j] += (rho * rho * yHy + rho) * si * sj - rho * (Hy[i] * sj + si * Hy[j])
+            updates += 1
+        settled = _elbow_settled(phi, phi_t, settings)
+        q, q_t = q_t, q
+        r, r_t = r_t, r
+        J, J_t = J_t, J
+        err, err_t = err_t, err
+        g, g_t = g_t, g
+        phi = phi_t
+        free_gradient_sq = 0.0
+        for i in range(N_JOINTS):
+            if not held[i]:
+                free_gradient_sq += g[i] * g[i]
+        if math.sqrt(free_gradient_sq) <= settings[S_BFGS_EPSILON]:  # eq. 3.12
+            iterations, reason = iteration + 1, R_METHOD_CRITERION
+            break
+        if settled:
+            iterations, reason = iteration + 1, R_CONVERGED
+            break
+    else:
+        if (settings[S_STOP_AT_TOLERANCE] != 0.0 and settings[S_HAS_ELBOW] == 0.0
+                and err[0] < settings[S_POSITION_TOLERANCE] and err[1] < settings[S_ROTATION_TOLERANCE]):
+            reason = R_CONVERGED
+    q_out[:] = q
+    errors_out[:] = err
+    return iterations, reason, phi

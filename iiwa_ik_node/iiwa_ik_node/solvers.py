@@ -31,6 +31,9 @@ arm along its self-motion) restore the pose to tolerance, and the elbow stays wh
 put it, as near its target as the redundancy allows.
 
 Non-convergence is reported in the result (``success``, ``reason``), never raised.
+
+Each local search is one compiled call (``_ik_kernels``, numba); this module owns the options,
+the random restarts and time budget, the elbow polish and the results.
 """
 from __future__ import annotations
 
@@ -65,9 +68,8 @@ class Reason(str, Enum):
     CONVERGED = "converged"  # pose within tolerance (and the elbow trade-off settled)
     METHOD_CRITERION = "method_criterion"  # the method's own rule (eq. 3.4, 3.10, 3.12) fired
     MAX_ITERATIONS = "max_iterations"
-    STALLED = "stalled"  # LM damping ran away / no decrease possible
+    STALLED = "stalled"  # no decrease possible (LM damping ran away) or too slow (see stall_window)
     LINE_SEARCH_FAILED = "line_search_failed"
-    SINGULAR = "singular"
     TIME_BUDGET = "time_budget"
     NON_FINITE = "non_finite"
 
@@ -77,9 +79,6 @@ class InitialHessian(str, Enum):
 
     IDENTITY = "identity"  # the thesis
     GAUSS_NEWTON = "gauss_newton"  # (J^T W J + mu I)^-1: the structure of a least-squares problem
-
-
-GAUSS_NEWTON_REGULARISATION = 1e-6  # mu as a fraction of trace(J^T W J): J^T W J has rank 6 of 7
 
 
 class LineSearch(str, Enum):
@@ -125,9 +124,13 @@ class IKOptions:
     bfgs_scale_initial_hessian : with ``identity``, scale ``H_0`` by ``y^T s / y^T y`` before the
         first update (Nocedal and Wright eq. 6.20); the thesis keeps ``H_0 = I``.
     elbow_ftol : with an elbow target, stop when phi decreases by less than this fraction.
+    stall_window, stall_ratio : with restarts, end a search as stalled when phi fell by less than
+        the factor ``stall_ratio`` over the last ``stall_window`` iterations (a local minimum,
+        often with joints pinned on their limits), so that the restarts get the time;
+        ``stall_window=0`` turns this off.
     restarts : random restarts (seeds uniform within the limits) after a failed local search.
     time_budget_s : wall-clock budget of the whole solve, restarts included (None: no limit);
-        checked between iterations.
+        checked between local searches (one search is bounded by ``max_iterations``).
     restart_seed : seed of the restart generator (restarts are reproducible).
     """
 
@@ -149,6 +152,8 @@ class IKOptions:
     bfgs_scale_initial_hessian: bool = True
     bfgs_initial_hessian: InitialHessian = InitialHessian.GAUSS_NEWTON
     elbow_ftol: float = 1e-10
+    stall_window: int = 10
+    stall_ratio: float = 0.5
     restarts: int = 0
     time_budget_s: float | None = None
     restart_seed: int = 0
@@ -158,6 +163,10 @@ class IKOptions:
         object.__setattr__(self, "bfgs_initial_hessian", InitialHessian(self.bfgs_initial_hessian))
         if not (isinstance(self.max_iterations, int) and self.max_iterations >= 1):
             raise ValueError(f"max_iterations={self.max_iterations!r} must be an integer >= 1")
+        if not (isinstance(self.stall_window, int) and self.stall_window >= 0):
+            raise ValueError(f"stall_window={self.stall_window!r} must be an integer >= 0")
+        if not 0.0 < self.stall_ratio <= 1.0:
+            raise ValueError(f"stall_ratio={self.stall_ratio!r} must be in (0, 1]")
         if not (isinstance(self.restarts, int) and self.restarts >= 0):
             raise ValueError(f"restarts={self.restarts!r} must be an integer >= 0")
         positive = ("position_tolerance", "rotation_tolerance", "nr_epsilon", "lm_phi_max", "lm_lambda0",
@@ -208,329 +217,59 @@ class IKResult:
     objective: float = math.nan
 
 
-class _Problem:
-    """One target: the model, the weighted residual, scratch buffers (reused across iterations)."""
-
-    __slots__ = ("model", "T_target", "elbow_target", "has_elbow", "sqrt_w", "frames")
-
-    def __init__(self, model: RobotModel, T_target, elbow_target, weights: IKWeights, use_elbow: bool = True):
-        self.model = model
-        self.T_target = T_target
-        self.has_elbow = elbow_target is not None and use_elbow
-        self.elbow_target = elbow_target if elbow_target is not None else _ZERO3
-        self.sqrt_w = (math.sqrt(weights.position), math.sqrt(weights.orientation),
-                       math.sqrt(weights.elbow) if self.has_elbow else 0.0)
-        self.frames = np.empty((N_JOINTS + 1, 4, 4))
-
-    def evaluate(self, q: NDArray[np.float64]) -> "_Point":
-        point = _Point(q)
-        m = self.model
-        point.phi = kernels.evaluate(q, m.a, m.cos_alpha, m.sin_alpha, m.d, self.T_target, self.elbow_target,
-                                     self.sqrt_w[0], self.sqrt_w[1], self.sqrt_w[2], self.frames,
-                                     point.residual, point.jacobian, point.errors)
-        return point
-
-
+_KERNELS = {Method.NR: kernels.nr_search, Method.LM: kernels.lm_search, Method.BFGS: kernels.bfgs_search}
+_REASONS = (Reason.CONVERGED, Reason.METHOD_CRITERION, Reason.MAX_ITERATIONS, Reason.STALLED,
+            Reason.LINE_SEARCH_FAILED, Reason.NON_FINITE)  # kernel codes R_*
 _ZERO3 = np.zeros(3)
+_POLISH_ITERATIONS = 20
+_POLISH_LAMBDA0 = 1e-6
 
 
-class _Point:
-    """An evaluated iterate: q, phi, weighted residual and Jacobian, unweighted errors."""
+def _settings_vector(options: IKOptions, has_elbow: bool) -> NDArray[np.float64]:
+    """The options as the kernels' settings vector (indices ``kernels.S_*``)."""
+    settings = np.zeros(kernels.N_SETTINGS)
+    settings[kernels.S_MAX_ITERATIONS] = options.max_iterations
+    settings[kernels.S_POSITION_TOLERANCE] = options.position_tolerance
+    settings[kernels.S_ROTATION_TOLERANCE] = options.rotation_tolerance
+    settings[kernels.S_STOP_AT_TOLERANCE] = options.stop_at_tolerance
+    settings[kernels.S_HAS_ELBOW] = has_elbow
+    settings[kernels.S_ELBOW_FTOL] = options.elbow_ftol
+    # a stalled search is cut short only when a restart can use the time
+    settings[kernels.S_STALL_WINDOW] = options.stall_window if options.restarts > 0 else 0
+    settings[kernels.S_STALL_RATIO] = options.stall_ratio
+    settings[kernels.S_NR_EPSILON] = options.nr_epsilon
+    settings[kernels.S_LM_PHI_MAX] = options.lm_phi_max
+    settings[kernels.S_LM_NU] = options.lm_nu
+    settings[kernels.S_LM_LAMBDA0] = options.lm_lambda0
+    settings[kernels.S_LM_LAMBDA_MAX] = options.lm_lambda_max
+    settings[kernels.S_BFGS_EPSILON] = options.bfgs_epsilon
+    settings[kernels.S_BFGS_ALPHA0] = options.bfgs_alpha0
+    settings[kernels.S_BFGS_BETA] = options.bfgs_beta
+    settings[kernels.S_BFGS_C1] = options.bfgs_c1
+    settings[kernels.S_BFGS_C2] = options.bfgs_c2
+    settings[kernels.S_BFGS_WOLFE] = options.bfgs_line_search is LineSearch.WOLFE
+    settings[kernels.S_BFGS_SCALE_H0] = options.bfgs_scale_initial_hessian
+    settings[kernels.S_BFGS_GAUSS_NEWTON_H0] = options.bfgs_initial_hessian is InitialHessian.GAUSS_NEWTON
+    return settings
 
-    __slots__ = ("q", "phi", "residual", "jacobian", "errors")
 
-    def __init__(self, q):
-        self.q = q
-        self.phi = math.nan
-        self.residual = np.empty(kernels.N_ROWS)
-        self.jacobian = np.empty((kernels.N_ROWS, N_JOINTS))
+class _Search:
+    """Outcome of one local search (a compiled kernel call)."""
+
+    __slots__ = ("q", "errors", "iterations", "reason", "phi")
+
+    def __init__(self, kernel, q0, model_stack, T_target, elbow_target, sqrt_w, settings):
+        self.q = np.empty(N_JOINTS)
         self.errors = np.empty(3)
-
-
-class _StopSearch(Exception):
-    def __init__(self, reason: Reason):
-        self.reason = reason
-
-
-class _LocalSearch:
-    """Owns the iteration loop (budget, tolerances, stop reasons); methods implement ``step``."""
-
-    method: Method
-
-    def __init__(self, problem: _Problem, options: IKOptions, deadline: float | None = None):
-        self.problem = problem
-        self.options = options
-        self.deadline = deadline  # time.perf_counter() value that ends the search
-        self.q_min = problem.model.q_min
-        self.q_max = problem.model.q_max
-
-    def pose_within_tolerance(self, point: _Point) -> bool:
-        return (point.errors[0] < self.options.position_tolerance
-                and point.errors[1] < self.options.rotation_tolerance)
-
-    def run(self, q0: NDArray[np.float64]) -> tuple[_Point, int, Reason]:
-        options = self.options
-        point = self.problem.evaluate(q0)
-        self.start(point)
-        has_elbow = self.problem.has_elbow
-        for iteration in range(options.max_iterations):
-            if not math.isfinite(point.phi):
-                return point, iteration, Reason.NON_FINITE
-            if options.stop_at_tolerance and not has_elbow and self.pose_within_tolerance(point):
-                return point, iteration, Reason.CONVERGED
-            if self.deadline is not None and time.perf_counter() >= self.deadline:
-                return point, iteration, Reason.TIME_BUDGET
-            try:
-                new_point = self.step(point)
-            except _StopSearch as stop:
-                return point, iteration, stop.reason
-            if self.method_criterion(point, new_point):
-                return new_point, iteration + 1, Reason.METHOD_CRITERION
-            if has_elbow and point.phi - new_point.phi <= options.elbow_ftol * point.phi:
-                return new_point, iteration + 1, Reason.CONVERGED
-            point = new_point
-        if options.stop_at_tolerance and not has_elbow and self.pose_within_tolerance(point):
-            return point, options.max_iterations, Reason.CONVERGED
-        return point, options.max_iterations, Reason.MAX_ITERATIONS
-
-    def start(self, point: _Point) -> None:
-        """Per-search initialisation (damping, Hessian estimate)."""
-
-    def step(self, point: _Point) -> _Point:
-        raise NotImplementedError
-
-    def method_criterion(self, old: _Point, new: _Point) -> bool:
-        return False
-
-
-class _NewtonRaphson(_LocalSearch):
-    method = Method.NR
-
-    def step(self, point: _Point) -> _Point:
-        # minimum-norm step J^+ e (the 12x7 pose Jacobian has rank 6 at most); joints held by a
-        # limit are frozen and the step solved again for the others
-        q = point.q
-        free = np.ones(N_JOINTS, dtype=bool)
-        delta = np.zeros(N_JOINTS)
-        for _ in range(N_JOINTS):
-            delta[:] = 0.0
-            delta[free] = np.linalg.lstsq(point.jacobian[:, free], point.residual, rcond=1e-12)[0]
-            held = free & (((q >= self.q_max) & (delta > 0)) | ((q <= self.q_min) & (delta < 0)))
-            if not held.any():
-                break
-            free &= ~held
-        return self.problem.evaluate(np.clip(q + delta, self.q_min, self.q_max))
-
-    def method_criterion(self, old: _Point, new: _Point) -> bool:
-        # eq. 3.4: |T(q_k) - T(q_k+1)| / |T(q_k)| <= eps, with the (weighted) 12 pose entries
-        change = np.linalg.norm(old.residual[:kernels.N_POSE_ROWS] - new.residual[:kernels.N_POSE_ROWS])
-        scale = np.linalg.norm(self.problem.T_target[:3, :])
-        return change <= self.options.nr_epsilon * scale
-
-
-class _LevenbergMarquardt(_LocalSearch):
-    method = Method.LM
-
-    def start(self, point: _Point) -> None:
-        self.damping = self.options.lm_lambda0
-
-    def _trial(self, point: _Point, lam: float) -> _Point | None:
-        q = np.empty(N_JOINTS)
-        if not kernels.bounded_damped_step(point.jacobian, point.residual, lam * lam, point.q,
-                                           self.q_min, self.q_max, q):
-            return None
-        trial = self.problem.evaluate(q)
-        return trial if trial.phi <= point.phi else None
-
-    def step(self, point: _Point) -> _Point:
-        nu = self.options.lm_nu
-        lam = self.damping
-        # eq. 3.9: lambda / nu if that decreases phi, else lambda, else lambda nu^w, smallest w
-        trial = self._trial(point, lam / nu)
-        if trial is not None:
-            self.damping = lam / nu
-            return trial
-        trial = self._trial(point, lam)
-        if trial is not None:
-            return trial
-        while lam < self.options.lm_lambda_max:
-            lam *= nu
-            trial = self._trial(point, lam)
-            if trial is not None:
-                self.damping = lam
-                return trial
-        raise _StopSearch(Reason.STALLED)
-
-    def method_criterion(self, old: _Point, new: _Point) -> bool:
-        return new.phi <= self.options.lm_phi_max  # eq. 3.10
-
-
-class _BFGS(_LocalSearch):
-    method = Method.BFGS
-
-    def start(self, point: _Point) -> None:
-        self.scale = 1.0
-        self.updates = 0
-        self.held = np.zeros(N_JOINTS, dtype=bool)
-        self.g = np.empty(N_JOINTS)
-        kernels.gradient(point.jacobian, point.residual, self.g)
-        self._reset_hessian(point)
-
-    def _reset_hessian(self, point: _Point) -> None:
-        """H_0: the identity (thesis, scaled after the first step) or the inverse Gauss-Newton
-        Hessian (J^T J + mu I)^-1 of the free joints at the current point."""
-        self.updates = 0
-        if self.options.bfgs_initial_hessian is InitialHessian.IDENTITY:
-            self.H = np.eye(N_JOINTS) * self.scale
-            return
-        free = ~self.held
-        J = point.jacobian[:, free]
-        B = J.T @ J
-        B[np.diag_indices_from(B)] += GAUSS_NEWTON_REGULARISATION * max(float(np.trace(B)), 1e-12)
-        self.H = np.eye(N_JOINTS)
-        self.H[np.ix_(free, free)] = np.linalg.inv(B)
-
-    def _free_direction(self, point: _Point, g) -> NDArray[np.float64]:
-        """Quasi-Newton direction over the joints not held by a limit (projected BFGS).
-
-        A joint is held when it sits on a limit and the gradient, or the direction, pushes it
-        outwards. When the held set changes, H restarts: the inverse Hessian of the full problem
-        says nothing about the reduced one. Held joints get no step, and the updates only see the
-        free joints, so H stays block-diagonal between free and held joints."""
-        q = point.q
-        at_upper, at_lower = q >= self.q_max, q <= self.q_min
-        held = (at_upper & (g < 0)) | (at_lower & (g > 0))
-        for _ in range(N_JOINTS):
-            if not np.array_equal(held, self.held):
-                self.held = held
-                self._reset_hessian(point)
-            p = -(self.H @ np.where(held, 0.0, g))
-            outwards = (at_upper & (p > 0)) | (at_lower & (p < 0))
-            if not outwards.any():
-                return p
-            held = held | outwards
-        return p
-
-    def _max_step(self, q, p) -> float:
-        """Largest alpha with q + alpha p inside the limits."""
-        with np.errstate(divide="ignore", invalid="ignore"):
-            to_limit = np.where(p > 0, (self.q_max - q) / p, np.where(p < 0, (self.q_min - q) / p, np.inf))
-        return float(to_limit.min())
-
-    def step(self, point: _Point) -> _Point:
-        options = self.options
-        g = self.g
-        p = self._free_direction(point, g)
-        slope = float(g @ p)
-        if not slope < 0.0:  # H lost positive definiteness: restart it
-            self._reset_hessian(point)
-            p = self._free_direction(point, g)
-            slope = float(g @ p)
-            if not slope < 0.0:
-                raise _StopSearch(Reason.LINE_SEARCH_FAILED)
-        alpha_max = self._max_step(point.q, p)
-        if options.bfgs_line_search is LineSearch.WOLFE:
-            new_point, g_new = self._wolfe(point, p, slope, alpha_max)
-        else:
-            new_point, g_new = self._armijo(point, p, slope, alpha_max)
-        s = new_point.q - point.q
-        y = np.where(self.held, 0.0, g_new - g)
-        ys = float(y @ s)
-        if ys > 1e-300:  # curvature condition; Armijo alone does not guarantee it
-            if (self.updates == 0 and options.bfgs_scale_initial_hessian
-                    and options.bfgs_initial_hessian is InitialHessian.IDENTITY):
-                self.scale = ys / float(y @ y)
-                self.H = np.eye(N_JOINTS) * self.scale
-            rho = 1.0 / ys
-            Hy = self.H @ y
-            # eq. 3.17 expanded: (I - rho s y^T) H (I - rho y s^T) + rho s s^T
-            self.H += (rho * rho * float(y @ Hy) + rho) * np.outer(s, s) - rho * (np.outer(Hy, s) + np.outer(s, Hy))
-            self.updates += 1
-        self.g = g_new
-        return new_point
-
-    def _at(self, point: _Point, p, alpha: float):
-        q = np.clip(point.q + alpha * p, self.q_min, self.q_max)
-        trial = self.problem.evaluate(q)
-        g = np.empty(N_JOINTS)
-        kernels.gradient(trial.jacobian, trial.residual, g)
-        return trial, g
-
-    def _armijo(self, point: _Point, p, slope: float, alpha_max: float):
-        options = self.options
-        alpha = min(options.bfgs_alpha0, alpha_max)
-        while alpha > 1e-16:
-            trial, g = self._at(point, p, alpha)
-            if trial.phi <= point.phi + options.bfgs_c1 * alpha * slope:  # eq. 3.19
-                return trial, g
-            alpha *= options.bfgs_beta
-        raise _StopSearch(Reason.LINE_SEARCH_FAILED)
-
-    def _wolfe(self, point: _Point, p, slope: float, alpha_max: float):
-        """Strong Wolfe conditions (Nocedal and Wright, algorithms 3.5 and 3.6), capped at alpha_max."""
-        options = self.options
-        c1, c2 = options.bfgs_c1, options.bfgs_c2
-        phi0 = point.phi
-        alpha_prev, phi_prev, dphi_prev = 0.0, phi0, slope
-        alpha = min(options.bfgs_alpha0, alpha_max)
-        prev_trial = None
-        for _ in range(20):
-            trial, g = self._at(point, p, alpha)
-            dphi = float(g @ p)
-            if trial.phi > phi0 + c1 * alpha * slope or (prev_trial is not None and trial.phi >= phi_prev):
-                return self._zoom(point, p, slope, alpha_prev, phi_prev, dphi_prev, alpha, trial.phi, dphi,
-                                  prev_trial)
-            if abs(dphi) <= -c2 * slope:
-                return trial, g
-            if dphi >= 0.0:
-                return self._zoom(point, p, slope, alpha, trial.phi, dphi, alpha_prev, phi_prev, dphi_prev,
-                                  (trial, g))
-            if alpha >= alpha_max:  # the minimum along p lies beyond the first joint limit
-                return trial, g
-            prev_trial = (trial, g)
-            alpha_prev, phi_prev, dphi_prev = alpha, trial.phi, dphi
-            alpha = min(2.0 * alpha, alpha_max)
-        return prev_trial if prev_trial is not None else (trial, g)
-
-    def _zoom(self, point, p, slope, a_lo, phi_lo, dphi_lo, a_hi, phi_hi, dphi_hi, best):
-        c1, c2 = self.options.bfgs_c1, self.options.bfgs_c2
-        phi0 = point.phi
-        for _ in range(30):
-            # cubic-free safeguarded quadratic interpolation on [a_lo, a_hi]
-            width = a_hi - a_lo
-            denom = 2.0 * (phi_hi - phi_lo - dphi_lo * width)
-            alpha = a_lo - dphi_lo * width * width / denom if denom > 0 else a_lo + 0.5 * width
-            lo, hi = sorted((a_lo, a_hi))
-            if not (lo + 0.1 * (hi - lo) <= alpha <= hi - 0.1 * (hi - lo)):
-                alpha = 0.5 * (a_lo + a_hi)
-            trial, g = self._at(point, p, alpha)
-            dphi = float(g @ p)
-            if trial.phi > phi0 + c1 * alpha * slope or trial.phi >= phi_lo:
-                a_hi, phi_hi, dphi_hi = alpha, trial.phi, dphi
-            else:
-                if abs(dphi) <= -c2 * slope:
-                    return trial, g
-                if dphi * (a_hi - a_lo) >= 0.0:
-                    a_hi, phi_hi, dphi_hi = a_lo, phi_lo, dphi_lo
-                a_lo, phi_lo, dphi_lo = alpha, trial.phi, dphi
-                best = (trial, g)
-            if abs(a_hi - a_lo) < 1e-16:
-                break
-        if best is not None and best[0].phi < phi0:
-            return best
-        raise _StopSearch(Reason.LINE_SEARCH_FAILED)
-
-    def method_criterion(self, old: _Point, new: _Point) -> bool:
-        return float(np.linalg.norm(self.g)) <= self.options.bfgs_epsilon  # eq. 3.12
-
-
-_SEARCHES = {Method.NR: _NewtonRaphson, Method.LM: _LevenbergMarquardt, Method.BFGS: _BFGS}
+        self.iterations, code, self.phi = kernel(q0, model_stack, T_target, elbow_target, sqrt_w, settings,
+                                                 self.q, self.errors)
+        self.reason = _REASONS[code]
 
 
 class IKSolver:
     """A reusable solver: method, options, weights and model fixed, target and seed per call.
 
-    Use this in loops (the node, benchmarks): it validates its configuration once.
+    Use this in loops (the node, benchmarks): it validates and packs its configuration once.
     """
 
     def __init__(self, method: Method | str = Method.LM, options: IKOptions | None = None,
@@ -542,7 +281,19 @@ class IKSolver:
         self.options = options if options is not None else IKOptions()
         self.weights = weights if weights is not None else IKWeights()
         self.model = model
-        self._search = _SEARCHES[self.method]
+        self._kernel = _KERNELS[self.method]
+        self._model_stack = np.ascontiguousarray(
+            np.stack([model.a, model.cos_alpha, model.sin_alpha, model.d, model.q_min, model.q_max]))
+        w = self.weights
+        self._sqrt_w = np.sqrt([w.position, w.orientation, w.elbow])
+        self._sqrt_w_pose = np.sqrt([w.position, w.orientation, 0.0])  # no elbow rows
+        self._settings = _settings_vector(self.options, has_elbow=False)
+        self._settings_elbow = _settings_vector(self.options, has_elbow=True)
+        # minimum-norm pose-only LM steps that restore the pose after an elbow trade-off
+        self._settings_polish = _settings_vector(
+            replace(self.options, max_iterations=_POLISH_ITERATIONS, lm_lambda0=_POLISH_LAMBDA0), has_elbow=False)
+        self._settings_evaluate_only = self._settings_elbow.copy()  # a search of 0 iterations
+        self._settings_evaluate_only[kernels.S_MAX_ITERATIONS] = 0
 
     def solve(self, T_target: NDArray[np.float64], q_seed: NDArray[np.float64],
               elbow: NDArray[np.float64] | None = None) -> IKResult:
@@ -550,51 +301,53 @@ class IKSolver:
         T_target, q_seed, elbow = _validate(T_target, q_seed, elbow)
         options, model = self.options, self.model
         deadline = None if options.time_budget_s is None else time.perf_counter() + options.time_budget_s
-        problem = _Problem(model, T_target, elbow, self.weights)
         q0 = np.clip(q_seed, model.q_min, model.q_max)
-        point, iterations, reason = self._search(problem, options, deadline).run(q0)
-        point, reason = self._finish(problem, point, reason)
-        best, best_reason, total = point, reason, iterations
+        best = self._local_search(T_target, elbow, q0)
+        iterations = best.iterations
         restarts = 0
         rng = None  # made on the first restart, from the seed: every solve restarts the same way
         while not self._successful(best) and restarts < options.restarts:
             if deadline is not None and time.perf_counter() >= deadline:
-                best_reason = Reason.TIME_BUDGET
+                best.reason = Reason.TIME_BUDGET
                 break
             restarts += 1
             rng = rng if rng is not None else np.random.default_rng(options.restart_seed)
-            point, iterations, reason = self._search(problem, options, deadline).run(
-                rng.uniform(model.q_min, model.q_max))
-            point, reason = self._finish(problem, point, reason)
-            total += iterations
-            if self._successful(point) or point.phi < best.phi:
-                best, best_reason = point, reason
-        return self._result(problem, best, total, best_reason, restarts)
+            search = self._local_search(T_target, elbow, rng.uniform(model.q_min, model.q_max))
+            iterations += search.iterations
+            if self._successful(search) or search.phi < best.phi:
+                best = search
+        return self._result(best, iterations, restarts, elbow is not None)
 
-    def _finish(self, problem: _Problem, point: _Point, reason: Reason) -> tuple[_Point, Reason]:
-        """With an elbow target: restore the pose by minimum-norm pose-only steps (see module doc)."""
-        if not problem.has_elbow or not math.isfinite(point.phi):
-            return point, reason
-        pose_only = _Problem(problem.model, problem.T_target, None, self.weights)
-        polish = _LevenbergMarquardt(pose_only, replace(self.options, max_iterations=20, lm_lambda0=1e-6))
-        polished, _, polish_reason = polish.run(point.q)
-        # report the elbow error of the polished solution with the full objective
-        final = problem.evaluate(polished.q)
-        return final, (reason if polish_reason is Reason.CONVERGED else polish_reason)
+    def _local_search(self, T_target, elbow, q0) -> _Search:
+        if elbow is None:
+            return _Search(self._kernel, q0, self._model_stack, T_target, _ZERO3, self._sqrt_w_pose, self._settings)
+        traded = _Search(self._kernel, q0, self._model_stack, T_target, elbow, self._sqrt_w, self._settings_elbow)
+        if not math.isfinite(traded.phi):
+            return traded
+        polished = _Search(kernels.lm_search, traded.q, self._model_stack, T_target, _ZERO3, self._sqrt_w_pose,
+                           self._settings_polish)
+        # the elbow error and objective of the polished solution, with the full objective
+        final = _Search(kernels.lm_search, polished.q, self._model_stack, T_target, elbow, self._sqrt_w,
+                        self._settings_evaluate_only)
+        final.iterations = traded.iterations + polished.iterations
+        final.reason = traded.reason if polished.reason in (Reason.CONVERGED, Reason.METHOD_CRITERION) \
+            else polished.reason
+        return final
 
-    def _successful(self, point: _Point) -> bool:
-        return (point.errors[0] < self.options.position_tolerance
-                and point.errors[1] < self.options.rotation_tolerance)
+    def _successful(self, search: _Search) -> bool:
+        return bool(search.errors[0] < self.options.position_tolerance
+                    and search.errors[1] < self.options.rotation_tolerance)
 
-    def _result(self, problem: _Problem, point: _Point, iterations: int, reason: Reason, restarts: int) -> IKResult:
-        success = self._successful(point) and math.isfinite(point.phi)
-        if success and reason is not Reason.CONVERGED and reason is not Reason.METHOD_CRITERION:
+    def _result(self, search: _Search, iterations: int, restarts: int, has_elbow: bool) -> IKResult:
+        success = self._successful(search) and math.isfinite(search.phi)
+        reason = search.reason
+        if success and reason not in (Reason.CONVERGED, Reason.METHOD_CRITERION):
             reason = Reason.CONVERGED  # e.g. within tolerance at the budget's last iterate
-        return IKResult(q=point.q, success=success, iterations=iterations,
-                        position_error=float(point.errors[0]), rotation_error=float(point.errors[1]),
+        return IKResult(q=search.q, success=success, iterations=iterations,
+                        position_error=float(search.errors[0]), rotation_error=float(search.errors[1]),
                         reason=reason, method=self.method,
-                        elbow_error=float(point.errors[2]) if problem.has_elbow else math.nan,
-                        restarts=restarts, objective=float(point.phi))
+                        elbow_error=float(search.errors[2]) if has_elbow else math.nan,
+                        restarts=restarts, objective=float(search.phi))
 
 
 def _validate(T_target, q_seed, elbow):

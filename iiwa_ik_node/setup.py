@@ -21,6 +21,7 @@ setup(
     license="Apache-2.0",
     entry_points={
         "console_scripts": [
+            "iiwa_ik = iiwa_ik_node.ik_node:main",
         ],
     },
 )

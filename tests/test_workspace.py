@@ -43,3 +43,17 @@ def test_colcon_build(tmp_path):
         assert (install / package / "share" / package / "package.xml").exists()
     site = next((install / "iiwa_ik_node" / "lib").glob("python3*/site-packages"))
     assert (site / "iiwa_ik_node" / "kinematics.py").exists()
+    # what `ros2 run iiwa_ik_node iiwa_ik` runs; an invalid parameter makes it exit at once, with the reason
+    executable = install / "iiwa_ik_node" / "lib" / "iiwa_ik_node" / "iiwa_ik"
+    assert_refuses_bad_parameter([str(executable)], dict(env, PYTHONPATH=str(site)))
+
+
+def assert_refuses_bad_parameter(command, env):
+    completed = subprocess.run([*command, "--ros-args", "-p", "method:=gauss"], env=env, capture_output=True,
+                               text=True, timeout=60)
+    assert completed.returncode == 1, completed.stdout + completed.stderr
+    assert "method='gauss' must be one of" in completed.stderr
+
+
+def test_console_script_in_the_venv():
+    assert_refuses_bad_parameter([str(Path(sys.executable).parent / "iiwa_ik")], dict(os.environ))

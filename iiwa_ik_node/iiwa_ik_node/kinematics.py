@@ -55,6 +55,9 @@ IIWA14_DH_TABLE = np.array(
     ]
 )
 
+# A quaternion whose norm is below this cannot be normalised meaningfully.
+MIN_QUATERNION_NORM = 1e-6
+
 # Sign s_i with q_dh_i = s_i * q_kuka_i (no offsets: both conventions have the arm straight up at 0).
 KUKA_JOINT_SIGN = np.array([1.0, -1.0, 1.0, -1.0, 1.0, -1.0, 1.0])
 KUKA_JOINT_SIGN.flags.writeable = False
@@ -262,6 +265,49 @@ def rotation_angle(R: NDArray[np.float64]) -> float:
     sin_2 = math.sqrt((R[2, 1] - R[1, 2]) ** 2 + (R[0, 2] - R[2, 0]) ** 2 + (R[1, 0] - R[0, 1]) ** 2)
     cos_2 = R[0, 0] + R[1, 1] + R[2, 2] - 1.0
     return math.atan2(sin_2, cos_2)
+
+
+def quaternion_to_matrix(quaternion_xyzw: NDArray[np.float64]) -> NDArray[np.float64]:
+    """3x3 rotation matrix of a unit quaternion ``(x, y, z, w)``; normalises first.
+
+    Raises
+    ------
+    ValueError
+        If the quaternion is not finite or its norm is below ``MIN_QUATERNION_NORM``.
+    """
+    q = np.asarray(quaternion_xyzw, dtype=np.float64)
+    with np.errstate(over="ignore"):  # a huge norm overflows to inf and is refused below
+        norm = float(np.linalg.norm(q)) if q.shape == (4,) else float("nan")
+    if not (math.isfinite(norm) and norm >= MIN_QUATERNION_NORM):
+        raise ValueError(f"quaternion {q!r} cannot be normalised ({norm=})")
+    x, y, z, w = q / norm
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def matrix_to_quaternion(R: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Unit quaternion ``(x, y, z, w)`` with ``w >= 0`` of a 3x3 rotation matrix (Shepperd's method)."""
+    R = np.asarray(R, dtype=np.float64)
+    trace = R[0, 0] + R[1, 1] + R[2, 2]
+    # branch on the largest diagonal term so the square root is never of a small number
+    if trace > max(R[0, 0], R[1, 1], R[2, 2]):
+        s = 2.0 * math.sqrt(1.0 + trace)
+        q = [(R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, 0.25 * s]
+    elif R[0, 0] >= R[1, 1] and R[0, 0] >= R[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
+        q = [0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s, (R[2, 1] - R[1, 2]) / s]
+    elif R[1, 1] >= R[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
+        q = [(R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s, (R[0, 2] - R[2, 0]) / s]
+    else:
+        s = 2.0 * math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
+        q = [(R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s, (R[1, 0] - R[0, 1]) / s]
+    quaternion = np.array(q)
+    quaternion /= np.linalg.norm(quaternion)
+    return -quaternion if quaternion[3] < 0 else quaternion
 
 
 def pose_error(T: NDArray[np.float64], T_target: NDArray[np.float64]) -> tuple[float, float]:

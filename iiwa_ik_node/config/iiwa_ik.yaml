@@ -1,0 +1,45 @@
+# Parameters of the iiwa_ik node (iiwa_ik_node/ik_node.py); the defaults of IKConfig (ik_core.py).
+# Angles in rad, lengths in m, times in s. Read-only parameters take effect at start only.
+# Run: iiwa_ik --ros-args --params-file iiwa_ik_node/config/iiwa_ik.yaml
+iiwa_ik:
+  ros__parameters:
+    # IK solver: lm (Levenberg-Marquardt), nr (Newton-Raphson) or bfgs.
+    method: lm
+    # Solver convergence tolerance on position [m].
+    position_tolerance_m: 1.0e-06
+    # Solver convergence tolerance on orientation [rad].
+    rotation_tolerance_rad: 1.0e-06
+    # Solver iteration budget per target.
+    max_iterations: 50
+    # Cost weight of the position error.
+    weight_position: 1.0
+    # Cost weight of the orientation error.
+    weight_orientation: 1.0
+    # Cost weight of the elbow error (used only with a fresh elbow target).
+    weight_elbow: 0.1
+    # Tool length L_EE along the flange z axis [m].
+    tool_length_m: 0.0
+    # Commands stay this far inside every joint limit [rad] (read-only: a change could not be met without a jump)
+    joint_limit_margin_rad: 0.05
+    # Fraction (0, 1] of the joint velocity limits that commands may use.
+    velocity_limit_scale: 0.5
+    # Command loop period [s]: longest wait for a target, and the dt cap of the rate limit.
+    command_period_s: 0.001
+    # How often the command loop checks for a new target [s]: latency (about half of it, plus ~50 us kernel slack) against CPU (about 22 % of a core idle at 1e-4, 12 % at 2e-4).
+    poll_interval_s: 0.0001
+    # A target (or elbow target, joint state) older than this is stale: hold the last command [s].
+    stale_timeout_s: 0.2
+    # Expected frame_id of targets; others are rejected.
+    frame_id: iiwa_link_0
+    # Targets stamped further than this in the future are rejected [s].
+    max_future_stamp_s: 0.1
+    # Re-seed from the measured joints when any differs from the command by more [rad].
+    reseed_threshold_rad: 0.2
+    # History depth of the real-time topics. (read-only)
+    qos_depth: 1
+    # Reliability of the real-time topics: best_effort or reliable. (read-only)
+    qos_reliability: best_effort
+    # Also publish std_msgs/Float64MultiArray for a ros2_control forward command controller. (read-only)
+    publish_forward_commands: false
+    # Rate of /iiwa_ik/diagnostics [Hz], 1 to 10. (read-only)
+    diagnostics_rate_hz: 2.0

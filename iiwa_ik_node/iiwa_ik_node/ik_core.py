@@ -1,0 +1,496 @@
+"""rclpy-free core of the IK node: configuration, input validation and the safe command step.
+
+The node (:mod:`iiwa_ik_node.ik_node`) is a thin shell over :class:`IKCore`: it converts messages
+into arrays, hands them to ``on_target`` / ``on_elbow_target`` / ``on_measurement`` and
+publishes what :meth:`IKCore.step` returns.
+
+Conventions
+-----------
+* Joint angles here are in the DH convention of :mod:`iiwa_ik_node.kinematics`; the node converts
+  from / to KUKA's convention at the topic boundary.
+* Poses are ``T_base_ee`` (4x4) in the base frame ``iiwa_link_0``; quaternions are ``(x, y, z, w)``
+  as in geometry_msgs.
+* Times are integer nanoseconds of the node clock (``now_ns``); stamps are the senders'.
+
+Safety invariants of every :class:`Command` (tested as properties over random input streams):
+
+* ``q_min + margin <= q <= q_max - margin`` (the limits of ``config.model``);
+* ``|q - q_previous| <= v_max * velocity_limit_scale * min(dt, command_period_s)`` per joint,
+  where ``q_previous`` is the previous command, or the measured position after a re-seed
+  (``Command.reseeded``) or for the first command. A limited step is the full step scaled down
+  by its most limited joint, so the arm keeps its direction in joint space.
+"""
+from __future__ import annotations
+
+import enum
+import math
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass, field, fields, replace
+from typing import Any, Callable, Mapping
+
+import numpy as np
+from numpy.typing import NDArray
+
+from . import solvers
+from .kinematics import BASE_FRAME, N_JOINTS, RobotModel, iiwa14_model, quaternion_to_matrix
+
+METHODS = ("lm", "nr", "bfgs")
+RELIABILITIES = ("best_effort", "reliable")
+
+
+def _param(default: Any, description: str, *, read_only: bool = False) -> Any:
+    """Dataclass field that doubles as a ROS parameter declaration (description, read-only)."""
+    return field(default=default, metadata={"description": description, "read_only": read_only})
+
+
+@dataclass(frozen=True)
+class IKConfig:
+    """Validated, immutable configuration of the IK node; field names are the ROS parameter names.
+
+    Construct with keywords (``IKConfig(method='nr')``) or :meth:`replace`; an invalid value raises
+    ``ValueError`` naming it. Derived: ``model`` (limits shrunk by the margin, tool length added),
+    ``weights`` and ``solver`` (a :class:`solvers.IKSolver` with these options).
+    """
+
+    method: str = _param("lm", "IK solver: lm (Levenberg-Marquardt), nr (Newton-Raphson) or bfgs.")
+    position_tolerance_m: float = _param(1e-6, "Solver convergence tolerance on position [m].")
+    rotation_tolerance_rad: float = _param(1e-6, "Solver convergence tolerance on orientation [rad].")
+    max_iterations: int = _param(50, "Solver iteration budget per target.")
+    weight_position: float = _param(1.0, "Cost weight of the position error.")
+    weight_orientation: float = _param(1.0, "Cost weight of the orientation error.")
+    weight_elbow: float = _param(0.1, "Cost weight of the elbow error (used only with a fresh elbow target).")
+    tool_length_m: float = _param(0.0, "Tool length L_EE along the flange z axis [m].")
+    joint_limit_margin_rad: float = _param(
+        0.05, "Commands stay this far inside every joint limit [rad] (read-only: a change could not be met "
+        "without a jump).",
+        read_only=True)
+    velocity_limit_scale: float = _param(
+        0.5, "Fraction (0, 1] of the joint velocity limits that commands may use.")
+    command_period_s: float = _param(
+        0.001, "Command loop period [s]: longest wait for a target, and the dt cap of the rate limit.")
+    poll_interval_s: float = _param(
+        1e-4, "How often the command loop checks for a new target [s]: latency (about half of it, plus "
+        "~50 us kernel slack) against CPU (about 22 % of a core idle at 1e-4, 12 % at 2e-4).")
+    stale_timeout_s: float = _param(
+        0.2, "A target (or elbow target, joint state) older than this is stale: hold the last command [s].")
+    frame_id: str = _param(BASE_FRAME, "Expected frame_id of targets; others are rejected.")
+    max_future_stamp_s: float = _param(0.1, "Targets stamped further than this in the future are rejected [s].")
+    reseed_threshold_rad: float = _param(
+        0.2, "Re-seed from the measured joints when any differs from the command by more [rad].")
+    qos_depth: int = _param(1, "History depth of the real-time topics.", read_only=True)
+    qos_reliability: str = _param("best_effort", "Reliability of the real-time topics: best_effort or reliable.",
+                                  read_only=True)
+    publish_forward_commands: bool = _param(
+        False, "Also publish std_msgs/Float64MultiArray for a ros2_control forward command controller.",
+        read_only=True)
+    diagnostics_rate_hz: float = _param(2.0, "Rate of /iiwa_ik/diagnostics [Hz], 1 to 10.", read_only=True)
+
+    model: RobotModel = field(init=False, repr=False, compare=False)
+    weights: solvers.IKWeights = field(init=False, repr=False, compare=False)
+    solver: solvers.IKSolver = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        def positive(name: str) -> None:
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"{name}={value!r} must be a finite number > 0")
+
+        def non_negative(name: str) -> None:
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name}={value!r} must be a finite number >= 0")
+
+        if self.method not in METHODS:
+            raise ValueError(f"method={self.method!r} must be one of {METHODS}")
+        if self.qos_reliability not in RELIABILITIES:
+            raise ValueError(f"qos_reliability={self.qos_reliability!r} must be one of {RELIABILITIES}")
+        for name in ("position_tolerance_m", "rotation_tolerance_rad", "weight_position", "weight_orientation",
+                     "command_period_s", "stale_timeout_s", "reseed_threshold_rad"):
+            positive(name)
+        for name in ("weight_elbow", "tool_length_m", "max_future_stamp_s"):
+            non_negative(name)
+        if not (isinstance(self.max_iterations, int) and self.max_iterations >= 1):
+            raise ValueError(f"max_iterations={self.max_iterations!r} must be an integer >= 1")
+        if not (isinstance(self.qos_depth, int) and 1 <= self.qos_depth <= 10_000):
+            raise ValueError(f"qos_depth={self.qos_depth!r} must be an integer in [1, 10000]")
+        if not (0.0 < self.velocity_limit_scale <= 1.0):
+            raise ValueError(f"velocity_limit_scale={self.velocity_limit_scale!r} must be in (0, 1]")
+        if not (1e-4 <= self.command_period_s <= 0.1):
+            raise ValueError(f"command_period_s={self.command_period_s!r} must be in [0.0001, 0.1] s")
+        if not (1e-5 <= self.poll_interval_s <= self.command_period_s):
+            raise ValueError(f"poll_interval_s={self.poll_interval_s!r} must be in [1e-5 s, command_period_s]")
+        if not (1.0 <= self.diagnostics_rate_hz <= 10.0):
+            raise ValueError(f"diagnostics_rate_hz={self.diagnostics_rate_hz!r} must be in [1, 10] Hz")
+        if not self.frame_id:
+            raise ValueError("frame_id must not be empty")
+        try:
+            model = iiwa14_model(self.tool_length_m, self.joint_limit_margin_rad)
+        except ValueError as err:
+            raise ValueError(f"joint_limit_margin_rad={self.joint_limit_margin_rad!r}: {err}") from err
+        object.__setattr__(self, "model", model)
+        object.__setattr__(self, "weights", solvers.IKWeights(
+            position=self.weight_position, orientation=self.weight_orientation, elbow=self.weight_elbow))
+        options = solvers.IKOptions(max_iterations=self.max_iterations, position_tolerance=self.position_tolerance_m,
+                                    rotation_tolerance=self.rotation_tolerance_rad)
+        # A reusable solver validates its options once (about 10 us cheaper per call than solve()).
+        object.__setattr__(self, "solver", solvers.IKSolver(self.method, options, self.weights, self.model))
+
+    @classmethod
+    def parameter_fields(cls) -> tuple[Any, ...]:
+        """The dataclass fields that are ROS parameters (name, default, metadata)."""
+        return tuple(f for f in fields(cls) if f.init)
+
+    def replace(self, **changes: Any) -> "IKConfig":
+        """A validated copy with ``changes`` applied (``ValueError`` if one is invalid)."""
+        return replace(self, **changes)
+
+    @property
+    def max_step_rad(self) -> NDArray[np.float64]:
+        """Largest joint step per command period [rad], (7,)."""
+        return self.model.v_max * self.velocity_limit_scale * self.command_period_s
+
+
+class Rejection(enum.Enum):
+    """Why an input sample was rejected."""
+
+    NON_FINITE = "non_finite"
+    BAD_QUATERNION = "bad_quaternion"
+    WRONG_FRAME = "wrong_frame"
+    FUTURE_STAMP = "future_stamp"
+    BAD_JOINT_STATE = "bad_joint_state"
+
+
+class Status(enum.Enum):
+    """State of the command step (diagnostics)."""
+
+    WAITING_FOR_TARGET = "waiting for a target"
+    WAITING_FOR_JOINT_STATE = "waiting for joint states to seed"
+    MEASURED_OUTSIDE_LIMITS = "measured joints outside limits minus margin: not commanding"
+    TRACKING = "tracking"
+    HOLDING_STALE = "target stale: holding the last command"
+
+
+def validate_header(frame_id: str, stamp_ns: int, now_ns: int, config: IKConfig) -> Rejection | None:
+    """Rejection for a wrong ``frame_id`` or a stamp more than ``max_future_stamp_s`` ahead, else None."""
+    if frame_id != config.frame_id:
+        return Rejection.WRONG_FRAME
+    if stamp_ns - now_ns > config.max_future_stamp_s * 1e9:
+        return Rejection.FUTURE_STAMP
+    return None
+
+
+def validate_pose(position_m: NDArray[np.float64], quaternion_xyzw: NDArray[np.float64], frame_id: str,
+                  stamp_ns: int, now_ns: int, config: IKConfig
+                  ) -> tuple[NDArray[np.float64] | None, Rejection | None]:
+    """Checked target pose: ``(T_base_ee, None)`` if acceptable, else ``(None, rejection)``.
+
+    Parameters
+    ----------
+    position_m : (3,) position of the end effector in ``frame_id`` [m].
+    quaternion_xyzw : (4,) orientation, any non-zero norm (it is normalised).
+    frame_id, stamp_ns : header of the sample; ``now_ns`` the node clock [ns].
+    """
+    position = np.asarray(position_m, dtype=np.float64)
+    quaternion = np.asarray(quaternion_xyzw, dtype=np.float64)
+    if not (np.all(np.isfinite(position)) and np.all(np.isfinite(quaternion))):
+        return None, Rejection.NON_FINITE
+    rejection = validate_header(frame_id, stamp_ns, now_ns, config)
+    if rejection is not None:
+        return None, rejection
+    try:
+        rotation = quaternion_to_matrix(quaternion)
+    except ValueError:
+        return None, Rejection.BAD_QUATERNION
+    T = np.eye(4)
+    T[:3, :3] = rotation
+    T[:3, 3] = position
+    return T, None
+
+
+@dataclass(frozen=True)
+class Sample:
+    """An accepted input: ``value`` (4x4 pose, (3,) point or (7,) joints), sender stamp, arrival time."""
+
+    value: NDArray[np.float64]
+    stamp_ns: int
+    received_ns: int
+
+
+@dataclass(frozen=True)
+class Command:
+    """One joint command to publish.
+
+    Attributes
+    ----------
+    q : (7,) DH joint positions [rad], inside limits minus margin.
+    stamp_ns : stamp of the target it was solved for (end-to-end latency).
+    solved : True if a new target was solved in this step (False: continuing toward the goal).
+    rate_limited : at least one joint was limited to its velocity limit in this step.
+    reachable : the last solve converged within the tolerances (False: moving to the best pose).
+    reseeded : the step started from the measured joints instead of the previous command.
+    """
+
+    q: NDArray[np.float64]
+    stamp_ns: int
+    solved: bool
+    rate_limited: bool
+    reachable: bool
+    reseeded: bool
+
+
+class RunningStats:
+    """Thread-safe window of solve times [s] and iterations since the last :meth:`reset`."""
+
+    def __init__(self, capacity: int = 4096) -> None:
+        self._times = np.zeros(capacity)
+        self._iterations = np.zeros(capacity, dtype=np.int64)
+        self._count = 0
+        self._lock = threading.Lock()
+
+    def add(self, solve_time_s: float, iterations: int) -> None:
+        with self._lock:
+            index = self._count % self._times.size
+            self._times[index] = solve_time_s
+            self._iterations[index] = iterations
+            self._count += 1
+
+    def summary_and_reset(self) -> dict[str, float]:
+        """Count, median / p99 / max solve time [s] and mean / max iterations; then empty the window."""
+        with self._lock:
+            n = min(self._count, self._times.size)
+            times = self._times[:n].copy()
+            iterations = self._iterations[:n].copy()
+            count = self._count
+            self._count = 0
+        if n == 0:
+            return {"solves": 0}
+        return {
+            "solves": count,
+            "solve_time_median_s": float(np.median(times)),
+            "solve_time_p99_s": float(np.percentile(times, 99)),
+            "solve_time_max_s": float(times.max()),
+            "iterations_mean": float(iterations.mean()),
+            "iterations_max": int(iterations.max()),
+        }
+
+
+SolveFunction = Callable[[IKConfig, NDArray[np.float64], NDArray[np.float64], "NDArray[np.float64] | None"],
+                         solvers.IKResult]
+
+
+def solve_with_config(config: IKConfig, T_target: NDArray[np.float64], q_seed: NDArray[np.float64],
+                      elbow: NDArray[np.float64] | None) -> solvers.IKResult:
+    """Default solve of :class:`IKCore`: ``config.solver`` (method, tolerances, weights, model)."""
+    return config.solver.solve(T_target, q_seed, elbow)
+
+
+class IKCore:
+    """Warm-started, rate-limited IK from the newest target to a safe joint command.
+
+    Single writer: ``on_*`` and :meth:`step` are called from one thread (the node's command loop);
+    :attr:`config` may be swapped from another thread at any time (one atomic reference
+    assignment; each step reads it once). ``counters`` and :meth:`diagnostics` are safe to read
+    from any thread.
+
+    Parameters
+    ----------
+    config : IKConfig
+    solve : ``solve(config, T_target, q_seed, elbow) -> IKResult``; :func:`solve_with_config` by default
+        (injectable, e.g. to test that solver exceptions are contained).
+    """
+
+    def __init__(self, config: IKConfig, solve: SolveFunction = solve_with_config) -> None:
+        self.config = config
+        self._solve = solve
+        self.counters: Counter[str] = Counter()
+        self.solve_stats = RunningStats()
+        self.status = Status.WAITING_FOR_TARGET
+        self.last_error = ""
+        self._target: Sample | None = None
+        self._elbow: Sample | None = None
+        self._measured: Sample | None = None
+        self._new_target = False
+        self._q_command: NDArray[np.float64] | None = None
+        self._command_ns = 0
+        self._q_goal: NDArray[np.float64] | None = None
+        self._q_solution: NDArray[np.float64] | None = None
+        self._reachable = True
+
+    # ---------------------------------------------------------------- inputs
+    def on_target(self, position_m: NDArray[np.float64], quaternion_xyzw: NDArray[np.float64],
+                  frame_id: str, stamp_ns: int, now_ns: int) -> Rejection | None:
+        """Validate and keep a desired end-effector pose as the newest target; returns a rejection or None."""
+        self.counters["targets_received"] += 1
+        T, rejection = validate_pose(position_m, quaternion_xyzw, frame_id, stamp_ns, now_ns, self.config)
+        if rejection is not None:
+            return self._reject("target", rejection)
+        self._target = Sample(T, int(stamp_ns), int(now_ns))
+        self._new_target = True
+        return None
+
+    def on_elbow_target(self, point_m: NDArray[np.float64], frame_id: str, stamp_ns: int,
+                        now_ns: int) -> Rejection | None:
+        """Validate and keep a desired elbow point [m, base frame]; returns a rejection or None."""
+        self.counters["elbow_targets_received"] += 1
+        point = np.asarray(point_m, dtype=np.float64)
+        if point.shape != (3,) or not np.all(np.isfinite(point)):
+            return self._reject("elbow_target", Rejection.NON_FINITE)
+        rejection = validate_header(frame_id, stamp_ns, now_ns, self.config)
+        if rejection is not None:
+            return self._reject("elbow_target", rejection)
+        self._elbow = Sample(point, int(stamp_ns), int(now_ns))
+        self._new_target = self._target is not None  # re-solve the current target for the new elbow
+        return None
+
+    def on_measurement(self, q_measured: NDArray[np.float64] | None, now_ns: int) -> Rejection | None:
+        """Keep the measured DH joint positions [rad] (None: the message could not be parsed)."""
+        q = None if q_measured is None else np.asarray(q_measured, dtype=np.float64)
+        if q is None or q.shape != (N_JOINTS,) or not np.all(np.isfinite(q)):
+            return self._reject("joint_state", Rejection.BAD_JOINT_STATE)
+        self._measured = Sample(q, 0, int(now_ns))
+        return None
+
+    def _reject(self, kind: str, rejection: Rejection) -> Rejection:
+        self.counters[f"{kind}_rejected_{rejection.value}"] += 1
+        self.counters["inputs_rejected"] += 1
+        return rejection
+
+    # ---------------------------------------------------------------- command step
+    def step(self, now_ns: int) -> Command | None:
+        """The next command at node time ``now_ns`` [ns], or None if there is nothing to send.
+
+        Solves the newest target if one arrived since the last step (warm-started from the
+        previous solution), clamps the solution into limits minus margin and moves the command
+        toward it by at most ``v_max * scale * min(dt, command_period_s)`` per joint. Without a
+        new target it keeps moving toward the last goal while the target is fresh; a stale target
+        holds the last command (returns None).
+        """
+        config = self.config  # read once: a parameter change swaps it between steps
+        model = config.model
+        target = self._target
+        if target is None:
+            self.status = Status.WAITING_FOR_TARGET
+            return None
+        stale_ns = config.stale_timeout_s * 1e9
+        if now_ns - target.received_ns > stale_ns:
+            if self.status is not Status.HOLDING_STALE:
+                self.counters["stale_holds"] += 1
+            self.status = Status.HOLDING_STALE
+            self._new_target = False
+            return None
+
+        measured = self._measured
+        measured_fresh = measured is not None and now_ns - measured.received_ns <= stale_ns
+        reseeded = False
+        if self._q_command is None or (
+                measured_fresh and np.max(np.abs(measured.value - self._q_command)) > config.reseed_threshold_rad):
+            # Start from where the robot is: the first command, or the robot did not follow.
+            if not measured_fresh:
+                self.status = Status.WAITING_FOR_JOINT_STATE
+                return None
+            if not model.within_limits(measured.value, slack=1e-9):
+                # Any command would jump relative to the robot: refuse until it is moved inside.
+                self.status = Status.MEASURED_OUTSIDE_LIMITS
+                self.counters["measured_outside_limits"] += 1
+                return None
+            if self._q_command is not None:
+                self.counters["reseeds"] += 1
+            reseeded = True
+            self._q_command = np.clip(measured.value, model.q_min, model.q_max)
+            self._command_ns = now_ns - int(config.command_period_s * 1e9)
+
+        solved = False
+        if self._new_target:
+            self._new_target = False
+            solved = self._solve_target(target, config, now_ns)
+        if self._q_goal is None:
+            return None  # no usable solution yet (first solve failed)
+        if not solved and not reseeded and np.array_equal(self._q_goal, self._q_command):
+            return None  # at the goal and nothing new: the driver holds the last command
+
+        # Rate limit toward the goal; dt capped at the period so a stalled loop cannot jump.
+        dt_s = min(max(now_ns - self._command_ns, 0) * 1e-9, config.command_period_s)
+        max_step = model.v_max * (config.velocity_limit_scale * dt_s)
+        wanted = self._q_goal - self._q_command
+        # Scale the whole step by the most limited joint: the arm keeps its direction in joint space
+        # (clipping joint by joint would bend the path, e.g. leave the pose during an elbow swing).
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = float(np.max(np.where(max_step > 0, np.abs(wanted) / max_step, np.inf * (wanted != 0))))
+        rate_limited = ratio > 1.0
+        # Land exactly on the goal when within reach (a + (b - a) need not equal b in floating point).
+        q = self._q_command + wanted / ratio if rate_limited else self._q_goal.copy()
+        # The clip is a safety net: command and goal both lie inside, so the segment does too.
+        q = np.clip(q, model.q_min, model.q_max)
+        self._q_command = q
+        self._command_ns = now_ns
+        self.status = Status.TRACKING
+        self.counters["commands"] += 1
+        if rate_limited:
+            self.counters["rate_limited_steps"] += 1
+        return Command(q.copy(), target.stamp_ns, solved, rate_limited, self._reachable, reseeded)
+
+    def _solve_target(self, target: Sample, config: IKConfig, now_ns: int) -> bool:
+        """Solve ``target`` warm-started; sets the goal. False if the solver failed outright."""
+        seed = self._q_solution if self._q_solution is not None else self._q_command
+        elbow = self._elbow
+        use_elbow = elbow is not None and now_ns - elbow.received_ns <= config.stale_timeout_s * 1e9
+        started = time.perf_counter()
+        try:
+            result = self._solve(config, target.value, seed, elbow.value if use_elbow else None)
+            q = np.asarray(result.q, dtype=np.float64)
+            if q.shape != (N_JOINTS,) or not np.all(np.isfinite(q)):
+                raise ValueError(f"solver returned a non-finite or misshaped q: {q!r}")
+        except Exception as err:  # noqa: BLE001 - any solver failure must not stop the command loop
+            self.counters["solver_errors"] += 1
+            self.last_error = f"{type(err).__name__}: {err}"
+            return False
+        self.solve_stats.add(time.perf_counter() - started, int(result.iterations))
+        self.counters["solves"] += 1
+        self._reachable = bool(result.success)
+        if not result.success:
+            self.counters["solve_failures"] += 1  # best reachable pose: rate limiting prevents a jump
+            self.last_error = f"not converged: {result.reason}"
+        goal = np.clip(q, config.model.q_min, config.model.q_max)
+        if not np.array_equal(goal, q):
+            self.counters["goals_clamped"] += 1
+        self._q_solution = goal
+        self._q_goal = goal
+        return True
+
+    # ---------------------------------------------------------------- diagnostics
+    @property
+    def q_command(self) -> NDArray[np.float64] | None:
+        """The last command (DH, rad), None before the first."""
+        return None if self._q_command is None else self._q_command.copy()
+
+    def diagnostics(self) -> tuple[str, str, dict[str, float | int | str]]:
+        """``(level, message, values)`` for a diagnostics report; level is 'OK', 'WARN' or 'ERROR'.
+
+        Values are the cumulative counters plus the solve-time window since the previous call.
+        """
+        values: dict[str, float | int | str] = dict(sorted(self.counters.items()))
+        values.update(self.solve_stats.summary_and_reset())
+        values["status"] = self.status.value
+        values["method"] = self.config.method
+        values["reachable"] = str(self._reachable)
+        if self.last_error:
+            values["last_error"] = self.last_error
+        if self.status is Status.MEASURED_OUTSIDE_LIMITS:
+            level = "ERROR"
+        elif (self.status in (Status.WAITING_FOR_JOINT_STATE, Status.HOLDING_STALE) or not self._reachable
+              or self.counters["solver_errors"]):
+            level = "WARN"
+        else:
+            level = "OK"
+        return level, self.status.value, values
+
+
+def config_from_parameters(values: Mapping[str, Any]) -> IKConfig:
+    """IKConfig from ROS parameter values by name (missing names keep their defaults)."""
+    known = {f.name for f in IKConfig.parameter_fields()}
+    unknown = set(values) - known
+    if unknown:
+        raise ValueError(f"unknown parameters {sorted(unknown)}")
+    return IKConfig(**values)

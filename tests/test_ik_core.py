@@ -1,0 +1,332 @@
+"""Unit tests of the rclpy-free IK node core: config, validation, and the safety of the command step."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from scipy.spatial.transform import Rotation
+
+from iiwa_ik_node import ik_core, kinematics
+from iiwa_ik_node.ik_core import Command, IKConfig, IKCore, Rejection, Status
+from iiwa_ik_node.kinematics import forward_kinematics, pose_error
+
+CONFIG_YAML = Path(__file__).resolve().parents[1] / "iiwa_ik_node" / "config" / "iiwa_ik.yaml"
+Q_HOME = np.array([0.1, 0.5, -0.1, -1.2, 0.1, 0.8, 0.2])  # DH, well inside the limits
+PERIOD_NS = 1_000_000
+T0_NS = 1_000_000_000_000
+
+
+def pose_arrays(T):
+    return T[:3, 3].copy(), Rotation.from_matrix(T[:3, :3]).as_quat()  # (x, y, z, w)
+
+
+def start_core(config: IKConfig | None = None, q_measured=Q_HOME, **core_kwargs) -> tuple[IKCore, int]:
+    core = IKCore(config or IKConfig(), **core_kwargs)
+    core.on_measurement(q_measured, T0_NS)
+    return core, T0_NS
+
+
+def send_target(core: IKCore, T, t_ns: int, stamp_ns: int | None = None, frame_id: str = "iiwa_link_0"):
+    position, quaternion = pose_arrays(T)
+    return core.on_target(position, quaternion, frame_id, t_ns if stamp_ns is None else stamp_ns, t_ns)
+
+
+def run_until_settled(core: IKCore, t_ns: int, steps: int = 5000) -> tuple[list[Command], int]:
+    """Step at the period until no command comes; the target is kept fresh and the robot follows."""
+    commands = []
+    for _ in range(steps):
+        t_ns += PERIOD_NS
+        core._target = ik_core.Sample(core._target.value, core._target.stamp_ns, t_ns)
+        if core.q_command is not None:
+            core.on_measurement(core.q_command, t_ns)
+        command = core.step(t_ns)
+        if command is None:
+            break
+        commands.append(command)
+    return commands, t_ns
+
+
+# ------------------------------------------------------------------------------------------ config
+def test_defaults_are_valid_and_match_the_yaml():
+    config = IKConfig()
+    on_disk = yaml.safe_load(CONFIG_YAML.read_text())["iiwa_ik"]["ros__parameters"]
+    assert on_disk == {f.name: f.default for f in IKConfig.parameter_fields()}
+    assert config.model.q_max[0] == pytest.approx(np.deg2rad(170) - 0.05)
+    assert all(f.metadata["description"] for f in IKConfig.parameter_fields())
+
+
+@pytest.mark.parametrize("name, value", [
+    ("method", "gauss"), ("position_tolerance_m", 0.0), ("rotation_tolerance_rad", float("nan")),
+    ("max_iterations", 0), ("weight_position", -1.0), ("weight_orientation", 0.0), ("weight_elbow", -0.1),
+    ("tool_length_m", -0.01), ("joint_limit_margin_rad", -0.1), ("joint_limit_margin_rad", 3.0),
+    ("velocity_limit_scale", 0.0), ("velocity_limit_scale", 1.5), ("command_period_s", 0.0),
+    ("command_period_s", 1.0), ("stale_timeout_s", float("inf")), ("frame_id", ""),
+    ("max_future_stamp_s", -1.0), ("reseed_threshold_rad", 0.0), ("qos_depth", 0),
+    ("qos_reliability", "sometimes"), ("diagnostics_rate_hz", 100.0), ("poll_interval_s", 0.01),
+])
+def test_invalid_values_are_refused_with_the_parameter_name(name, value):
+    with pytest.raises(ValueError, match=name):
+        IKConfig().replace(**{name: value})
+
+
+def test_unknown_parameter_is_refused():
+    with pytest.raises(ValueError, match="unknown"):
+        ik_core.config_from_parameters({"not_a_parameter": 1})
+
+
+# ------------------------------------------------------------------------------------------ validation
+@pytest.mark.parametrize("position, quaternion, frame_id, stamp_offset_s, expected", [
+    ([0.5, 0.0, 0.5], [0, 0, 0, 1], "iiwa_link_0", 0.0, None),
+    ([0.5, 0.0, 0.5], [0, 0, 0, 3.0], "iiwa_link_0", 0.0, None),  # normalised
+    ([0.5, 0.0, 0.5], [0, 0, 0, 1], "iiwa_link_0", -100.0, None),  # old is fine here (staleness is by arrival)
+    ([np.nan, 0.0, 0.5], [0, 0, 0, 1], "iiwa_link_0", 0.0, Rejection.NON_FINITE),
+    ([0.5, np.inf, 0.5], [0, 0, 0, 1], "iiwa_link_0", 0.0, Rejection.NON_FINITE),
+    ([0.5, 0.0, 0.5], [0, 0, np.nan, 1], "iiwa_link_0", 0.0, Rejection.NON_FINITE),
+    ([0.5, 0.0, 0.5], [0, 0, 0, 0], "iiwa_link_0", 0.0, Rejection.BAD_QUATERNION),
+    ([0.5, 0.0, 0.5], [1e-9, 0, 0, 0], "iiwa_link_0", 0.0, Rejection.BAD_QUATERNION),
+    ([0.5, 0.0, 0.5], [0, 0, 0, 1], "world", 0.0, Rejection.WRONG_FRAME),
+    ([0.5, 0.0, 0.5], [0, 0, 0, 1], "", 0.0, Rejection.WRONG_FRAME),
+    ([0.5, 0.0, 0.5], [0, 0, 0, 1], "iiwa_link_0", 5.0, Rejection.FUTURE_STAMP),
+])
+def test_validate_pose(position, quaternion, frame_id, stamp_offset_s, expected):
+    now_ns = T0_NS
+    T, rejection = ik_core.validate_pose(np.array(position), np.array(quaternion, dtype=float), frame_id,
+                                         now_ns + int(stamp_offset_s * 1e9), now_ns, IKConfig())
+    assert rejection is expected
+    if expected is None:
+        np.testing.assert_allclose(T[:3, :3].T @ T[:3, :3], np.eye(3), atol=1e-12)
+        np.testing.assert_allclose(T[:3, 3], position)
+    else:
+        assert T is None
+
+
+def test_quaternion_conversions_match_scipy():
+    rng = np.random.default_rng(1)
+    for quaternion in Rotation.random(200, random_state=rng).as_quat():
+        np.testing.assert_allclose(kinematics.quaternion_to_matrix(2.0 * quaternion),
+                                   Rotation.from_quat(quaternion).as_matrix(), atol=1e-12)
+        back = kinematics.matrix_to_quaternion(Rotation.from_quat(quaternion).as_matrix())
+        assert back[3] >= 0
+        np.testing.assert_allclose(np.abs(back @ quaternion), 1.0, atol=1e-12)
+
+
+def test_rejections_are_counted_and_keep_the_previous_target():
+    core, t = start_core()
+    T_good = forward_kinematics(Q_HOME, core.config.model)
+    assert send_target(core, T_good, t) is None
+    position, _ = pose_arrays(T_good)
+    assert core.on_target(position, np.zeros(4), "iiwa_link_0", t, t) is Rejection.BAD_QUATERNION
+    assert core.on_target(position * np.nan, np.array([0, 0, 0, 1.0]), "iiwa_link_0", t, t) is Rejection.NON_FINITE
+    assert core.on_elbow_target(np.array([0, 0, np.inf]), "iiwa_link_0", t, t) is Rejection.NON_FINITE
+    assert core.on_measurement(np.full(7, np.nan), t) is Rejection.BAD_JOINT_STATE
+    assert core.counters["inputs_rejected"] == 4
+    assert core.counters["target_rejected_bad_quaternion"] == 1
+    assert core._target.value is not None and np.allclose(core._target.value, T_good)
+
+
+# ------------------------------------------------------------------------------------------ command step
+def test_first_command_waits_for_joint_states_then_starts_at_them():
+    core = IKCore(IKConfig())
+    T = forward_kinematics(Q_HOME + 0.01, core.config.model)
+    send_target(core, T, T0_NS)
+    assert core.step(T0_NS) is None
+    assert core.status is Status.WAITING_FOR_JOINT_STATE
+    core.on_measurement(Q_HOME, T0_NS)
+    command = core.step(T0_NS + PERIOD_NS)
+    assert command.reseeded and command.solved
+    assert np.all(np.abs(command.q - Q_HOME) <= core.config.max_step_rad + 1e-12)
+
+
+def test_tracks_a_stream_of_targets_and_fk_matches():
+    core, t = start_core()
+    rng = np.random.default_rng(2)
+    q_path = Q_HOME + 0.002 * np.cumsum(rng.standard_normal((200, 7)), axis=0) * 0.1  # slow random walk
+    for q in q_path:
+        t += PERIOD_NS
+        T = forward_kinematics(q, core.config.model)
+        send_target(core, T, t, stamp_ns=t - 123)
+        command = core.step(t)
+        assert command is not None and command.stamp_ns == t - 123 and command.reachable
+        if not command.rate_limited:
+            position_error, rotation_error = pose_error(forward_kinematics(command.q, core.config.model), T)
+            assert position_error < 1e-4 and rotation_error < 1e-3
+    assert core.counters["solves"] == len(q_path)
+
+
+def test_a_30_cm_jump_is_followed_within_the_velocity_limits():
+    config = IKConfig()
+    core, t = start_core(config)
+    model = config.model
+    T_start = forward_kinematics(Q_HOME, model)
+    send_target(core, T_start, t)
+    _, t = run_until_settled(core, t)
+    T_jump = T_start.copy()
+    T_jump[:3, 3] += np.array([0.0, 0.3, 0.0])
+    send_target(core, T_jump, t)
+    q_previous = core.q_command
+    commands, t = run_until_settled(core, t)
+    steps = np.abs(np.diff(np.vstack([q_previous] + [c.q for c in commands]), axis=0))
+    assert np.all(steps <= config.max_step_rad + 1e-12)
+    assert commands[0].rate_limited and core.counters["rate_limited_steps"] > 10
+    assert not commands[-1].rate_limited
+    position_error, _ = pose_error(forward_kinematics(commands[-1].q, model), T_jump)
+    assert position_error < 1e-4
+
+
+def test_stale_target_holds_the_last_command_then_resumes():
+    config = IKConfig(stale_timeout_s=0.05)
+    core, t = start_core(config)
+    T = forward_kinematics(Q_HOME, config.model)
+    T_far = T.copy()
+    T_far[:3, 3] += [0.0, 0.2, 0.0]
+    send_target(core, T_far, t)
+    moving = [core.step(t + k * PERIOD_NS) for k in range(1, 40)]
+    assert all(c is not None for c in moving)
+    q_held = core.q_command
+    t += 60 * PERIOD_NS  # no target for longer than the timeout
+    assert core.step(t) is None and core.status is Status.HOLDING_STALE
+    assert core.step(t + PERIOD_NS) is None
+    np.testing.assert_array_equal(core.q_command, q_held)
+    core.on_measurement(q_held, t)
+    send_target(core, T_far, t + 2 * PERIOD_NS)
+    assert core.step(t + 3 * PERIOD_NS) is not None
+
+
+def test_reseeds_from_measurement_when_the_robot_did_not_follow():
+    config = IKConfig()
+    core, t = start_core(config)
+    T = forward_kinematics(Q_HOME, config.model)
+    send_target(core, T, t)
+    _, t = run_until_settled(core, t)
+    q_stopped = Q_HOME + np.array([0.0, 0.3, 0.0, 0.0, 0.0, 0.0, 0.0])  # robot moved away (e.g. pushed)
+    core.on_measurement(q_stopped, t)
+    send_target(core, T, t + PERIOD_NS)
+    command = core.step(t + PERIOD_NS)
+    assert command.reseeded and core.counters["reseeds"] == 1
+    assert np.all(np.abs(command.q - q_stopped) <= config.max_step_rad + 1e-12)
+
+
+def test_measured_outside_limits_refuses_to_command():
+    config = IKConfig()
+    q_outside = Q_HOME.copy()
+    q_outside[1] = config.model.q_max[1] + 0.01
+    core, t = start_core(config, q_measured=q_outside)
+    send_target(core, forward_kinematics(Q_HOME, config.model), t)
+    assert core.step(t + PERIOD_NS) is None
+    assert core.status is Status.MEASURED_OUTSIDE_LIMITS
+    assert core.diagnostics()[0] == "ERROR"
+
+
+def test_unreachable_target_moves_toward_the_best_pose_without_a_jump():
+    config = IKConfig()
+    core, t = start_core(config)
+    T = forward_kinematics(Q_HOME, config.model)
+    T[:3, 3] = [2.0, 0.0, 0.5]  # 2 m away: out of reach
+    send_target(core, T, t)
+    q_previous = core.q_command if core.q_command is not None else Q_HOME
+    commands, _ = run_until_settled(core, t, steps=3000)
+    assert commands and not commands[0].reachable
+    assert core.counters["solve_failures"] == 1
+    q = np.vstack([q_previous] + [c.q for c in commands])
+    assert np.all(np.abs(np.diff(q, axis=0)) <= config.max_step_rad + 1e-12)
+    reach = np.linalg.norm(forward_kinematics(commands[-1].q, config.model)[:3, 3] - T[:3, 3])
+    assert reach < np.linalg.norm(forward_kinematics(Q_HOME, config.model)[:3, 3] - T[:3, 3])
+    assert core.diagnostics()[0] == "WARN"
+
+
+def test_solver_exceptions_are_contained_and_the_next_target_served():
+    calls = []
+
+    def flaky_solve(config, T, q_seed, elbow):
+        calls.append(1)
+        if len(calls) == 2:
+            raise RuntimeError("solver blew up")
+        return ik_core.solve_with_config(config, T, q_seed, elbow)
+
+    core, t = start_core(solve=flaky_solve)
+    T = forward_kinematics(Q_HOME, core.config.model)
+    for k in range(3):
+        t += PERIOD_NS
+        send_target(core, T, t, stamp_ns=k)
+        command = core.step(t)
+        if k == 1:
+            assert command is None or not command.solved
+    assert core.counters["solver_errors"] == 1 and "blew up" in core.last_error
+    assert command is not None and command.solved and command.stamp_ns == 2
+
+
+def test_elbow_target_moves_the_elbow_and_keeps_the_pose():
+    from iiwa_ik_node.kinematics import elbow_position
+    config = IKConfig(weight_elbow=1.0)
+    core, t = start_core(config)
+    T = forward_kinematics(Q_HOME, config.model)
+    elbow_home = elbow_position(Q_HOME, config.model)
+    elbow_target = elbow_home + np.array([0.0, 0.1, 0.0])
+    core.on_elbow_target(elbow_target, "iiwa_link_0", t, t)
+    send_target(core, T, t)
+    commands, _ = run_until_settled(core, t)
+    q = commands[-1].q
+    assert np.linalg.norm(elbow_position(q, config.model) - elbow_target) < 0.5 * np.linalg.norm(
+        elbow_home - elbow_target)
+    position_error, rotation_error = pose_error(forward_kinematics(q, config.model), T)
+    assert position_error < 1e-4 and rotation_error < 1e-3
+
+
+def test_config_swap_applies_to_the_next_step():
+    core, t = start_core()
+    T = forward_kinematics(Q_HOME, core.config.model)
+    T[:3, 3] += [0.0, 0.2, 0.0]
+    send_target(core, T, t)
+    first = core.step(t + PERIOD_NS)
+    core.config = core.config.replace(velocity_limit_scale=0.1, method="nr")
+    second = core.step(t + 2 * PERIOD_NS)
+    assert np.all(np.abs(second.q - first.q) <= 0.1 * core.config.model.v_max * 1e-3 + 1e-12)
+
+
+# ------------------------------------------------------------------------------------------ properties
+@pytest.mark.parametrize("seed", range(4))
+def test_no_input_stream_produces_an_unsafe_command(seed):
+    """Random streams of good, jumping, unreachable and garbage inputs, random timing: every command
+    lies inside limits minus margin and within one rate-limited step of the previous command (or of
+    the measured joints when re-seeded)."""
+    rng = np.random.default_rng(seed)
+    config = IKConfig(method=("lm", "nr", "bfgs", "lm")[seed], stale_timeout_s=0.02)
+    model = config.model
+    core, t = start_core(config)
+    q_measured, q_previous = Q_HOME.copy(), None
+    n_commands = 0
+    for _ in range(1500):
+        t += int(rng.choice([0, 1, 1, 1, 3, 50]) * PERIOD_NS * rng.uniform(0.1, 1.5)) - (
+            PERIOD_NS if rng.random() < 0.01 else 0)  # zero, normal, late, stalled and backwards steps
+        kind = rng.random()
+        q_random = rng.uniform(model.q_min - 0.5, model.q_max + 0.5)
+        if kind < 0.4:
+            send_target(core, forward_kinematics(np.clip(q_random, model.q_min, model.q_max), model), t)
+        elif kind < 0.5:  # unreachable
+            position = rng.uniform(-3, 3, 3)
+            core.on_target(position, rng.standard_normal(4), "iiwa_link_0", t, t)
+        elif kind < 0.6:  # garbage
+            position = rng.choice([np.nan, np.inf, -np.inf, 1e300, 0.0], 3)
+            quaternion = rng.choice([np.nan, 0.0, 1e-12, 1.0, 1e300], 4)
+            core.on_target(position, quaternion, str(rng.choice(["iiwa_link_0", "world"])),
+                           t + int(rng.choice([0, 10**10])), t)
+        elif kind < 0.7:
+            core.on_elbow_target(rng.uniform(-1, 1, 3), "iiwa_link_0", t, t)
+        elif kind < 0.85:  # the robot follows, lags, or is somewhere else
+            if q_previous is not None:
+                q_measured = q_previous + rng.choice([0.0, 0.01, 0.5]) * rng.standard_normal(7)
+            core.on_measurement(q_measured, t)
+        command = core.step(t)
+        if command is None:
+            continue
+        n_commands += 1
+        q = command.q
+        assert np.all(np.isfinite(q))
+        assert np.all(q >= model.q_min) and np.all(q <= model.q_max)
+        reference = core._measured.value if command.reseeded else q_previous
+        assert np.all(np.abs(q - reference) <= config.max_step_rad + 1e-9)
+        q_previous = q
+    assert n_commands > 100
+    assert core.counters["rate_limited_steps"] > 0 and core.counters["inputs_rejected"] > 0

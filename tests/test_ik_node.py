@@ -1,0 +1,322 @@
+"""Launch-free integration tests of the iiwa_ik node: real rclpy, private Context, SingleThreadedExecutor.
+
+A fake robot node in the same executor publishes /joint_states (KUKA convention, shuffled joint
+order) and follows every command perfectly; targets are published from the test thread.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PointStamped, PoseStamped
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+
+from iiwa_ik_node import ik_node, ros_io
+from iiwa_ik_node.ik_node import IKNode
+from iiwa_ik_node.kinematics import JOINT_NAMES, dh_from_kuka, elbow_position, forward_kinematics, kuka_from_dh, pose_error
+
+Q_HOME = np.array([0.1, 0.5, -0.1, -1.2, 0.1, 0.8, 0.2])  # DH
+SHUFFLE = [3, 0, 6, 1, 5, 2, 4]
+RELIABLE = {"qos_reliability": "reliable", "qos_depth": 100}
+
+
+class Graph:
+    """The IK node, a fake robot that follows its commands, and target/elbow publishers."""
+
+    def __init__(self, **overrides):
+        self.ctx = Context()
+        rclpy.init(context=self.ctx)
+        self.ik = IKNode(context=self.ctx, parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()])
+        self.robot = rclpy.create_node("fake_robot", context=self.ctx)
+        qos = ros_io.realtime_qos(self.ik.config.qos_reliability, 100)
+        self.target_pub = self.robot.create_publisher(PoseStamped, ik_node.TARGET_TOPIC, qos)
+        self.elbow_pub = self.robot.create_publisher(PointStamped, ik_node.ELBOW_TARGET_TOPIC, qos)
+        self.joint_pub = self.robot.create_publisher(JointState, ik_node.JOINT_STATE_TOPIC, qos)
+        self.commands: list[tuple[int, np.ndarray]] = []  # (stamp_ns, q DH)
+        self.forward: list[np.ndarray] = []
+        self.diagnostics: list[DiagnosticArray] = []
+        self.q_robot = Q_HOME.copy()
+        self.robot.create_subscription(JointState, ik_node.COMMAND_TOPIC, self._on_command, qos)
+        self.robot.create_subscription(Float64MultiArray, ik_node.FORWARD_COMMAND_TOPIC,
+                                       lambda m: self.forward.append(np.array(m.data)), ros_io.RELIABLE_REALTIME_QOS)
+        self.robot.create_subscription(DiagnosticArray, ik_node.DIAGNOSTICS_TOPIC, self.diagnostics.append,
+                                       ros_io.DIAGNOSTICS_QOS)
+        self.robot.create_timer(0.01, self._publish_joint_state)
+        self.executor = SingleThreadedExecutor(context=self.ctx)
+        self.executor.add_node(self.ik)
+        self.executor.add_node(self.robot)
+        assert self.spin_until(lambda: self.target_pub.get_subscription_count() >= 1
+                               and self.robot.count_publishers(ik_node.COMMAND_TOPIC) >= 1)
+
+    def _on_command(self, msg: JointState) -> None:
+        q = dh_from_kuka(ros_io.joint_positions(msg, JOINT_NAMES))
+        self.commands.append((ros_io.stamp_to_ns(msg.header.stamp), q))
+        self.q_robot = q
+
+    def _publish_joint_state(self) -> None:
+        q_kuka = kuka_from_dh(self.q_robot)
+        self.joint_pub.publish(JointState(name=[JOINT_NAMES[i] for i in SHUFFLE], position=list(q_kuka[SHUFFLE])))
+
+    def now_ns(self) -> int:
+        return self.robot.get_clock().now().nanoseconds
+
+    def send(self, T, stamp_ns: int | None = None, frame_id: str = "iiwa_link_0", quaternion=None) -> int:
+        stamp_ns = self.now_ns() if stamp_ns is None else stamp_ns
+        msg = ros_io.pose_stamped(T, frame_id, stamp_ns)
+        if quaternion is not None:
+            o = msg.pose.orientation
+            o.x, o.y, o.z, o.w = (float(v) for v in quaternion)
+        self.target_pub.publish(msg)
+        return stamp_ns
+
+    def send_elbow(self, point) -> None:
+        msg = PointStamped()
+        msg.header.frame_id = "iiwa_link_0"
+        msg.header.stamp = ros_io.ns_to_stamp(self.now_ns())
+        msg.point.x, msg.point.y, msg.point.z = (float(v) for v in point)
+        self.elbow_pub.publish(msg)
+
+    def spin_until(self, condition, timeout_s: float = 5.0) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while not condition():
+            if time.monotonic() > deadline:
+                return False
+            self.executor.spin_once(timeout_sec=0.005)
+        return True
+
+    def spin_for(self, duration_s: float) -> None:
+        self.spin_until(lambda: False, duration_s)
+
+    def stamps(self) -> set[int]:
+        return {stamp for stamp, _ in self.commands}
+
+    def close(self) -> None:
+        self.executor.shutdown()
+        self.ik.destroy_node()
+        self.robot.destroy_node()
+        self.ctx.try_shutdown()
+
+
+@pytest.fixture
+def make_graph():
+    graphs = []
+
+    def make(**overrides) -> Graph:
+        graphs.append(Graph(**overrides))
+        return graphs[-1]
+
+    yield make
+    for graph in graphs:
+        graph.close()
+
+
+def home_pose(model, offset=(0.0, 0.0, 0.0)):
+    T = forward_kinematics(Q_HOME, model)
+    T[:3, 3] += offset
+    return T
+
+
+def test_stream_of_targets_yields_commands_whose_fk_matches(make_graph):
+    graph = make_graph(**RELIABLE)
+    model = graph.ik.config.model
+    sent = {}
+    for k in range(60):  # 0.2 mm steps at ~200 Hz (4 cm/s): well within the velocity limits
+        T = home_pose(model, (0.0, 0.0002 * k, 0.0))
+        sent[graph.send(T)] = T
+        graph.spin_for(0.005)
+    assert graph.spin_until(lambda: max(sent) in graph.stamps())
+    # between targets the node keeps stepping toward the solution at its period, with the same stamp:
+    # the last command of each stamp is where the arm settled for that target
+    settled = {stamp: q for stamp, q in graph.commands if stamp in sent}
+    assert len(settled) >= 0.9 * len(sent)
+    errors = np.array([pose_error(forward_kinematics(q, model), sent[stamp]) for stamp, q in settled.items()])
+    assert np.all(errors[:, 0] < 1e-4) and np.all(errors[:, 1] < 1e-3), (graph.ik.core.counters, graph.ik.core.last_error)
+
+
+def test_elbow_target_is_honoured(make_graph):
+    graph = make_graph(weight_elbow=1.0, **RELIABLE)
+    model = graph.ik.config.model
+    T = home_pose(model)
+    elbow_home = elbow_position(Q_HOME, model)
+    elbow_target = elbow_home + np.array([0.0, 0.1, 0.0])
+
+    def moved():
+        graph.send_elbow(elbow_target)
+        graph.send(T)
+        return bool(graph.commands) and np.linalg.norm(
+            elbow_position(graph.commands[-1][1], model) - elbow_target) < 0.5 * np.linalg.norm(elbow_home - elbow_target)
+
+    assert graph.spin_until(moved, timeout_s=10.0)
+    q_before = graph.commands[-1][1]
+
+    def still():  # every target is answered, so wait until the answers stop moving
+        nonlocal q_before
+        graph.send_elbow(elbow_target)
+        graph.send(T)
+        graph.spin_for(0.02)
+        done = np.max(np.abs(graph.commands[-1][1] - q_before)) < 1e-6
+        q_before = graph.commands[-1][1]
+        return done
+
+    assert graph.spin_until(still, timeout_s=10.0)
+    q = graph.commands[-1][1]
+    assert np.linalg.norm(elbow_position(q, model) - elbow_target) < 0.5 * np.linalg.norm(elbow_home - elbow_target)
+    position_error, rotation_error = pose_error(forward_kinematics(q, model), T)
+    assert position_error < 1e-4 and rotation_error < 1e-3
+
+
+BAD_INPUTS = {
+    "nan_position": dict(offset=(np.nan, 0.0, 0.0)),
+    "inf_position": dict(offset=(0.0, np.inf, 0.0)),
+    "nan_quaternion": dict(quaternion=(np.nan, 0.0, 0.0, 1.0)),
+    "zero_quaternion": dict(quaternion=(0.0, 0.0, 0.0, 0.0)),
+    "wrong_frame": dict(frame_id="world"),
+    "future_stamp": dict(future_s=10.0),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_INPUTS))
+def test_bad_input_is_rejected_and_the_next_good_one_served(make_graph, case):
+    graph = make_graph(diagnostics_rate_hz=10.0)
+    model = graph.ik.config.model
+    bad = BAD_INPUTS[case]
+    good_stamp = graph.send(home_pose(model))
+    assert graph.spin_until(lambda: good_stamp in graph.stamps())
+    bad_stamp = graph.now_ns() + int(bad.get("future_s", 0.0) * 1e9)
+    rejected_before = graph.ik.core.counters["inputs_rejected"]
+
+    def rejected():
+        graph.send(home_pose(model, bad.get("offset", (0.0, 0.0, 0.0))), stamp_ns=bad_stamp,
+                   frame_id=bad.get("frame_id", "iiwa_link_0"), quaternion=bad.get("quaternion"))
+        return graph.ik.core.counters["inputs_rejected"] > rejected_before
+
+    assert graph.spin_until(rejected)
+    next_stamp = graph.send(home_pose(model, (0.0, 0.002, 0.0)))
+    assert graph.spin_until(lambda: next_stamp in graph.stamps())
+    assert bad_stamp not in graph.stamps()
+    assert all(np.all(np.isfinite(q)) for _, q in graph.commands)
+
+    def reported():
+        values = {kv.key: kv.value for d in graph.diagnostics[-1:] for kv in d.status[0].values}
+        return int(values.get("inputs_rejected", 0)) >= 1
+
+    assert graph.spin_until(reported, timeout_s=2.0)
+
+
+def test_a_30_cm_jump_is_followed_within_the_velocity_limits(make_graph):
+    graph = make_graph(**RELIABLE)
+    config = graph.ik.config
+    T = home_pose(config.model)
+    stamp = graph.send(T)
+    assert graph.spin_until(lambda: stamp in graph.stamps())
+    n_before = len(graph.commands)
+    T_jump = home_pose(config.model, (0.0, 0.3, 0.0))
+
+    def arrived():
+        graph.send(T_jump)  # a teleop stream keeps the target fresh
+        return pose_error(forward_kinematics(graph.commands[-1][1], config.model), T_jump)[0] < 1e-4
+
+    assert graph.spin_until(arrived, timeout_s=10.0)
+    q = np.array([q for _, q in graph.commands[n_before - 1:]])
+    assert len(q) > 100  # the jump took many rate-limited steps
+    # dt between commands is capped at the period, so no step may exceed v_max * scale * period
+    assert np.all(np.abs(np.diff(q, axis=0)) <= config.max_step_rad + 1e-9)
+    assert graph.ik.core.counters["rate_limited_steps"] > 100
+    assert all(np.all(q >= config.model.q_min) and np.all(q <= config.model.q_max) for q in q)
+
+
+def test_stale_target_holds_the_last_command(make_graph):
+    graph = make_graph(stale_timeout_s=0.05, **RELIABLE)
+    T_far = home_pose(graph.ik.config.model, (0.0, 0.3, 0.0))
+    graph.send(T_far)
+    assert graph.spin_until(lambda: len(graph.commands) > 5)
+    graph.spin_for(0.15)  # the target went stale while the arm was still on its way
+    n_held = len(graph.commands)
+    graph.spin_for(0.2)
+    assert len(graph.commands) == n_held and graph.ik.core.status.name == "HOLDING_STALE"
+    assert n_held < 1000  # it stopped well before reaching the 30 cm target
+
+
+def test_parameter_overrides_and_runtime_changes(make_graph):
+    graph = make_graph(method="nr", command_period_s=0.002, tool_length_m=0.05, frame_id="world")
+    node = graph.ik
+    assert node.config.method == "nr" and node.config.command_period_s == 0.002
+    assert node.config.model.tool_length_m == 0.05 and node.get_parameter("frame_id").value == "world"
+    refused = node.set_parameters([Parameter("velocity_limit_scale", value=2.0)])[0]
+    assert not refused.successful and "velocity_limit_scale" in refused.reason
+    assert not node.set_parameters([Parameter("qos_depth", value=5)])[0].successful  # read-only
+    assert node.set_parameters([Parameter("method", value="bfgs")])[0].successful
+    assert node.config.method == "bfgs" and node.get_parameter("method").value == "bfgs"
+    stamp = graph.send(home_pose(node.config.model), frame_id="world")
+    assert graph.spin_until(lambda: stamp in graph.stamps())
+
+
+def test_invalid_override_refuses_to_start():
+    ctx = Context()
+    rclpy.init(context=ctx)
+    try:
+        with pytest.raises(ValueError, match="method"):
+            IKNode(context=ctx, parameter_overrides=[Parameter("method", value="gauss")])
+    finally:
+        ctx.try_shutdown()
+
+
+def test_float64_multi_array_matches_the_joint_state(make_graph):
+    graph = make_graph(publish_forward_commands=True, **RELIABLE)
+    assert graph.spin_until(lambda: graph.robot.count_publishers(ik_node.FORWARD_COMMAND_TOPIC) >= 1)
+    graph.spin_for(0.2)  # let the reliable forward subscription match
+    T_far = home_pose(graph.ik.config.model, (0.0, 0.05, 0.0))
+
+    def enough():
+        graph.send(T_far)
+        return len(graph.forward) >= 30
+
+    assert graph.spin_until(enough)
+    counts = (0, 0)
+
+    def quiet():  # no target any more: the node holds once stale; then both streams are complete
+        nonlocal counts
+        graph.spin_for(0.1)
+        done = counts == (len(graph.forward), len(graph.commands))
+        counts = (len(graph.forward), len(graph.commands))
+        return done
+
+    assert graph.spin_until(quiet)
+    # Published together; the forward publisher (reliable, keep last 1) may skip samples under load,
+    # so its stream must be an ordered subsequence of the JointState stream, ending at the same command.
+    published = iter([q.tobytes() for _, q in graph.commands])
+    assert all(dh_from_kuka(f).tobytes() in published for f in graph.forward)
+    np.testing.assert_array_equal(dh_from_kuka(graph.forward[-1]), graph.commands[-1][1])
+
+
+def test_solver_exception_is_caught_and_serving_continues(make_graph):
+    graph = make_graph(**RELIABLE)
+    core = graph.ik.core
+    real_solve = core._solve
+
+    def broken(*args):
+        raise RuntimeError("boom")
+
+    core._solve = broken
+    stamp = graph.send(home_pose(graph.ik.config.model))
+    assert graph.spin_until(lambda: core.counters["solver_errors"] >= 1)
+    assert stamp not in graph.stamps()
+    core._solve = real_solve
+    stamp = graph.send(home_pose(graph.ik.config.model, (0.0, 0.001, 0.0)))
+    assert graph.spin_until(lambda: stamp in graph.stamps())
+
+
+def test_destroy_node_stops_the_command_loop(make_graph):
+    graph = make_graph()
+    thread = graph.ik._loop_thread
+    assert thread.is_alive()
+    graph.close()
+    assert not thread.is_alive()
+    graph.close = lambda: None

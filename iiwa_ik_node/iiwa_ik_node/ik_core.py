@@ -194,7 +194,7 @@ def validate_pose(position_m: NDArray[np.float64], quaternion_xyzw: NDArray[np.f
     """
     position = np.asarray(position_m, dtype=np.float64)
     quaternion = np.asarray(quaternion_xyzw, dtype=np.float64)
-    if not (np.all(np.isfinite(position)) and np.all(np.isfinite(quaternion))):
+    if not all(map(math.isfinite, position.tolist() + quaternion.tolist())):  # cheaper than np.isfinite here
         return None, Rejection.NON_FINITE
     rejection = validate_header(frame_id, stamp_ns, now_ns, config)
     if rejection is not None:
@@ -416,8 +416,10 @@ class IKCore:
         wanted = self._q_goal - self._q_command
         # Scale the whole step by the most limited joint: the arm keeps its direction in joint space
         # (clipping joint by joint would bend the path, e.g. leave the pose during an elbow swing).
-        with np.errstate(divide="ignore", invalid="ignore"):
-            ratio = float(np.max(np.where(max_step > 0, np.abs(wanted) / max_step, np.inf * (wanted != 0))))
+        if dt_s > 0.0:  # then every max_step > 0 (v_max > 0, scale > 0)
+            ratio = float(np.max(np.abs(wanted) / max_step))
+        else:  # no time has passed: no joint may move
+            ratio = math.inf if wanted.any() else 0.0
         rate_limited = ratio > 1.0
         # Land exactly on the goal when within reach (a + (b - a) need not equal b in floating point).
         q = self._q_command + wanted / ratio if rate_limited else self._q_goal.copy()

@@ -276,11 +276,11 @@ def quaternion_to_matrix(quaternion_xyzw: NDArray[np.float64]) -> NDArray[np.flo
         If the quaternion is not finite or its norm is below ``MIN_QUATERNION_NORM``.
     """
     q = np.asarray(quaternion_xyzw, dtype=np.float64)
-    with np.errstate(over="ignore"):  # a huge norm overflows to inf and is refused below
-        norm = float(np.linalg.norm(q)) if q.shape == (4,) else float("nan")
+    # math.hypot does not overflow: any finite quaternion of non-negligible norm normalises
+    norm = math.hypot(*q) if q.shape == (4,) else math.nan
     if not (math.isfinite(norm) and norm >= MIN_QUATERNION_NORM):
         raise ValueError(f"quaternion {q!r} cannot be normalised ({norm=})")
-    x, y, z, w = q / norm
+    x, y, z, w = (float(v) / norm for v in q)
     return np.array([
         [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
         [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],

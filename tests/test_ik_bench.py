@@ -3,7 +3,6 @@ solves the quick cases. No timing assertions: the machine is shared."""
 import importlib.util
 import json
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -23,12 +22,10 @@ def ik_bench():
         sys.modules.pop("ik_bench", None)
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(180)  # a fresh clone compiles the numba kernels first
 def test_quick_run_makes_the_tables(ik_bench, tmp_path, capsys):
     out_json = tmp_path / "bench.json"
-    t0 = time.perf_counter()
     assert ik_bench.main(["--quick", "--peers", "scipy", "--json", str(out_json)]) == 0
-    elapsed = time.perf_counter() - t0
     text = capsys.readouterr().out
 
     for heading in ("## 1. The thesis's experiment", "## 2. Teleoperation", "## 3. Cold targets",
@@ -52,4 +49,3 @@ def test_quick_run_makes_the_tables(ik_bench, tmp_path, capsys):
     assert results["warm"]["ours lm"]["jumps"] == 0
     assert results["warm"]["ours lm"]["n"] == data["meta"]["n_warm"]
     assert set(results["thesis"]) >= {"nr default", "lm thesis (Table 5.2)", "bfgs Table 5.2, thesis stop rules only"}
-    assert elapsed < 20.0, f"--quick took {elapsed:.1f} s"

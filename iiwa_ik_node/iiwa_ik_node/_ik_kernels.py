@@ -225,6 +225,12 @@ def _evaluate_into(q, model, T_target, elbow_target, sqrt_w, frames, residual, j
 
 
 @numba.njit(cache=True)
+def _clip_into(x, q_min, q_max, out):
+    for i in range(N_JOINTS):
+        out[i] = q_max[i] if x[i] > q_max[i] else (q_min[i] if x[i] < q_min[i] else x[i])
+
+
+@numba.njit(cache=True)
 def _early_stop(iteration, phi, errors, phi_history, settings):
     """Checks before a step: non-finite, within tolerance, stalled. -1 to go on."""
     if not math.isfinite(phi):
@@ -257,7 +263,8 @@ def lm_search(q0, model, T_target, elbow_target, sqrt_w, settings, q_out, errors
     """
     q_min, q_max = model[4], model[5]
     frames = np.empty((N_JOINTS + 1, 4, 4))
-    q, q_trial = q0.copy(), np.empty(N_JOINTS)
+    q, q_trial = np.empty(N_JOINTS), np.empty(N_JOINTS)
+    _clip_into(q0, q_min, q_max, q)  # the seed, clamped into the limits
     r, J, err = np.empty(N_ROWS), np.empty((N_ROWS, N_JOINTS)), np.empty(3)
     r_t, J_t, err_t = np.empty(N_ROWS), np.empty((N_ROWS, N_JOINTS)), np.empty(3)
     max_iterations = int(settings[S_MAX_ITERATIONS])
@@ -308,12 +315,6 @@ def lm_search(q0, model, T_target, elbow_target, sqrt_w, settings, q_out, errors
 
 
 @numba.njit(cache=True)
-def _clip_into(x, q_min, q_max, out):
-    for i in range(N_JOINTS):
-        out[i] = q_max[i] if x[i] > q_max[i] else (q_min[i] if x[i] < q_min[i] else x[i])
-
-
-@numba.njit(cache=True)
 def nr_search(q0, model, T_target, elbow_target, sqrt_w, settings, q_out, errors_out):
     """Newton-Raphson: full minimum-norm steps J^+ e (eq. 3.1-3.3), stop rule eq. 3.4.
 
@@ -323,7 +324,8 @@ def nr_search(q0, model, T_target, elbow_target, sqrt_w, settings, q_out, errors
     """
     q_min, q_max = model[4], model[5]
     frames = np.empty((N_JOINTS + 1, 4, 4))
-    q, q_trial = q0.copy(), np.empty(N_JOINTS)
+    q, q_trial = np.empty(N_JOINTS), np.empty(N_JOINTS)
+    _clip_into(q0, q_min, q_max, q)  # the seed, clamped into the limits
     r, J, err = np.empty(N_ROWS), np.empty((N_ROWS, N_JOINTS)), np.empty(3)
     r_t, J_t, err_t = np.empty(N_ROWS), np.empty((N_ROWS, N_JOINTS)), np.empty(3)
     J_free, delta, x = np.empty((N_ROWS, N_JOINTS)), np.empty(N_JOINTS), np.empty(N_JOINTS)
@@ -515,7 +517,8 @@ def bfgs_search(q0, model, T_target, elbow_target, sqrt_w, settings, q_out, erro
     """
     q_min, q_max = model[4], model[5]
     frames = np.empty((N_JOINTS + 1, 4, 4))
-    q, q_t = q0.copy(), np.empty(N_JOINTS)
+    q, q_t = np.empty(N_JOINTS), np.empty(N_JOINTS)
+    _clip_into(q0, q_min, q_max, q)  # the seed, clamped into the limits
     r, J, err, g = np.empty(N_ROWS), np.empty((N_ROWS, N_JOINTS)), np.empty(3), np.empty(N_JOINTS)
     r_t, J_t, err_t, g_t = np.empty(N_ROWS), np.empty((N_ROWS, N_JOINTS)), np.empty(3), np.empty(N_JOINTS)
     H, p, y = np.empty((N_JOINTS, N_JOINTS)), np.empty(N_JOINTS), np.empty(N_JOINTS)

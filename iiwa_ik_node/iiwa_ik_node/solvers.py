@@ -301,8 +301,7 @@ class IKSolver:
         T_target, q_seed, elbow = _validate(T_target, q_seed, elbow)
         options, model = self.options, self.model
         deadline = None if options.time_budget_s is None else time.perf_counter() + options.time_budget_s
-        q0 = np.clip(q_seed, model.q_min, model.q_max)
-        best = self._local_search(T_target, elbow, q0)
+        best = self._local_search(T_target, elbow, q_seed)  # the kernels clamp the seed into the limits
         iterations = best.iterations
         restarts = 0
         rng = None  # made on the first restart, from the seed: every solve restarts the same way

@@ -324,3 +324,10 @@ def test_bad_options_raise_value_errors():
         S.IKWeights(elbow=-1.0)
     with pytest.raises(ValueError, match="elbow"):
         S.solve(T, np.zeros(7), elbow=[0.0, 0.0])
+
+
+def test_warm_up_solves_with_every_method():
+    results = S.warm_up()
+    assert {r.method for r in results} == set(S.Method)
+    assert all(r.success for r in results)
+    assert sum(not math.isnan(r.elbow_error) for r in results) == len(S.Method)

@@ -28,7 +28,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from . import ros_io
+from . import ros_io, solvers
 from .ik_core import IKConfig, IKCore, config_from_parameters
 from .kinematics import JOINT_NAMES, dh_from_kuka, kuka_from_dh
 
@@ -81,6 +81,7 @@ class IKNode(Node):
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, ros_io.DIAGNOSTICS_QOS)
         self._diagnostics_timer = self.create_timer(1.0 / config.diagnostics_rate_hz, self._publish_diagnostics)
 
+        solvers.warm_up(config.model)  # compile the kernels before the first target, not at it
         self._stop = threading.Event()
         self._loop_thread = threading.Thread(target=self._command_loop, name=f"{node_name}_command_loop",
                                              daemon=True)

@@ -48,7 +48,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from . import _ik_kernels as kernels
-from .kinematics import IIWA14, N_JOINTS, RobotModel
+from .kinematics import IIWA14, N_JOINTS, RobotModel, elbow_position, forward_kinematics
 
 
 ROTATION_DEFECT_TOLERANCE = 1e-6  # max |R^T R - I| accepted in a target
@@ -400,3 +400,16 @@ def solve(T_target: NDArray[np.float64], q_seed: NDArray[np.float64], method: Me
         raise ValueError(f"unknown IK option in {sorted(options)}; known: {known}") from err
     method = method.value if isinstance(method, Method) else str(method)
     return _cached_solver(method, opts, weights, model).solve(T_target, q_seed, elbow)
+
+
+def warm_up(model: RobotModel = IIWA14) -> list[IKResult]:
+    """Compile, or load from numba's cache, every kernel now, so that no later solve pays for it
+    (about 14 s after an install, well under a second afterwards). Call it before a real-time loop.
+
+    Returns the results of the warm-up solves (one per method, with and without an elbow target).
+    """
+    q_true = np.array([0.3, 0.5, -0.2, -1.1, 0.4, 0.9, 0.1])
+    T = forward_kinematics(q_true, model)
+    q_seed = q_true + 0.05
+    return [IKSolver(method, model=model).solve(T, q_seed, elbow)
+            for method in Method for elbow in (None, elbow_position(q_true, model))]

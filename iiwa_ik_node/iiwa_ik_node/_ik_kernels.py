@@ -236,8 +236,7 @@ def _early_stop(iteration, phi, errors, phi_history, settings):
     if not math.isfinite(phi):
         return R_NON_FINITE
     has_elbow = settings[S_HAS_ELBOW] != 0.0
-    if (settings[S_STOP_AT_TOLERANCE] != 0.0 and not has_elbow
-            and errors[0] < settings[S_POSITION_TOLERANCE] and errors[1] < settings[S_ROTATION_TOLERANCE]):
+    if _within_tolerance(errors, settings):
         return R_CONVERGED
     phi_history[iteration] = phi
     window = int(settings[S_STALL_WINDOW])
@@ -250,8 +249,30 @@ def _early_stop(iteration, phi, errors, phi_history, settings):
 
 
 @numba.njit(cache=True)
-def _elbow_settled(phi_old, phi_new, settings):
-    return settings[S_HAS_ELBOW] != 0.0 and phi_old - phi_new <= settings[S_ELBOW_FTOL] * phi_old
+def _within_tolerance(errors, settings):
+    """Pose within tolerance and allowed to stop on it (not while an elbow trade-off runs)."""
+    return (settings[S_STOP_AT_TOLERANCE] != 0.0 and settings[S_HAS_ELBOW] == 0.0
+            and errors[0] < settings[S_POSITION_TOLERANCE] and errors[1] < settings[S_ROTATION_TOLERANCE])
+
+
+@numba.njit(cache=True)
+def _accept_step(phi, phi_t, method_done, settings, q, r, J, err, q_t, r_t, J_t, err_t):
+    """Make the trial point the current one; the stop reason after the step, or -1 to go on."""
+    q[:] = q_t
+    r[:] = r_t
+    J[:, :] = J_t
+    err[:] = err_t
+    if method_done:
+        return R_METHOD_CRITERION
+    if settings[S_HAS_ELBOW] != 0.0 and phi - phi_t <= settings[S_ELBOW_FTOL] * phi:
+        return R_CONVERGED  # the elbow trade-off has settled
+    return -1
+
+
+@numba.njit(cache=True)
+def _budget_reason(errors, settings):
+    """Stop reason when the iteration budget ran out."""
+    return R_CONVERGED if _within_tolerance(errors, settings) else R_MAX_ITERATIONS
 
 
 @numba.njit(cache=True)
@@ -292,23 +313,14 @@ def lm_search(q0, model, T_target, elbow_target, sqrt_w, settings, q_out, errors
         if not accepted:
             iterations, reason = iteration, R_STALLED
             break
-        done = phi_t <= settings[S_LM_PHI_MAX]  # eq. 3.10
-        settled = _elbow_settled(phi, phi_t, settings)
-        q, q_trial = q_trial, q
-        r, r_t = r_t, r
-        J, J_t = J_t, J
-        err, err_t = err_t, err
+        stop = _accept_step(phi, phi_t, phi_t <= settings[S_LM_PHI_MAX],  # eq. 3.10
+                            settings, q, r, J, err, q_trial, r_t, J_t, err_t)
         phi = phi_t
-        if done:
-            iterations, reason = iteration + 1, R_METHOD_CRITERION
-            break
-        if settled:
-            iterations, reason = iteration + 1, R_CONVERGED
+        if stop >= 0:
+            iterations, reason = iteration + 1, stop
             break
     else:
-        if (settings[S_STOP_AT_TOLERANCE] != 0.0 and settings[S_HAS_ELBOW] == 0.0
-                and err[0] < settings[S_POSITION_TOLERANCE] and err[1] < settings[S_ROTATION_TOLERANCE]):
-            reason = R_CONVERGED
+        reason = _budget_reason(err, settings)
     q_out[:] = q
     errors_out[:] = err
     return iterations, reason, phi
@@ -365,23 +377,14 @@ def nr_search(q0, model, T_target, elbow_target, sqrt_w, settings, q_out, errors
         change = 0.0
         for row in range(N_POSE_ROWS):
             change += (r[row] - r_t[row]) ** 2
-        done = math.sqrt(change) <= settings[S_NR_EPSILON] * target_scale
-        settled = _elbow_settled(phi, phi_t, settings)
-        q, q_trial = q_trial, q
-        r, r_t = r_t, r
-        J, J_t = J_t, J
-        err, err_t = err_t, err
+        stop = _accept_step(phi, phi_t, math.sqrt(change) <= settings[S_NR_EPSILON] * target_scale,
+                            settings, q, r, J, err, q_trial, r_t, J_t, err_t)
         phi = phi_t
-        if done:
-            iterations, reason = iteration + 1, R_METHOD_CRITERION
-            break
-        if settled:
-            iterations, reason = iteration + 1, R_CONVERGED
+        if stop >= 0:
+            iterations, reason = iteration + 1, stop
             break
     else:
-        if (settings[S_STOP_AT_TOLERANCE] != 0.0 and settings[S_HAS_ELBOW] == 0.0
-                and err[0] < settings[S_POSITION_TOLERANCE] and err[1] < settings[S_ROTATION_TOLERANCE]):
-            reason = R_CONVERGED
+        reason = _budget_reason(err, settings)
     q_out[:] = q
     errors_out[:] = err
     return iterations, reason, phi
@@ -610,27 +613,19 @@ def bfgs_search(q0, model, T_target, elbow_target, sqrt_w, settings, q_out, erro
                     # (I - rho s y^T) H (I - rho y s^T) + rho s s^T, expanded
                     H[i, j] += (rho * rho * yHy + rho) * si * sj - rho * (Hy[i] * sj + si * Hy[j])
             updates += 1
-        settled = _elbow_settled(phi, phi_t, settings)
-        q, q_t = q_t, q
-        r, r_t = r_t, r
-        J, J_t = J_t, J
-        err, err_t = err_t, err
-        g, g_t = g_t, g
-        phi = phi_t
         free_gradient_sq = 0.0
         for i in range(N_JOINTS):
+            g[i] = g_t[i]
             if not held[i]:
                 free_gradient_sq += g[i] * g[i]
-        if math.sqrt(free_gradient_sq) <= settings[S_BFGS_EPSILON]:  # eq. 3.12
-            iterations, reason = iteration + 1, R_METHOD_CRITERION
-            break
-        if settled:
-            iterations, reason = iteration + 1, R_CONVERGED
+        stop = _accept_step(phi, phi_t, math.sqrt(free_gradient_sq) <= settings[S_BFGS_EPSILON],  # eq. 3.12
+                            settings, q, r, J, err, q_t, r_t, J_t, err_t)
+        phi = phi_t
+        if stop >= 0:
+            iterations, reason = iteration + 1, stop
             break
     else:
-        if (settings[S_STOP_AT_TOLERANCE] != 0.0 and settings[S_HAS_ELBOW] == 0.0
-                and err[0] < settings[S_POSITION_TOLERANCE] and err[1] < settings[S_ROTATION_TOLERANCE]):
-            reason = R_CONVERGED
+        reason = _budget_reason(err, settings)
     q_out[:] = q
     errors_out[:] = err
     return iterations, reason, phi

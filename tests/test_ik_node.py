@@ -20,7 +20,9 @@ from std_msgs.msg import Float64MultiArray
 
 from iiwa_ik_node import ik_node, ros_io
 from iiwa_ik_node.ik_node import IKNode
-from iiwa_ik_node.kinematics import JOINT_NAMES, dh_from_kuka, elbow_position, forward_kinematics, kuka_from_dh, pose_error
+from iiwa_ik_node.kinematics import (JOINT_NAMES, T_FLANGE_DH_TO_URDF, dh_from_kuka, elbow_position, forward_kinematics,
+                                     kuka_from_dh, pose_error)
+from test_kuka_convention import URDF  # the URDF oracle (tests/data/iiwa14.urdf)
 
 Q_HOME = np.array([0.1, 0.5, -0.1, -1.2, 0.1, 0.8, 0.2])  # DH
 SHUFFLE = [3, 0, 6, 1, 5, 2, 4]
@@ -40,6 +42,7 @@ class Graph:
         self.elbow_pub = self.robot.create_publisher(PointStamped, ik_node.ELBOW_TARGET_TOPIC, qos)
         self.joint_pub = self.robot.create_publisher(JointState, ik_node.JOINT_STATE_TOPIC, qos)
         self.commands: list[tuple[int, np.ndarray]] = []  # (stamp_ns, q DH)
+        self.commands_kuka: list[np.ndarray] = []  # the same, as published (KUKA convention)
         self.forward: list[np.ndarray] = []
         self.diagnostics: list[DiagnosticArray] = []
         self.q_robot = Q_HOME.copy()
@@ -56,7 +59,9 @@ class Graph:
                                and self.robot.count_publishers(ik_node.COMMAND_TOPIC) >= 1)
 
     def _on_command(self, msg: JointState) -> None:
-        q = dh_from_kuka(ros_io.joint_positions(msg, JOINT_NAMES))
+        q_kuka = ros_io.joint_positions(msg, JOINT_NAMES)
+        self.commands_kuka.append(q_kuka)
+        q = dh_from_kuka(q_kuka)
         self.commands.append((ros_io.stamp_to_ns(msg.header.stamp), q))
         self.q_robot = q
 
@@ -138,6 +143,11 @@ def test_stream_of_targets_yields_commands_whose_fk_matches(make_graph):
     assert len(settled) >= 0.9 * len(sent)
     errors = np.array([pose_error(forward_kinematics(q, model), sent[stamp]) for stamp, q in settled.items()])
     assert np.all(errors[:, 0] < 1e-4) and np.all(errors[:, 1] < 1e-3), (graph.ik.core.counters, graph.ik.core.last_error)
+    # the published angles are KUKA's: read through the iiwa 14 URDF, the flange is at the target
+    last_stamp, _ = graph.commands[-1]
+    flange = URDF.link_poses(graph.commands_kuka[-1])["iiwa_link_ee"]
+    position_error, rotation_error = pose_error(flange, sent[last_stamp] @ T_FLANGE_DH_TO_URDF)
+    assert position_error < 1e-4 and rotation_error < 1e-3
 
 
 def test_elbow_target_is_honoured(make_graph):

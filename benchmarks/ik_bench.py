@@ -29,6 +29,7 @@ import os
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
+import abc  # noqa: E402
 import argparse  # noqa: E402
 import datetime as _dt  # noqa: E402
 import gc  # noqa: E402
@@ -131,7 +132,7 @@ class Unavailable(Exception):
     pass
 
 
-class Adapter:
+class Adapter(abc.ABC):
     name = "?"
     package: str | None = None
     own_fk = False          # True if the solver has its own FK (checked against ours)
@@ -144,8 +145,9 @@ class Adapter:
     def fk(self, q):
         return None
 
+    @abc.abstractmethod
     def solve(self, T, q0):
-        raise NotImplementedError
+        """(q, success, iterations) for target T from seed q0."""
 
     def last_reason(self):
         return None
@@ -663,6 +665,18 @@ def _pick_base(summaries: dict):
 # ==============================================================================================
 # main
 # ==============================================================================================
+def run_peers(peers, warm_cases, path, targets, seeds, budget_s, rows):
+    """Run every peer on (targets, seeds); append its table row to ``rows``; summaries by name."""
+    summaries = {}
+    for a in peers:
+        warm_up(a, warm_cases, path)
+        s = run_set(a, targets, seeds).summary(budget_s)
+        summaries[a.name] = s
+        restarts = {"rtb ik_LM": "<= 99 (unseeded)", "rtb ik_LM slimit=1": 0}.get(a.name, "-")
+        rows.append((a.name, restarts, s))
+    return summaries
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description="IK benchmark: our NR / LM / BFGS beside the thesis and peers",
                                  formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
@@ -804,13 +818,7 @@ def main(argv=None) -> int:
         a = Ours(method, IKOptions(restarts=args.restarts), f"restarts={args.restarts}")
         warm_up(a, warm_cases, path)
         cold_rows.append((a.name, args.restarts, run_set(a, targets, cold_q0).summary()))
-    cold_peer = {}
-    for a in peers:
-        warm_up(a, warm_cases, path)
-        s = run_set(a, targets, cold_q0).summary()
-        cold_peer[a.name] = s
-        restarts = {"rtb ik_LM": "<= 99 (unseeded)", "rtb ik_LM slimit=1": 0}.get(a.name, "-")
-        cold_rows.append((a.name, restarts, s))
+    cold_peer = run_peers(peers, warm_cases, path, targets, cold_q0, None, cold_rows)
     t_cold = time.perf_counter() - t0
     cbase = _pick_base(cold_peer)
     results["cold"] = {name: s for name, _, s in cold_rows}
@@ -833,13 +841,7 @@ def main(argv=None) -> int:
              f"restarts=200, max_iterations=30, time_budget_s={budget_s:g} (variant)")
     warm_up(a, warm_cases, path)
     arb_rows.append((a.name, 200, run_set(a, targets, arbitrary_q0).summary(budget_s)))
-    arb_peer = {}
-    for a in peers:
-        warm_up(a, warm_cases, path)
-        s = run_set(a, targets, arbitrary_q0).summary(budget_s)
-        arb_peer[a.name] = s
-        restarts = {"rtb ik_LM": "<= 99 (unseeded)", "rtb ik_LM slimit=1": 0}.get(a.name, "-")
-        arb_rows.append((a.name, restarts, s))
+    arb_peer = run_peers(peers, warm_cases, path, targets, arbitrary_q0, budget_s, arb_rows)
     t_arb = time.perf_counter() - t0
     abase = _pick_base(arb_peer)
     results["arbitrary"] = {name: s for name, _, s in arb_rows}

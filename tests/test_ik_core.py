@@ -155,6 +155,25 @@ def test_tracks_a_stream_of_targets_and_fk_matches():
     assert core.counters["solves"] == len(q_path)
 
 
+def test_only_the_newest_of_a_burst_of_targets_is_solved():
+    """Targets that arrive between two steps never queue: one solve, for the newest."""
+    core, t = start_core()
+    model = core.config.model
+    send_target(core, forward_kinematics(Q_HOME, model), t)
+    core.step(t)
+    solves = core.counters["solves"]
+    burst = [forward_kinematics(Q_HOME + 1e-5 * k, model) for k in range(1, 21)]  # within one rate-limited step
+    for k, T in enumerate(burst):
+        send_target(core, T, t + k, stamp_ns=t + k)
+    t += PERIOD_NS
+    command = core.step(t)
+    assert core.counters["solves"] == solves + 1
+    assert command.stamp_ns == t - PERIOD_NS + len(burst) - 1
+    assert not command.rate_limited
+    position_error, _ = pose_error(forward_kinematics(command.q, model), burst[-1])
+    assert position_error < 1e-6 < pose_error(burst[-2], burst[-1])[0]
+
+
 def test_a_30_cm_jump_is_followed_within_the_velocity_limits():
     config = IKConfig()
     core, t = start_core(config)

@@ -10,7 +10,7 @@ Processes (each its own GIL):
 * an echo node (``--role echo``): subscribes to the targets, copies the stamp into a JointState,
   publishes it on ``/bench/echo``. ``--echo callback`` (default) is the bare rclpy way, a
   subscription callback on a SingleThreadedExecutor; ``--echo loop`` uses the IK node's
-  mechanism (direct takes polled every 100 us in a thread) so the difference is the IK work alone.
+  mechanism (a thread blocked in an rcl wait set, direct takes) so the difference is the IK work alone.
 
 Latency = DDS reception timestamp of the first command carrying a target's stamp minus that stamp
 (both system clock, ns). Drop rate = share of the targets of a window with no command. CPU = user +
@@ -79,13 +79,14 @@ def run_echo(mode: str) -> None:
         sub = node.create_subscription(PoseStamped, "/teleop/ee_target", echo, ros_io.REALTIME_QOS,
                                        callback_group=ros_io.DirectTakeCallbackGroup())
 
-        def loop() -> None:  # the IK node's mechanism: poll with direct takes every 100 us
+        def loop() -> None:  # the IK node's mechanism: block in a wait set, take directly
+            waiter = ros_io.SubscriptionWaiter(sub, node.context)
             while not stop.is_set():
                 taken = ros_io.take_newest(sub)
                 if taken is not None:
                     echo(taken[0])
                 else:
-                    time.sleep(100e-6)
+                    waiter.wait(0.001)
 
         threading.Thread(target=loop, daemon=True).start()
     executor = SingleThreadedExecutor()
@@ -214,7 +215,7 @@ def main() -> int:
     parser.add_argument("--rates", type=float, nargs="+", default=[500.0, 1000.0])
     parser.add_argument("--json", type=Path, help="also write the results here")
     parser.add_argument("--ik-param", action="append", default=[], metavar="NAME:=VALUE",
-                        help="parameter override of the IK node, e.g. poll_interval_s:=0.0001 (repeatable)")
+                        help="parameter override of the IK node, e.g. method:=nr (repeatable)")
     args = parser.parse_args()
     if args.role == "echo":
         run_echo(args.echo)

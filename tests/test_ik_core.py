@@ -64,7 +64,7 @@ def test_defaults_are_valid_and_match_the_yaml():
     ("velocity_limit_scale", 0.0), ("velocity_limit_scale", 1.5), ("command_period_s", 0.0),
     ("command_period_s", 1.0), ("stale_timeout_s", float("inf")), ("frame_id", ""),
     ("max_future_stamp_s", -1.0), ("reseed_threshold_rad", 0.0), ("qos_depth", 0),
-    ("qos_reliability", "sometimes"), ("diagnostics_rate_hz", 100.0), ("poll_interval_s", 0.01),
+    ("qos_reliability", "sometimes"), ("diagnostics_rate_hz", 100.0),
 ])
 def test_invalid_values_are_refused_with_the_parameter_name(name, value):
     with pytest.raises(ValueError, match=name):

@@ -110,3 +110,21 @@ def test_take_all_and_newest_without_the_executor(node):
     msg, info = ros_io.take_newest(sub)
     assert ros_io.stamp_to_ns(msg.header.stamp) == 5
     assert ros_io.take_newest(sub) is None
+
+
+def test_subscription_waiter_wakes_on_a_message_and_times_out_without(node):
+    node, _ = node
+    qos = ros_io.realtime_qos("reliable", 10)
+    sub = node.create_subscription(PoseStamped, "/io_wait", lambda m: None, qos,
+                                   callback_group=ros_io.DirectTakeCallbackGroup())
+    pub = node.create_publisher(PoseStamped, "/io_wait", qos)
+    waiter = ros_io.SubscriptionWaiter(sub, node.context)
+    started = time.monotonic()
+    waiter.wait(0.05)
+    assert time.monotonic() - started >= 0.04  # nothing to wake it
+    publish_and_wait(node, pub, sub, [stamped(7)])
+    started = time.monotonic()
+    waiter.wait(5.0)
+    assert time.monotonic() - started < 4.0  # woken by the queued message, not the timeout
+    msg, _ = ros_io.take_newest(sub)
+    assert ros_io.stamp_to_ns(msg.header.stamp) == 7

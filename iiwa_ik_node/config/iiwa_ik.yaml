@@ -25,8 +25,6 @@ iiwa_ik:
     velocity_limit_scale: 0.5
     # Command loop period [s]: longest wait for a target, and the dt cap of the rate limit.
     command_period_s: 0.001
-    # How often the command loop checks for a new target [s]: latency (about half of it, plus ~50 us kernel slack) against CPU (about 22 % of a core idle at 1e-4, 12 % at 2e-4).
-    poll_interval_s: 0.0001
     # A target (or elbow target, joint state) older than this is stale: hold the last command [s].
     stale_timeout_s: 0.2
     # Expected frame_id of targets; others are rejected.

@@ -70,9 +70,6 @@ class IKConfig:
         0.5, "Fraction (0, 1] of the joint velocity limits that commands may use.")
     command_period_s: float = _param(
         0.001, "Command loop period [s]: longest wait for a target, and the dt cap of the rate limit.")
-    poll_interval_s: float = _param(
-        1e-4, "How often the command loop checks for a new target [s]: latency (about half of it, plus "
-        "~50 us kernel slack) against CPU (about 22 % of a core idle at 1e-4, 12 % at 2e-4).")
     stale_timeout_s: float = _param(
         0.2, "A target (or elbow target, joint state) older than this is stale: hold the last command [s].")
     frame_id: str = _param(BASE_FRAME, "Expected frame_id of targets; others are rejected.")
@@ -119,8 +116,6 @@ class IKConfig:
             raise ValueError(f"velocity_limit_scale={self.velocity_limit_scale!r} must be in (0, 1]")
         if not (1e-4 <= self.command_period_s <= 0.1):
             raise ValueError(f"command_period_s={self.command_period_s!r} must be in [0.0001, 0.1] s")
-        if not (1e-5 <= self.poll_interval_s <= self.command_period_s):
-            raise ValueError(f"poll_interval_s={self.poll_interval_s!r} must be in [1e-5 s, command_period_s]")
         if not (1.0 <= self.diagnostics_rate_hz <= 10.0):
             raise ValueError(f"diagnostics_rate_hz={self.diagnostics_rate_hz!r} must be in [1, 10] Hz")
         if not self.frame_id:

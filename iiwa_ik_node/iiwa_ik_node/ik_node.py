@@ -6,9 +6,9 @@ publishes ``/iiwa/joint_command`` (sensor_msgs/JointState, stamped with the targ
 optionally ``/forward_position_controller/commands`` (std_msgs/Float64MultiArray) and
 ``/iiwa_ik/diagnostics`` (diagnostic_msgs/DiagnosticArray).
 
-Threads: the command loop runs in its own thread. It polls the target subscription with direct
-takes (no executor) for at most one command period, runs :meth:`IKCore.step` on the newest target
-and publishes, then takes the newest elbow target and joint state. The executor (spun in :func:`main`)
+Threads: the command loop runs in its own thread. It waits on the target subscription (an rcl wait
+set, no executor) for at most one command period, takes the newest target directly, runs
+:meth:`IKCore.step` and publishes, then takes the newest elbow target and joint state. The executor (spun in :func:`main`)
 serves only parameters and the diagnostics timer. Joint topics use KUKA's joint convention; the
 core works in the DH convention: :func:`kuka_from_dh` / :func:`dh_from_kuka` convert here.
 """
@@ -119,10 +119,10 @@ class IKNode(Node):
 
     # ------------------------------------------------------------------ command loop (own thread)
     def _command_loop(self) -> None:
+        waiter = ros_io.SubscriptionWaiter(self._target_sub, self.context)  # owned by this thread
         while not self._stop.is_set():
             try:
-                config = self._core.config
-                self._cycle(self._wait_for_target(config.command_period_s, config.poll_interval_s))
+                self._cycle(self._wait_for_target(waiter, self._core.config.command_period_s))
             except InvalidHandle:
                 return  # the node is being destroyed
             except Exception as err:  # noqa: BLE001 - the loop must keep serving whatever happens
@@ -133,21 +133,18 @@ class IKNode(Node):
                                         throttle_duration_sec=WARN_THROTTLE_S)
                 self._stop.wait(self._core.config.command_period_s)  # no hot loop on a persistent error
 
-    def _wait_for_target(self, timeout_s: float, poll_interval_s: float):
+    def _wait_for_target(self, waiter: ros_io.SubscriptionWaiter, timeout_s: float):
         """The newest target ``(msg, info)`` as soon as one is queued, or None after ``timeout_s``.
 
-        Polls with direct takes (about 1 us each when empty) every ``poll_interval_s``: an rcl wait
-        set costs about 85 us of CPU per wait with Fast DDS here, more than the poll wake-ups.
+        Blocks in an rcl wait set (GIL released), which wakes when DDS delivers: measured here,
+        about 8 % of a core idle and 30 % at 500 Hz, against 23 % and 40 % for polling direct takes
+        every 100 us, with less latency too (benchmarks/README.md).
         """
-        deadline = time.monotonic() + timeout_s
-        while True:
-            taken = ros_io.take_newest(self._target_sub)
-            if taken is not None:
-                return taken
-            remaining = deadline - time.monotonic()
-            if remaining <= 0.0:
-                return None
-            time.sleep(min(poll_interval_s, remaining))
+        taken = ros_io.take_newest(self._target_sub)
+        if taken is not None:
+            return taken
+        waiter.wait(timeout_s)
+        return ros_io.take_newest(self._target_sub)
 
     def _cycle(self, target) -> None:
         """Step the core on the newest target (if any) and publish; then take the other inputs.

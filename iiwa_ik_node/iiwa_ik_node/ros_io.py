@@ -17,9 +17,7 @@ does internally (``executors.py``, ``_take_subscription``)::
 ``publication_sequence_number`` and ``reception_sequence_number``. Subscriptions used this way are
 created with a no-op callback and must not be spun by an executor as well (it would take the
 messages first: put them in a :class:`DirectTakeCallbackGroup`); :func:`take_newest` and
-:func:`take_all` wrap this. (An rcl wait set would block instead of
-polling, but one wait costs about 85 us of CPU with Fast DDS here, even with a zero timeout,
-against about 1 us for an empty take.)
+:func:`take_all` wrap this; :class:`SubscriptionWaiter` blocks a thread until a message is there.
 """
 from __future__ import annotations
 
@@ -32,6 +30,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Point, Pose, PoseStamped
 from numpy.typing import NDArray
 from rclpy.callback_groups import CallbackGroup
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.subscription import Subscription
 from sensor_msgs.msg import JointState
@@ -44,7 +43,7 @@ __all__ = [
     "ns_to_stamp", "stamp_to_ns", "quaternion_to_matrix", "matrix_to_quaternion",
     "pose_to_arrays", "pose_to_matrix", "matrix_to_pose", "pose_stamped", "point_to_array",
     "joint_state", "joint_positions", "float64_multi_array", "diagnostic_array",
-    "DirectTakeCallbackGroup", "take_newest", "take_all",
+    "DirectTakeCallbackGroup", "take_newest", "take_all", "SubscriptionWaiter",
 ]
 
 # ------------------------------------------------------------------------------------------ QoS
@@ -226,3 +225,23 @@ def take_newest(sub: Subscription) -> tuple[Any, dict[str, Any]] | None:
             if msg_info is None:
                 return newest
             newest = msg_info
+
+
+class SubscriptionWaiter:
+    """Block the calling thread until a subscription has a message (an rcl wait set, no executor).
+
+    The wait releases the GIL and returns as soon as DDS delivers, or after the timeout. Use it
+    from one thread only, and stop that thread before the subscription is destroyed.
+    """
+
+    def __init__(self, sub: Subscription, context: Any) -> None:
+        self._sub = sub
+        self._wait_set = _rclpy.WaitSet(1, 0, 0, 0, 0, 0, context.handle)
+
+    def wait(self, timeout_s: float) -> None:
+        """Return when the subscription has data or after ``timeout_s`` [s]."""
+        wait_set = self._wait_set
+        wait_set.clear_entities()
+        with self._sub.handle:
+            wait_set.add_subscription(self._sub.handle)
+        wait_set.wait(max(0, int(timeout_s * 1e9)))

@@ -131,6 +131,9 @@ def test_model_table_limits_and_validation():
         K.forward_kinematics(np.zeros(6))
     with pytest.raises(ValueError):
         model.q_max[0] = 0.0  # the model's arrays are read-only
+    with pytest.raises(ValueError, match="zero-offset"):
+        K.RobotModel(a=[0, 0, 0.05, 0, 0, 0, 0], alpha=model.alpha, d=model.d, q_min=model.q_min,
+                     q_max=model.q_max, v_max=model.v_max)
 
 
 def test_clip_and_within_limits():

@@ -331,3 +331,186 @@ def test_warm_up_solves_with_every_method():
     assert {r.method for r in results} == set(S.Method)
     assert all(r.success for r in results)
     assert sum(not math.isnan(r.elbow_error) for r in results) == len(S.Method)
+
+
+# --------------------------------------------------------------------------------------------------
+# Edge cases: far elbow targets, options at their bounds, weights, inputs, line searches, kernels
+# --------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("distance_m", [1.0, 50.0])
+def test_a_far_elbow_target_never_costs_a_reachable_pose(method, distance_m):
+    """The elbow pulls at most elbow_max_pull_m per solve, and a failed trade-off falls back to
+    the pose alone: with the exact solution as the seed, the pose is always met."""
+    rng = np.random.default_rng(21)
+    for _ in range(25):
+        q = rng.uniform(MODEL.q_min, MODEL.q_max)
+        T = K.forward_kinematics(q)
+        direction = rng.standard_normal(3)
+        elbow_target = K.elbow_position(q) + distance_m * direction / np.linalg.norm(direction)
+        result = S.solve(T, q, method, elbow=elbow_target)
+        assert_solution(result, T)
+        assert result.elbow_error <= np.linalg.norm(K.elbow_position(q) - elbow_target) + 1e-3  # polish slack
+
+
+def test_nr_elbow_trade_off_does_not_make_the_elbow_worse():
+    q = np.array([0.3, 0.5, -0.2, -1.1, 0.4, 0.9, 0.1])
+    T = K.forward_kinematics(q)
+    elbow_target = K.elbow_position(q) + np.array([0.0, 0.08, 0.0])
+    result = S.solve(T, q, "nr", elbow=elbow_target)
+    assert_solution(result, T)
+    assert result.elbow_error < 0.08
+
+
+@pytest.mark.timeout(60)
+def test_lm_damping_cannot_underflow():
+    """A tiny lambda_0 and a large nu: lambda / nu is floored, the search ends."""
+    T = K.forward_kinematics(np.array([0.07, 1.89, -2.11, 1.88, -1.12, -0.32, 2.0]))
+    result = S.solve(T, np.zeros(7), "lm", lm_lambda0=1e-300, lm_nu=1e3)
+    assert MODEL.within_limits(result.q)
+
+
+def test_no_decrease_ends_the_search_with_a_reason():
+    """A stationary, unreachable start (arm straight up, target above it)."""
+    T = K.forward_kinematics(np.zeros(7))
+    T[:3, 3] = [0.0, 0.0, 2.0]
+    assert S.solve(T, np.zeros(7), "lm").reason is S.Reason.STALLED
+    assert S.solve(T, np.zeros(7), "bfgs").reason is S.Reason.METHOD_CRITERION  # gradient 0 (eq. 3.12)
+
+
+def _strided(a):
+    return a.copy(order="F") if a.ndim == 2 else np.repeat(a, 2)[::2]
+
+
+def _read_only(a):
+    a = a.copy()
+    a.flags.writeable = False
+    return a
+
+
+@pytest.mark.parametrize("make", [_strided, _read_only])
+def test_read_only_and_strided_inputs_give_the_same_solution(make):
+    q_true, q_seed, T = cold_cases(1, seed=22, perturb_deg=10.0)[0]
+    expected = S.solve(T, q_seed, "lm").q
+    np.testing.assert_array_equal(S.solve(make(T), make(q_seed), "lm").q, expected)
+
+
+@pytest.mark.parametrize("scale", [1e-12, 1.0, 1e12])
+def test_only_the_ratio_of_the_weights_matters(scale):
+    q_true, q_seed, T = cold_cases(1, seed=23, perturb_deg=30.0)[0]
+    reference = S.solve(T, q_seed, "lm")
+    scaled = S.solve(T, q_seed, "lm", weights=S.IKWeights(position=scale, orientation=scale, elbow=0.1 * scale))
+    np.testing.assert_array_equal(scaled.q, reference.q)
+    assert scaled.success
+
+
+def test_position_and_orientation_weights_act_on_their_own_errors():
+    """Out of reach, the trade-off between the position and the orientation follows the weights."""
+    T = K.forward_kinematics(np.deg2rad([20, 40, 10, -70, 30, 50, 10]))
+    T[:3, 3] *= 1.4  # beyond the reach of the arm
+    seed = np.deg2rad([20, 40, 10, -70, 30, 50, 10])
+    heavy_position = S.solve(T, seed, "lm", weights=S.IKWeights(position=100.0, orientation=1.0))
+    heavy_orientation = S.solve(T, seed, "lm", weights=S.IKWeights(position=1.0, orientation=100.0))
+    assert heavy_position.position_error < heavy_orientation.position_error
+    assert heavy_position.rotation_error > heavy_orientation.rotation_error
+
+
+def test_nr_stops_by_its_own_rule():
+    """eq. 3.4 ends NR when the pose stops changing (stop_at_tolerance off)."""
+    q_true, q_seed, T = cold_cases(1, seed=24, perturb_deg=5.0)[0]
+    result = S.solve(T, q_seed, "nr", stop_at_tolerance=False)
+    assert result.reason is S.Reason.METHOD_CRITERION and result.iterations < 15
+    assert_solution(result, T)
+
+
+def test_wolfe_line_search_meets_the_strong_wolfe_conditions():
+    """_ik_kernels._wolfe on random descent directions, far from the limits: eq. 3.19 and 3.20."""
+    from iiwa_ik_node import _ik_kernels as kernels
+    solver = S.IKSolver("bfgs")
+    model = solver._model_stack.copy()
+    model[4], model[5] = -1e9, 1e9  # no limits: the conditions hold exactly
+    settings, sqrt_w = solver._settings, solver._sqrt_w_pose
+    c1, c2 = settings[kernels.S_BFGS_C1], settings[kernels.S_BFGS_C2]
+    rng = np.random.default_rng(25)
+
+    def phi_and_gradient(q, T):
+        residual, jacobian = np.empty(15), np.empty((15, 7))
+        phi = kernels.evaluate(q, *model[:4], T, np.zeros(3), sqrt_w[0], sqrt_w[1], 0.0, np.empty((8, 4, 4)),
+                               residual, jacobian, np.empty(3))
+        return phi, -jacobian.T @ residual
+
+    for _ in range(200):
+        q_true = rng.uniform(MODEL.q_min, MODEL.q_max) * 0.5
+        T = K.forward_kinematics(q_true)
+        q = q_true + rng.uniform(-0.8, 0.8, 7)
+        phi0, g = phi_and_gradient(q, T)
+        p = -g * rng.uniform(0.1, 50.0)
+        slope = g @ p
+        buffers = [np.empty((8, 4, 4)), np.empty(7), np.empty(15), np.empty((15, 7)), np.empty(3), np.empty(7),
+                   np.empty(2)]
+        alpha = kernels._wolfe(q, p, phi0, slope, math.inf, settings, model, T, np.zeros(3), sqrt_w, *buffers)
+        assert alpha > 0.0
+        phi_alpha, g_alpha = phi_and_gradient(q + alpha * p, T)
+        assert phi_alpha <= phi0 + c1 * alpha * slope
+        assert abs(g_alpha @ p) <= -c2 * slope
+
+
+def test_kernel_residual_jacobian_matches_finite_differences():
+    """The 15x7 model Jacobian of the weighted residual, elbow rows included."""
+    from iiwa_ik_node import _ik_kernels as kernels
+    m = MODEL
+    rng = np.random.default_rng(26)
+    sqrt_w = (1.3, 0.7, 0.4)
+
+    def residual(q, T, elbow):
+        r, J = np.empty(15), np.empty((15, 7))
+        kernels.evaluate(q, m.a, m.cos_alpha, m.sin_alpha, m.d, T, elbow, *sqrt_w, np.empty((8, 4, 4)), r, J,
+                         np.empty(3))
+        return r, J
+
+    h = 1e-6
+    for _ in range(20):
+        q = rng.uniform(m.q_min, m.q_max)
+        T = K.forward_kinematics(rng.uniform(m.q_min, m.q_max))
+        elbow = rng.uniform(-0.5, 0.5, 3)
+        _, J = residual(q, T, elbow)
+        # r = sqrt(W) (target - model): the model Jacobian is -dr/dq
+        numeric = np.column_stack([-(residual(q + h * e, T, elbow)[0] - residual(q - h * e, T, elbow)[0]) / (2 * h)
+                                   for e in np.eye(7)])
+        np.testing.assert_allclose(J, numeric, atol=1e-8)
+
+
+@pytest.mark.parametrize("options, match", [
+    (dict(lm_nu=1e300), "lm_nu"),
+    (dict(lm_lambda0=1e5), "lm_lambda_max"),
+    (dict(lm_lambda_max=1e-7), "lm_lambda_max"),
+    (dict(restart_seed=-1), "restart_seed"),
+    (dict(restart_seed=1.5), "restart_seed"),
+    (dict(max_iterations=10 ** 10), "max_iterations"),
+    (dict(max_iterations=True), "max_iterations"),
+    (dict(elbow_max_pull_m=0.0), "elbow_max_pull_m"),
+])
+def test_option_values_out_of_range_are_refused(options, match):
+    with pytest.raises(ValueError, match=match):
+        S.IKOptions(**options)
+
+
+def test_numpy_numbers_are_accepted_as_options_and_weights():
+    assert S.IKOptions(max_iterations=np.int64(50)).max_iterations == 50
+    assert S.IKWeights(position=np.float32(2.0)).position == 2.0
+
+
+def test_a_pose_with_a_wrong_bottom_row_or_far_away_is_refused():
+    T = K.forward_kinematics(np.full(7, 0.2))
+    T[3] = [7, 7, 7, 7]
+    with pytest.raises(ValueError, match="bottom row"):
+        S.solve(T, np.zeros(7))
+    T = K.forward_kinematics(np.full(7, 0.2))
+    T[0, 3] = 1e200
+    with pytest.raises(ValueError, match="position within"):
+        S.solve(T, np.zeros(7))
+
+
+def test_result_arrays_are_read_only():
+    result = S.solve(K.forward_kinematics(np.full(7, 0.2)), np.full(7, 0.25))
+    with pytest.raises(ValueError):
+        result.q[0] = 1.0

@@ -184,13 +184,23 @@ def gradient(jacobian, residual, out):
         out[i] = s
 
 
+MAX_POSITION_M = 1e6  # a target position beyond this is not a pose of this robot's world
+
+
 @numba.njit(cache=True)
 def pose_defect(T):
-    """max |R^T R - I| of a 4x4 pose, +inf if any entry is not finite or det(R) < 0."""
+    """max |R^T R - I| of a 4x4 pose; +inf if an entry is not finite, det(R) < 0, the bottom row
+    is not [0, 0, 0, 1] or a coordinate exceeds MAX_POSITION_M."""
     for r in range(4):
         for c in range(4):
             if not math.isfinite(T[r, c]):
                 return math.inf
+    for c in range(4):
+        if T[3, c] != (1.0 if c == 3 else 0.0):
+            return math.inf
+    for r in range(3):
+        if abs(T[r, 3]) > MAX_POSITION_M:
+            return math.inf
     defect = 0.0
     for i in range(3):
         for j in range(3):
@@ -216,6 +226,9 @@ def pose_defect(T):
 R_CONVERGED, R_METHOD_CRITERION, R_MAX_ITERATIONS, R_STALLED, R_LINE_SEARCH_FAILED, R_NON_FINITE = range(6)
 
 GAUSS_NEWTON_REGULARISATION = 1e-6  # mu / trace(J^T W J) for BFGS's H_0: J^T W J has rank 6 of 7
+LM_LAMBDA_MIN = 1e-100  # floor of the LM damping: lambda^2 must not underflow to 0
+ACTIVE_TOLERANCE = 1e-12  # rad: a joint this close to a limit counts as on it (BFGS steps land 1 ulp short)
+NR_BACKTRACKS = 30  # halvings of an NR step that increases phi while an elbow target is traded
 
 
 @numba.njit(cache=True)
@@ -264,7 +277,7 @@ def _accept_step(phi, phi_t, method_done, settings, q, r, J, err, q_t, r_t, J_t,
     err[:] = err_t
     if method_done:
         return R_METHOD_CRITERION
-    if settings[S_HAS_ELBOW] != 0.0 and phi - phi_t <= settings[S_ELBOW_FTOL] * phi:
+    if settings[S_HAS_ELBOW] != 0.0 and 0.0 <= phi - phi_t <= settings[S_ELBOW_FTOL] * phi:
         return R_CONVERGED  # the elbow trade-off has settled
     return -1
 
@@ -301,7 +314,7 @@ def lm_search(q0, model, T_target, elbow_target, sqrt_w, settings, q_out, errors
         # eq. 3.9: lambda / nu if it decreases phi, else lambda, else lambda nu^w (smallest w)
         phi_t = math.inf
         accepted = False
-        candidate = lam / nu  # then lam, lam nu, lam nu^2, ...
+        candidate = max(lam / nu, LM_LAMBDA_MIN)  # then lam, lam nu, lam nu^2, ...
         while candidate <= lam_max:
             if bounded_damped_step(J, r, candidate * candidate, q, q_min, q_max, q_trial):
                 phi_t = _evaluate_into(q_trial, model, T_target, elbow_target, sqrt_w, frames, r_t, J_t, err_t)
@@ -310,7 +323,9 @@ def lm_search(q0, model, T_target, elbow_target, sqrt_w, settings, q_out, errors
                     lam = candidate
                     break
             candidate *= nu
-        if not accepted:
+        # eq. 3.9 accepts phi(lambda) <= phi_n; no decrease at all (a minimum of the clamped
+        # problem, or a zero step on a limit) ends the search instead of spending the budget
+        if not accepted or (phi_t == phi and settings[S_HAS_ELBOW] == 0.0):
             iterations, reason = iteration, R_STALLED
             break
         stop = _accept_step(phi, phi_t, phi_t <= settings[S_LM_PHI_MAX],  # eq. 3.10
@@ -344,11 +359,6 @@ def nr_search(q0, model, T_target, elbow_target, sqrt_w, settings, q_out, errors
     free = np.empty(N_JOINTS, dtype=np.bool_)
     max_iterations = int(settings[S_MAX_ITERATIONS])
     phi_history = np.empty(max_iterations + 1)
-    target_scale = 0.0
-    for row in range(3):
-        for c in range(4):
-            target_scale += T_target[row, c] * T_target[row, c]
-    target_scale = math.sqrt(target_scale)
     phi = _evaluate_into(q, model, T_target, elbow_target, sqrt_w, frames, r, J, err)
     iterations, reason = max_iterations, R_MAX_ITERATIONS
     for iteration in range(max_iterations):
@@ -369,15 +379,25 @@ def nr_search(q0, model, T_target, elbow_target, sqrt_w, settings, q_out, errors
                     changed = True
             if not changed:
                 break
-        for i in range(N_JOINTS):
-            x[i] = q[i] + delta[i]
-        _clip_into(x, q_min, q_max, q_trial)
-        phi_t = _evaluate_into(q_trial, model, T_target, elbow_target, sqrt_w, frames, r_t, J_t, err_t)
-        # eq. 3.4: |T(q_k) - T(q_k+1)| / |T(q_k)| <= eps over the 12 pose entries
+        step = 1.0
+        for _ in range(NR_BACKTRACKS + 1):
+            for i in range(N_JOINTS):
+                x[i] = q[i] + step * delta[i]
+            _clip_into(x, q_min, q_max, q_trial)
+            phi_t = _evaluate_into(q_trial, model, T_target, elbow_target, sqrt_w, frames, r_t, J_t, err_t)
+            # the pose alone has a solution, so full steps; a traded elbow makes the system
+            # inconsistent, where a full step can overshoot: halve it until phi decreases
+            if settings[S_HAS_ELBOW] == 0.0 or phi_t <= phi:
+                break
+            step *= 0.5
+        # eq. 3.4: |T(q_k) - T(q_k+1)| / |T(q_k)| <= eps over the 12 pose entries (unweighted)
         change = 0.0
+        scale = 0.0
         for row in range(N_POSE_ROWS):
-            change += (r[row] - r_t[row]) ** 2
-        stop = _accept_step(phi, phi_t, math.sqrt(change) <= settings[S_NR_EPSILON] * target_scale,
+            w = sqrt_w[0] if row % 4 == 3 else sqrt_w[1]
+            change += ((r[row] - r_t[row]) / w) ** 2
+            scale += (T_target[row // 4, row % 4] - r[row] / w) ** 2
+        stop = _accept_step(phi, phi_t, math.sqrt(change) <= settings[S_NR_EPSILON] * math.sqrt(scale),
                             settings, q, r, J, err, q_trial, r_t, J_t, err_t)
         phi = phi_t
         if stop >= 0:
@@ -526,6 +546,7 @@ def bfgs_search(q0, model, T_target, elbow_target, sqrt_w, settings, q_out, erro
     r_t, J_t, err_t, g_t = np.empty(N_ROWS), np.empty((N_ROWS, N_JOINTS)), np.empty(3), np.empty(N_JOINTS)
     H, p, y = np.empty((N_JOINTS, N_JOINTS)), np.empty(N_JOINTS), np.empty(N_JOINTS)
     held, held_new = np.zeros(N_JOINTS, dtype=np.bool_), np.zeros(N_JOINTS, dtype=np.bool_)
+    at_upper, at_lower = np.zeros(N_JOINTS, dtype=np.bool_), np.zeros(N_JOINTS, dtype=np.bool_)
     last = np.empty(2)
     gauss_newton = settings[S_BFGS_GAUSS_NEWTON_H0] != 0.0
     wolfe = settings[S_BFGS_WOLFE] != 0.0
@@ -546,7 +567,9 @@ def bfgs_search(q0, model, T_target, elbow_target, sqrt_w, settings, q_out, erro
         slope = 0.0
         for attempt in range(2):
             for i in range(N_JOINTS):
-                held_new[i] = (q[i] >= q_max[i] and g[i] < 0.0) or (q[i] <= q_min[i] and g[i] > 0.0)
+                at_upper[i] = q[i] >= q_max[i] - ACTIVE_TOLERANCE
+                at_lower[i] = q[i] <= q_min[i] + ACTIVE_TOLERANCE
+                held_new[i] = (at_upper[i] and g[i] < 0.0) or (at_lower[i] and g[i] > 0.0)
             for _ in range(N_JOINTS):
                 changed = False
                 for i in range(N_JOINTS):
@@ -563,7 +586,7 @@ def bfgs_search(q0, model, T_target, elbow_target, sqrt_w, settings, q_out, erro
                         if not held[j]:
                             s -= H[i, j] * g[j]
                     p[i] = s
-                    if (q[i] >= q_max[i] and s > 0.0) or (q[i] <= q_min[i] and s < 0.0):
+                    if (at_upper[i] and s > 0.0) or (at_lower[i] and s < 0.0):
                         held_new[i] = True
                         outwards = True
                 if not outwards:
@@ -571,8 +594,13 @@ def bfgs_search(q0, model, T_target, elbow_target, sqrt_w, settings, q_out, erro
             slope = _dot(g, p)
             if slope < 0.0:
                 break
-        if not slope < 0.0:
-            iterations, reason = iteration, R_LINE_SEARCH_FAILED
+        if not slope < 0.0:  # no descent direction: a KKT point (eq. 3.12 on the free joints) or a failure
+            projected_gradient_sq = 0.0
+            for i in range(N_JOINTS):
+                if not held[i]:
+                    projected_gradient_sq += g[i] * g[i]
+            reached = math.sqrt(projected_gradient_sq) <= settings[S_BFGS_EPSILON]
+            iterations, reason = iteration, (R_METHOD_CRITERION if reached else R_LINE_SEARCH_FAILED)
             break
         alpha_max = math.inf
         for i in range(N_JOINTS):

@@ -75,7 +75,8 @@ def _frozen(values) -> NDArray[np.float64]:
 
 @dataclass(frozen=True, eq=False)  # identity hash: models are shared, never compared by value
 class RobotModel:
-    """Immutable DH model of a 7-joint serial arm with joint position and velocity limits.
+    """Immutable DH model of a 7-joint zero-offset serial arm (all a = 0, like the iiwa) with joint
+    position and velocity limits.
 
     Attributes
     ----------
@@ -106,6 +107,9 @@ class RobotModel:
             if array.shape != (N_JOINTS,):
                 raise ValueError(f"{name} must have shape ({N_JOINTS},), got {array.shape}")
             object.__setattr__(self, name, array)
+        if np.any(self.a != 0.0):
+            # the elbow point and its Jacobian (q1, q2 only) rely on it, like the iiwa
+            raise ValueError(f"this kinematics is for zero-offset arms (a = 0), got {self.a=}")
         if not np.all(self.q_min < self.q_max):
             raise ValueError(f"joint limits must satisfy q_min < q_max, got {self.q_min=} {self.q_max=}")
         if not np.all(self.v_max > 0):
@@ -219,7 +223,7 @@ def _geometric_jacobian_kernel(frames, out):
 
 
 def _as_joint_vector(q) -> NDArray[np.float64]:
-    q = np.asarray(q, dtype=np.float64)
+    q = np.array(q, dtype=np.float64, order="C")  # a writable C copy: numba compiles per array layout
     if q.shape != (N_JOINTS,):
         raise ValueError(f"q must have shape ({N_JOINTS},), got {q.shape}")
     return q

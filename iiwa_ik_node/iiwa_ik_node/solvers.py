@@ -28,7 +28,9 @@ the first limit). Solutions are therefore always within ``model.q_min .. model.q
 Elbow target: a soft, secondary target. The weighted objective trades the elbow against the pose;
 afterwards a few pose-only damped Gauss-Newton steps (minimum-norm, so they do not move the
 arm along its self-motion) restore the pose to tolerance, and the elbow stays where the trade-off
-put it, as near its target as the redundancy allows.
+put it, as near its target as the redundancy allows. A target further than ``elbow_max_pull_m``
+from the seed's elbow pulls from that distance, and should the pose still not be restored, the
+pose is solved alone from the seed: an elbow target never costs the pose.
 
 Non-convergence is reported in the result (``success``, ``reason``), never raised.
 
@@ -52,6 +54,15 @@ from .kinematics import IIWA14, N_JOINTS, RobotModel, elbow_position, forward_ki
 
 
 ROTATION_DEFECT_TOLERANCE = 1e-6  # max |R^T R - I| accepted in a target
+MAX_ITERATIONS_LIMIT = 100_000  # per local search
+
+
+def _is_integer(value: Any) -> bool:
+    return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+
+
+def _is_real(value: Any) -> bool:
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
 
 
 class Method(str, Enum):
@@ -90,7 +101,10 @@ class LineSearch(str, Enum):
 
 @dataclass(frozen=True)
 class IKWeights:
-    """Diagonal of W: position [1/m^2], orientation (rotation-matrix entries), elbow [1/m^2]."""
+    """Diagonal of W: position [1/m^2], orientation (rotation-matrix entries), elbow [1/m^2].
+
+    Only the ratios matter: the solver divides all three by ``max(position, orientation)``, so
+    its thresholds (``lm_phi_max``, ``bfgs_epsilon``, the damping) keep their meaning."""
 
     position: float = 1.0
     orientation: float = 1.0
@@ -99,7 +113,7 @@ class IKWeights:
     def __post_init__(self) -> None:
         for f in fields(self):
             value = getattr(self, f.name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0.0):
+            if not (_is_real(value) and math.isfinite(value) and value >= 0.0):
                 raise ValueError(f"weight {f.name}={value!r} must be a finite number >= 0")
         if self.position <= 0.0 or self.orientation <= 0.0:
             raise ValueError(f"position and orientation weights must be > 0, got {self}")
@@ -124,6 +138,9 @@ class IKOptions:
     bfgs_scale_initial_hessian : with ``identity``, scale ``H_0`` by ``y^T s / y^T y`` before the
         first update (Nocedal and Wright eq. 6.20); the thesis keeps ``H_0 = I``.
     elbow_ftol : with an elbow target, stop when phi decreases by less than this fraction.
+    elbow_max_pull_m : an elbow target further than this from the seed's elbow is moved to this
+        distance (same direction) for the solve: a far target pulls the elbow towards it without
+        trading the pose away; warm-started solves get there step by step.
     stall_window, stall_ratio : with restarts, end a search as stalled when phi fell by less than
         the factor ``stall_ratio`` over the last ``stall_window`` iterations (a local minimum,
         often with joints pinned on their limits), so that the restarts get the time;
@@ -152,6 +169,7 @@ class IKOptions:
     bfgs_scale_initial_hessian: bool = True
     bfgs_initial_hessian: InitialHessian = InitialHessian.GAUSS_NEWTON
     elbow_ftol: float = 1e-10
+    elbow_max_pull_m: float = 0.1
     stall_window: int = 10
     stall_ratio: float = 0.5
     restarts: int = 0
@@ -161,22 +179,24 @@ class IKOptions:
     def __post_init__(self) -> None:
         object.__setattr__(self, "bfgs_line_search", LineSearch(self.bfgs_line_search))
         object.__setattr__(self, "bfgs_initial_hessian", InitialHessian(self.bfgs_initial_hessian))
-        if not (isinstance(self.max_iterations, int) and self.max_iterations >= 1):
-            raise ValueError(f"max_iterations={self.max_iterations!r} must be an integer >= 1")
-        if not (isinstance(self.stall_window, int) and self.stall_window >= 0):
-            raise ValueError(f"stall_window={self.stall_window!r} must be an integer >= 0")
+        for name, low, high in (("max_iterations", 1, MAX_ITERATIONS_LIMIT), ("stall_window", 0, MAX_ITERATIONS_LIMIT),
+                                ("restarts", 0, None), ("restart_seed", 0, None)):
+            value = getattr(self, name)
+            if not (_is_integer(value) and value >= low and (high is None or value <= high)):
+                raise ValueError(f"{name}={value!r} must be an integer in [{low}, {high or 'inf'}]")
         if not 0.0 < self.stall_ratio <= 1.0:
             raise ValueError(f"stall_ratio={self.stall_ratio!r} must be in (0, 1]")
-        if not (isinstance(self.restarts, int) and self.restarts >= 0):
-            raise ValueError(f"restarts={self.restarts!r} must be an integer >= 0")
         positive = ("position_tolerance", "rotation_tolerance", "nr_epsilon", "lm_phi_max", "lm_lambda0",
-                    "lm_lambda_max", "bfgs_epsilon", "bfgs_alpha0", "elbow_ftol")
+                    "lm_lambda_max", "bfgs_epsilon", "bfgs_alpha0", "elbow_ftol", "elbow_max_pull_m")
         for name in positive:
             value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0.0):
+            if not (_is_real(value) and math.isfinite(value) and value > 0.0):
                 raise ValueError(f"{name}={value!r} must be finite and > 0")
-        if not self.lm_nu > 1.0:
-            raise ValueError(f"lm_nu={self.lm_nu!r} must be > 1")
+        if not 1.0 < self.lm_nu <= 1e3:
+            raise ValueError(f"lm_nu={self.lm_nu!r} must be in (1, 1000]")
+        if not (self.lm_lambda0 < self.lm_lambda_max and self.lm_lambda_max >= 1.0):
+            raise ValueError(f"need lm_lambda0 < lm_lambda_max and lm_lambda_max >= 1, got "
+                             f"{self.lm_lambda0=} {self.lm_lambda_max=}")
         if not 0.0 < self.bfgs_beta < 1.0:
             raise ValueError(f"bfgs_beta={self.bfgs_beta!r} must be in (0, 1)")
         if not 0.0 < self.bfgs_c1 < self.bfgs_c2 < 1.0:
@@ -285,8 +305,9 @@ class IKSolver:
         self._model_stack = np.ascontiguousarray(
             np.stack([model.a, model.cos_alpha, model.sin_alpha, model.d, model.q_min, model.q_max]))
         w = self.weights
-        self._sqrt_w = np.sqrt([w.position, w.orientation, w.elbow])
-        self._sqrt_w_pose = np.sqrt([w.position, w.orientation, 0.0])  # no elbow rows
+        scale = max(w.position, w.orientation)  # only the ratios matter; the thresholds keep their meaning
+        self._sqrt_w = np.sqrt(np.array([w.position, w.orientation, w.elbow]) / scale)
+        self._sqrt_w_pose = np.sqrt(np.array([w.position, w.orientation, 0.0]) / scale)  # no elbow rows
         self._settings = _settings_vector(self.options, has_elbow=False)
         self._settings_elbow = _settings_vector(self.options, has_elbow=True)
         # minimum-norm pose-only LM steps that restore the pose after an elbow trade-off
@@ -320,17 +341,30 @@ class IKSolver:
     def _local_search(self, T_target, elbow, q0) -> _Search:
         if elbow is None:
             return _Search(self._kernel, q0, self._model_stack, T_target, _ZERO3, self._sqrt_w_pose, self._settings)
-        traded = _Search(self._kernel, q0, self._model_stack, T_target, elbow, self._sqrt_w, self._settings_elbow)
-        if not math.isfinite(traded.phi):
-            return traded
-        polished = _Search(kernels.lm_search, traded.q, self._model_stack, T_target, _ZERO3, self._sqrt_w_pose,
-                           self._settings_polish)
-        # the elbow error and objective of the polished solution, with the full objective
+        # a far elbow target pulls at most elbow_max_pull_m: the trade-off never gives the pose away
+        elbow_seed = elbow_position(self.model.clip(q0), self.model)
+        pull = elbow - elbow_seed
+        distance = float(np.linalg.norm(pull))
+        limit = self.options.elbow_max_pull_m
+        pulled = elbow if distance <= limit else elbow_seed + pull * (limit / distance)
+        traded = _Search(self._kernel, q0, self._model_stack, T_target, pulled, self._sqrt_w, self._settings_elbow)
+        iterations = traded.iterations
+        if math.isfinite(traded.phi):
+            polished = _Search(kernels.lm_search, traded.q, self._model_stack, T_target, _ZERO3, self._sqrt_w_pose,
+                               self._settings_polish)
+            iterations += polished.iterations
+            reason = traded.reason if polished.reason in (Reason.CONVERGED, Reason.METHOD_CRITERION) \
+                else polished.reason
+        if not (math.isfinite(traded.phi) and self._successful(polished)):
+            # the elbow must never cost the pose: solve the pose alone from the seed
+            polished = self._local_search(T_target, None, q0)
+            iterations += polished.iterations
+            reason = polished.reason
+        # the elbow error and objective of the solution, against the real elbow target
         final = _Search(kernels.lm_search, polished.q, self._model_stack, T_target, elbow, self._sqrt_w,
                         self._settings_evaluate_only)
-        final.iterations = traded.iterations + polished.iterations
-        final.reason = traded.reason if polished.reason in (Reason.CONVERGED, Reason.METHOD_CRITERION) \
-            else polished.reason
+        final.iterations = iterations
+        final.reason = reason
         return final
 
     def _successful(self, search: _Search) -> bool:
@@ -342,6 +376,7 @@ class IKSolver:
         reason = search.reason
         if success and reason not in (Reason.CONVERGED, Reason.METHOD_CRITERION):
             reason = Reason.CONVERGED  # e.g. within tolerance at the budget's last iterate
+        search.q.flags.writeable = False  # the result is frozen, its array too
         return IKResult(q=search.q, success=success, iterations=iterations,
                         position_error=float(search.errors[0]), rotation_error=float(search.errors[1]),
                         reason=reason, method=self.method,
@@ -350,17 +385,19 @@ class IKSolver:
 
 
 def _validate(T_target, q_seed, elbow):
-    T_target = np.ascontiguousarray(T_target, dtype=np.float64)
+    # fresh writable C arrays: numba compiles separate kernels for read-only or strided input
+    T_target = np.array(T_target, dtype=np.float64, order="C")
     if T_target.shape != (4, 4):
         raise ValueError(f"T_target must be 4x4, got shape {T_target.shape}")
     if not kernels.pose_defect(T_target) <= ROTATION_DEFECT_TOLERANCE:
-        raise ValueError("T_target is not a finite pose with a rotation matrix (orthonormal, det +1)")
-    q_seed = np.asarray(q_seed, dtype=np.float64)
-    if q_seed.shape != (N_JOINTS,) or not math.isfinite(q_seed.sum()):
+        raise ValueError("T_target is not a finite pose with a rotation matrix (orthonormal, det +1), "
+                         f"a bottom row [0, 0, 0, 1] and a position within {kernels.MAX_POSITION_M:g} m")
+    q_seed = np.array(q_seed, dtype=np.float64, order="C")
+    if q_seed.shape != (N_JOINTS,) or not all(map(math.isfinite, q_seed.tolist())):  # cheaper than np.isfinite
         raise ValueError(f"q_seed must be 7 finite joint angles, got {q_seed!r}")
     if elbow is not None:
-        elbow = np.asarray(elbow, dtype=np.float64)
-        if elbow.shape != (3,) or not math.isfinite(elbow.sum()):
+        elbow = np.array(elbow, dtype=np.float64, order="C")
+        if elbow.shape != (3,) or not all(map(math.isfinite, elbow.tolist())):
             raise ValueError(f"elbow must be 3 finite coordinates [m], got {elbow!r}")
     return T_target, q_seed, elbow
 

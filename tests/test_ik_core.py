@@ -220,11 +220,72 @@ def test_reseeds_from_measurement_when_the_robot_did_not_follow():
     send_target(core, T, t)
     _, t = run_until_settled(core, t)
     q_stopped = Q_HOME + np.array([0.0, 0.3, 0.0, 0.0, 0.0, 0.0, 0.0])  # robot moved away (e.g. pushed)
+    for k in range(1, config.reseed_confirmations):  # not confirmed yet: hold
+        t += PERIOD_NS
+        core.on_measurement(q_stopped, t)
+        send_target(core, T, t)
+        assert core.step(t) is None and core.status is Status.DIVERGED
+    t += PERIOD_NS
     core.on_measurement(q_stopped, t)
-    send_target(core, T, t + PERIOD_NS)
-    command = core.step(t + PERIOD_NS)
+    send_target(core, T, t)
+    command = core.step(t)
     assert command.reseeded and core.counters["reseeds"] == 1
     assert np.all(np.abs(command.q - q_stopped) <= config.max_step_rad + 1e-12)
+
+
+def test_one_odd_joint_state_holds_without_a_jump():
+    """A single sample far from the command (e.g. a publisher in the wrong joint convention)."""
+    config = IKConfig()
+    core, t = start_core(config)
+    T = forward_kinematics(Q_HOME, config.model)
+    send_target(core, T, t)
+    _, t = run_until_settled(core, t)
+    q_before = core.q_command
+    core.on_measurement(Q_HOME * [1, -1, 1, -1, 1, -1, 1], t + PERIOD_NS)
+    send_target(core, forward_kinematics(Q_HOME + 1e-4, config.model), t + PERIOD_NS)
+    assert core.step(t + PERIOD_NS) is None and core.status is Status.DIVERGED
+    core.on_measurement(q_before, t + 2 * PERIOD_NS)  # the robot is where it was commanded
+    command = core.step(t + 2 * PERIOD_NS)
+    assert command is not None and not command.reseeded and core.counters["reseeds"] == 0
+    assert np.all(np.abs(command.q - q_before) <= config.max_step_rad + 1e-12)
+
+
+def test_an_old_joint_state_does_not_reseed():
+    """Joint states stop arriving while the arm moves: the last one is no reason to jump back."""
+    config = IKConfig()
+    core, t = start_core(config)
+    model = config.model
+    send_target(core, forward_kinematics(Q_HOME, model), t)
+    _, t = run_until_settled(core, t)
+    core.on_measurement(core.q_command, t)  # the last joint state
+    q_far = Q_HOME + np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.4])
+    previous = core.q_command
+    for _ in range(300):  # 0.3 s of wrist motion at the rate limit, no joint states
+        t += PERIOD_NS
+        send_target(core, forward_kinematics(q_far, model), t)
+        command = core.step(t)
+        if command is not None:
+            assert not command.reseeded
+            assert np.all(np.abs(command.q - previous) <= config.max_step_rad + 1e-12)
+            previous = command.q
+    assert core.counters["reseeds"] == 0
+
+
+def test_resuming_after_a_stale_hold_starts_from_the_robot():
+    """The robot moved while the node held (e.g. hand guiding): no jump back to the old command."""
+    config = IKConfig()
+    core, t = start_core(config)
+    model = config.model
+    send_target(core, forward_kinematics(Q_HOME, model), t)
+    _, t = run_until_settled(core, t)
+    t += int(2 * config.stale_timeout_s * 1e9)
+    assert core.step(t) is None and core.status is Status.HOLDING_STALE
+    q_moved = Q_HOME + 0.03  # below the divergence threshold, yet 25 steps away
+    core.on_measurement(q_moved, t)
+    send_target(core, forward_kinematics(Q_HOME, model), t)
+    command = core.step(t)
+    assert command.reseeded
+    assert np.all(np.abs(command.q - q_moved) <= config.max_step_rad + 1e-12)
 
 
 def test_measured_outside_limits_refuses_to_command():

@@ -35,6 +35,14 @@ class Graph:
     def __init__(self, **overrides):
         self.ctx = Context()
         rclpy.init(context=self.ctx)
+        self.ik = self.robot = self.executor = None
+        try:
+            self._build(overrides)
+        except BaseException:  # a failed set-up must not leave a node behind for the next tests
+            self.close()
+            raise
+
+    def _build(self, overrides):
         self.ik = IKNode(context=self.ctx, parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()])
         self.robot = rclpy.create_node("fake_robot", context=self.ctx)
         qos = ros_io.realtime_qos(self.ik.config.qos_reliability, 100)
@@ -103,9 +111,11 @@ class Graph:
         return {stamp for stamp, _ in self.commands}
 
     def close(self) -> None:
-        self.executor.shutdown()
-        self.ik.destroy_node()
-        self.robot.destroy_node()
+        if self.executor is not None:
+            self.executor.shutdown()
+        for node in (self.ik, self.robot):
+            if node is not None:
+                node.destroy_node()
         self.ctx.try_shutdown()
 
 
@@ -276,6 +286,25 @@ def test_invalid_override_refuses_to_start():
             IKNode(context=ctx, parameter_overrides=[Parameter("method", value="gauss")])
     finally:
         ctx.try_shutdown()
+
+
+def test_a_misspelt_parameter_refuses_to_start():
+    ctx = Context()
+    rclpy.init(context=ctx)
+    try:
+        with pytest.raises(ValueError, match="unknown parameters"):
+            IKNode(context=ctx, parameter_overrides=[Parameter("velocity_limit_scal", value=0.1)])
+    finally:
+        ctx.try_shutdown()
+
+
+def test_integers_are_accepted_for_float_parameters(make_graph):
+    graph = make_graph(velocity_limit_scale=1, stale_timeout_s=1)
+    node = graph.ik
+    assert node.config.velocity_limit_scale == 1.0 and isinstance(node.config.velocity_limit_scale, float)
+    assert node.set_parameters([Parameter("reseed_threshold_rad", value=1)])[0].successful
+    assert node.config.reseed_threshold_rad == 1.0
+    assert not node.set_parameters([Parameter("max_iterations", value=2.5)])[0].successful
 
 
 def test_float64_multi_array_matches_the_joint_state(make_graph):

@@ -128,3 +128,9 @@ def test_subscription_waiter_wakes_on_a_message_and_times_out_without(node):
     assert time.monotonic() - started < 4.0  # woken by the queued message, not the timeout
     msg, _ = ros_io.take_newest(sub)
     assert ros_io.stamp_to_ns(msg.header.stamp) == 7
+
+
+def test_joint_state_with_a_duplicate_name_is_refused():
+    msg = JointState(name=["iiwa_joint_2", *JOINT_NAMES], position=[2.0, *range(7)])
+    with pytest.raises(ValueError, match="twice"):
+        ros_io.joint_positions(msg, JOINT_NAMES)

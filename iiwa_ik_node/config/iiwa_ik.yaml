@@ -19,7 +19,7 @@ iiwa_ik:
     weight_elbow: 0.1
     # Tool length L_EE along the flange z axis [m].
     tool_length_m: 0.0
-    # Commands stay this far inside every joint limit [rad] (read-only: a change could not be met without a jump)
+    # Commands stay this far inside every joint limit [rad] (read-only: a change could not be met without a jump). (read-only)
     joint_limit_margin_rad: 0.05
     # Fraction (0, 1] of the joint velocity limits that commands may use.
     velocity_limit_scale: 0.5
@@ -31,8 +31,12 @@ iiwa_ik:
     frame_id: iiwa_link_0
     # Targets stamped further than this in the future are rejected [s].
     max_future_stamp_s: 0.1
-    # Re-seed from the measured joints when any differs from the command by more [rad].
-    reseed_threshold_rad: 0.2
+    # A joint state older than this (by arrival) is not used to seed or to check divergence [s].
+    measurement_timeout_s: 0.05
+    # Consecutive fresh joint states that must diverge from the command before a re-seed; until then the node holds (publishes nothing).
+    reseed_confirmations: 3
+    # Re-seed from the measured joints when any differs from the command by more [rad]: the robot did not follow (stopped, or moved by something else).
+    reseed_threshold_rad: 0.05
     # History depth of the real-time topics. (read-only)
     qos_depth: 1
     # Reliability of the real-time topics: best_effort or reliable. (read-only)

@@ -37,6 +37,8 @@ from . import solvers
 from .kinematics import BASE_FRAME, N_JOINTS, RobotModel, iiwa14_model, quaternion_to_matrix
 
 METHODS = ("lm", "nr", "bfgs")
+# Targets further than this from the base are no poses of this robot's world (its reach is 1.3 m).
+MAX_TARGET_DISTANCE_M = 10.0
 RELIABILITIES = ("best_effort", "reliable")
 
 
@@ -74,8 +76,14 @@ class IKConfig:
         0.2, "A target (or elbow target, joint state) older than this is stale: hold the last command [s].")
     frame_id: str = _param(BASE_FRAME, "Expected frame_id of targets; others are rejected.")
     max_future_stamp_s: float = _param(0.1, "Targets stamped further than this in the future are rejected [s].")
+    measurement_timeout_s: float = _param(
+        0.05, "A joint state older than this (by arrival) is not used to seed or to check divergence [s].")
+    reseed_confirmations: int = _param(
+        3, "Consecutive fresh joint states that must diverge from the command before a re-seed; until then "
+        "the node holds (publishes nothing).")
     reseed_threshold_rad: float = _param(
-        0.2, "Re-seed from the measured joints when any differs from the command by more [rad].")
+        0.05, "Re-seed from the measured joints when any differs from the command by more [rad]: the robot "
+        "did not follow (stopped, or moved by something else).")
     qos_depth: int = _param(1, "History depth of the real-time topics.", read_only=True)
     qos_reliability: str = _param("best_effort", "Reliability of the real-time topics: best_effort or reliable.",
                                   read_only=True)
@@ -104,10 +112,12 @@ class IKConfig:
         if self.qos_reliability not in RELIABILITIES:
             raise ValueError(f"qos_reliability={self.qos_reliability!r} must be one of {RELIABILITIES}")
         for name in ("position_tolerance_m", "rotation_tolerance_rad", "weight_position", "weight_orientation",
-                     "command_period_s", "stale_timeout_s", "reseed_threshold_rad"):
+                     "command_period_s", "stale_timeout_s", "reseed_threshold_rad", "measurement_timeout_s"):
             positive(name)
         for name in ("weight_elbow", "tool_length_m", "max_future_stamp_s"):
             non_negative(name)
+        if not (isinstance(self.reseed_confirmations, int) and 1 <= self.reseed_confirmations <= 1000):
+            raise ValueError(f"reseed_confirmations={self.reseed_confirmations!r} must be an integer in [1, 1000]")
         if not (isinstance(self.max_iterations, int) and self.max_iterations >= 1):
             raise ValueError(f"max_iterations={self.max_iterations!r} must be an integer >= 1")
         if not (isinstance(self.qos_depth, int) and 1 <= self.qos_depth <= 10_000):
@@ -154,6 +164,7 @@ class Rejection(enum.Enum):
     BAD_QUATERNION = "bad_quaternion"
     WRONG_FRAME = "wrong_frame"
     FUTURE_STAMP = "future_stamp"
+    OUT_OF_WORKSPACE = "out_of_workspace"
     BAD_JOINT_STATE = "bad_joint_state"
 
 
@@ -165,6 +176,7 @@ class Status(enum.Enum):
     MEASURED_OUTSIDE_LIMITS = "measured joints outside limits minus margin: not commanding"
     TRACKING = "tracking"
     HOLDING_STALE = "target stale: holding the last command"
+    DIVERGED = "robot not at the command: holding until joint states confirm (then re-seeding)"
 
 
 def validate_header(frame_id: str, stamp_ns: int, now_ns: int, config: IKConfig) -> Rejection | None:
@@ -194,6 +206,8 @@ def validate_pose(position_m: NDArray[np.float64], quaternion_xyzw: NDArray[np.f
     rejection = validate_header(frame_id, stamp_ns, now_ns, config)
     if rejection is not None:
         return None, rejection
+    if math.hypot(*position.tolist()) > MAX_TARGET_DISTANCE_M:
+        return None, Rejection.OUT_OF_WORKSPACE
     try:
         rotation = quaternion_to_matrix(quaternion)
     except ValueError:
@@ -312,13 +326,20 @@ class IKCore:
         self._q_goal: NDArray[np.float64] | None = None
         self._q_solution: NDArray[np.float64] | None = None
         self._reachable = True
+        self._divergent_samples = 0
+        self._resume_from_measurement = False  # after a hold, start again from where the robot is
 
     # ---------------------------------------------------------------- inputs
     def on_target(self, position_m: NDArray[np.float64], quaternion_xyzw: NDArray[np.float64],
-                  frame_id: str, stamp_ns: int, now_ns: int) -> Rejection | None:
-        """Validate and keep a desired end-effector pose as the newest target; returns a rejection or None."""
+                  frame_id: str, stamp_ns: int, now_ns: int, clock_ns: int | None = None) -> Rejection | None:
+        """Validate and keep a desired end-effector pose as the newest target; returns a rejection or None.
+
+        ``now_ns`` is the arrival time on the core's monotonic clock (staleness, rate limit);
+        ``clock_ns`` the node clock the stamps are compared with (default ``now_ns``).
+        """
         self.counters["targets_received"] += 1
-        T, rejection = validate_pose(position_m, quaternion_xyzw, frame_id, stamp_ns, now_ns, self.config)
+        T, rejection = validate_pose(position_m, quaternion_xyzw, frame_id, stamp_ns,
+                                     now_ns if clock_ns is None else clock_ns, self.config)
         if rejection is not None:
             return self._reject("target", rejection)
         self._target = Sample(T, int(stamp_ns), int(now_ns))
@@ -326,25 +347,34 @@ class IKCore:
         return None
 
     def on_elbow_target(self, point_m: NDArray[np.float64], frame_id: str, stamp_ns: int,
-                        now_ns: int) -> Rejection | None:
+                        now_ns: int, clock_ns: int | None = None) -> Rejection | None:
         """Validate and keep a desired elbow point [m, base frame]; returns a rejection or None."""
         self.counters["elbow_targets_received"] += 1
         point = np.asarray(point_m, dtype=np.float64)
         if point.shape != (3,) or not np.all(np.isfinite(point)):
             return self._reject("elbow_target", Rejection.NON_FINITE)
-        rejection = validate_header(frame_id, stamp_ns, now_ns, self.config)
+        rejection = validate_header(frame_id, stamp_ns, now_ns if clock_ns is None else clock_ns, self.config)
         if rejection is not None:
             return self._reject("elbow_target", rejection)
+        if math.hypot(*point.tolist()) > MAX_TARGET_DISTANCE_M:
+            return self._reject("elbow_target", Rejection.OUT_OF_WORKSPACE)
         self._elbow = Sample(point, int(stamp_ns), int(now_ns))
         self._new_target = self._target is not None  # re-solve the current target for the new elbow
         return None
 
     def on_measurement(self, q_measured: NDArray[np.float64] | None, now_ns: int) -> Rejection | None:
-        """Keep the measured DH joint positions [rad] (None: the message could not be parsed)."""
+        """Keep the measured DH joint positions [rad] (None: the message could not be parsed).
+
+        Each sample also updates the divergence count: consecutive samples that differ from the
+        last command by more than ``reseed_threshold_rad``.
+        """
         q = None if q_measured is None else np.asarray(q_measured, dtype=np.float64)
         if q is None or q.shape != (N_JOINTS,) or not np.all(np.isfinite(q)):
             return self._reject("joint_state", Rejection.BAD_JOINT_STATE)
         self._measured = Sample(q, 0, int(now_ns))
+        diverged = (self._q_command is not None
+                    and float(np.max(np.abs(q - self._q_command))) > self.config.reseed_threshold_rad)
+        self._divergent_samples = self._divergent_samples + 1 if diverged else 0
         return None
 
     def _reject(self, kind: str, rejection: Rejection) -> Rejection:
@@ -353,14 +383,20 @@ class IKCore:
         return rejection
 
     # ---------------------------------------------------------------- command step
-    def step(self, now_ns: int) -> Command | None:
-        """The next command at node time ``now_ns`` [ns], or None if there is nothing to send.
+    def step(self, now_ns: int, clock: Callable[[], int] | None = None) -> Command | None:
+        """The next command at time ``now_ns`` [ns, monotonic], or None if there is nothing to send.
 
         Solves the newest target if one arrived since the last step (warm-started from the
         previous solution), clamps the solution into limits minus margin and moves the command
-        toward it by at most ``v_max * scale * min(dt, command_period_s)`` per joint. Without a
+        toward it by at most ``v_max * scale * min(dt, command_period_s)`` per joint, ``dt`` being
+        the time since the last command (read from ``clock`` after the solve, if given). Without a
         new target it keeps moving toward the last goal while the target is fresh; a stale target
         holds the last command (returns None).
+
+        The command starts from the measured joints (a re-seed) for the first command, after a
+        stale hold, and when ``reseed_confirmations`` consecutive fresh joint states differ from
+        the command by more than ``reseed_threshold_rad``; while fewer have, it holds. A re-seed
+        bounds the step relative to the measured position instead of the previous command.
         """
         config = self.config  # read once: a parameter change swaps it between steps
         model = config.model
@@ -368,31 +404,40 @@ class IKCore:
         if target is None:
             self.status = Status.WAITING_FOR_TARGET
             return None
-        stale_ns = config.stale_timeout_s * 1e9
-        if now_ns - target.received_ns > stale_ns:
+        if now_ns - target.received_ns > config.stale_timeout_s * 1e9:
             if self.status is not Status.HOLDING_STALE:
                 self.counters["stale_holds"] += 1
             self.status = Status.HOLDING_STALE
             self._new_target = False
+            self._resume_from_measurement = True
             return None
 
         measured = self._measured
-        measured_fresh = measured is not None and now_ns - measured.received_ns <= stale_ns
+        measured_fresh = measured is not None and now_ns - measured.received_ns <= config.measurement_timeout_s * 1e9
+        diverged = measured_fresh and self._divergent_samples > 0
+        if diverged and self._divergent_samples < config.reseed_confirmations and self._q_command is not None:
+            # one odd sample must not move the command: hold until the next ones confirm it
+            if self.status is not Status.DIVERGED:
+                self.counters["divergence_holds"] += 1
+            self.status = Status.DIVERGED
+            return None
         reseeded = False
-        if self._q_command is None or (
-                measured_fresh and np.max(np.abs(measured.value - self._q_command)) > config.reseed_threshold_rad):
-            # Start from where the robot is: the first command, or the robot did not follow.
+        if self._q_command is None or self._resume_from_measurement or diverged:
+            # Start from where the robot is: the first command, after a hold, or the robot did not follow.
             if not measured_fresh:
                 self.status = Status.WAITING_FOR_JOINT_STATE
                 return None
             if not model.within_limits(measured.value, slack=1e-9):
                 # Any command would jump relative to the robot: refuse until it is moved inside.
+                if self.status is not Status.MEASURED_OUTSIDE_LIMITS:
+                    self.counters["measured_outside_limits"] += 1
                 self.status = Status.MEASURED_OUTSIDE_LIMITS
-                self.counters["measured_outside_limits"] += 1
                 return None
             if self._q_command is not None:
                 self.counters["reseeds"] += 1
             reseeded = True
+            self._resume_from_measurement = False
+            self._divergent_samples = 0
             self._q_command = np.clip(measured.value, model.q_min, model.q_max)
             self._command_ns = now_ns - int(config.command_period_s * 1e9)
 
@@ -405,7 +450,10 @@ class IKCore:
         if not solved and not reseeded and np.array_equal(self._q_goal, self._q_command):
             return None  # at the goal and nothing new: the driver holds the last command
 
-        # Rate limit toward the goal; dt capped at the period so a stalled loop cannot jump.
+        # Rate limit toward the goal; dt capped at the period so a stalled loop cannot jump, and
+        # read after the solve so that a long solve does not shorten the time to the next command.
+        if clock is not None:
+            now_ns = max(now_ns, clock())
         dt_s = min(max(now_ns - self._command_ns, 0) * 1e-9, config.command_period_s)
         max_step = model.v_max * (config.velocity_limit_scale * dt_s)
         wanted = self._q_goal - self._q_command
@@ -486,8 +534,16 @@ class IKCore:
 
 def config_from_parameters(values: Mapping[str, Any]) -> IKConfig:
     """IKConfig from ROS parameter values by name (missing names keep their defaults)."""
-    known = {f.name for f in IKConfig.parameter_fields()}
-    unknown = set(values) - known
+    return IKConfig(**coerce_parameter_values(values))
+
+
+def coerce_parameter_values(values: Mapping[str, Any]) -> dict[str, Any]:
+    """Parameter values by name, checked against IKConfig's names; a float parameter given as an
+    integer (``velocity_limit_scale:=1``) becomes that float."""
+    fields_by_name = {f.name: f for f in IKConfig.parameter_fields()}
+    unknown = set(values) - set(fields_by_name)
     if unknown:
         raise ValueError(f"unknown parameters {sorted(unknown)}")
-    return IKConfig(**values)
+    return {name: float(value) if isinstance(fields_by_name[name].default, float)
+            and isinstance(value, int) and not isinstance(value, bool) else value
+            for name, value in values.items()}

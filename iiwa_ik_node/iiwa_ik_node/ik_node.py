@@ -22,14 +22,14 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PointStamped, PoseStamped
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
-from rclpy.exceptions import InvalidHandle
+from rclpy.exceptions import InvalidParameterTypeException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from . import ros_io, solvers
-from .ik_core import IKConfig, IKCore, config_from_parameters
+from .ik_core import IKConfig, IKCore, coerce_parameter_values, config_from_parameters
 from .kinematics import JOINT_NAMES, dh_from_kuka, kuka_from_dh
 
 TARGET_TOPIC = "/teleop/ee_target"
@@ -57,9 +57,18 @@ class IKNode(Node):
 
     def __init__(self, node_name: str = "iiwa_ik", **kwargs) -> None:
         super().__init__(node_name, **kwargs)
+        # rclpy silently drops overrides of undeclared names: a typo in a parameter file must not
+        unknown = sorted(set(self._parameter_overrides) - _PARAMETER_NAMES - {"use_sim_time"})
+        if unknown:
+            raise ValueError(f"unknown parameters {unknown}; known: {sorted(_PARAMETER_NAMES)}")
         for f in IKConfig.parameter_fields():
-            self.declare_parameter(f.name, f.default, ParameterDescriptor(
-                description=f.metadata["description"], read_only=f.metadata["read_only"]))
+            # floats take integers too (velocity_limit_scale:=1); IKConfig validates every value
+            descriptor = ParameterDescriptor(description=f.metadata["description"], read_only=f.metadata["read_only"],
+                                             dynamic_typing=isinstance(f.default, float))
+            try:
+                self.declare_parameter(f.name, f.default, descriptor)
+            except InvalidParameterTypeException as err:
+                raise ValueError(f"{f.name}: {err}") from err
         config = config_from_parameters(
             {f.name: self.get_parameter(f.name).value for f in IKConfig.parameter_fields()})
         self._core = IKCore(config)
@@ -111,7 +120,7 @@ class IKNode(Node):
         if not changes:
             return SetParametersResult(successful=True)
         try:
-            config = self._core.config.replace(**changes)
+            config = self._core.config.replace(**coerce_parameter_values(changes))
         except (ValueError, TypeError) as err:
             return SetParametersResult(successful=False, reason=str(err))
         self._core.config = config  # one reference assignment: the loop reads it once per step
@@ -119,15 +128,15 @@ class IKNode(Node):
 
     # ------------------------------------------------------------------ command loop (own thread)
     def _command_loop(self) -> None:
-        waiter = ros_io.SubscriptionWaiter(self._target_sub, self.context)  # owned by this thread
+        waiter = None  # owned by this thread
         while not self._stop.is_set():
             try:
+                if waiter is None:
+                    waiter = ros_io.SubscriptionWaiter(self._target_sub, self.context)
                 self._cycle(self._wait_for_target(waiter, self._core.config.command_period_s))
-            except InvalidHandle:
-                return  # the node is being destroyed
             except Exception as err:  # noqa: BLE001 - the loop must keep serving whatever happens
-                if not self.context.ok():
-                    return
+                if self._stop.is_set() or not self.context.ok():
+                    return  # the node is being destroyed or the context shut down
                 self._core.counters["loop_errors"] += 1
                 self.get_logger().error(f"command loop: {type(err).__name__}: {err}",
                                         throttle_duration_sec=WARN_THROTTLE_S)
@@ -153,16 +162,19 @@ class IKNode(Node):
         they are used from the next step on (one period old at most).
         """
         core = self._core
-        now_ns = self.get_clock().now().nanoseconds
+        # arrival times, staleness and the rate limit run on the monotonic clock (a jump of the node
+        # clock, or a paused sim time, must not change them); stamps are checked against the node clock
+        now_ns = time.monotonic_ns()
+        clock_ns = self.get_clock().now().nanoseconds
         if target is not None:
             msg = target[0]
             position, quaternion = ros_io.pose_to_arrays(msg.pose)
             rejection = core.on_target(position, quaternion, msg.header.frame_id,
-                                       ros_io.stamp_to_ns(msg.header.stamp), now_ns)
+                                       ros_io.stamp_to_ns(msg.header.stamp), now_ns, clock_ns)
             if rejection is not None:
                 self.get_logger().warning(f"rejected a target: {rejection.value}",
                                           throttle_duration_sec=WARN_THROTTLE_S)
-        command = core.step(now_ns)
+        command = core.step(now_ns, clock=time.monotonic_ns)
         if command is not None:
             q_kuka = kuka_from_dh(command.q)
             self._command_pub.publish(ros_io.joint_state(JOINT_NAMES, q_kuka, command.stamp_ns))
@@ -177,14 +189,14 @@ class IKNode(Node):
                 q_measured = dh_from_kuka(ros_io.joint_positions(taken[0], JOINT_NAMES))
             except ValueError:
                 q_measured = None
-            if core.on_measurement(q_measured, now_ns) is not None:
+            if core.on_measurement(q_measured, time.monotonic_ns()) is not None:
                 self.get_logger().warning("rejected a joint state (missing joints or non-finite)",
                                           throttle_duration_sec=WARN_THROTTLE_S)
         taken = ros_io.take_newest(self._elbow_sub)
         if taken is not None:
             msg = taken[0]
             rejection = core.on_elbow_target(ros_io.point_to_array(msg.point), msg.header.frame_id,
-                                             ros_io.stamp_to_ns(msg.header.stamp), now_ns)
+                                             ros_io.stamp_to_ns(msg.header.stamp), time.monotonic_ns(), clock_ns)
             if rejection is not None:
                 self.get_logger().warning(f"rejected an elbow target: {rejection.value}",
                                           throttle_duration_sec=WARN_THROTTLE_S)
@@ -192,6 +204,8 @@ class IKNode(Node):
     # ------------------------------------------------------------------ diagnostics (executor)
     def _publish_diagnostics(self) -> None:
         level, message, values = self._core.diagnostics()
+        if not self._loop_thread.is_alive() and not self._stop.is_set():
+            level, message = "ERROR", "command loop thread stopped: not commanding"
         self._diagnostics_pub.publish(ros_io.diagnostic_array(
             self.get_clock().now().nanoseconds, f"{self.get_name()}: command loop", "iiwa14", level, message,
             values))
@@ -214,9 +228,10 @@ def main(args=None) -> int:
         rclpy.try_shutdown()
         return 1
     try:
-        executor = SingleThreadedExecutor(context=node.context)
-        executor.add_node(node)
-        executor.spin()
+        if node.context.ok():  # Ctrl-C during start-up (the kernels compile) shuts the context down
+            executor = SingleThreadedExecutor(context=node.context)
+            executor.add_node(node)
+            executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:

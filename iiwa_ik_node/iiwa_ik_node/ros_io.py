@@ -144,7 +144,8 @@ def joint_positions(msg: JointState, names: Sequence[str]) -> NDArray[np.float64
     Raises
     ------
     ValueError
-        If a joint of ``names`` is missing, or names and positions differ in length.
+        If a joint of ``names`` is missing, a name appears twice, or names and positions differ
+        in length.
     """
     if len(msg.position) != len(msg.name):
         raise ValueError(f"JointState has {len(msg.name)} names but {len(msg.position)} positions")
@@ -152,6 +153,8 @@ def joint_positions(msg: JointState, names: Sequence[str]) -> NDArray[np.float64
     if list(msg.name) == list(names):
         return positions.copy()
     index = {name: i for i, name in enumerate(msg.name)}
+    if len(index) != len(msg.name):
+        raise ValueError(f"JointState names a joint twice: {list(msg.name)}")
     missing = [name for name in names if name not in index]
     if missing:
         raise ValueError(f"JointState lacks joints {missing}")
@@ -242,6 +245,6 @@ class SubscriptionWaiter:
         """Return when the subscription has data or after ``timeout_s`` [s]."""
         wait_set = self._wait_set
         wait_set.clear_entities()
-        with self._sub.handle:
+        with self._sub.handle:  # held across the wait: the subscription cannot be destroyed under it
             wait_set.add_subscription(self._sub.handle)
-        wait_set.wait(max(0, int(timeout_s * 1e9)))
+            wait_set.wait(max(0, int(timeout_s * 1e9)))

@@ -1,5 +1,4 @@
 """IK solvers: round trips, joint limits, the thesis's sample case, elbow targets, validation."""
-import dataclasses
 import math
 
 import numpy as np
@@ -287,7 +286,7 @@ def test_result_is_frozen_and_reports_the_method():
     T = K.forward_kinematics(np.full(7, 0.2))
     result = S.solve(T, np.full(7, 0.25), S.Method.BFGS)
     assert result.method is S.Method.BFGS
-    with pytest.raises(dataclasses.FrozenInstanceError):
+    with pytest.raises(AttributeError):
         result.success = False
 
 

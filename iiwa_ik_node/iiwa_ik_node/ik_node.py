@@ -227,6 +227,9 @@ def main(args=None) -> int:
         print(f"iiwa_ik: invalid parameters: {err}", file=sys.stderr)
         rclpy.try_shutdown()
         return 1
+    except KeyboardInterrupt:  # Ctrl-C while the node starts (the kernels compile or load)
+        rclpy.try_shutdown()
+        return 0
     try:
         if node.context.ok():  # Ctrl-C during start-up (the kernels compile) shuts the context down
             executor = SingleThreadedExecutor(context=node.context)

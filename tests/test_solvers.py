@@ -513,3 +513,16 @@ def test_result_arrays_are_read_only():
     result = S.solve(K.forward_kinematics(np.full(7, 0.2)), np.full(7, 0.25))
     with pytest.raises(ValueError):
         result.q[0] = 1.0
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_a_stall_window_ends_searches_for_unreachable_targets(method):
+    """What a warm-started loop wants: a target out of reach costs a few iterations, not the budget."""
+    q = np.deg2rad([10, 30, -20, -60, 15, 40, 5])
+    T = K.forward_kinematics(q)
+    T[:3, 3] *= 1.5
+    without = S.solve(T, q, method, max_iterations=200, stall_window=0)
+    with_window = S.solve(T, q, method, max_iterations=200, stall_window=10)
+    assert not with_window.success and with_window.iterations < 60
+    assert with_window.iterations <= without.iterations
+    assert with_window.position_error < 1.01 * without.position_error  # about as near as it gets

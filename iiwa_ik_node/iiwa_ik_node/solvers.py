@@ -55,6 +55,7 @@ from .kinematics import IIWA14, N_JOINTS, RobotModel, elbow_position, forward_ki
 
 ROTATION_DEFECT_TOLERANCE = 1e-6  # max |R^T R - I| accepted in a target
 MAX_ITERATIONS_LIMIT = 100_000  # per local search
+DEFAULT_STALL_WINDOW = 10
 
 
 def _is_integer(value: Any) -> bool:
@@ -141,10 +142,11 @@ class IKOptions:
     elbow_max_pull_m : an elbow target further than this from the seed's elbow is moved to this
         distance (same direction) for the solve: a far target pulls the elbow towards it without
         trading the pose away; warm-started solves get there step by step.
-    stall_window, stall_ratio : with restarts, end a search as stalled when phi fell by less than
-        the factor ``stall_ratio`` over the last ``stall_window`` iterations (a local minimum,
-        often with joints pinned on their limits), so that the restarts get the time;
-        ``stall_window=0`` turns this off.
+    stall_window, stall_ratio : end a search as stalled when phi fell by less than the factor
+        ``stall_ratio`` over the last ``stall_window`` iterations (a local minimum, often with
+        joints pinned on their limits, or an unreachable target), so that restarts or the next
+        sample get the time. ``stall_window=None`` (default) applies a window of 10 only with
+        restarts (a single slow search may still converge); ``0`` turns it off.
     restarts : random restarts (seeds uniform within the limits) after a failed local search.
     time_budget_s : wall-clock budget of the whole solve, restarts included (None: no limit);
         checked between local searches (one search is bounded by ``max_iterations``).
@@ -170,7 +172,7 @@ class IKOptions:
     bfgs_initial_hessian: InitialHessian = InitialHessian.GAUSS_NEWTON
     elbow_ftol: float = 1e-10
     elbow_max_pull_m: float = 0.1
-    stall_window: int = 10
+    stall_window: int | None = None
     stall_ratio: float = 0.5
     restarts: int = 0
     time_budget_s: float | None = None
@@ -182,6 +184,8 @@ class IKOptions:
         for name, low, high in (("max_iterations", 1, MAX_ITERATIONS_LIMIT), ("stall_window", 0, MAX_ITERATIONS_LIMIT),
                                 ("restarts", 0, None), ("restart_seed", 0, None)):
             value = getattr(self, name)
+            if name == "stall_window" and value is None:
+                continue
             if not (_is_integer(value) and value >= low and (high is None or value <= high)):
                 raise ValueError(f"{name}={value!r} must be an integer in [{low}, {high or 'inf'}]")
         if not 0.0 < self.stall_ratio <= 1.0:
@@ -255,8 +259,9 @@ def _settings_vector(options: IKOptions, has_elbow: bool) -> NDArray[np.float64]
     settings[kernels.S_STOP_AT_TOLERANCE] = options.stop_at_tolerance
     settings[kernels.S_HAS_ELBOW] = has_elbow
     settings[kernels.S_ELBOW_FTOL] = options.elbow_ftol
-    # a stalled search is cut short only when a restart can use the time
-    settings[kernels.S_STALL_WINDOW] = options.stall_window if options.restarts > 0 else 0
+    # by default a stalled search is cut short only when a restart can use the time
+    window = options.stall_window
+    settings[kernels.S_STALL_WINDOW] = (DEFAULT_STALL_WINDOW if options.restarts > 0 else 0) if window is None else window
     settings[kernels.S_STALL_RATIO] = options.stall_ratio
     settings[kernels.S_NR_EPSILON] = options.nr_epsilon
     settings[kernels.S_LM_PHI_MAX] = options.lm_phi_max

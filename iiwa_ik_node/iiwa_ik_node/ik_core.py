@@ -326,8 +326,7 @@ class IKCore:
         self._new_target = False
         self._q_command: NDArray[np.float64] | None = None
         self._command_ns = 0
-        self._q_goal: NDArray[np.float64] | None = None
-        self._q_solution: NDArray[np.float64] | None = None
+        self._q_goal: NDArray[np.float64] | None = None  # the last solution, clamped: seed and goal
         self._reachable = True
         self._divergent_samples = 0
         self._resume_from_measurement = False  # after a hold, start again from where the robot is
@@ -481,7 +480,7 @@ class IKCore:
 
     def _solve_target(self, target: Sample, config: IKConfig, now_ns: int) -> bool:
         """Solve ``target`` warm-started; sets the goal. False if the solver failed outright."""
-        seed = self._q_solution if self._q_solution is not None else self._q_command
+        seed = self._q_goal if self._q_goal is not None else self._q_command
         elbow = self._elbow
         use_elbow = elbow is not None and now_ns - elbow.received_ns <= config.stale_timeout_s * 1e9
         started = time.perf_counter()
@@ -503,7 +502,6 @@ class IKCore:
         goal = np.clip(q, config.model.q_min, config.model.q_max)
         if not np.array_equal(goal, q):
             self.counters["goals_clamped"] += 1
-        self._q_solution = goal
         self._q_goal = goal
         return True
 

@@ -21,6 +21,10 @@ setup(
     license="Apache-2.0",
     entry_points={
         "console_scripts": [
+            "perturbation = stiffness_node.perturbation_node:main",
+            "recorder = stiffness_node.recorder_node:main",
+            "stiffness = stiffness_node.analysis_cli:main",
+            "stiffness_experiment = stiffness_node.experiment:main",
         ],
     },
 )

@@ -1,6 +1,7 @@
 """The colcon workspace builds the three ament_python packages as a ROS 2 machine would."""
 import configparser
 import os
+import re
 import subprocess
 import sys
 import xml.etree.ElementTree as ET
@@ -10,6 +11,12 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ["iiwa_ik_node", "sim_bridge", "stiffness_node"]
+#: what `ros2 run <package> <executable>` must find after `colcon build`
+EXECUTABLES = {
+    "iiwa_ik_node": ["iiwa_ik"],
+    "sim_bridge": ["sim_bridge"],
+    "stiffness_node": ["perturbation", "recorder", "stiffness", "stiffness_experiment"],
+}
 
 
 @pytest.mark.parametrize("package", PACKAGES)
@@ -29,6 +36,12 @@ def test_ament_python_layout(package):
     assert link.resolve() == root
 
 
+@pytest.mark.parametrize("package", PACKAGES)
+def test_every_console_script_is_checked(package):
+    scripts = re.findall(r'"(\w+) = [\w.]+:main"', (ROOT / package / "setup.py").read_text())
+    assert sorted(scripts) == sorted(EXECUTABLES[package])
+
+
 def test_colcon_build(tmp_path):
     colcon = Path(sys.executable).parent / "colcon"
     env = dict(os.environ, COLCON_HOME=str(tmp_path / "colcon_home"))
@@ -41,6 +54,10 @@ def test_colcon_build(tmp_path):
     for package in PACKAGES:
         assert (install / package / "share" / "ament_index" / "resource_index" / "packages" / package).exists()
         assert (install / package / "share" / package / "package.xml").exists()
+        assert list((install / package / "share" / package / "config").glob("*.yaml"))
+        for executable in EXECUTABLES[package]:
+            path = install / package / "lib" / package / executable
+            assert path.is_file() and os.access(path, os.X_OK), path
     site = next((install / "iiwa_ik_node" / "lib").glob("python3*/site-packages"))
     assert (site / "iiwa_ik_node" / "kinematics.py").exists()
     # what `ros2 run iiwa_ik_node iiwa_ik` runs; an invalid parameter makes it exit at once, with the reason

@@ -1,0 +1,191 @@
+"""The experiment's ROS graph as separate processes: start, watch and stop the nodes (no rclpy).
+
+Each node runs in its own process (its own GIL): the robot's FRI-period loop, the IK command loop,
+the perturbation loop and the recorder's batch loop would otherwise share one interpreter lock on
+a two-core machine. A process is the node's console script when one is installed beside this
+interpreter (what ``ros2 run`` would start), else the same entry point through ``python -c``; the
+parameters of all nodes go into one YAML file (``--ros-args --params-file``), which the trial keeps.
+
+Every child gets ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` unless the caller's environment sets
+a range: DDS discovery stays on this machine.
+"""
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import yaml
+
+__all__ = ["NodeSpec", "NodeProcess", "ProcessGraph", "NODE_ENTRY_POINTS", "graph_environment",
+           "write_parameter_file"]
+
+#: console script -> (package, module) of every node the experiment starts.
+NODE_ENTRY_POINTS: Mapping[str, tuple[str, str]] = {
+    "sim_bridge": ("sim_bridge", "sim_bridge.bridge_node"),
+    "iiwa_ik": ("iiwa_ik_node", "iiwa_ik_node.ik_node"),
+    "perturbation": ("stiffness_node", "stiffness_node.perturbation_node"),
+    "recorder": ("stiffness_node", "stiffness_node.recorder_node"),
+}
+
+#: SIGINT lets a node finalise (the recorder writes metadata.yaml); then SIGTERM, then SIGKILL.
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGKILL)
+
+
+def graph_environment(base: Mapping[str, str] | None = None, domain_id: int | None = None) -> dict[str, str]:
+    """Environment for the node processes: localhost discovery, one thread for BLAS, the domain."""
+    env = dict(os.environ if base is None else base)
+    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    env.setdefault("OMP_NUM_THREADS", "1")
+    env.setdefault("OPENBLAS_NUM_THREADS", "1")
+    env["PYTHONUNBUFFERED"] = "1"  # logs reach the file as they happen
+    if domain_id is not None:
+        if not 0 <= domain_id <= 232:
+            raise ValueError(f"{domain_id=} must be within 0..232")
+        env["ROS_DOMAIN_ID"] = str(domain_id)
+    return env
+
+
+def node_command(executable: str) -> list[str]:
+    """argv that starts the node ``executable`` (a key of NODE_ENTRY_POINTS)."""
+    if executable not in NODE_ENTRY_POINTS:
+        raise ValueError(f"unknown node {executable!r}; known: {sorted(NODE_ENTRY_POINTS)}")
+    script = Path(sys.executable).parent / executable
+    if script.is_file() and os.access(script, os.X_OK):
+        return [str(script)]
+    found = shutil.which(executable)
+    if found:
+        return [found]
+    module = NODE_ENTRY_POINTS[executable][1]
+    return [sys.executable, "-c", f"import sys; from {module} import main; sys.exit(main())"]
+
+
+def write_parameter_file(path: Path, parameters: Mapping[str, Mapping[str, Any]]) -> Path:
+    """One ROS 2 parameter file for all nodes: ``{node_name: {ros__parameters: {...}}}``."""
+    document = {name: {"ros__parameters": dict(values)} for name, values in parameters.items()}
+    path.write_text(yaml.safe_dump(document, sort_keys=False))
+    return path
+
+
+@dataclass(frozen=True)
+class NodeSpec:
+    """One node process: which executable, its node name, parameters and topic remappings."""
+
+    executable: str
+    node_name: str
+    parameters: Mapping[str, Any] = field(default_factory=dict)
+    remappings: Mapping[str, str] = field(default_factory=dict)
+
+    def argv(self, parameter_file: Path | None) -> list[str]:
+        ros_args = ["--ros-args", "-r", f"__node:={self.node_name}"]
+        if parameter_file is not None:
+            ros_args += ["--params-file", str(parameter_file)]
+        for source, target in self.remappings.items():
+            ros_args += ["-r", f"{source}:={target}"]
+        return node_command(self.executable) + ros_args
+
+
+class NodeProcess:
+    """A started node: its process, log file, and a stop that lets it finalise."""
+
+    def __init__(self, spec: NodeSpec, parameter_file: Path | None, log_dir: Path, env: Mapping[str, str]) -> None:
+        self.spec = spec
+        self.log_path = log_dir / f"{spec.node_name}.log"
+        self._log = self.log_path.open("wb")
+        self.started_at = time.monotonic()
+        self.process = subprocess.Popen(spec.argv(parameter_file), stdout=self._log, stderr=subprocess.STDOUT,
+                                        env=dict(env), start_new_session=True)
+
+    @property
+    def name(self) -> str:
+        return self.spec.node_name
+
+    @property
+    def pid(self) -> int:
+        return self.process.pid
+
+    def returncode(self) -> int | None:
+        return self.process.poll()
+
+    def wait(self, timeout_s: float) -> int | None:
+        try:
+            return self.process.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            return None
+
+    def stop(self, grace_s: float = 10.0) -> int:
+        """SIGINT, then SIGTERM, then SIGKILL, each after ``grace_s`` without exit; the exit code."""
+        for sig in STOP_SIGNALS:
+            if self.process.poll() is not None:
+                break
+            self.process.send_signal(sig)
+            if self.wait(grace_s) is not None:
+                break
+        code = self.process.wait()
+        self._log.close()
+        return code
+
+    def kill(self) -> int:
+        """SIGKILL at once (fault tests: a node that dies without finalising)."""
+        self.process.kill()
+        code = self.process.wait()
+        self._log.close()
+        return code
+
+    def log_tail(self, lines: int = 20) -> str:
+        self._log.flush()
+        text = self.log_path.read_text(errors="replace").splitlines()
+        return "\n".join(text[-lines:])
+
+
+class ProcessGraph:
+    """Start node processes in order and stop them in reverse order; a context manager."""
+
+    def __init__(self, specs: Sequence[NodeSpec], work_dir: Path, env: Mapping[str, str] | None = None) -> None:
+        names = [spec.node_name for spec in specs]
+        if len(set(names)) != len(names):
+            raise ValueError(f"node names must be unique: {names}")
+        self.specs = list(specs)
+        self.work_dir = Path(work_dir)
+        self.log_dir = self.work_dir / "logs"
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.parameter_file = write_parameter_file(
+            self.work_dir / "parameters.yaml", {spec.node_name: spec.parameters for spec in self.specs})
+        self.env = dict(graph_environment() if env is None else env)
+        self.processes: dict[str, NodeProcess] = {}
+
+    def start(self, node_name: str) -> NodeProcess:
+        """Start one node of the graph (again, after it stopped: fault tests restart nodes)."""
+        spec = next(s for s in self.specs if s.node_name == node_name)
+        running = self.processes.get(node_name)
+        if running is not None and running.returncode() is None:
+            raise RuntimeError(f"{node_name} is already running (pid {running.pid})")
+        self.processes[node_name] = NodeProcess(spec, self.parameter_file, self.log_dir, self.env)
+        return self.processes[node_name]
+
+    def start_all(self) -> None:
+        for spec in self.specs:
+            self.start(spec.node_name)
+
+    def exited(self) -> dict[str, int]:
+        """Nodes that have exited, with their exit codes."""
+        return {name: code for name, process in self.processes.items()
+                if (code := process.returncode()) is not None}
+
+    def stop_all(self, grace_s: float = 10.0) -> dict[str, int]:
+        codes = {}
+        for name in reversed(list(self.processes)):
+            codes[name] = self.processes[name].stop(grace_s)
+        return codes
+
+    def __enter__(self) -> "ProcessGraph":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop_all()

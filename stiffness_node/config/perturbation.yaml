@@ -1,0 +1,44 @@
+# Parameters of the perturbation node (stiffness_node/perturbation_node.py); the defaults of
+# PerturbationNodeConfig (perturbation.py). Generated: .venv/bin/python -m stiffness_node.parameters
+# Lengths in m, times in s, rates in Hz. All read-only (fixed for the trial).
+# Run: perturbation --ros-args --params-file stiffness_node/config/perturbation.yaml
+perturbation:
+  ros__parameters:
+    # Low-pass cutoff of the perturbation [Hz] (brick wall; the thesis example used 5).
+    cutoff_hz: 15.0
+    # Sample (and publish) rate of the perturbation [Hz]; the FRI rate.
+    sample_rate_hz: 500.0
+    # RMS displacement per perturbed axis over the full-amplitude part [m] (used when peak_m is 0).
+    rms_m: 0.0015
+    # If > 0: scale each perturbed axis to this largest |offset| [m] instead of rms_m.
+    peak_m: 0.0
+    # Length of the perturbation including both fades [s].
+    duration_s: 45.0
+    # Raised-cosine fade-in and fade-out time at each end [s].
+    fade_s: 1.0
+    # Perturbed axes of the base frame, any of x, y, z (the others stay at 0).
+    axes: ["x", "y", "z"]
+    # Seed of the random streams (one independent stream per axis).
+    seed: 0
+    # Nominal pose: measured (the first /iiwa/ee_pose after the start) or parameter (nominal_position, nominal_orientation).
+    nominal_source: "measured"
+    # Nominal end-effector position x, y, z in frame_id [m] (nominal_source parameter).
+    nominal_position: [0.5, 0.0, 0.5]
+    # Nominal orientation quaternion x, y, z, w (normalised; nominal_source parameter).
+    nominal_orientation: [0.0, 1.0, 0.0, 0.0]
+    # Before starting, wait until the target and offset topics each have this many subscriptions (e.g. 2: iiwa_ik and the recorder).
+    wait_for_subscribers: 0
+    # Give up (exit 1) if the subscribers or, with nominal_source measured, an /iiwa/ee_pose have not come within this time [s].
+    start_timeout_s: 15.0
+    # Frame of the targets and offsets (and of the measured pose).
+    frame_id: "iiwa_link_0"
+    # Publish the nominal pose this long before the perturbation starts [s].
+    start_delay_s: 1.0
+    # Publish the nominal pose this long after the perturbation ends [s].
+    hold_s: 1.0
+    # After the hold: exit (stop, exit code 0) or hold (keep publishing the nominal pose until shut down).
+    end_action: "exit"
+    # History depth of the reliable target and offset publishers.
+    qos_depth: 10
+    # Rate of /perturbation/diagnostics (progress) [Hz], 0.1 to 10.
+    diagnostics_rate_hz: 2.0

@@ -1,0 +1,277 @@
+"""The ``perturbation`` node: nominal pose + band-limited stochastic offset, at the FRI rate, for one trial.
+
+Publishes ``/teleop/ee_target`` (geometry_msgs/PoseStamped: nominal pose + offset, nominal
+orientation) and ``/perturbation/offset`` (geometry_msgs/Vector3Stamped: the offset alone [m], base
+frame) with the same stamp (node clock at publishing), both reliable keep-last ``qos_depth``; and
+``/perturbation/diagnostics`` (diagnostic_msgs/DiagnosticArray: phase, elapsed and remaining time,
+samples published and skipped) at ``diagnostics_rate_hz``. With ``nominal_source='measured'`` it
+first takes the nominal pose from the first ``/iiwa/ee_pose`` (geometry_msgs/PoseStamped).
+
+Timeline (:class:`~stiffness_node.perturbation.PerturbationSchedule`): ``start_delay_s`` of the
+nominal pose, the ``duration_s`` perturbation, ``hold_s`` of the nominal pose; then, with
+``end_action='exit'``, it stops publishing, :attr:`PerturbationNode.finished` is set and
+:func:`main` returns 0 (``'hold'``: it keeps publishing the nominal pose until shut down). Both topics
+are published on every tick of every phase (offset zero outside the perturbation).
+
+Threads: a cyclic loop thread, paced on the monotonic clock at ``sample_rate_hz``, publishes; it
+never waits on the executor. A late tick publishes the sample due at that time (the signal keeps
+its timing; the missed samples are counted as skipped). The executor serves only parameters and
+the diagnostics timer.
+"""
+from __future__ import annotations
+
+import sys
+import threading
+import time
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseStamped, Vector3Stamped
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+
+from iiwa_ik_node import ros_io
+
+from .parameters import declare_config, parameters_yaml
+from .perturbation import EndAction, NominalSource, PerturbationNodeConfig, PerturbationSchedule, Phase
+
+NODE_NAME = "perturbation"
+TARGET_TOPIC = "/teleop/ee_target"
+OFFSET_TOPIC = "/perturbation/offset"
+MEASURED_POSE_TOPIC = "/iiwa/ee_pose"
+DIAGNOSTICS_TOPIC = "/perturbation/diagnostics"
+WARN_THROTTLE_S = 1.0
+
+
+def vector3_stamped(vector: np.ndarray, frame_id: str, stamp_ns: int) -> Vector3Stamped:
+    """Vector3Stamped of a (3,) array in ``frame_id``."""
+    msg = Vector3Stamped()
+    msg.header.frame_id = frame_id
+    msg.header.stamp = ros_io.ns_to_stamp(stamp_ns)
+    msg.vector.x, msg.vector.y, msg.vector.z = (float(v) for v in vector)
+    return msg
+
+
+class PerturbationNode(Node):
+    """One perturbation trial; the signal and the timeline are in :mod:`stiffness_node.perturbation`.
+
+    Parameters
+    ----------
+    node_name : str
+    **kwargs : forwarded to :class:`rclpy.node.Node` (``context=``, ``parameter_overrides=``, ...).
+
+    Raises
+    ------
+    ValueError
+        If the parameters are invalid; the message names the parameter.
+
+    Attributes
+    ----------
+    finished : threading.Event, set when the loop has ended (after the hold with ``end_action='exit'``,
+        or on a failure); :attr:`exit_code` is then 0 or 1.
+    perturbation_done : threading.Event, set when the whole perturbation has been published.
+    """
+
+    def __init__(self, node_name: str = NODE_NAME, **kwargs) -> None:
+        super().__init__(node_name, **kwargs)
+        config = declare_config(self, PerturbationNodeConfig)
+        self._config = config
+        self._schedule = config.schedule()
+        qos = ros_io.realtime_qos("reliable", config.qos_depth)
+        self._target_pub = self.create_publisher(PoseStamped, TARGET_TOPIC, qos)
+        self._offset_pub = self.create_publisher(Vector3Stamped, OFFSET_TOPIC, qos)
+        self._diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, ros_io.DIAGNOSTICS_QOS)
+        self._measured_sub = None
+        if config.nominal_source == NominalSource.MEASURED.value:
+            self._measured_sub = self.create_subscription(
+                PoseStamped, MEASURED_POSE_TOPIC, _unused, ros_io.REALTIME_QOS,
+                callback_group=ros_io.DirectTakeCallbackGroup())  # taken by the loop thread
+        self.create_timer(1.0 / config.diagnostics_rate_hz, self._publish_diagnostics)
+
+        self.finished = threading.Event()
+        self.perturbation_done = threading.Event()
+        self.exit_code: int | None = None
+        self.T_nominal: np.ndarray | None = None  # the nominal pose in force, once known
+        self.phase = Phase.PRE_ROLL
+        self.samples_published = 0  # perturbation samples (not pre-roll / hold ticks)
+        self.samples_skipped = 0  # perturbation samples whose tick the loop missed
+        self.max_lateness_s = 0.0
+        self._elapsed_ns = 0
+        self._stop = threading.Event()
+        self._loop_thread = threading.Thread(target=self._run, name=f"{node_name}_loop", daemon=True)
+        self._loop_thread.start()
+
+    @property
+    def config(self) -> PerturbationNodeConfig:
+        """The configuration in force."""
+        return self._config
+
+    @property
+    def schedule(self) -> PerturbationSchedule:
+        """The trial's schedule (the signal included)."""
+        return self._schedule
+
+    def destroy_node(self) -> None:
+        """Stop the loop (it publishes through this node), then destroy the node."""
+        self._stop.set()
+        if self._loop_thread.is_alive() and self._loop_thread is not threading.current_thread():
+            self._loop_thread.join(timeout=2.0)
+        super().destroy_node()
+
+    # ------------------------------------------------------------------ loop (own thread)
+    def _run(self) -> None:
+        try:
+            deadline = time.monotonic() + self._config.start_timeout_s
+            if not self._wait_for_subscribers(deadline):
+                self._finish(1)
+                return
+            self.T_nominal = self._nominal_pose(deadline)
+            if self.T_nominal is None:
+                self._finish(1)
+                return
+            self._publish_loop(self.T_nominal)
+            self._finish(0)
+        except Exception as err:  # noqa: BLE001 - report and end the trial, whatever happened
+            if self._stop.is_set() or not self.context.ok():
+                self._finish(0 if self.perturbation_done.is_set() else 1)
+                return
+            self.get_logger().error(f"perturbation loop: {type(err).__name__}: {err}")
+            self._finish(1)
+
+    def _finish(self, exit_code: int) -> None:
+        self.exit_code = exit_code
+        self.finished.set()
+
+    def _wait_for_subscribers(self, deadline: float) -> bool:
+        """Wait (until ``deadline``, monotonic) for ``wait_for_subscribers`` on both topics; False on timeout."""
+        wanted = self._config.wait_for_subscribers
+        while min(pub.get_subscription_count() for pub in (self._target_pub, self._offset_pub)) < wanted:
+            if self._stop.wait(0.01) or time.monotonic() > deadline:
+                if not self._stop.is_set():
+                    self.get_logger().error(f"fewer than wait_for_subscribers={wanted} subscriptions on "
+                                            f"{TARGET_TOPIC} / {OFFSET_TOPIC} within start_timeout_s: not starting")
+                return False
+        return True
+
+    def _nominal_pose(self, deadline: float) -> np.ndarray | None:
+        """The nominal 4x4 pose: from the parameters, or the first measured pose in ``frame_id``."""
+        config = self._config
+        if self._measured_sub is None:
+            return config.T_nominal
+        waiter = ros_io.SubscriptionWaiter(self._measured_sub, self.context)
+        while not self._stop.is_set() and time.monotonic() < deadline:
+            taken = ros_io.take_newest(self._measured_sub)
+            if taken is None:
+                waiter.wait(min(0.1, max(0.0, deadline - time.monotonic())))
+                continue
+            msg = taken[0]
+            if msg.header.frame_id != config.frame_id:
+                self.get_logger().warning(f"{MEASURED_POSE_TOPIC} in frame {msg.header.frame_id!r}, expected "
+                                          f"{config.frame_id!r}: ignored", throttle_duration_sec=WARN_THROTTLE_S)
+                continue
+            try:
+                T = ros_io.pose_to_matrix(msg.pose)
+            except ValueError as err:
+                self.get_logger().warning(f"{MEASURED_POSE_TOPIC}: {err}", throttle_duration_sec=WARN_THROTTLE_S)
+                continue
+            self.destroy_subscription(self._measured_sub)  # not needed any more; spare DDS the 500 Hz
+            self._measured_sub = None
+            self.get_logger().info(f"nominal position from {MEASURED_POSE_TOPIC}: {np.round(T[:3, 3], 4).tolist()}")
+            return T
+        if not self._stop.is_set():
+            self.get_logger().error(f"no pose on {MEASURED_POSE_TOPIC} within start_timeout_s="
+                                    f"{config.start_timeout_s} s: not starting")
+        return None
+
+    def _publish_loop(self, T_nominal: np.ndarray) -> None:
+        config, schedule = self._config, self._schedule
+        frame_id, clock = config.frame_id, self.get_clock()
+        hold_forever = config.end_action == EndAction.HOLD.value
+        T = T_nominal.copy()
+        start_ns = time.monotonic_ns()
+        tick_ns = 0
+        last_index = -1
+        while not self._stop.is_set():
+            elapsed_ns = time.monotonic_ns() - start_ns
+            self.max_lateness_s = max(self.max_lateness_s, (elapsed_ns - tick_ns) * 1e-9)
+            self._elapsed_ns = elapsed_ns
+            phase, index = schedule.at(elapsed_ns)
+            if index >= 0:
+                self.samples_skipped += index - last_index - 1
+                last_index = index
+                self.samples_published += 1
+            elif phase in (Phase.HOLDING, Phase.DONE) and not self.perturbation_done.is_set():
+                self.samples_skipped += len(schedule) - 1 - last_index
+                self.perturbation_done.set()
+            if phase is Phase.DONE and not hold_forever:
+                self.phase = phase
+                return
+            self.phase = Phase.HOLDING if phase is Phase.DONE else phase
+            offset = schedule.offset(index)
+            T[:3, 3] = T_nominal[:3, 3] + offset
+            stamp_ns = clock.now().nanoseconds
+            self._target_pub.publish(ros_io.pose_stamped(T, frame_id, stamp_ns))
+            self._offset_pub.publish(vector3_stamped(offset, frame_id, stamp_ns))
+            tick_ns = schedule.tick_ns(time.monotonic_ns() - start_ns)
+            self._stop.wait(max(0.0, (start_ns + tick_ns - time.monotonic_ns()) * 1e-9))
+
+    # ------------------------------------------------------------------ diagnostics (executor)
+    def _publish_diagnostics(self) -> None:
+        phase = self.phase if self.T_nominal is not None or self.finished.is_set() else None
+        elapsed_s = self._elapsed_ns * 1e-9
+        values = {
+            "phase": phase.name.lower() if phase else "starting",
+            "elapsed_s": elapsed_s,
+            "remaining_s": max(0.0, self._schedule.total_s - elapsed_s),
+            "samples_published": self.samples_published,
+            "samples_total": len(self._schedule),
+            "samples_skipped": self.samples_skipped,
+            "max_lateness_s": self.max_lateness_s,
+        }
+        level = "ERROR" if self.exit_code == 1 else "WARN" if self.samples_skipped else "OK"
+        message = phase.value if phase else "starting: waiting for subscribers or the measured pose"
+        self._diagnostics_pub.publish(ros_io.diagnostic_array(
+            self.get_clock().now().nanoseconds, f"{self.get_name()}: perturbation", "", level, message, values))
+
+
+def _unused(msg) -> None:
+    """Callback of the directly taken subscription; never called (its group never executes)."""
+
+
+def config_yaml() -> str:
+    """config/perturbation.yaml as generated from :class:`PerturbationNodeConfig`."""
+    return parameters_yaml(PerturbationNodeConfig, NODE_NAME, [
+        "Parameters of the perturbation node (stiffness_node/perturbation_node.py); the defaults of",
+        "PerturbationNodeConfig (perturbation.py). Generated: .venv/bin/python -m stiffness_node.parameters",
+        "Lengths in m, times in s, rates in Hz. All read-only (fixed for the trial).",
+        "Run: perturbation --ros-args --params-file stiffness_node/config/perturbation.yaml",
+    ])
+
+
+def main(args=None) -> int:
+    """Run one trial; return 0 after its end (or on Ctrl-C), 1 on invalid parameters or no nominal pose."""
+    rclpy.init(args=args)
+    try:
+        node = PerturbationNode()
+    except ValueError as err:  # invalid parameters: say why and exit non-zero
+        print(f"{NODE_NAME}: invalid parameters: {err}", file=sys.stderr)
+        rclpy.try_shutdown()
+        return 1
+    exit_code = 0
+    try:
+        executor = SingleThreadedExecutor(context=node.context)
+        executor.add_node(node)
+        while node.context.ok() and not node.finished.is_set():
+            executor.spin_once(timeout_sec=0.1)
+        exit_code = node.exit_code or 0
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return exit_code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,286 @@
+"""The ``recorder`` node: the experiment topics into a rosbag2 MCAP bag, taken in batches, nothing dropped.
+
+Subscribes, with ``raw=True`` (the exact wire bytes, never deserialised), to the topics of
+:data:`stiffness_node.recorder.EXPERIMENT_TOPICS` plus ``extra_topics``; their types come from that
+table, so no discovery wait is needed. Subscriptions are reliable keep-last ``qos_depth`` (1000)
+and volatile, except ``/sim_bridge/ground_truth``, which is transient local so that the
+late-joining recorder still gets the latched message.
+
+QoS adaptation, like rosbag2: when the number of publishers of a topic changes, the loop reads
+their offered QoS (``get_publishers_info_by_topic``). If one offers best effort (or, for a
+transient-local subscription, volatile), the request would not match it, so the
+subscription is recreated with that policy downgraded (queued messages taken first) and a
+warning says that this topic may lose messages. The offered profiles go into the bag's metadata.
+
+Threads: one loop thread takes ALL queued messages of every subscription every ``take_period_s``
+(``ros_io.take_all``; no executor wake-up per message), writes them in receive-time order within
+the batch with log time = ``received_timestamp`` (as ``ros2 bag record``), and closes the MCAP
+chunk at least every ``chunk_period_s`` (SIGKILL loses at most that, see
+:mod:`stiffness_node.recorder`).
+
+The executor serves only parameters and ``/recorder/status`` (diagnostic_msgs/DiagnosticArray,
+1 Hz): key ``messages`` the messages written in all, key ``<topic>`` those of a topic, key
+``<topic> publishers`` its matched publishers. Wait for the latter before publishing what must be
+recorded: a publisher can see the recorder's subscription before the recorder has matched it, and
+reliable volatile messages sent in between are lost.
+
+Stopping: SIGINT or SIGTERM (:func:`main`), or :meth:`RecorderNode.destroy_node` in-process,
+takes what is still queued, then writes the summary and ``metadata.yaml``.
+"""
+from __future__ import annotations
+
+import importlib
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
+from rclpy.subscription import Subscription
+
+from iiwa_ik_node import ros_io
+
+from .parameters import declare_config, parameters_yaml
+from .recorder import (BagWriter, Compression, Durability, RecorderConfig, RecorderError, Reliability, RequestedQos,
+                       TopicSpec, adapt_to_offers, qos_from_profile)
+
+NODE_NAME = "recorder"
+STATUS_TOPIC = "/recorder/status"
+GRAPH_CHECK_PERIOD_S = 0.5  # how often publisher counts are compared (QoS adaptation)
+_RELIABILITY = {Reliability.RELIABLE: ReliabilityPolicy.RELIABLE, Reliability.BEST_EFFORT: ReliabilityPolicy.BEST_EFFORT}
+_DURABILITY = {Durability.VOLATILE: DurabilityPolicy.VOLATILE,
+               Durability.TRANSIENT_LOCAL: DurabilityPolicy.TRANSIENT_LOCAL}
+
+
+def message_class(msgtype: str) -> type:
+    """The rclpy message class of ``pkg/msg/Name``."""
+    package, _, name = msgtype.split("/")
+    return getattr(importlib.import_module(f"{package}.msg"), name)
+
+
+@dataclass
+class _Recorded:
+    """One recorded topic: its spec, current subscription and what it asked for."""
+
+    spec: TopicSpec
+    msg_type: type
+    requested: RequestedQos
+    subscription: Subscription
+    publishers_seen: int = 0
+
+
+class RecorderNode(Node):
+    """Records the experiment topics into ``bag_path`` until destroyed; see the module notes.
+
+    Parameters
+    ----------
+    node_name : str
+    **kwargs : forwarded to :class:`rclpy.node.Node` (``context=``, ``parameter_overrides=``, ...).
+
+    Raises
+    ------
+    ValueError
+        If the parameters are invalid; the message names the parameter.
+    RecorderError
+        If the bag cannot be created (e.g. ``output_path`` exists).
+    """
+
+    def __init__(self, node_name: str = NODE_NAME, **kwargs) -> None:
+        super().__init__(node_name, **kwargs)
+        config = declare_config(self, RecorderConfig)
+        self._config = config
+        self._writer = BagWriter(config.bag_path, chunk_period_s=config.chunk_period_s,
+                                 compression=Compression(config.compression))
+        self._direct = ros_io.DirectTakeCallbackGroup()  # taken by the loop, never by the executor
+        self._recorded = [self._subscribe(spec, RequestedQos.initial(spec)) for spec in config.topics]
+        self._diagnostics_pub = self.create_publisher(DiagnosticArray, STATUS_TOPIC, ros_io.DIAGNOSTICS_QOS)
+        self.create_timer(1.0, self._publish_diagnostics)
+        self.loop_errors = 0
+        self._counts_snapshot: dict[str, int] = {spec.topic: 0 for spec in config.topics}
+        self._matched_snapshot: dict[str, int] = {spec.topic: 0 for spec in config.topics}
+        self._stop = threading.Event()
+        self._loop_thread = threading.Thread(target=self._run, name=f"{node_name}_loop", daemon=True)
+        self._loop_thread.start()
+        self.get_logger().info(f"recording {len(config.topics)} topics into {config.bag_path}")
+
+    @property
+    def config(self) -> RecorderConfig:
+        return self._config
+
+    @property
+    def bag_path(self):
+        """The bag directory being written."""
+        return self._config.bag_path
+
+    @property
+    def counts(self) -> dict[str, int]:
+        """Messages written per topic (a copy, updated after every batch)."""
+        return dict(self._counts_snapshot)
+
+    @property
+    def matched_publishers(self) -> dict[str, int]:
+        """Publishers matched per topic, as of the last graph check (every 0.5 s)."""
+        return dict(self._matched_snapshot)
+
+    def requested_qos(self, topic: str) -> RequestedQos:
+        """What the subscription of ``topic`` asks for now (after any adaptation)."""
+        return next(r.requested for r in self._recorded if r.spec.topic == topic)
+
+    def stop(self) -> None:
+        """Take what is queued, finalise the bag (summary, metadata.yaml) and stop the loop; idempotent."""
+        self._stop.set()
+        if self._loop_thread.is_alive() and self._loop_thread is not threading.current_thread():
+            self._loop_thread.join(timeout=30.0)
+
+    def destroy_node(self) -> None:
+        """Finalise the bag (:meth:`stop`), then destroy the node."""
+        self.stop()
+        super().destroy_node()
+
+    # ------------------------------------------------------------------ subscriptions
+    def _subscribe(self, spec: TopicSpec, requested: RequestedQos) -> _Recorded:
+        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=self._config.qos_depth,
+                         reliability=_RELIABILITY[requested.reliability], durability=_DURABILITY[requested.durability])
+        msg_type = message_class(spec.msgtype)
+        subscription = self.create_subscription(msg_type, spec.topic, _unused, qos, callback_group=self._direct,
+                                                raw=True)
+        return _Recorded(spec, msg_type, requested, subscription)
+
+    def _check_graph(self) -> None:
+        """Adapt each subscription whose publisher count changed to what its publishers offer; note the
+        matched publishers (a publisher that sees the recorder may not be matched on this side yet)."""
+        self._matched_snapshot = {r.spec.topic: r.subscription.get_publisher_count() for r in self._recorded}
+        for i, recorded in enumerate(self._recorded):
+            count = self.count_publishers(recorded.spec.topic)
+            if count == recorded.publishers_seen:
+                continue
+            recorded.publishers_seen = count
+            offers = [qos_from_profile(info.qos_profile)
+                      for info in self.get_publishers_info_by_topic(recorded.spec.topic)]
+            adapted = adapt_to_offers(recorded.requested, offers)
+            if adapted == recorded.requested:
+                continue
+            self.get_logger().warning(
+                f"a publisher of {recorded.spec.topic} offers {adapted.reliability.value} / {adapted.durability.value}: "
+                f"subscribing so (best effort may lose messages)")
+            self._write_batch([recorded])  # what the old subscription holds, before it goes
+            self.destroy_subscription(recorded.subscription)
+            self._recorded[i] = self._subscribe(recorded.spec, adapted)
+            self._recorded[i].publishers_seen = count
+
+    # ------------------------------------------------------------------ loop (own thread)
+    def _run(self) -> None:
+        period_s = self._config.take_period_s
+        next_graph_check = 0.0
+        try:
+            while not self._stop.is_set():
+                started = time.monotonic()
+                try:
+                    self._write_batch(self._recorded)
+                    if started >= next_graph_check:
+                        next_graph_check = started + GRAPH_CHECK_PERIOD_S
+                        self._check_graph()
+                    self._writer.maybe_close_chunk()
+                except Exception as err:  # noqa: BLE001 - keep recording whatever one batch did
+                    if self._stop.is_set() or not self.context.ok():
+                        break
+                    self.loop_errors += 1
+                    self.get_logger().error(f"recorder loop: {type(err).__name__}: {err}", throttle_duration_sec=1.0)
+                self._stop.wait(max(0.0, started + period_s - time.monotonic()))
+            if self.context.ok():
+                self._write_batch(self._recorded)  # what arrived since the last batch
+        except Exception as err:  # noqa: BLE001 - the bag must be finalised anyway
+            self.get_logger().error(f"recorder: final take failed: {type(err).__name__}: {err}")
+        finally:
+            self._writer.close()
+            self._counts_snapshot = dict(self._writer.counts)
+            counts = ", ".join(f"{topic} {n}" for topic, n in self._writer.counts.items())
+            self.get_logger().info(f"bag {self._writer.path} closed: {sum(self._writer.counts.values())} messages "
+                                   f"({counts or 'none'})")
+
+    def _write_batch(self, recorded: list[_Recorded]) -> None:
+        batch: list[tuple[int, str, bytes]] = []
+        for r in recorded:
+            for raw, info in ros_io.take_all(r.subscription, max_messages=self._config.qos_depth):
+                batch.append((info["received_timestamp"], r.spec.topic, raw))
+        if not batch:
+            return
+        batch.sort(key=lambda item: item[0])  # stable: per topic the order stays the arrival order
+        writer = self._writer
+        for received_ns, topic, raw in batch:
+            if not writer.has_topic(topic):
+                self._add_topic(topic)
+            writer.write(topic, raw, received_ns)
+        self._counts_snapshot = dict(writer.counts)
+
+    def _add_topic(self, topic: str) -> None:
+        spec = next(r.spec for r in self._recorded if r.spec.topic == topic)
+        offers = [qos_from_profile(info.qos_profile) for info in self.get_publishers_info_by_topic(topic)]
+        self._writer.add_topic(topic, spec.msgtype, offers)
+
+    # ------------------------------------------------------------------ diagnostics (executor)
+    def _publish_diagnostics(self) -> None:
+        counts, matched = self._counts_snapshot, self._matched_snapshot
+        values: dict[str, Any] = {}
+        for topic, count in counts.items():
+            values[topic] = count
+            values[f"{topic} publishers"] = matched.get(topic, 0)
+        values["messages"] = sum(counts.values())
+        values["chunks_closed"] = self._writer.chunks_closed
+        values["loop_errors"] = self.loop_errors
+        level = "ERROR" if not self._loop_thread.is_alive() and not self._stop.is_set() else (
+            "WARN" if self.loop_errors else "OK")
+        self._diagnostics_pub.publish(ros_io.diagnostic_array(
+            self.get_clock().now().nanoseconds, f"{self.get_name()}: recorder", "", level,
+            f"recording into {self._config.bag_path}", values))
+
+
+def _unused(msg) -> None:
+    """Callback of the directly taken subscriptions; never called (their group never executes)."""
+
+
+def config_yaml() -> str:
+    """config/recorder.yaml as generated from :class:`RecorderConfig`."""
+    return parameters_yaml(RecorderConfig, NODE_NAME, [
+        "Parameters of the recorder node (stiffness_node/recorder_node.py); the defaults of",
+        "RecorderConfig (recorder.py). Generated: .venv/bin/python -m stiffness_node.parameters",
+        "Times in s. All read-only. The recorded topics are the table EXPERIMENT_TOPICS plus extra_topics.",
+        "Run: recorder --ros-args --params-file stiffness_node/config/recorder.yaml -p output_path:=bags/trial_1",
+    ])
+
+
+def main(args=None) -> int:
+    """Record until SIGINT / SIGTERM, then finalise the bag; 1 on invalid parameters or an existing bag."""
+    # rclpy's own handlers would shut the context down first; ours let the loop take what is queued
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    stop_requested = threading.Event()
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, lambda *_: stop_requested.set())
+    try:
+        node = RecorderNode()
+    except (ValueError, RecorderError) as err:
+        print(f"{NODE_NAME}: {err}", file=sys.stderr)
+        rclpy.try_shutdown()
+        return 1
+    try:
+        executor = SingleThreadedExecutor(context=node.context)
+        executor.add_node(node)
+        while node.context.ok() and not stop_requested.is_set():
+            executor.spin_once(timeout_sec=0.1)
+    except ExternalShutdownException:
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

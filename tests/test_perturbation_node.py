@@ -1,0 +1,200 @@
+"""Launch-free tests of the perturbation node: real rclpy, private Context, SingleThreadedExecutor.
+
+A listener in the same context takes /teleop/ee_target and /perturbation/offset directly (reliable,
+deep queues: every message counts); a fake robot publishes /iiwa/ee_pose for the measured mode.
+"""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rclpy
+from geometry_msgs.msg import PoseStamped, Vector3Stamped
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter
+
+from iiwa_ik_node import ros_io
+from stiffness_node import perturbation_node
+from stiffness_node.perturbation_node import PerturbationNode
+
+RATE_HZ = 500.0
+# 1 s of perturbation between 0.2 s of pre-roll and hold: ~700 ticks
+SHORT = {"duration_s": 1.0, "fade_s": 0.2, "start_delay_s": 0.2, "hold_s": 0.2, "wait_for_subscribers": 1}
+NOMINAL = {"nominal_source": "parameter", "nominal_position": [0.45, -0.1, 0.55],
+           "nominal_orientation": [0.0, 1.0, 0.0, 0.0]}
+T_MEASURED = np.array([[0.0, -1.0, 0.0, 0.5], [1.0, 0.0, 0.0, 0.2], [0.0, 0.0, 1.0, 0.7], [0.0, 0.0, 0.0, 1.0]])
+
+
+class Graph:
+    """The perturbation node, a listener of its two topics and a fake robot publishing /iiwa/ee_pose."""
+
+    def __init__(self, measured_pose: bool = False, **overrides):
+        self.ctx = Context()
+        rclpy.init(context=self.ctx)
+        self.node = self.peer = self.executor = None
+        try:
+            self.peer = rclpy.create_node("listener", context=self.ctx)
+            qos = ros_io.realtime_qos("reliable", 5000)
+            direct = ros_io.DirectTakeCallbackGroup()
+            self.target_sub = self.peer.create_subscription(PoseStamped, perturbation_node.TARGET_TOPIC, print, qos,
+                                                            callback_group=direct)
+            self.offset_sub = self.peer.create_subscription(Vector3Stamped, perturbation_node.OFFSET_TOPIC, print,
+                                                            qos, callback_group=direct)
+            if measured_pose:
+                pose_pub = self.peer.create_publisher(PoseStamped, perturbation_node.MEASURED_POSE_TOPIC, 10)
+                self.peer.create_timer(0.01, lambda: pose_pub.publish(ros_io.pose_stamped(
+                    T_MEASURED, "iiwa_link_0", self.peer.get_clock().now().nanoseconds)))
+            self.node = PerturbationNode(context=self.ctx,
+                                         parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()])
+            self.executor = SingleThreadedExecutor(context=self.ctx)
+            self.executor.add_node(self.node)
+            self.executor.add_node(self.peer)
+        except BaseException:  # a failed set-up must not leave a node behind for the next tests
+            self.close()
+            raise
+        self.targets: list[PoseStamped] = []
+        self.offsets: list[Vector3Stamped] = []
+
+    def spin_until(self, condition, timeout_s: float = 10.0) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while not condition():
+            if time.monotonic() > deadline:
+                return False
+            self.executor.spin_once(timeout_sec=0.01)
+            self.take()
+        return True
+
+    def take(self) -> None:
+        self.targets += [m for m, _ in ros_io.take_all(self.target_sub)]
+        self.offsets += [m for m, _ in ros_io.take_all(self.offset_sub)]
+
+    def close(self) -> None:
+        if self.executor is not None:
+            self.executor.shutdown()
+        for node in (self.node, self.peer):
+            if node is not None:
+                node.destroy_node()
+        self.ctx.try_shutdown()
+
+
+@pytest.fixture
+def graph_factory():
+    graphs = []
+
+    def make(**kwargs) -> Graph:
+        graphs.append(Graph(**kwargs))
+        return graphs[-1]
+
+    yield make
+    for g in graphs:
+        g.close()
+
+
+def positions(msgs: list[PoseStamped]) -> np.ndarray:
+    return np.array([ros_io.pose_to_arrays(m.pose)[0] for m in msgs])
+
+
+def vectors(msgs: list[Vector3Stamped]) -> np.ndarray:
+    return np.array([[m.vector.x, m.vector.y, m.vector.z] for m in msgs])
+
+
+def stamps(msgs) -> np.ndarray:
+    return np.array([ros_io.stamp_to_ns(m.header.stamp) for m in msgs])
+
+
+def test_publishes_nominal_plus_offset_at_its_rate_then_ends(graph_factory):
+    g = graph_factory(**SHORT, **NOMINAL)
+    assert g.spin_until(g.node.finished.is_set)
+    g.spin_until(lambda: len(g.offsets) >= len(g.targets) > 0, timeout_s=1.0)
+    assert g.node.exit_code == 0 and g.node.perturbation_done.is_set()
+    schedule = g.node.schedule
+    # every tick publishes both topics with one stamp
+    assert len(g.targets) == len(g.offsets)
+    np.testing.assert_array_equal(stamps(g.targets), stamps(g.offsets))
+    assert {m.header.frame_id for m in g.targets + g.offsets} == {"iiwa_link_0"}
+    # the rate: 1.4 s of ticks at 500 Hz (a late tick is skipped, not caught up)
+    ticks = schedule.total_s * RATE_HZ
+    assert 0.95 * ticks <= len(g.targets) <= ticks + 1
+    assert np.median(np.diff(stamps(g.targets))) == pytest.approx(1e9 / RATE_HZ, rel=0.05)
+    # target = nominal + offset, nominal orientation
+    nominal = np.array(NOMINAL["nominal_position"])
+    np.testing.assert_allclose(positions(g.targets) - nominal, vectors(g.offsets), atol=1e-12)
+    quaternions = np.array([ros_io.pose_to_arrays(m.pose)[1] for m in g.targets])
+    np.testing.assert_allclose(np.abs(quaternions @ np.array(NOMINAL["nominal_orientation"])), 1.0, atol=1e-12)
+    # the offsets are the signal's samples, in order; zeros before and after it
+    published = vectors(g.offsets)
+    row = {tuple(r): k for k, r in enumerate(schedule.offset_m) if np.any(r)}
+    indices = np.array([row[tuple(r)] for r in published if np.any(r)])
+    assert np.all(np.diff(indices) > 0)
+    assert len(indices) >= 0.95 * (len(schedule) - 2)
+    assert len(indices) <= g.node.samples_published <= len(indices) + 2  # the fade's end samples are 0
+    assert g.node.samples_published + g.node.samples_skipped == len(schedule)
+    first, last = np.flatnonzero(np.any(published, axis=1))[[0, -1]]
+    assert first >= 0.9 * SHORT["start_delay_s"] * RATE_HZ
+    assert len(published) - 1 - last >= 0.9 * SHORT["hold_s"] * RATE_HZ
+
+
+def test_measured_nominal_is_the_first_ee_pose(graph_factory):
+    g = graph_factory(measured_pose=True, **SHORT)
+    assert g.spin_until(g.node.finished.is_set)
+    g.spin_until(lambda: len(g.offsets) >= len(g.targets) > 0, timeout_s=1.0)
+    assert g.node.exit_code == 0
+    np.testing.assert_allclose(g.node.T_nominal, T_MEASURED, atol=1e-12)
+    np.testing.assert_allclose(positions(g.targets) - vectors(g.offsets), np.tile(T_MEASURED[:3, 3], (len(g.targets), 1)),
+                               atol=1e-12)
+    T_first = ros_io.pose_to_matrix(g.targets[0].pose)
+    np.testing.assert_allclose(T_first[:3, :3], T_MEASURED[:3, :3], atol=1e-12)
+
+
+def test_no_measured_pose_ends_with_exit_code_1_and_publishes_nothing(graph_factory):
+    g = graph_factory(**SHORT, start_timeout_s=0.3)
+    assert g.spin_until(g.node.finished.is_set, timeout_s=5.0)
+    assert g.node.exit_code == 1
+    g.spin_until(lambda: False, timeout_s=0.1)
+    assert g.targets == [] and g.offsets == []
+
+
+def test_end_action_hold_keeps_publishing_the_nominal(graph_factory):
+    g = graph_factory(**SHORT, **NOMINAL, end_action="hold")
+    assert g.spin_until(g.node.perturbation_done.is_set)
+    done_at = len(g.targets)
+    assert g.spin_until(lambda: len(g.targets) > done_at + 0.4 * RATE_HZ, timeout_s=3.0)  # past the 0.2 s hold
+    assert not g.node.finished.is_set()
+    g.spin_until(lambda: len(g.offsets) >= len(g.targets), timeout_s=1.0)
+    np.testing.assert_array_equal(vectors(g.offsets[done_at:]), 0.0)
+
+
+@pytest.mark.parametrize("overrides, match", [
+    ({"cutoff_hz": 300.0}, "cutoff_hz"), ({"nominal_source": "guess"}, "nominal_source"),
+    ({"cutoff_hz": "fast"}, "cutoff_hz"), ({"cutof_hz": 5.0}, "unknown parameters"),
+])
+def test_invalid_parameters_are_refused(overrides, match):
+    ctx = Context()
+    rclpy.init(context=ctx)
+    try:
+        with pytest.raises(ValueError, match=match):
+            PerturbationNode(context=ctx, parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()])
+    finally:
+        ctx.try_shutdown()
+
+
+@pytest.mark.parametrize("arguments, returncode, stderr", [
+    (["-p", "nominal_source:=parameter", "-p", "duration_s:=1", "-p", "fade_s:=0.2", "-p", "start_delay_s:=0",
+      "-p", "hold_s:=0"], 0, ""),
+    (["-p", "cutoff_hz:=300.0"], 1, "invalid parameters: cutoff_hz=300.0 must be below the Nyquist"),
+])
+def test_console_script_exits_after_the_trial_or_on_invalid_parameters(arguments, returncode, stderr):
+    executable = Path(sys.executable).parent / "perturbation"
+    started = time.monotonic()
+    completed = subprocess.run([str(executable), "--ros-args", *arguments], env=dict(os.environ),
+                               capture_output=True, text=True, timeout=60)
+    assert completed.returncode == returncode, completed.stdout + completed.stderr
+    assert stderr in completed.stderr
+    if returncode == 0:
+        assert time.monotonic() - started >= 1.0  # it ran the whole trial

@@ -1,0 +1,210 @@
+"""Speed of the simulator core, and period jitter and CPU of the sim_bridge node at 500 Hz and 1 kHz.
+
+1. Core (no ROS): ``SimCore.step`` (robot + FRI session + hand) on a command stream, stiff and
+   compliant servo: simulated seconds per wall second.
+2. Node: ``python -m sim_bridge.bridge_node`` in a subprocess at each period. This process is the
+   commanding client and the subscriber: a clock-paced thread publishes ``/iiwa/joint_command`` at
+   the node's rate (a 0.5 Hz, 0.05 rad sinusoid on joint 1 around the measured start), and the main
+   thread takes ``/joint_states`` directly from a deep reliable queue. Measured:
+
+   * arrival period error: ``|interval between DDS reception timestamps - period|`` of consecutive
+     samples (stamps one period apart) at this subscriber;
+   * the node's own loop: ``|interval between wake-ups - period|``, wake-up latency after the
+     deadline and cycle time (take + step + publish), from ``/sim_bridge/diagnostics`` (1 s
+     windows: the p50 is the median of the windows, the p99 the worst window's, the max the max);
+   * CPU of the node process: (user + system time) / wall time over the window (``/proc``);
+   * lost samples (stamp gaps) and safety stops (there must be none).
+
+Run: ``.venv/bin/python benchmarks/sim_bench.py [--quick] [--duration 10] [--rates 500 1000]``.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+CLOCK_TICK_S = 1.0 / os.sysconf("SC_CLK_TCK")
+WARM_UP_S = 3.0  # after the first sample: commanding starts, the first windows settle
+QUICK_WARM_UP_S = 1.0
+
+
+def bench_env() -> dict[str, str]:
+    env = dict(os.environ)
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"  # never multicast out of the machine
+    env.setdefault("ROS_DOMAIN_ID", str(100 + os.getpid() % 100))
+    env.setdefault("ROS_LOG_DIR", os.path.join(tempfile.gettempdir(), "iiwa_bench_ros_log"))
+    env.setdefault("OMP_NUM_THREADS", "1")
+    env.setdefault("OPENBLAS_NUM_THREADS", "1")
+    return env
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time [s] of a process (Linux /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) * CLOCK_TICK_S
+
+
+def percentiles_ms(samples_ns: np.ndarray) -> str:
+    if samples_ns.size == 0:
+        return "- / - / -"
+    p50, p99 = np.percentile(samples_ns, [50, 99])
+    return f"{p50 * 1e-6:.3f} / {p99 * 1e-6:.3f} / {samples_ns.max() * 1e-6:.3f}"
+
+
+# ------------------------------------------------------------------------------------------ core
+def bench_core(n_steps: int) -> list[tuple[str, float, float]]:
+    """(case, us per step, simulated s per wall s) of SimCore.step with a command every period."""
+    from sim_bridge.sim_core import SimConfig, SimCore
+
+    rows = []
+    for name, overrides in (("stiff servo", {}), ("compliant servo (500 Nm/rad)", {"joint_stiffness_nm_per_rad": 500.0})):
+        for period_s in (0.002, 0.001):
+            core = SimCore(SimConfig(period_s=period_s, **overrides))
+            sample = None
+            for _ in range(20):  # through MONITORING to COMMANDING_WAIT; compiles the kernels
+                sample = core.step(None)
+            q0 = sample.q_measured.copy()
+            t = np.arange(n_steps) * period_s
+            commands = q0 + 0.05 * np.sin(2 * np.pi * 0.5 * t)[:, None] * np.eye(7)[0]
+            started = time.perf_counter()
+            for command in commands:
+                core.step(command)
+            wall = time.perf_counter() - started
+            assert core.fri.commanding, core.fri.last_stop_reason
+            rows.append((f"{name}, {period_s * 1e3:g} ms", wall / n_steps * 1e6, n_steps * period_s / wall))
+    return rows
+
+
+# ------------------------------------------------------------------------------------------ node
+def bench_node(rate_hz: float, duration_s: float, spin_wait_s: float, warm_up_s: float = WARM_UP_S
+               ) -> dict[str, str | float]:
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from sensor_msgs.msg import JointState
+
+    from iiwa_ik_node import ros_io
+    from iiwa_ik_node.kinematics import JOINT_NAMES
+
+    period_s = 1.0 / rate_hz
+    period_ns = int(round(period_s * 1e9))
+    node = subprocess.Popen([sys.executable, "-m", "sim_bridge.bridge_node", "--ros-args",
+                             "-p", f"period_s:={period_s}", "-p", f"spin_wait_s:={spin_wait_s}"], env=bench_env())
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    client = rclpy.create_node("sim_bench_client", context=context)
+    direct = ros_io.DirectTakeCallbackGroup()
+    joint_sub = client.create_subscription(JointState, "/joint_states", lambda m: None, ros_io.RECORDER_QOS,
+                                           callback_group=direct)
+    diagnostics_sub = client.create_subscription(DiagnosticArray, "/sim_bridge/diagnostics", lambda m: None,
+                                                 ros_io.RECORDER_QOS, callback_group=direct)
+    fri_sub = client.create_subscription(DiagnosticArray, "/iiwa/fri_state", lambda m: None, ros_io.RECORDER_QOS,
+                                         callback_group=direct)
+    command_pub = client.create_publisher(JointState, "/iiwa/joint_command", ros_io.REALTIME_QOS)
+    stop = threading.Event()
+    try:
+        deadline = time.monotonic() + 30.0
+        first = None
+        while first is None:
+            if time.monotonic() > deadline or node.poll() is not None:
+                raise RuntimeError("the sim_bridge node did not publish /joint_states")
+            taken = ros_io.take_all(joint_sub)
+            first = taken[-1][0] if taken else None
+            time.sleep(0.01)
+        q0 = np.array(first.position)
+
+        def publish_commands() -> None:
+            started = time.monotonic()
+            k = 0
+            while not stop.is_set():
+                k += 1
+                t = k * period_s
+                time.sleep(max(0.0, started + t - time.monotonic()))
+                q = q0.copy()
+                q[0] += 0.05 * np.sin(2 * np.pi * 0.5 * t)
+                command_pub.publish(ros_io.joint_state(JOINT_NAMES, q, 0))
+
+        publisher = threading.Thread(target=publish_commands, daemon=True)
+        publisher.start()
+        time.sleep(warm_up_s)
+        for sub in (joint_sub, diagnostics_sub):
+            ros_io.take_all(sub)
+        cpu_start, wall_start = cpu_seconds(node.pid), time.monotonic()
+        stamps, arrivals, diagnostics = [], [], []
+        while time.monotonic() - wall_start < duration_s:
+            time.sleep(0.01)
+            for msg, info in ros_io.take_all(joint_sub):
+                stamps.append(ros_io.stamp_to_ns(msg.header.stamp))
+                arrivals.append(info["received_timestamp"])
+            diagnostics.extend({kv.key: kv.value for kv in msg.status[0].values}
+                               for msg, _ in ros_io.take_all(diagnostics_sub))
+        cpu = (cpu_seconds(node.pid) - cpu_start) / (time.monotonic() - wall_start)
+        fri_states = [{kv.key: kv.value for kv in msg.status[0].values} for msg, _ in ros_io.take_all(fri_sub)]
+    finally:
+        stop.set()
+        node.terminate()
+        try:
+            node.wait(timeout=5.0)
+        except subprocess.TimeoutExpired:
+            node.kill()
+        client.destroy_node()
+        context.try_shutdown()
+    stamps_a, arrivals_a = np.array(stamps), np.array(arrivals)
+    consecutive = np.diff(stamps_a) == period_ns
+    arrival_error = np.abs(np.diff(arrivals_a)[consecutive] - period_ns)
+    expected = duration_s * rate_hz
+    lost = int(np.sum(np.diff(stamps_a) // period_ns - 1)) if len(stamps_a) > 1 else 0
+
+    def node_stat(name: str) -> str:
+        windows = [d for d in diagnostics if f"{name}_p99_s" in d]
+        if not windows:
+            return "- / - / -"
+        p50 = np.median([float(d[f"{name}_p50_s"]) for d in windows])
+        p99 = max(float(d[f"{name}_p99_s"]) for d in windows)
+        peak = max(float(d[f"{name}_max_s"]) for d in windows)
+        return f"{p50 * 1e3:.3f} / {p99 * 1e3:.3f} / {peak * 1e3:.3f}"
+
+    last = fri_states[-1] if fri_states else {}
+    return {
+        "rate": f"{rate_hz:g} Hz", "received": f"{len(stamps)} / {expected:.0f}", "lost": lost,
+        "arrival": percentiles_ms(arrival_error), "loop": node_stat("period_error"),
+        "wake": node_stat("wake_latency"), "cycle": node_stat("cycle_time"), "cpu": f"{100 * cpu:.1f} %",
+        "fri": f"{last.get('session_state', '?')}, stops {last.get('safety_stops', '?')}",
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--quick", action="store_true", help="short smoke run (about 15 s)")
+    parser.add_argument("--duration", type=float, default=None, help="node measurement window per rate [s]")
+    parser.add_argument("--rates", type=float, nargs="+", default=[500.0, 1000.0], help="node rates [Hz]")
+    parser.add_argument("--spin-wait", type=float, default=0.0, help="the node's spin_wait_s parameter [s]")
+    parser.add_argument("--core-steps", type=int, default=None, help="steps of the core benchmark")
+    args = parser.parse_args(argv)
+    os.environ.update(bench_env())  # this process and the node: same domain, discovery on this machine
+    duration = args.duration if args.duration is not None else (2.0 if args.quick else 10.0)
+    core_steps = args.core_steps if args.core_steps is not None else (2000 if args.quick else 20000)
+
+    print(f"## Simulator core (robot + FRI + hand, no ROS), {core_steps} steps\n")
+    print("| case | us / step | simulated s / wall s |\n|---|---|---|")
+    for case, us, speed in bench_core(core_steps):
+        print(f"| {case} | {us:.1f} | {speed:.0f} |")
+    print(f"\n## sim_bridge node, {duration:g} s per rate, spin_wait_s = {args.spin_wait:g}\n")
+    print("Period errors in ms as p50 / p99 / max; CPU of the node process in % of one core.\n")
+    print("| rate | received / expected | lost | arrival period error | loop period error | wake latency "
+          "| cycle time | node CPU | FRI at the end |\n|---|---|---|---|---|---|---|---|---|")
+    for rate in args.rates:
+        row = bench_node(rate, duration, args.spin_wait, QUICK_WARM_UP_S if args.quick else WARM_UP_S)
+        print(f"| {row['rate']} | {row['received']} | {row['lost']} | {row['arrival']} | {row['loop']} | {row['wake']} "
+              f"| {row['cycle']} | {row['cpu']} | {row['fri']} |", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

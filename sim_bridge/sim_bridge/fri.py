@@ -1,0 +1,321 @@
+"""FRI-like session of the simulated iiwa: session states, connection quality and the command guard.
+
+No rclpy. Names follow KUKA's Fast Robot Interface (``ESessionState``, ``EConnectionQuality``).
+One :meth:`FriSession.cycle` per period decides the servo reference from the newest command.
+
+Transitions
+-----------
+=====================  ====================================================  =====================  ==========================================
+from                   event                                                 to                     effect
+=====================  ====================================================  =====================  ==========================================
+IDLE                   ``open(q_measured)``                                  MONITORING_WAIT        reference = measured position (hold)
+MONITORING_WAIT        ``cycle``: ``MONITORING_WAIT_PERIODS`` periods since  MONITORING_READY
+                       open and quality >= GOOD
+MONITORING_READY       ``request_commanding()`` (service                     COMMANDING_WAIT        returns (True, message)
+                       ``/iiwa/start_commanding`` or ``auto_start``)
+COMMANDING_WAIT        ``cycle`` with a finite command inside the limits     COMMANDING_ACTIVE      command applied; idle count reset
+                       and within ``start_tolerance_rad`` of the measured
+                       position (every joint)
+COMMANDING_WAIT        ``cycle`` with any other command                      COMMANDING_WAIT        ignored, counted (``start_rejections``)
+COMMANDING_ACTIVE      ``cycle`` with a valid command                        COMMANDING_ACTIVE      command applied
+COMMANDING_ACTIVE      command not 7 finite values                           MONITORING_READY       safety stop ``non_finite``
+COMMANDING_ACTIVE      command outside the joint limits                      MONITORING_READY       safety stop ``joint_limit``
+COMMANDING_ACTIVE      command further than ``max_command_deviation_rad``    MONITORING_READY       safety stop ``jump``
+                       from the measured position (any joint)
+COMMANDING_ACTIVE      ``|command - previous reference| > v_max * elapsed``  MONITORING_READY       safety stop ``velocity_limit``
+                       (any joint; elapsed = time since the previous
+                       applied command)
+COMMANDING_ACTIVE      no command for ``command_timeout_periods`` periods    MONITORING_READY       safety stop ``command_timeout``
+COMMANDING_WAIT/ACTIVE ``request_commanding()``                              unchanged              returns (True, "already commanding")
+IDLE/MONITORING_WAIT   ``request_commanding()``                              unchanged              returns (False, reason)
+any                    ``close()``                                           IDLE                   reference = measured position
+=====================  ====================================================  =====================  ==========================================
+
+A safety stop holds the measured position at the stop (the reference jumps to it, the servo
+brakes), counts ``safety_stops`` and reports ``last_stop_reason``; commands are then ignored until
+a restart request, which goes through COMMANDING_WAIT. There the session waits for a command close
+to where the robot is, so a commanding client must first re-seed from the measured joints: an IK
+node restarts without a jump. The checks of a command run in the order of the table (the first
+failing one is the reason). Commands in other states are ignored and counted.
+
+Connection quality is the share of "good" periods over the last ``QUALITY_WINDOW_PERIODS``: a
+period is good if the loop ran on time and, while COMMANDING_ACTIVE, a new command arrived in it
+(KUKA's quality measures the client's timing the same way). EXCELLENT >= 0.98, GOOD >= 0.9,
+FAIR >= 0.7, else POOR. Apart from the MONITORING_WAIT -> MONITORING_READY condition it is
+informational: a client that sends only when the command changes shows a low quality but is not
+stopped before the timeout.
+
+Joint angles in any one convention (the limits are symmetric); the simulator uses DH.
+"""
+from __future__ import annotations
+
+import enum
+import math
+from collections import deque
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numba
+import numpy as np
+from numpy.typing import NDArray
+
+from iiwa_ik_node.kinematics import IIWA14, N_JOINTS, RobotModel
+
+MONITORING_WAIT_PERIODS = 10
+QUALITY_WINDOW_PERIODS = 100
+#: Relative slack of the velocity check, for round-off only.
+_VELOCITY_SLACK = 1e-9
+
+
+@numba.njit(cache=True)
+def _guard_kernel(q_command, q_measured, reference, q_min, q_max, v_max, elapsed_s, max_deviation):
+    """Index into ``_GUARD_REASONS`` of the first failing check, -1 if the command passes."""
+    n = q_command.shape[0]
+    for i in range(n):
+        if not math.isfinite(q_command[i]):
+            return 0
+    for i in range(n):
+        if q_command[i] < q_min[i] or q_command[i] > q_max[i]:
+            return 1
+    for i in range(n):
+        if abs(q_command[i] - q_measured[i]) > max_deviation:
+            return 2
+    for i in range(n):
+        if abs(q_command[i] - reference[i]) > v_max[i] * elapsed_s:
+            return 3
+    return -1
+
+
+class SessionState(enum.Enum):
+    """FRI session states (KUKA's ``ESessionState``)."""
+
+    IDLE = 0
+    MONITORING_WAIT = 1
+    MONITORING_READY = 2
+    COMMANDING_WAIT = 3
+    COMMANDING_ACTIVE = 4
+
+
+class ConnectionQuality(enum.Enum):
+    """FRI connection quality (KUKA's ``EConnectionQuality``)."""
+
+    POOR = 0
+    FAIR = 1
+    GOOD = 2
+    EXCELLENT = 3
+
+
+_QUALITY_THRESHOLDS = ((0.98, ConnectionQuality.EXCELLENT), (0.9, ConnectionQuality.GOOD),
+                       (0.7, ConnectionQuality.FAIR))
+
+
+class StopReason(enum.Enum):
+    """Why the session left COMMANDING_ACTIVE."""
+
+    NON_FINITE = "non_finite"
+    JOINT_LIMIT = "joint_limit"
+    JUMP = "jump"
+    VELOCITY_LIMIT = "velocity_limit"
+    COMMAND_TIMEOUT = "command_timeout"
+
+
+_GUARD_REASONS = (StopReason.NON_FINITE, StopReason.JOINT_LIMIT, StopReason.JUMP, StopReason.VELOCITY_LIMIT)
+
+
+@dataclass(frozen=True)
+class FriConfig:
+    """Limits of the command guard.
+
+    Attributes
+    ----------
+    period_s : FRI period [s].
+    command_timeout_periods : periods without a command after which commanding stops (>= 1).
+    start_tolerance_rad : in COMMANDING_WAIT, the first command must be this close to the measured joints.
+    max_command_deviation_rad : in COMMANDING_ACTIVE, a command this far from the measured joints is a jump.
+    model : joint and velocity limits.
+    """
+
+    period_s: float = 0.002
+    command_timeout_periods: int = 100
+    start_tolerance_rad: float = 0.05
+    max_command_deviation_rad: float = 0.2
+    model: RobotModel = IIWA14
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.period_s) and self.period_s > 0.0):
+            raise ValueError(f"period_s={self.period_s!r} must be > 0")
+        if not (isinstance(self.command_timeout_periods, int) and self.command_timeout_periods >= 1):
+            raise ValueError(f"command_timeout_periods={self.command_timeout_periods!r} must be an integer >= 1")
+        for name in ("start_tolerance_rad", "max_command_deviation_rad"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f"{name}={value!r} must be a finite number > 0")
+
+
+class Transition(NamedTuple):
+    """One change of session state, at period ``period_index``; ``reason`` '' unless a stop."""
+
+    period_index: int
+    from_state: SessionState
+    to_state: SessionState
+    reason: str
+
+
+class FriSession:
+    """The session and command guard; one :meth:`cycle` per period, single-threaded (lock outside).
+
+    Attributes (read-only to callers)
+    ---------------------------------
+    state, quality, safety_stops, last_stop_reason, counters, version (incremented on every
+    change of state or quality, so a publisher can send on change), history (recent transitions).
+    """
+
+    def __init__(self, config: FriConfig = FriConfig()) -> None:
+        self.config = config
+        self.state = SessionState.IDLE
+        self.quality = ConnectionQuality.POOR
+        self.safety_stops = 0
+        self.last_stop_reason = ""
+        self.version = 0
+        self.history: deque[Transition] = deque(maxlen=100)
+        self.counters = {"commands_applied": 0, "commands_ignored": 0, "start_rejections": 0, "late_periods": 0}
+        self.period_index = 0
+        self._reference = np.zeros(N_JOINTS)
+        self._periods_in_state = 0
+        self._idle_periods = 0
+        self._elapsed_since_applied_s = 0.0
+        self._good: deque[bool] = deque(maxlen=QUALITY_WINDOW_PERIODS)
+        self._good_count = 0  # running sum of _good
+
+    @property
+    def commanding(self) -> bool:
+        """True in COMMANDING_ACTIVE: commands move the robot."""
+        return self.state is SessionState.COMMANDING_ACTIVE
+
+    @property
+    def reference(self) -> NDArray[np.float64]:
+        """The servo reference in force (a copy)."""
+        return self._reference.copy()
+
+    def _go(self, state: SessionState, reason: str = "") -> None:
+        self.history.append(Transition(self.period_index, self.state, state, reason))
+        self.state = state
+        self._periods_in_state = 0
+        self.version += 1
+
+    def open(self, q_measured: NDArray[np.float64]) -> None:
+        """IDLE -> MONITORING_WAIT, holding ``q_measured``."""
+        if self.state is not SessionState.IDLE:
+            raise RuntimeError(f"open() in {self.state.name}: the session is already open")
+        self._reference = np.array(q_measured, dtype=np.float64)
+        self._go(SessionState.MONITORING_WAIT)
+
+    def close(self, q_measured: NDArray[np.float64]) -> None:
+        """Any state -> IDLE, holding ``q_measured``."""
+        self._reference = np.array(q_measured, dtype=np.float64)
+        if self.state is not SessionState.IDLE:
+            self._go(SessionState.IDLE)
+
+    def request_commanding(self) -> tuple[bool, str]:
+        """(Re)start commanding: MONITORING_READY -> COMMANDING_WAIT. Returns ``(success, message)``."""
+        if self.state in (SessionState.COMMANDING_WAIT, SessionState.COMMANDING_ACTIVE):
+            return True, f"already commanding ({self.state.name})"
+        if self.state is not SessionState.MONITORING_READY:
+            return False, f"cannot start commanding in {self.state.name}: the session is not MONITORING_READY"
+        self._go(SessionState.COMMANDING_WAIT)
+        return True, (f"COMMANDING_WAIT: waiting for a command within {self.config.start_tolerance_rad:g} rad "
+                      "of the measured joints")
+
+    def _stop(self, reason: StopReason, q_measured: NDArray[np.float64]) -> None:
+        self._reference = np.array(q_measured, dtype=np.float64)
+        self.safety_stops += 1
+        self.last_stop_reason = reason.value
+        self._go(SessionState.MONITORING_READY, reason.value)
+
+    def check_command(self, q_command: NDArray[np.float64], q_measured: NDArray[np.float64],
+                      elapsed_s: float) -> StopReason | None:
+        """The first guard check ``q_command`` fails in COMMANDING_ACTIVE (None: acceptable)."""
+        if q_command.shape != (N_JOINTS,):
+            return StopReason.NON_FINITE
+        model = self.config.model
+        code = _guard_kernel(q_command, np.asarray(q_measured, dtype=np.float64), self._reference, model.q_min,
+                             model.q_max, model.v_max, elapsed_s * (1.0 + _VELOCITY_SLACK),
+                             self.config.max_command_deviation_rad)
+        return None if code < 0 else _GUARD_REASONS[code]
+
+    def cycle(self, q_command: NDArray[np.float64] | None, q_measured: NDArray[np.float64],
+              on_time: bool = True, elapsed_s: float | None = None) -> NDArray[np.float64]:
+        """One period: take the newest command (None if none arrived), return the servo reference.
+
+        Parameters
+        ----------
+        q_command : (7,) joint command of this period, or None.
+        q_measured : (7,) measured joints at the start of the period.
+        on_time : False if the loop ran late this period (lowers the quality).
+        elapsed_s : time since the previous applied command if known from a clock; the velocity
+            check uses the larger of it and the periods counted here.
+        """
+        self.period_index += 1
+        self._periods_in_state += 1
+        self._elapsed_since_applied_s += self.config.period_s
+        command = None if q_command is None else np.asarray(q_command, dtype=np.float64)
+        state = self.state
+        if state is SessionState.COMMANDING_ACTIVE:
+            if command is None:
+                self._idle_periods += 1
+                if self._idle_periods >= self.config.command_timeout_periods:
+                    self._stop(StopReason.COMMAND_TIMEOUT, q_measured)
+            else:
+                elapsed = self._elapsed_since_applied_s if elapsed_s is None else max(
+                    elapsed_s, self._elapsed_since_applied_s)
+                reason = self.check_command(command, q_measured, elapsed)
+                if reason is None:
+                    self._apply(command)
+                else:
+                    self._stop(reason, q_measured)
+        elif state is SessionState.COMMANDING_WAIT and command is not None:
+            if (command.shape == (N_JOINTS,) and np.all(np.isfinite(command))
+                    and self.config.model.within_limits(command)
+                    and float(np.max(np.abs(command - q_measured))) <= self.config.start_tolerance_rad):
+                self._go(SessionState.COMMANDING_ACTIVE)
+                self._apply(command)
+            else:
+                self.counters["start_rejections"] += 1
+        elif command is not None:
+            self.counters["commands_ignored"] += 1
+        if not on_time:
+            self.counters["late_periods"] += 1
+        good = on_time and (command is not None or state is not SessionState.COMMANDING_ACTIVE)
+        if len(self._good) == QUALITY_WINDOW_PERIODS:
+            self._good_count -= self._good[0]
+        self._good.append(good)
+        self._good_count += good
+        self._update_quality()
+        if (self.state is SessionState.MONITORING_WAIT and self._periods_in_state >= MONITORING_WAIT_PERIODS
+                and self.quality.value >= ConnectionQuality.GOOD.value):
+            self._go(SessionState.MONITORING_READY)
+        return self._reference
+
+    def _apply(self, command: NDArray[np.float64]) -> None:
+        self._reference = command.copy()
+        self._idle_periods = 0
+        self._elapsed_since_applied_s = 0.0
+        self.counters["commands_applied"] += 1
+
+    def _update_quality(self) -> None:
+        share = self._good_count / len(self._good)
+        quality = next((q for threshold, q in _QUALITY_THRESHOLDS if share >= threshold), ConnectionQuality.POOR)
+        if quality is not self.quality:
+            self.quality = quality
+            self.version += 1
+
+    def status(self) -> dict[str, str]:
+        """The contract's values of ``/iiwa/fri_state`` (strings)."""
+        return {
+            "session_state": self.state.name,
+            "connection_quality": self.quality.name,
+            "commanding": "true" if self.commanding else "false",
+            "safety_stops": str(self.safety_stops),
+            "last_stop_reason": self.last_stop_reason,
+            "period_s": f"{self.config.period_s:g}",
+        }

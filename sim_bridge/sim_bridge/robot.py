@@ -1,0 +1,291 @@
+"""Simulated iiwa 14 joints: seven second-order position servos with the robot's limits (no rclpy).
+
+Servo model
+-----------
+Each joint follows its reference ``r`` (held constant over a period, as a position command is) as
+
+    qddot = wn^2 (r - q) - 2 zeta wn qdot,        wn = 2 pi bandwidth_hz,
+
+i.e. ``bandwidth_hz`` is the undamped natural frequency. All seven joints share ``wn`` and
+``zeta``, so one 2x2 transition matrix serves them all (vectorised over joints).
+
+* **Stiff servo** (``joint_stiffness_nm_per_rad = 0``, the default): the hand cannot move the
+  robot. The step is the exact discretisation (zero-order hold on ``r``): ``[e, qdot]_{k+1} =
+  Phi [e, qdot]_k`` with ``e = q - r`` and ``Phi = expm(A dt)``; a step response sampled at the
+  period equals the analytic second-order response to round-off.
+* **Compliant servo** (``joint_stiffness_nm_per_rad = k > 0``): each joint is the mass-spring-
+  damper with the same poles, ``M_s qddot + C_s qdot + k (q - r) = tau_ext``, ``M_s = k / wn^2``,
+  ``C_s = 2 zeta wn M_s``, and the hand acts through ``tau_ext = J^T F``,
+  ``F = -(I a + B v + K x) + f_exo`` (:class:`HandCoupling`). The hand's inertia and viscosity
+  enter the mass and damping matrices implicitly (``M = M_s + J^T I J``, ``C = C_s + J^T B J``),
+  which an explicit, one-period-delayed force could not do stably (``J^T I J`` exceeds ``M_s``
+  for realistic stiffnesses); the step is the trapezoidal rule (A-stable, second order) with
+  ``J`` frozen over the period. Static deflection: ``q - r = tau_ext / k``.
+
+Limits: after each step the position increment is limited to ``v_max dt`` and the velocity to
+``v_max`` (a saturated joint moves at ``v_max`` with zero acceleration), and the position is
+clamped into ``[q_min, q_max]`` (a joint at a limit stops: velocity and acceleration zero). The
+position limits are never left, whatever the reference.
+
+End-effector kinematics at each sample (frame 7 of the model, base frame): position ``p(q)``;
+velocity ``v = J qdot``; acceleration ``a = J qddot + Jdot qdot``, where ``qddot`` is the servo's
+acceleration at the end of the period (from the dynamics above, not a finite difference) and
+``Jdot qdot = d^2/ds^2 p(q + s qdot)`` at s = 0, a central second difference of the FK along
+``qdot`` (accurate to about 1e-6 relative). The FK and Jacobian are the project's compiled
+kernels (``iiwa_ik_node.kinematics``), about 1.5 us per call.
+
+Joint angles here are in the DH convention of ``iiwa_ik_node.kinematics``; the node converts
+to KUKA's at the topic boundary.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+import scipy.linalg
+from numpy.typing import NDArray
+
+from iiwa_ik_node.kinematics import (IIWA14, N_JOINTS, RobotModel, _frames_kernel,
+                                     _geometric_jacobian_kernel)
+
+#: FRI send periods the simulator supports [s].
+SUPPORTED_PERIODS_S = (0.001, 0.002, 0.005, 0.01)
+#: Step [rad] of the second difference along qdot that gives Jdot qdot.
+_JDOT_STEP_RAD = 1e-3
+
+
+@dataclass(frozen=True)
+class HandCoupling:
+    """The hand as the compliant robot sees it: ``F = -(I a + B v + K (p - rest)) + exogenous``.
+
+    Attributes
+    ----------
+    inertia, viscosity, stiffness : (3, 3) arrays [kg, N s/m, N/m], base frame.
+    rest_position : (3,) [m] end-effector position at which the hand's spring is relaxed.
+    exogenous_force : (3,) [N] force the hand adds whatever the motion (voluntary drift).
+    """
+
+    inertia: NDArray[np.float64]
+    viscosity: NDArray[np.float64]
+    stiffness: NDArray[np.float64]
+    rest_position: NDArray[np.float64]
+    exogenous_force: NDArray[np.float64]
+
+
+class EndEffectorKinematics:
+    """FK, 3x7 linear Jacobian and ``Jdot qdot`` of frame 7 with preallocated buffers (one thread)."""
+
+    def __init__(self, model: RobotModel = IIWA14) -> None:
+        self._model = model
+        self._frames = np.empty((N_JOINTS + 1, 4, 4))
+        self._jacobian = np.empty((6, N_JOINTS))
+        self._q = np.empty(N_JOINTS)
+
+    def _position(self, q: NDArray[np.float64]) -> NDArray[np.float64]:
+        m = self._model
+        _frames_kernel(q, m.a, m.cos_alpha, m.sin_alpha, m.d, self._frames)
+        return self._frames[N_JOINTS, :3, 3].copy()
+
+    def pose(self, q: NDArray[np.float64]) -> NDArray[np.float64]:
+        """4x4 ``T_base_ee`` for DH joints ``q``."""
+        m = self._model
+        self._q[:] = q
+        _frames_kernel(self._q, m.a, m.cos_alpha, m.sin_alpha, m.d, self._frames)
+        return self._frames[N_JOINTS].copy()
+
+    def evaluate(self, q: NDArray[np.float64], qdot: NDArray[np.float64]
+                 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """``(T_base_ee (4, 4), J_linear (3, 7), Jdot qdot (3,))`` at ``(q, qdot)``."""
+        m = self._model
+        self._q[:] = q
+        _frames_kernel(self._q, m.a, m.cos_alpha, m.sin_alpha, m.d, self._frames)
+        _geometric_jacobian_kernel(self._frames, self._jacobian)
+        T = self._frames[N_JOINTS].copy()
+        jacobian = self._jacobian[:3].copy()
+        speed = math.sqrt(float(qdot @ qdot))
+        if speed < 1e-12:
+            return T, jacobian, np.zeros(3)
+        step = qdot * (_JDOT_STEP_RAD / speed)
+        p = T[:3, 3]
+        curvature = (self._position(self._q + step) - 2.0 * p + self._position(self._q - step)) / _JDOT_STEP_RAD ** 2
+        return T, jacobian, curvature * speed ** 2
+
+
+@numba.njit(cache=True)
+def _limit_step_kernel(q, q_new, qdot_new, max_step, v_max, q_min, q_max, limited):
+    """Velocity saturation and hard position stops, in place on ``q_new``, ``qdot_new``.
+
+    ``limited[i]`` is set where joint i saturated or stopped (its acceleration is then zero)."""
+    for i in range(q.shape[0]):
+        increment = q_new[i] - q[i]
+        limited[i] = False
+        if increment > max_step[i] or increment < -max_step[i]:
+            increment = max_step[i] if increment > 0.0 else -max_step[i]
+            qdot_new[i] = v_max[i] if increment > 0.0 else -v_max[i]
+            limited[i] = True
+        elif qdot_new[i] > v_max[i]:
+            qdot_new[i] = v_max[i]
+        elif qdot_new[i] < -v_max[i]:
+            qdot_new[i] = -v_max[i]
+        position = q[i] + increment
+        if position > q_max[i] or position < q_min[i]:
+            position = q_max[i] if position > q_max[i] else q_min[i]
+            qdot_new[i] = 0.0
+            limited[i] = True
+        q_new[i] = position
+
+
+@numba.njit(cache=True)
+def _servo_step_kernel(q, qdot, r, phi, q_new, qdot_new):
+    """Exact zero-order-hold step of every joint's ``e = q - r``: ``[e, qdot]' = Phi [e, qdot]``."""
+    for i in range(q.shape[0]):
+        error = q[i] - r[i]
+        q_new[i] = r[i] + phi[0, 0] * error + phi[0, 1] * qdot[i]
+        qdot_new[i] = phi[1, 0] * error + phi[1, 1] * qdot[i]
+
+
+def servo_transition(bandwidth_hz: float, damping_ratio: float, period_s: float) -> NDArray[np.float64]:
+    """2x2 ``Phi = expm(A dt)`` of ``[e, edot]' = [[0, 1], [-wn^2, -2 zeta wn]] [e, edot]``."""
+    wn = 2.0 * math.pi * bandwidth_hz
+    A = np.array([[0.0, 1.0], [-wn * wn, -2.0 * damping_ratio * wn]])
+    return scipy.linalg.expm(A * period_s)
+
+
+class SimulatedRobot:
+    """Seven joint position servos with iiwa 14 limits, stepped once per period.
+
+    Parameters
+    ----------
+    q_initial : (7,) DH joint positions [rad] at rest; must lie within the limits.
+    period_s : one of :data:`SUPPORTED_PERIODS_S`.
+    bandwidth_hz : servo natural frequency [Hz], > 0 and below the Nyquist frequency.
+    damping_ratio : servo damping ratio, > 0.
+    joint_stiffness_nm_per_rad : 0 for a stiff servo (the hand cannot move the robot), else the
+        servo stiffness of every joint [Nm/rad] (see the module notes).
+    position_noise_std_rad : standard deviation of the white noise on :meth:`measured_positions`.
+    seed : seed of the measurement noise.
+    model : limits, velocity limits and kinematics (``iiwa_ik_node.kinematics.IIWA14``).
+    """
+
+    def __init__(self, q_initial: NDArray[np.float64], period_s: float = 0.002, bandwidth_hz: float = 20.0,
+                 damping_ratio: float = 0.7, joint_stiffness_nm_per_rad: float = 0.0,
+                 position_noise_std_rad: float = 0.0, seed: int | np.random.SeedSequence = 0,
+                 model: RobotModel = IIWA14) -> None:
+        if period_s not in SUPPORTED_PERIODS_S:
+            raise ValueError(f"{period_s=} must be one of {SUPPORTED_PERIODS_S}")
+        if not (math.isfinite(bandwidth_hz) and 0.0 < bandwidth_hz < 0.5 / period_s):
+            raise ValueError(f"{bandwidth_hz=} must be in (0, {0.5 / period_s:g}) Hz (the Nyquist frequency)")
+        if not (math.isfinite(damping_ratio) and damping_ratio > 0.0):
+            raise ValueError(f"{damping_ratio=} must be > 0")
+        if not (math.isfinite(joint_stiffness_nm_per_rad) and joint_stiffness_nm_per_rad >= 0.0):
+            raise ValueError(f"{joint_stiffness_nm_per_rad=} must be >= 0 (0: stiff servo)")
+        if not (math.isfinite(position_noise_std_rad) and position_noise_std_rad >= 0.0):
+            raise ValueError(f"{position_noise_std_rad=} must be >= 0")
+        q0 = np.array(q_initial, dtype=np.float64)
+        if q0.shape != (N_JOINTS,) or not model.within_limits(q0):
+            raise ValueError(f"q_initial={q0!r} must be {N_JOINTS} joint positions within the limits")
+        self.model = model
+        self.period_s = float(period_s)
+        self.bandwidth_hz = float(bandwidth_hz)
+        self.damping_ratio = float(damping_ratio)
+        self.joint_stiffness_nm_per_rad = float(joint_stiffness_nm_per_rad)
+        self.position_noise_std_rad = float(position_noise_std_rad)
+        self._wn = 2.0 * math.pi * bandwidth_hz
+        self._phi = servo_transition(bandwidth_hz, damping_ratio, period_s)
+        self._max_step = model.v_max * period_s
+        self._rng = np.random.default_rng(seed)
+        self._kinematics = EndEffectorKinematics(model)
+        self._limited = np.zeros(N_JOINTS, dtype=np.bool_)
+        self.q = q0
+        self.qdot = np.zeros(N_JOINTS)
+        self.qddot = np.zeros(N_JOINTS)
+        self._update_kinematics()
+
+    @property
+    def compliant(self) -> bool:
+        """True if the hand force moves the joints (finite servo stiffness)."""
+        return self.joint_stiffness_nm_per_rad > 0.0
+
+    def _update_kinematics(self) -> None:
+        self.T_base_ee, self.jacobian, jdot_qdot = self._kinematics.evaluate(self.q, self.qdot)
+        self.ee_position = self.T_base_ee[:3, 3].copy()
+        self.ee_velocity = self.jacobian @ self.qdot
+        self.ee_acceleration = self.jacobian @ self.qddot + jdot_qdot
+        self._jdot_qdot = jdot_qdot
+
+    def step(self, q_reference: NDArray[np.float64], hand: HandCoupling | None = None) -> None:
+        """Advance one period toward ``q_reference`` (DH, rad), held over the period.
+
+        ``hand`` acts only on a compliant servo (ignored by a stiff one).
+        """
+        r = np.asarray(q_reference, dtype=np.float64)
+        if self.compliant and hand is not None:
+            q_new, qdot_new = self._trapezoidal_step(r, hand)
+        else:
+            q_new, qdot_new = np.empty(N_JOINTS), np.empty(N_JOINTS)
+            _servo_step_kernel(self.q, self.qdot, r, self._phi, q_new, qdot_new)
+        limited = self._limited
+        m = self.model
+        _limit_step_kernel(self.q, q_new, qdot_new, self._max_step, m.v_max, m.q_min, m.q_max, limited)
+        self.q, self.qdot = q_new, qdot_new
+        self._update_kinematics()  # the hand's terms in the acceleration need the new Jacobian
+        self.qddot = self._acceleration(r, hand)
+        self.qddot[limited] = 0.0
+        self.ee_acceleration = self.jacobian @ self.qddot + self._jdot_qdot
+
+    def _acceleration(self, r: NDArray[np.float64], hand: HandCoupling | None) -> NDArray[np.float64]:
+        """Servo acceleration at the current state (end of the period) for the reference ``r``."""
+        wn, zeta = self._wn, self.damping_ratio
+        servo = wn * wn * (r - self.q) - 2.0 * zeta * wn * self.qdot
+        if not (self.compliant and hand is not None):
+            return servo
+        # M qddot = M_s servo + J^T F(qddot): solve for qddot with the hand's inertia on the left
+        J = self.jacobian
+        m_s = self.joint_stiffness_nm_per_rad / (wn * wn)
+        force_without_inertia = self._hand_force_without_inertia(hand)
+        mass = m_s * np.eye(N_JOINTS) + J.T @ hand.inertia @ J
+        qddot: NDArray[np.float64] = np.linalg.solve(mass, m_s * servo + J.T @ force_without_inertia)  # type: ignore[assignment]
+        return qddot
+
+    def _hand_force_without_inertia(self, hand: HandCoupling) -> NDArray[np.float64]:
+        """``-(I Jdot qdot + B v + K x) + f_exo`` at the current state [N]."""
+        x = self.ee_position - hand.rest_position
+        return -(hand.inertia @ self._jdot_qdot + hand.viscosity @ (self.jacobian @ self.qdot)
+                 + hand.stiffness @ x) + hand.exogenous_force
+
+    def _trapezoidal_step(self, r: NDArray[np.float64], hand: HandCoupling
+                          ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Trapezoidal step of ``M qddot + C qdot + k (q - r) = J^T g`` with J, M, C, g frozen."""
+        dt = self.period_s
+        k = self.joint_stiffness_nm_per_rad
+        wn = self._wn
+        m_s = k / (wn * wn)
+        c_s = 2.0 * self.damping_ratio * wn * m_s
+        J = self.jacobian
+        x = self.ee_position - hand.rest_position
+        mass = m_s * np.eye(N_JOINTS) + J.T @ hand.inertia @ J
+        damping = c_s * np.eye(N_JOINTS) + J.T @ hand.viscosity @ J
+        exogenous = J.T @ (hand.exogenous_force - hand.inertia @ self._jdot_qdot - hand.stiffness @ x)
+        qdot = self.qdot
+        # qdot_{k+1}: M (qdot' - qdot) = dt/2 [f(q, qdot) + f(q', qdot')], q' = q + dt/2 (qdot + qdot')
+        lhs = mass + 0.5 * dt * damping + 0.25 * dt * dt * k * np.eye(N_JOINTS)
+        rhs = (mass @ qdot + dt * (k * (r - self.q) + exogenous) - 0.5 * dt * (damping @ qdot)
+               - 0.25 * dt * dt * k * qdot)
+        qdot_new: NDArray[np.float64] = np.linalg.solve(lhs, rhs)  # type: ignore[assignment]
+        return self.q + 0.5 * dt * (qdot + qdot_new), qdot_new
+
+    def measured_positions(self) -> NDArray[np.float64]:
+        """Joint positions as the encoders report them: true positions plus seeded white noise."""
+        if self.position_noise_std_rad == 0.0:
+            return self.q.copy()
+        return self.q + self._rng.normal(0.0, self.position_noise_std_rad, N_JOINTS)
+
+    def external_torque(self, force_n: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Joint torques ``J^T F`` [Nm] (DH convention) of a force [N] on the end effector, base frame."""
+        return self.jacobian.T @ np.asarray(force_n, dtype=np.float64)
+
+    def pose_of(self, q: NDArray[np.float64]) -> NDArray[np.float64]:
+        """4x4 ``T_base_ee`` of DH joints ``q`` (e.g. the measured positions)."""
+        return self._kinematics.pose(q)

@@ -1,0 +1,300 @@
+"""rclpy-free core of the ``sim_bridge`` node: its configuration and one simulated FRI period.
+
+:class:`SimConfig` holds every ROS parameter of the node (field name = parameter name, metadata
+= description); ``config/sim_bridge.yaml`` is generated from it (:func:`config_yaml`) and a test
+checks that they agree. :class:`SimCore` composes the robot (:mod:`.robot`), the FRI session
+(:mod:`.fri`) and the hand (:mod:`.limb`); the node calls :meth:`SimCore.step` once per period.
+
+One period ``k`` (sample time ``t_k = t_0 + k * period_s``)
+-------------------------------------------------------
+1. the FRI session takes the newest command (or none) and the measured joints of ``t_{k-1}``
+   and gives the servo reference;
+2. the robot steps from ``t_{k-1}`` to ``t_k`` (with the hand acting back on a compliant servo);
+3. the hand's force at ``t_k`` from the end-effector position, velocity and acceleration;
+4. the encoders measure ``q(t_k)`` (plus noise); the pose is the FK of the measured joints;
+   the external joint torque is ``J^T F_measured``.
+
+Joint angles in the DH convention (the node converts to KUKA's at the topic boundary). The rest
+position of the hand is set each time the session enters COMMANDING_ACTIVE (the hand relaxes where
+the experiment starts); :attr:`SimCore.ground_truth_version` counts its changes.
+"""
+from __future__ import annotations
+
+import math
+import threading
+from dataclasses import dataclass, field, fields, replace
+from typing import Any, Mapping, NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+from iiwa_ik_node.kinematics import N_JOINTS, RobotModel, dh_from_kuka, iiwa14_model
+
+from .fri import FriConfig, FriSession, SessionState
+from .limb import DEFAULT_LIMB, HumanLimb, LimbForces, LimbImpedance, ground_truth
+from .robot import SUPPORTED_PERIODS_S, HandCoupling, SimulatedRobot
+
+#: A comfortable pose in front of the robot, KUKA convention: flange 0.62 m out, 0.46 m up, pointing down.
+DEFAULT_Q_INITIAL_KUKA = (0.0, 0.6, 0.0, -1.3, 0.0, 1.2, 0.0)
+
+
+def _param(default: Any, description: str) -> Any:
+    """Dataclass field that doubles as a ROS parameter declaration (description)."""
+    return field(default=default, metadata={"description": description})
+
+
+def _flat(matrix: NDArray[np.float64]) -> tuple[float, ...]:
+    return tuple(float(v) for v in np.asarray(matrix).ravel())
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Validated, immutable configuration of the simulator; field names are the ROS parameter names.
+
+    All parameters are read at start (the node does not change them at run time). Lists are
+    tuples here and lists on the parameter server; matrices are 9 values, row-major. Derived:
+    ``model`` (iiwa 14 with the tool length), ``impedance`` (the limb) and ``q_initial_dh``.
+    """
+
+    period_s: float = _param(0.002, "FRI period [s]: 0.001, 0.002, 0.005 or 0.01.")
+    servo_bandwidth_hz: float = _param(20.0, "Natural frequency of the joint position servos [Hz].")
+    servo_damping_ratio: float = _param(0.7, "Damping ratio of the joint position servos.")
+    joint_stiffness_nm_per_rad: float = _param(
+        0.0, "Servo stiffness of every joint [Nm/rad]: 0 = infinitely stiff (the hand cannot move the robot); "
+        "> 0 lets the hand force act back through J^T F.")
+    initial_joint_positions: tuple[float, ...] = _param(
+        DEFAULT_Q_INITIAL_KUKA, "Joint positions at start [rad], KUKA convention, iiwa_joint_1..7.")
+    tool_length_m: float = _param(0.0, "Tool length L_EE along the flange z axis [m] (as the IK node's).")
+    limb_inertia_kg: tuple[float, ...] = _param(_flat(DEFAULT_LIMB.inertia),
+                                                "Hand inertia I [kg], 3x3 row-major, base frame.")
+    limb_viscosity_n_s_per_m: tuple[float, ...] = _param(_flat(DEFAULT_LIMB.viscosity),
+                                                         "Hand viscosity B [N s/m], 3x3 row-major, base frame.")
+    limb_stiffness_n_per_m: tuple[float, ...] = _param(_flat(DEFAULT_LIMB.stiffness),
+                                                       "Hand stiffness K [N/m], 3x3 row-major, base frame.")
+    force_noise_std_n: float = _param(0.5, "White noise on the measured force, std per axis [N].")
+    force_drift_rms_n: float = _param(0.3, "Slow voluntary force drift of the hand, RMS per axis [N].")
+    force_drift_bandwidth_hz: float = _param(0.5, "Cut-off of the voluntary drift (2nd-order low-pass) [Hz].")
+    position_noise_std_rad: float = _param(0.0, "White noise on the measured joint positions, std [rad].")
+    seed: int = _param(0, "Seed of every random stream (drift, force noise, position noise).")
+    command_timeout_periods: int = _param(
+        100, "Periods without a command after which commanding stops (safety stop command_timeout).")
+    start_tolerance_rad: float = _param(
+        0.05, "COMMANDING_WAIT accepts a first command only this close to the measured joints [rad].")
+    max_command_deviation_rad: float = _param(
+        0.2, "A command further than this from the measured joints is a jump: safety stop [rad].")
+    auto_start_commanding: bool = _param(
+        True, "Go to COMMANDING_WAIT by itself when the session is first MONITORING_READY (no service call).")
+    qos_depth: int = _param(10, "History depth of the published topics (reliable, keep-last).")
+    spin_wait_s: float = _param(
+        0.0, "Busy-wait this long before each deadline instead of sleeping [s] (less jitter, more CPU).")
+
+    model: RobotModel = field(init=False, repr=False, compare=False)
+    impedance: LimbImpedance = field(init=False, repr=False, compare=False)
+    q_initial_dh: NDArray[np.float64] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        def finite(name: str, minimum: float = 0.0, strict: bool = False) -> None:
+            value = getattr(self, name)
+            ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) and (
+                value > minimum if strict else value >= minimum)
+            if not ok:
+                raise ValueError(f"{name}={value!r} must be a finite number {'>' if strict else '>='} {minimum}")
+
+        if self.period_s not in SUPPORTED_PERIODS_S:
+            raise ValueError(f"period_s={self.period_s!r} must be one of {SUPPORTED_PERIODS_S}")
+        for name in ("servo_bandwidth_hz", "servo_damping_ratio", "force_drift_bandwidth_hz",
+                     "start_tolerance_rad", "max_command_deviation_rad"):
+            finite(name, strict=True)
+        for name in ("joint_stiffness_nm_per_rad", "tool_length_m", "force_noise_std_n", "force_drift_rms_n",
+                     "position_noise_std_rad", "spin_wait_s"):
+            finite(name)
+        if self.servo_bandwidth_hz >= 0.5 / self.period_s:
+            raise ValueError(f"servo_bandwidth_hz={self.servo_bandwidth_hz!r} must be below the Nyquist "
+                             f"frequency {0.5 / self.period_s:g} Hz")
+        if self.force_drift_bandwidth_hz >= 0.5 / self.period_s:
+            raise ValueError(f"force_drift_bandwidth_hz={self.force_drift_bandwidth_hz!r} must be below "
+                             f"{0.5 / self.period_s:g} Hz")
+        if self.spin_wait_s >= self.period_s:
+            raise ValueError(f"spin_wait_s={self.spin_wait_s!r} must be below period_s={self.period_s!r}")
+        for name in ("seed", "command_timeout_periods", "qos_depth"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool):
+                raise ValueError(f"{name}={value!r} must be an integer")
+        if self.seed < 0:
+            raise ValueError(f"seed={self.seed!r} must be >= 0")
+        if self.command_timeout_periods < 1:
+            raise ValueError(f"command_timeout_periods={self.command_timeout_periods!r} must be >= 1")
+        if not 1 <= self.qos_depth <= 10_000:
+            raise ValueError(f"qos_depth={self.qos_depth!r} must be in [1, 10000]")
+        if not isinstance(self.auto_start_commanding, bool):
+            raise ValueError(f"auto_start_commanding={self.auto_start_commanding!r} must be a bool")
+        model = iiwa14_model(self.tool_length_m)
+        q_initial = np.array(self.initial_joint_positions, dtype=np.float64)
+        if q_initial.shape != (N_JOINTS,) or not model.within_limits(dh_from_kuka(q_initial)):
+            raise ValueError(f"initial_joint_positions={self.initial_joint_positions!r} must be {N_JOINTS} "
+                             "values within the joint limits")
+        try:
+            impedance = LimbImpedance(*(np.array(values, dtype=np.float64) for values in (
+                self.limb_inertia_kg, self.limb_viscosity_n_s_per_m, self.limb_stiffness_n_per_m)))
+        except ValueError as err:
+            raise ValueError(f"limb_*: {err}") from err
+        object.__setattr__(self, "model", model)
+        object.__setattr__(self, "impedance", impedance)
+        object.__setattr__(self, "q_initial_dh", dh_from_kuka(q_initial))
+
+    @classmethod
+    def parameter_fields(cls) -> tuple[Any, ...]:
+        """The dataclass fields that are ROS parameters."""
+        return tuple(f for f in fields(cls) if f.init)
+
+    def replace(self, **changes: Any) -> "SimConfig":
+        """A validated copy with ``changes`` applied."""
+        return replace(self, **changes)
+
+    def fri_config(self) -> FriConfig:
+        return FriConfig(period_s=self.period_s, command_timeout_periods=self.command_timeout_periods,
+                         start_tolerance_rad=self.start_tolerance_rad,
+                         max_command_deviation_rad=self.max_command_deviation_rad, model=self.model)
+
+
+def config_from_parameters(values: Mapping[str, Any]) -> SimConfig:
+    """SimConfig from ROS parameter values by name: integers become floats where floats are expected,
+    sequences tuples of floats; unknown names raise ``ValueError``."""
+    fields_by_name = {f.name: f for f in SimConfig.parameter_fields()}
+    unknown = set(values) - set(fields_by_name)
+    if unknown:
+        raise ValueError(f"unknown parameters {sorted(unknown)}; known: {sorted(fields_by_name)}")
+    coerced: dict[str, Any] = {}
+    for name, value in values.items():
+        default = fields_by_name[name].default
+        if isinstance(default, tuple):
+            try:
+                value = tuple(float(v) for v in value)
+            except (TypeError, ValueError) as err:
+                raise ValueError(f"{name}={value!r} must be a list of numbers") from err
+        elif isinstance(default, float) and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        coerced[name] = value
+    return SimConfig(**coerced)
+
+
+def config_yaml(node_name: str = "sim_bridge") -> str:
+    """The parameter file of the defaults (``config/sim_bridge.yaml``), one comment per parameter."""
+    lines = [
+        "# Parameters of the sim_bridge node (sim_bridge/bridge_node.py); the defaults of SimConfig (sim_core.py).",
+        "# Generated by sim_bridge.sim_core.config_yaml(); tests/test_sim_bridge_node.py checks they agree.",
+        "# Angles in rad, lengths in m, times in s; matrices 3x3 row-major in the base frame iiwa_link_0.",
+        "# Run: sim_bridge --ros-args --params-file sim_bridge/config/sim_bridge.yaml",
+        f"{node_name}:",
+        "  ros__parameters:",
+    ]
+
+    def literal(value: Any) -> str:
+        if isinstance(value, bool):
+            return "true" if value else "false"
+        if isinstance(value, tuple):
+            return "[" + ", ".join(literal(v) for v in value) + "]"
+        if isinstance(value, float):
+            return repr(value)
+        return str(value)
+
+    for f in SimConfig.parameter_fields():
+        lines.append(f"    # {f.metadata['description']}")
+        lines.append(f"    {f.name}: {literal(f.default)}")
+    return "\n".join(lines) + "\n"
+
+
+class SimSample(NamedTuple):
+    """The simulated state at sample ``period_index`` (time ``t_0 + period_index * period_s``), DH joint convention.
+
+    q, qdot : (7,) true joint positions [rad] and velocities [rad/s].
+    q_measured : (7,) joint positions as measured (with noise).
+    tau_external : (7,) ``J^T F_measured`` [Nm].
+    T_base_ee : 4x4 FK of ``q_measured``.
+    ee_position, ee_velocity, ee_acceleration : (3,) true end-effector motion, base frame.
+    forces : hand forces (impedance, true, measured) [N], base frame.
+    """
+
+    period_index: int
+    q: NDArray[np.float64]
+    qdot: NDArray[np.float64]
+    q_measured: NDArray[np.float64]
+    tau_external: NDArray[np.float64]
+    T_base_ee: NDArray[np.float64]
+    ee_position: NDArray[np.float64]
+    ee_velocity: NDArray[np.float64]
+    ee_acceleration: NDArray[np.float64]
+    forces: LimbForces
+
+
+class SimCore:
+    """Robot + FRI session + hand, one :meth:`step` per period.
+
+    Thread safety: :meth:`step` (the cyclic loop) and :meth:`request_commanding` /
+    :meth:`fri_status` / :meth:`ground_truth` (executor: service, diagnostics) take one lock.
+    """
+
+    def __init__(self, config: SimConfig) -> None:
+        self.config = config
+        seeds = np.random.SeedSequence(config.seed).spawn(2)
+        self.robot = SimulatedRobot(config.q_initial_dh, config.period_s, config.servo_bandwidth_hz,
+                                    config.servo_damping_ratio, config.joint_stiffness_nm_per_rad,
+                                    config.position_noise_std_rad, seeds[0], config.model)
+        self.limb = HumanLimb(config.impedance, config.period_s, config.force_noise_std_n, config.force_drift_rms_n,
+                              config.force_drift_bandwidth_hz, seeds[1])
+        self.fri = FriSession(config.fri_config())
+        self.index = 0
+        self.ground_truth_version = 0
+        self._auto_start_pending = config.auto_start_commanding
+        self._hand: HandCoupling | None = None
+        self._q_measured = self.robot.measured_positions()
+        self._lock = threading.Lock()
+        self.fri.open(self._q_measured)
+
+    def step(self, q_command: NDArray[np.float64] | None = None, on_time: bool = True,
+             elapsed_s: float | None = None) -> SimSample:
+        """One period with the newest command (DH, or None); see the module notes for the order."""
+        with self._lock:
+            fri = self.fri
+            was_active = fri.commanding
+            reference = fri.cycle(q_command, self._q_measured, on_time, elapsed_s)
+            if self._auto_start_pending and fri.state is SessionState.MONITORING_READY:
+                self._auto_start_pending = False
+                fri.request_commanding()
+            robot, limb = self.robot, self.limb
+            if fri.commanding and not was_active:
+                rest = robot.ee_position.copy()
+                limb.start(rest)
+                impedance = limb.impedance
+                self._hand = HandCoupling(impedance.inertia, impedance.viscosity, impedance.stiffness, rest,
+                                          limb.drift.copy())
+                self.ground_truth_version += 1
+            hand = self._hand
+            if hand is not None:
+                hand.exogenous_force[:] = limb.drift  # the drift of the previous sample: it is slow
+            robot.step(reference, hand)
+            forces = limb.step(robot.ee_position, robot.ee_velocity, robot.ee_acceleration)
+            q_measured = robot.measured_positions()
+            self._q_measured = q_measured
+            T = robot.T_base_ee if robot.position_noise_std_rad == 0.0 else robot.pose_of(q_measured)
+            self.index += 1
+            return SimSample(self.index, robot.q, robot.qdot, q_measured, robot.external_torque(forces.measured),
+                             T, robot.ee_position, robot.ee_velocity, robot.ee_acceleration, forces)
+
+    def request_commanding(self) -> tuple[bool, str]:
+        """(Re)start commanding (the ``/iiwa/start_commanding`` service)."""
+        with self._lock:
+            return self.fri.request_commanding()
+
+    def fri_status(self) -> tuple[int, str, dict[str, str]]:
+        """``(version, session state name, contract values)`` of the FRI session."""
+        with self._lock:
+            return self.fri.version, self.fri.state.name, self.fri.status()
+
+    def ground_truth(self) -> dict[str, Any]:
+        """The contract's ground-truth dict."""
+        with self._lock:
+            return ground_truth(self.limb, self.config.position_noise_std_rad, self.config.seed, self.config.period_s,
+                                joint_stiffness_nm_per_rad=self.config.joint_stiffness_nm_per_rad,
+                                servo_bandwidth_hz=self.config.servo_bandwidth_hz,
+                                servo_damping_ratio=self.config.servo_damping_ratio)

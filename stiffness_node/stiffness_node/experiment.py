@@ -1,0 +1,341 @@
+"""``stiffness_experiment``: one simulated stiffness trial through the real ROS graph, then its analysis.
+
+Brings up four node processes (``graph.ProcessGraph``), in this order:
+
+1. ``recorder``: records every experiment topic into ``<trial>/`` (rosbag2, MCAP storage);
+2. ``sim_bridge``: the simulated iiwa behind an FRI-like session, with a human arm of known impedance;
+3. ``iiwa_ik``: desired poses to joint commands;
+4. ``perturbation``: starts from the measured hand pose and imposes the band-limited path.
+
+It waits until the recorder records, the robot is ready to be commanded and the IK node reports,
+then starts the perturbation, prints progress every second (elapsed / remaining time, samples
+recorded, IK solve times, FRI state and safety stops), stops the nodes when the perturbation has
+ended (SIGINT: the recorder finalises the bag), and runs the stiffness analysis on the bag.
+
+Why processes and not one process: each node's loop runs at the FRI rate; in one interpreter they
+would share one GIL on a two-core machine (``benchmarks/README.md`` has the measurement).
+
+Layout of a trial directory ``<trial>/``: ``metadata.yaml`` + ``<trial>_0.mcap`` (the bag),
+``parameters.yaml`` (every node's parameters), ``logs/`` (each node's output), ``analysis/``
+(plots and report).
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+import math
+import os
+import shutil
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+from .graph import NodeSpec, ProcessGraph, graph_environment
+
+__all__ = ["TrialOptions", "trial_node_specs", "run_trial", "main"]
+
+RECORDER_STATUS_TOPIC = "/recorder/status"
+FRI_STATE_TOPIC = "/iiwa/fri_state"
+IK_DIAGNOSTICS_TOPIC = "/iiwa_ik/diagnostics"
+PERTURBATION_DIAGNOSTICS_TOPIC = "/perturbation/diagnostics"
+STATUS_TOPICS = (RECORDER_STATUS_TOPIC, FRI_STATE_TOPIC, IK_DIAGNOSTICS_TOPIC, PERTURBATION_DIAGNOSTICS_TOPIC)
+READY_STATES = ("COMMANDING_WAIT", "COMMANDING_ACTIVE")
+
+
+class TrialError(RuntimeError):
+    """The trial could not be run (a node did not start, died, or the robot stopped); the message says why."""
+
+
+@dataclass(frozen=True)
+class TrialOptions:
+    """What one trial does. The node parameters derive from these (``trial_node_specs``)."""
+
+    trial_dir: Path
+    duration_s: float = 45.0
+    rate_hz: float = 500.0
+    seed: int = 0
+    cutoff_hz: float | None = None  # None: the perturbation's default band
+    rms_m: float = 1.5e-3
+    compression: str = "zstd"  # of the bag's chunks: "zstd" or "none"
+    start_timeout_s: float = 60.0
+    analysis: bool = True
+    domain_id: int | None = None
+    node_overrides: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.duration_s) and self.duration_s > 0):
+            raise ValueError(f"duration_s={self.duration_s} must be > 0")
+        if self.rate_hz not in (100.0, 200.0, 500.0, 1000.0):
+            raise ValueError(f"rate_hz={self.rate_hz} must be an FRI rate: 1000, 500, 200 or 100 Hz")
+        if not (math.isfinite(self.rms_m) and 0 < self.rms_m <= 0.01):
+            raise ValueError(f"rms_m={self.rms_m} must be within (0, 0.01] m")
+        if self.cutoff_hz is not None and not 0 < self.cutoff_hz < self.rate_hz / 2:
+            raise ValueError(f"cutoff_hz={self.cutoff_hz} must be within (0, rate_hz / 2)")
+
+    @property
+    def period_s(self) -> float:
+        return 1.0 / self.rate_hz
+
+
+def trial_node_specs(options: TrialOptions) -> list[NodeSpec]:
+    """The four nodes of a trial, in start order, with their parameters."""
+    perturbation = {
+        "sample_rate_hz": options.rate_hz,
+        "duration_s": options.duration_s,
+        "rms_m": options.rms_m,
+        "seed": options.seed,
+        "nominal_source": "measured",
+    }
+    if options.cutoff_hz is not None:
+        perturbation["cutoff_hz"] = options.cutoff_hz
+    parameters: dict[str, dict[str, Any]] = {
+        "recorder": {"output_path": str(options.trial_dir), "compression": options.compression},
+        "sim_bridge": {"period_s": options.period_s, "seed": options.seed},
+        "iiwa_ik": {"command_period_s": options.period_s, "qos_reliability": "reliable", "qos_depth": 10},
+        "perturbation": perturbation,
+    }
+    for name, values in options.node_overrides.items():
+        if name not in parameters:
+            raise ValueError(f"override for unknown node {name!r}; nodes: {sorted(parameters)}")
+        parameters[name].update(values)
+    return [NodeSpec(executable=name, node_name=name, parameters=values) for name, values in parameters.items()]
+
+
+# ------------------------------------------------------------------------------------------ monitor
+class TrialMonitor:
+    """Listens (in the runner's process) to what the nodes report at 1-10 Hz: FRI state, IK
+    diagnostics, recorder counts. Low-rate topics only, so an executor is cheap here."""
+
+    def __init__(self, domain_id: int | None) -> None:
+        import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
+        from rclpy.context import Context
+        from rclpy.executors import SingleThreadedExecutor
+
+        from iiwa_ik_node import ros_io
+
+        self._rclpy = rclpy
+        self.context = Context()
+        init_args = {} if domain_id is None else {"domain_id": domain_id}
+        rclpy.init(context=self.context, args=["--ros-args", "--disable-external-lib-logs"], **init_args)
+        self.node = rclpy.create_node("stiffness_experiment", context=self.context)
+        self.latest: dict[str, dict[str, str]] = {}
+        self.fri_states_seen: set[str] = set()
+        self.lock = threading.Lock()
+        for topic in STATUS_TOPICS:
+            self.node.create_subscription(DiagnosticArray, topic,
+                                          lambda msg, topic=topic: self._on_status(topic, msg),
+                                          ros_io.DIAGNOSTICS_QOS)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self._thread = threading.Thread(target=self._spin, name="trial-monitor", daemon=True)
+        self._thread.start()
+
+    def _spin(self) -> None:
+        try:
+            while self.context.ok():
+                self.executor.spin_once(timeout_sec=0.1)
+        except Exception:  # noqa: BLE001 - the context shut down under the spin
+            pass
+
+    def _on_status(self, topic: str, msg: Any) -> None:
+        if not msg.status:
+            return
+        status = msg.status[0]
+        values = {kv.key: kv.value for kv in status.values}
+        values["_message"] = status.message
+        values["_level"] = str(int.from_bytes(status.level, "little") if isinstance(status.level, bytes)
+                               else status.level)
+        with self.lock:
+            self.latest[topic] = values
+            if topic == FRI_STATE_TOPIC:
+                self.fri_states_seen.add(values.get("session_state", status.message))
+
+    def get(self, topic: str) -> dict[str, str]:
+        with self.lock:
+            return dict(self.latest.get(topic, {}))
+
+    def wait_for(self, condition: Callable[[], bool], timeout_s: float, check: Callable[[], None]) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if condition():
+                return True
+            check()
+            time.sleep(0.05)
+        return condition()
+
+    def close(self) -> None:
+        self.context.try_shutdown()
+        self._thread.join(timeout=2.0)
+        try:
+            self.node.destroy_node()
+        except Exception:  # noqa: BLE001 - already gone with the context
+            pass
+
+
+def progress_line(monitor: TrialMonitor) -> str:
+    """One line of progress from the nodes' latest reports."""
+    recorder, fri, ik, perturbation = (monitor.get(t) for t in STATUS_TOPICS)
+    phase = perturbation.get("phase", "starting")
+    if "elapsed_s" in perturbation:
+        parts = [f"{phase} {float(perturbation['elapsed_s']):5.1f} s, remaining {float(perturbation['remaining_s']):5.1f} s"]
+    else:
+        parts = [phase]
+    parts.append(f"recorded {recorder.get('messages', '?')} messages ({recorder.get('/iiwa/ee_wrench', '?')} force samples)")
+    if "solve_time_median_s" in ik:
+        parts.append(f"IK median {float(ik['solve_time_median_s']) * 1e6:.0f} us p99 "
+                     f"{float(ik['solve_time_p99_s']) * 1e6:.0f} us, failures {ik.get('solve_failures', '0')}, "
+                     f"rejected {ik.get('inputs_rejected', '0')}")
+    parts.append(f"FRI {fri.get('session_state', '?')}, safety stops {fri.get('safety_stops', '?')}")
+    if fri.get("last_stop_reason"):
+        parts.append(f"last stop: {fri['last_stop_reason']}")
+    return " | ".join(parts)
+
+
+# ------------------------------------------------------------------------------------------ trial
+@dataclass
+class TrialResult:
+    trial_dir: Path
+    node_exit_codes: dict[str, int]
+    safety_stops: int
+    analysis_dir: Path | None
+    report_path: Path | None
+
+
+def run_trial(options: TrialOptions, log: Callable[[str], None] = print) -> TrialResult:
+    """Run one trial end to end; raises TrialError (with the failing node's log tail) if it cannot."""
+    trial_dir = Path(options.trial_dir)
+    if trial_dir.exists():
+        raise TrialError(f"{trial_dir} exists already; choose a new trial name (nothing was overwritten)")
+    trial_dir.parent.mkdir(parents=True, exist_ok=True)
+    # The recorder creates the bag directory itself; logs and parameters wait beside it until then.
+    staging = Path(tempfile.mkdtemp(prefix=f".{trial_dir.name}.", dir=trial_dir.parent))
+    env = graph_environment(domain_id=options.domain_id)
+    domain_id = int(env["ROS_DOMAIN_ID"]) if "ROS_DOMAIN_ID" in env else None
+    specs = trial_node_specs(options)
+    graph = ProcessGraph(specs, staging, env)
+    monitor = TrialMonitor(domain_id)
+    codes: dict[str, int] = {}
+    try:
+        def check_alive(allowed: tuple[str, ...] = ()) -> None:
+            for name, code in graph.exited().items():
+                if name not in allowed:
+                    raise TrialError(f"{name} exited with code {code} during the trial; its log:\n"
+                                     f"{graph.processes[name].log_tail()}")
+
+        log(f"trial {trial_dir}: {options.duration_s:g} s at {options.rate_hz:g} Hz, seed {options.seed}")
+        for name in ("recorder", "sim_bridge", "iiwa_ik"):
+            graph.start(name)
+        ready = {
+            "recorder records the robot": lambda: int(monitor.get(RECORDER_STATUS_TOPIC).get("/iiwa/ee_pose", "0")) > 0,
+            "robot ready for commands": lambda: monitor.get(FRI_STATE_TOPIC).get("session_state") in READY_STATES,
+            "IK node up": lambda: bool(monitor.get(IK_DIAGNOSTICS_TOPIC)),
+        }
+        for what, condition in ready.items():
+            if not monitor.wait_for(condition, options.start_timeout_s, check_alive):
+                raise TrialError(f"timed out after {options.start_timeout_s:g} s waiting until: {what}")
+        log("graph up: " + ", ".join(f"{p.name} (pid {p.pid})" for p in graph.processes.values()))
+
+        perturbation = graph.start("perturbation")
+        started = time.monotonic()
+        next_report = started + 1.0
+        deadline = started + options.duration_s + options.start_timeout_s
+        while perturbation.returncode() is None:
+            check_alive()
+            if time.monotonic() > deadline:
+                raise TrialError("the perturbation did not end in time; its log:\n" + perturbation.log_tail())
+            if time.monotonic() >= next_report:
+                log(progress_line(monitor))
+                next_report += 1.0
+            time.sleep(0.05)
+        if perturbation.returncode() != 0:
+            raise TrialError(f"perturbation exited with code {perturbation.returncode()}:\n{perturbation.log_tail()}")
+        # read now: once the targets end, the IK node goes quiet and the robot drops out on its timeout
+        safety_stops = int(monitor.get(FRI_STATE_TOPIC).get("safety_stops", "0"))
+        time.sleep(0.3)  # the last samples reach the recorder
+    finally:
+        codes = graph.stop_all()
+        monitor.close()
+        _move_into_trial(staging, trial_dir)
+    if codes.get("recorder") != 0:
+        raise TrialError(f"the recorder exited with code {codes.get('recorder')}; see {trial_dir / 'logs'}")
+    log(f"bag written: {trial_dir} ({_size_mb(trial_dir):.1f} MB); safety stops: {safety_stops}")
+    analysis_dir = report_path = None
+    if options.analysis:
+        analysis_dir = trial_dir / "analysis"
+        report_path = run_analysis(trial_dir, analysis_dir, log)
+    return TrialResult(trial_dir, codes, safety_stops, analysis_dir, report_path)
+
+
+def run_analysis(bag_dir: Path, out_dir: Path, log: Callable[[str], None] = print) -> Path:
+    """The stiffness analysis of a recorded trial; returns the report's path."""
+    from . import analysis_cli
+
+    code = analysis_cli.main([str(bag_dir), "--out", str(out_dir)])
+    if code not in (0, None):
+        raise TrialError(f"the stiffness analysis of {bag_dir} failed (exit code {code})")
+    return out_dir / "report.md"
+
+
+def _move_into_trial(staging: Path, trial_dir: Path) -> None:
+    """Logs and parameters into the trial directory (made by the recorder; made here if it never ran)."""
+    trial_dir.mkdir(parents=True, exist_ok=True)
+    for item in staging.iterdir():
+        shutil.move(str(item), trial_dir / item.name)
+    staging.rmdir()
+
+
+def _size_mb(path: Path) -> float:
+    return sum(f.stat().st_size for f in path.rglob("*") if f.is_file()) / 1e6
+
+
+# ------------------------------------------------------------------------------------------ CLI
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(
+        prog="stiffness_experiment",
+        description="Run a simulated arm-stiffness trial through the ROS graph (sim_bridge, iiwa_ik, "
+                    "perturbation, recorder) and analyse the recorded bag.")
+    parser.add_argument("--duration", type=float, default=45.0, help="perturbation length [s] (default 45, as in the thesis)")
+    parser.add_argument("--rate", type=float, default=500.0, choices=(100.0, 200.0, 500.0, 1000.0),
+                        help="FRI rate of the robot, the IK node and the perturbation [Hz] (default 500)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the perturbation, the arm's noise and drift")
+    parser.add_argument("--cutoff", type=float, default=None, help="perturbation cutoff [Hz] (default: the node's)")
+    parser.add_argument("--rms-mm", type=float, default=1.5, help="perturbation RMS per axis [mm] (default 1.5)")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="trial directory (default bags/trial_<UTC time>); must not exist")
+    parser.add_argument("--compression", choices=("zstd", "none"), default="zstd",
+                        help="compression of the bag's chunks (default zstd: a 45 s trial is about 4 MB)")
+    parser.add_argument("--no-analysis", action="store_true", help="record only")
+    parser.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID of the graph (default: inherited)")
+    return parser.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(sys.argv[1:] if argv is None else argv)
+    trial_dir = args.out or Path("bags") / datetime.datetime.now(datetime.timezone.utc).strftime("trial_%Y%m%d_%H%M%S")
+    try:
+        options = TrialOptions(trial_dir=trial_dir, duration_s=args.duration, rate_hz=args.rate, seed=args.seed,
+                               cutoff_hz=args.cutoff, rms_m=args.rms_mm * 1e-3, compression=args.compression,
+                               analysis=not args.no_analysis, domain_id=args.domain_id)
+    except ValueError as err:
+        print(f"stiffness_experiment: {err}", file=sys.stderr)
+        return 2
+    try:
+        result = run_trial(options, log=lambda line: print(line, flush=True))
+    except TrialError as err:
+        print(f"stiffness_experiment: {err}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("stiffness_experiment: interrupted; the nodes were stopped", file=sys.stderr)
+        return 130
+    if result.report_path is not None:
+        print(f"plots and report: {result.analysis_dir}  (report: {result.report_path})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

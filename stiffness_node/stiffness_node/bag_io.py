@@ -1,0 +1,552 @@
+"""Read a stiffness trial (displacement, force, optional reference, ground truth) from a bag.
+
+Imports no rclpy: it runs offline on any machine with rosbags and mcap.
+
+Inputs
+------
+* a rosbag2 directory (``metadata.yaml`` + ``*.mcap``; our recorder, ``ros2 bag record -s mcap``),
+* a bare ``.mcap`` file (e.g. written with mcap-ros2-support),
+* a rosbag2 directory or ``.mcap`` left behind by a recorder killed with SIGKILL: no
+  ``metadata.yaml``, no summary / footer, possibly cut inside a chunk. Such a file is read
+  sequentially with ``mcap.stream_reader.StreamReader`` up to its last complete chunk (the records
+  of a chunk are only usable once the whole chunk is on disk: it may be compressed). What was
+  recovered is reported in :attr:`DataQuality.recovery`.
+
+Signals
+-------
+Each 3-vector signal comes from the first 3-vector field after the ``std_msgs/Header``:
+``PoseStamped.pose.position``, ``WrenchStamped.wrench.force``, ``Vector3Stamped.vector``,
+``PointStamped.point``. Times are the header stamps (integer ns), not the bag's log times.
+All signals are interpolated linearly onto one uniform grid whose step is the median stamp
+interval of the displacement topic, over the time span that every signal covers.
+
+Decoding
+--------
+For speed, these four types are decoded from the little-endian CDR bytes with numpy (layout:
+4-byte encapsulation header, int32 sec, uint32 nanosec, uint32 frame_id length incl. NUL,
+frame_id bytes, padding to 8 relative to the body, then 3 float64). Messages that do not match
+this layout exactly (big-endian, other sizes) are decoded with the rosbags typestore instead.
+``tests/test_bag_io.py`` checks the fast path against the rosbags deserializer.
+"""
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable, Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+# 3-vector field after the header, per message type (for the deserializer fallback) and the
+# number of bytes the message has after that vector's start (for the fast path's size check).
+VECTOR_FIELDS: dict[str, tuple[tuple[str, ...], int]] = {
+    "geometry_msgs/msg/PoseStamped": (("pose", "position"), 7 * 8),
+    "geometry_msgs/msg/WrenchStamped": (("wrench", "force"), 6 * 8),
+    "geometry_msgs/msg/Vector3Stamped": (("vector",), 3 * 8),
+    "geometry_msgs/msg/PointStamped": (("point",), 3 * 8),
+}
+GROUND_TRUTH_TYPE = "std_msgs/msg/String"
+# An interval longer than this many median intervals counts as a gap.
+GAP_FACTOR = 1.5
+ProgressCallback = Callable[[int, int], None]
+
+
+class BagError(Exception):
+    """A bag cannot give a trial; the message names the file and, where it applies, the topic."""
+
+
+class MissingTopicError(BagError):
+    """A required topic is not in the bag (or has no messages)."""
+
+
+class InsufficientDataError(BagError):
+    """Too few samples for the requested spectral resolution."""
+
+
+class NonMonotonicStampsError(BagError):
+    """Header stamps of a topic do not increase strictly."""
+
+
+class CorruptBagError(BagError):
+    """The file is not a readable bag (not MCAP, bad records, undecodable messages)."""
+
+
+class TruncatedBagError(BagError):
+    """The file ends early and nothing (or, without recovery, not all) could be read."""
+
+
+@dataclass(frozen=True)
+class TrialTopics:
+    """Topic names of a trial. ``reference`` and ``ground_truth`` are optional (None: not read)."""
+
+    displacement: str = "/iiwa/ee_pose"
+    force: str = "/iiwa/ee_wrench"
+    reference: str | None = "/perturbation/offset"
+    ground_truth: str | None = "/sim_bridge/ground_truth"
+
+    def __post_init__(self) -> None:
+        for name in ("displacement", "force", "reference", "ground_truth"):
+            value = getattr(self, name)
+            if value is not None and not (isinstance(value, str) and value.startswith("/")):
+                raise ValueError(f"topic {name}={value!r} must be an absolute topic name")
+
+
+@dataclass(frozen=True)
+class TopicQuality:
+    """Timing of one topic's header stamps."""
+
+    topic: str
+    msgtype: str
+    n_messages: int
+    rate_hz: float          # 1 / median stamp interval
+    duration_s: float
+    jitter_rms_s: float     # RMS of (interval - median interval), gaps excluded
+    jitter_max_s: float     # max |interval - median interval|, gaps excluded
+    n_gaps: int             # intervals > GAP_FACTOR * median
+    longest_gap_s: float
+    missing_fraction: float  # time in gaps beyond one median interval / duration
+
+
+@dataclass(frozen=True)
+class RecoveryInfo:
+    """What a sequential read of files without summary / footer got."""
+
+    files: tuple[str, ...]
+    bytes_total: int
+    bytes_recovered: int     # up to the end of the last complete chunk (or record)
+    complete_chunks: int
+    reason: str              # why reading stopped (e.g. end of file inside a chunk)
+
+
+@dataclass(frozen=True)
+class DataQuality:
+    """How the trial was read and how good its timing is."""
+
+    path: str
+    source: str              # "rosbag2" | "mcap" | "recovered"
+    topics: dict[str, TopicQuality]   # by role: displacement, force, reference
+    sample_rate_hz: float
+    n_samples: int
+    duration_s: float
+    recovered: bool
+    recovery: RecoveryInfo | None
+    notes: tuple[str, ...] = ()
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class Trial:
+    """One trial on a uniform time base.
+
+    ``displacement_m`` is the measured end-effector position minus ``rest_position_m`` (the
+    ground truth's rest position when the bag has one, else the mean position), base frame.
+    ``force_n`` is the measured force of the hand on the robot. ``reference_m`` is the commanded
+    perturbation offset (None when not read).
+    """
+
+    path: str
+    t_s: NDArray[np.float64]            # (N,) from the first common stamp
+    t0_ns: int                          # stamp of t_s[0]
+    sample_rate_hz: float
+    displacement_m: NDArray[np.float64]  # (N, 3)
+    force_n: NDArray[np.float64]         # (N, 3)
+    reference_m: NDArray[np.float64] | None
+    rest_position_m: NDArray[np.float64]
+    ground_truth: dict[str, Any] | None
+    quality: DataQuality
+    topics: TrialTopics = field(default_factory=TrialTopics)
+
+
+@dataclass
+class _TopicData:
+    msgtype: str
+    raw: list[bytes] = field(default_factory=list)
+
+
+# --------------------------------------------------------------------------------------------
+# CDR decoding
+
+
+def decode_vector_stamped(
+    raw: Sequence[bytes | memoryview],
+    msgtype: str,
+    deserialize: Callable[[bytes, str], Any] | None = None,
+) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """Header stamps [ns] (n,) and the 3-vector after the header (n, 3) of CDR messages.
+
+    Fast path: numpy on the little-endian CDR layout (see the module docstring). If any message
+    does not match the layout, all are decoded with ``deserialize(raw, msgtype)`` (a rosbags
+    typestore's ``deserialize_cdr``); without it a ``ValueError`` is raised.
+    """
+    if msgtype not in VECTOR_FIELDS:
+        raise ValueError(f"{msgtype=} has no known 3-vector field; use one of {sorted(VECTOR_FIELDS)}")
+    n = len(raw)
+    if n == 0:
+        return np.zeros(0, np.int64), np.zeros((0, 3))
+    fields_path, tail_bytes = VECTOR_FIELDS[msgtype]
+    lengths = np.fromiter((len(m) for m in raw), dtype=np.int64, count=n)
+    if lengths.min() >= 16:
+        buf = np.frombuffer(b"".join(raw), dtype=np.uint8)
+        starts = np.concatenate(([0], np.cumsum(lengths)[:-1]))
+
+        def gather(offset: NDArray[np.int64] | int, nbytes: int, dtype: str) -> NDArray[Any]:
+            index = (starts + offset)[:, None] + np.arange(nbytes)
+            return np.ascontiguousarray(buf[index]).view(dtype)
+
+        little_endian_cdr = (buf[starts] == 0) & (buf[starts + 1] == 1)
+        string_len = gather(12, 4, "<u4")[:, 0].astype(np.int64)
+        # body offsets are relative to the end of the 4-byte encapsulation header
+        vector_offset = 4 + (12 + string_len + 7) // 8 * 8
+        if little_endian_cdr.all() and (string_len >= 1).all() and (vector_offset + tail_bytes == lengths).all():
+            sec = gather(4, 4, "<i4")[:, 0].astype(np.int64)
+            nanosec = gather(8, 4, "<u4")[:, 0].astype(np.int64)
+            values = gather(vector_offset, 24, "<f8").reshape(n, 3)
+            return sec * 1_000_000_000 + nanosec, values
+    if deserialize is None:
+        raise ValueError(f"{msgtype} messages do not have the expected little-endian CDR layout")
+    stamps = np.empty(n, np.int64)
+    values = np.empty((n, 3))
+    for i, message_bytes in enumerate(raw):
+        msg = deserialize(bytes(message_bytes), msgtype)
+        stamps[i] = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        vec = msg
+        for name in fields_path:
+            vec = getattr(vec, name)
+        values[i] = (vec.x, vec.y, vec.z)
+    return stamps, values
+
+
+# --------------------------------------------------------------------------------------------
+# reading messages
+
+
+def _mcap_file_state(path: Path) -> str:
+    """'complete' (start and end magic), 'truncated' (start magic only) or 'not_mcap'."""
+    size = path.stat().st_size
+    with path.open("rb") as f:
+        head = f.read(len(MCAP_MAGIC))
+        if head != MCAP_MAGIC:
+            return "not_mcap"
+        if size < 2 * len(MCAP_MAGIC):
+            return "truncated"
+        f.seek(-len(MCAP_MAGIC), os.SEEK_END)
+        return "complete" if f.read() == MCAP_MAGIC else "truncated"
+
+
+def _wanted_topics(topics: TrialTopics) -> dict[str, str]:
+    """role -> topic name for the topics to read."""
+    roles = {"displacement": topics.displacement, "force": topics.force,
+             "reference": topics.reference, "ground_truth": topics.ground_truth}
+    return {role: name for role, name in roles.items() if name is not None}
+
+
+def _read_with_anyreader(
+    path: Path, wanted: Iterable[str], progress: ProgressCallback | None,
+) -> tuple[dict[str, _TopicData], set[str], Callable[[bytes, str], Any]]:
+    """Raw messages of the wanted topics via rosbags AnyReader (complete bags)."""
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    wanted = set(wanted)
+    data: dict[str, _TopicData] = {}
+    reader = AnyReader([path], default_typestore=get_typestore(Stores.ROS2_JAZZY))
+    with reader:
+        available = {c.topic for c in reader.connections}
+        connections = [c for c in reader.connections if c.topic in wanted]
+        for c in connections:
+            data.setdefault(c.topic, _TopicData(c.msgtype))
+        total = sum(c.msgcount for c in connections)
+        for i, (connection, _log_time, raw) in enumerate(reader.messages(connections=connections)):
+            data[connection.topic].raw.append(raw)
+            if progress is not None and i % 10_000 == 0:
+                progress(i, total)
+        if progress is not None:
+            progress(total, total)
+        typestore = reader.typestore
+        return data, available, typestore.deserialize_cdr
+
+
+def _read_sequentially(
+    files: Sequence[Path], wanted: Iterable[str], progress: ProgressCallback | None,
+) -> tuple[dict[str, _TopicData], set[str], Callable[[bytes, str], Any], RecoveryInfo]:
+    """Raw messages of the wanted topics by a sequential read up to the last complete chunk."""
+    import struct
+
+    from mcap.exceptions import McapError
+    from mcap.records import Channel, Chunk, Message, Schema
+    from mcap.stream_reader import StreamReader, breakup_chunk
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    wanted = set(wanted)
+    typestore = get_typestore(Stores.ROS2_JAZZY)
+    data: dict[str, _TopicData] = {}
+    available: set[str] = set()
+    bytes_total = sum(f.stat().st_size for f in files)
+    bytes_recovered = 0
+    complete_chunks = 0
+    reasons: list[str] = []
+    for file in files:
+        schemas: dict[int, Schema] = {}
+        channels: dict[int, Channel] = {}
+        with file.open("rb") as f:
+            last_good = 0
+
+            def handle(record: Any) -> None:
+                if isinstance(record, Schema):
+                    schemas[record.id] = record
+                    if (record.encoding == "ros2msg" and record.name not in typestore.fielddefs
+                            and record.data):
+                        typestore.register(get_types_from_msg(record.data.decode(), record.name))
+                elif isinstance(record, Channel):
+                    channels[record.id] = record
+                    available.add(record.topic)
+                elif isinstance(record, Message):
+                    channel = channels.get(record.channel_id)
+                    if channel is not None and channel.topic in wanted:
+                        schema = schemas.get(channel.schema_id)
+                        msgtype = schema.name if schema is not None else ""
+                        data.setdefault(channel.topic, _TopicData(msgtype)).raw.append(record.data)
+
+            try:
+                for record in StreamReader(f, emit_chunks=True, validate_crcs=True).records:
+                    if isinstance(record, Chunk):
+                        for inner in breakup_chunk(record, validate_crc=True):
+                            handle(inner)
+                        complete_chunks += 1
+                    else:
+                        handle(record)
+                    last_good = f.tell()
+                    if progress is not None:
+                        progress(bytes_recovered + last_good, bytes_total)
+                reasons.append(f"{file.name}: read to the end")
+            except (McapError, struct.error, EOFError, ValueError, OSError) as err:
+                # mcap raises EndOfFile (a McapError) when the file ends inside a record; zstd /
+                # lz4 / CRC failures are ValueErrors or their own errors (caught below).
+                reasons.append(f"{file.name}: stopped at byte {last_good} of {file.stat().st_size} "
+                               f"({type(err).__name__}: {err or 'end of file inside a record'})")
+            except Exception as err:  # noqa: BLE001  decompressors raise their own error types
+                reasons.append(f"{file.name}: stopped at byte {last_good} ({type(err).__name__}: {err})")
+            bytes_recovered += last_good
+    recovery = RecoveryInfo(tuple(str(f) for f in files), bytes_total, bytes_recovered,
+                            complete_chunks, "; ".join(reasons))
+    return data, available, typestore.deserialize_cdr, recovery
+
+
+def _read_messages(
+    path: Path, wanted: Iterable[str], *, recover: bool, progress: ProgressCallback | None,
+) -> tuple[dict[str, _TopicData], set[str], Callable[[bytes, str], Any], str, RecoveryInfo | None]:
+    """Dispatch on the kind of input; translate reader errors into :class:`BagError`."""
+    from rosbags.highlevel import AnyReaderError
+
+    if not path.exists():
+        raise BagError(f"{path}: no such file or directory")
+    if path.is_dir():
+        mcap_files = sorted(path.glob("*.mcap"))
+        has_metadata = (path / "metadata.yaml").is_file()
+        if not has_metadata and not mcap_files:
+            raise CorruptBagError(f"{path}: neither metadata.yaml nor any .mcap file: not a rosbag2 bag")
+    else:
+        mcap_files = [path]
+        has_metadata = False
+    states = {f: _mcap_file_state(f) for f in mcap_files}
+    if not_mcap := [f for f, s in states.items() if s == "not_mcap"]:
+        raise CorruptBagError(f"{not_mcap[0]}: not an MCAP file (bad magic bytes)")
+    truncated = [f for f, s in states.items() if s == "truncated"]
+    if truncated or (path.is_dir() and not has_metadata):
+        if truncated and not recover:
+            raise TruncatedBagError(f"{truncated[0]}: file ends early (no MCAP footer); "
+                                    "pass recover=True to read it up to its last complete chunk")
+        data, available, deserialize, recovery = _read_sequentially(mcap_files, wanted, progress)
+        if not available:
+            raise TruncatedBagError(f"{path}: no complete chunk to recover ({recovery.reason})")
+        return data, available, deserialize, "recovered", recovery
+    try:
+        data, available, deserialize = _read_with_anyreader(path, wanted, progress)
+    except (AnyReaderError, OSError, ValueError, KeyError) as err:
+        raise CorruptBagError(f"{path}: cannot read the bag: {err}") from err
+    except Exception as err:  # noqa: BLE001  storage plugins raise their own error types
+        raise CorruptBagError(f"{path}: cannot read the bag ({type(err).__name__}: {err})") from err
+    return data, available, deserialize, ("rosbag2" if path.is_dir() else "mcap"), None
+
+
+# --------------------------------------------------------------------------------------------
+# timing and resampling
+
+
+def stamp_quality(topic: str, msgtype: str, stamps_ns: NDArray[np.int64]) -> TopicQuality:
+    """Rate, jitter and gaps of strictly increasing stamps."""
+    dt = np.diff(stamps_ns).astype(np.float64) * 1e-9
+    median = float(np.median(dt))
+    gaps = dt > GAP_FACTOR * median
+    deviation = dt[~gaps] - median if (~gaps).any() else np.zeros(1)   # jitter: gaps excluded
+    duration = float(stamps_ns[-1] - stamps_ns[0]) * 1e-9
+    return TopicQuality(
+        topic=topic, msgtype=msgtype, n_messages=int(stamps_ns.size), rate_hz=1.0 / median,
+        duration_s=duration, jitter_rms_s=float(np.sqrt(np.mean(deviation**2))),
+        jitter_max_s=float(np.max(np.abs(deviation))), n_gaps=int(gaps.sum()),
+        longest_gap_s=float(dt.max()),
+        missing_fraction=float(np.sum(dt[gaps] - median) / duration) if duration > 0 else 0.0)
+
+
+def _check_stamps(path: Path, topic: str, stamps_ns: NDArray[np.int64]) -> None:
+    if stamps_ns.size < 2:
+        raise InsufficientDataError(f"{path}: topic {topic} has {stamps_ns.size} message(s); need at least 2")
+    bad = np.flatnonzero(np.diff(stamps_ns) <= 0)
+    if bad.size:
+        i = int(bad[0])
+        raise NonMonotonicStampsError(
+            f"{path}: topic {topic}: header stamps not strictly increasing at message {i + 1} "
+            f"({stamps_ns[i]} ns -> {stamps_ns[i + 1]} ns; {bad.size} such step(s))")
+
+
+def _interpolate(t_grid_ns: NDArray[np.int64], stamps_ns: NDArray[np.int64],
+                 values: NDArray[np.float64]) -> NDArray[np.float64]:
+    t = (t_grid_ns - t_grid_ns[0]).astype(np.float64)
+    ts = (stamps_ns - t_grid_ns[0]).astype(np.float64)
+    return np.stack([np.interp(t, ts, column) for column in values.T], axis=1)
+
+
+def _parse_ground_truth(raw: list[bytes], deserialize: Callable[[bytes, str], Any],
+                        msgtype: str) -> tuple[dict[str, Any] | None, list[str]]:
+    notes: list[str] = []
+    if not raw:
+        return None, notes
+    if msgtype != GROUND_TRUTH_TYPE:
+        return None, [f"ground truth topic has type {msgtype}, expected {GROUND_TRUTH_TYPE}: ignored"]
+    texts = [deserialize(bytes(m), msgtype).data for m in raw]
+    try:
+        truths = [json.loads(text) for text in texts]
+    except json.JSONDecodeError as err:
+        return None, [f"ground truth is not JSON ({err}): ignored"]
+    last = truths[-1]
+    limb_keys = ("inertia", "viscosity", "stiffness")
+    if any(t.get(k) != last.get(k) for t in truths for k in limb_keys):
+        notes.append(f"ground truth limb parameters changed during the trial ({len(truths)} messages); "
+                     "the last one is used")
+    return last, notes
+
+
+def read_trial(
+    path: str | os.PathLike[str],
+    *,
+    topics: TrialTopics = TrialTopics(),
+    require_reference: bool = False,
+    min_samples: int = 2,
+    recover: bool = True,
+    progress: ProgressCallback | None = None,
+) -> Trial:
+    """Read a trial from a rosbag2 directory or an ``.mcap`` file.
+
+    Parameters
+    ----------
+    path : bag directory or ``.mcap`` file.
+    topics : topic names; the reference and ground-truth topics are read when present.
+    require_reference : raise :class:`MissingTopicError` when the reference topic is absent.
+    min_samples : fewest samples on the uniform grid the caller can use (e.g. what the requested
+        spectral resolution needs); fewer raise :class:`InsufficientDataError`.
+    recover : read files without footer (recorder killed) up to the last complete chunk; if
+        False they raise :class:`TruncatedBagError`.
+    progress : called as ``progress(done, total)`` while reading (messages, or bytes when recovering).
+
+    Raises
+    ------
+    BagError (one of its subclasses), naming the file and topic.
+    """
+    path = Path(path)
+    wanted = _wanted_topics(topics)
+    data, available, deserialize, source, recovery = _read_messages(
+        path, wanted.values(), recover=recover, progress=progress)
+
+    required = ["displacement", "force"] + (["reference"] if require_reference else [])
+    for role in required:
+        topic = wanted.get(role)
+        if topic is None:
+            raise MissingTopicError(f"{path}: no {role} topic configured")
+        if topic not in data or not data[topic].raw:
+            listing = ", ".join(sorted(available)) or "none"
+            what = "has no messages" if topic in available else "is not in the bag"
+            raise MissingTopicError(f"{path}: {role} topic {topic} {what} (topics: {listing})")
+
+    signal_roles = [r for r in ("displacement", "force", "reference") if r in wanted
+                    and wanted[r] in data and data[wanted[r]].raw]
+    stamps: dict[str, NDArray[np.int64]] = {}
+    values: dict[str, NDArray[np.float64]] = {}
+    quality: dict[str, TopicQuality] = {}
+    for role in signal_roles:
+        topic = wanted[role]
+        topic_data = data[topic]
+        try:
+            stamps[role], values[role] = decode_vector_stamped(topic_data.raw, topic_data.msgtype, deserialize)
+        except ValueError as err:
+            raise CorruptBagError(f"{path}: topic {topic}: {err}") from err
+        except Exception as err:  # noqa: BLE001  rosbags SerdeError and friends
+            raise CorruptBagError(f"{path}: topic {topic}: cannot decode {topic_data.msgtype} "
+                                  f"({type(err).__name__}: {err})") from err
+        _check_stamps(path, topic, stamps[role])
+        if not np.isfinite(values[role]).all():
+            raise CorruptBagError(f"{path}: topic {topic}: non-finite values")
+        quality[role] = stamp_quality(topic, topic_data.msgtype, stamps[role])
+
+    ground_truth, notes = None, []
+    if "ground_truth" in wanted and wanted["ground_truth"] in data:
+        gt_data = data[wanted["ground_truth"]]
+        ground_truth, notes = _parse_ground_truth(gt_data.raw, deserialize, gt_data.msgtype)
+
+    dt_ns = int(round(np.median(np.diff(stamps["displacement"]))))
+    t_start = max(int(s[0]) for s in stamps.values())
+    t_end = min(int(s[-1]) for s in stamps.values())
+    n_samples = (t_end - t_start) // dt_ns + 1 if t_end > t_start else 0
+    rate_hz = 1e9 / dt_ns
+    if n_samples < max(min_samples, 2):
+        raise InsufficientDataError(
+            f"{path}: topics {', '.join(wanted[r] for r in signal_roles)} overlap for {n_samples} "
+            f"samples ({max(t_end - t_start, 0) * 1e-9:.3g} s at {rate_hz:.4g} Hz); "
+            f"the requested resolution needs at least {min_samples} samples "
+            f"({min_samples / rate_hz:.3g} s)")
+    t_grid = t_start + dt_ns * np.arange(n_samples, dtype=np.int64)
+    resampled = {role: _interpolate(t_grid, stamps[role], values[role]) for role in signal_roles}
+
+    rest = None
+    if ground_truth is not None and ground_truth.get("rest_position") is not None:
+        rest = np.asarray(ground_truth["rest_position"], dtype=np.float64)
+        if rest.shape != (3,):
+            notes.append("ground truth rest_position is not a 3-vector: mean position used")
+            rest = None
+    if rest is None:
+        rest = resampled["displacement"].mean(axis=0)
+    for role, q in quality.items():
+        if q.missing_fraction > 0.01:
+            notes.append(f"{q.topic}: {100 * q.missing_fraction:.1f} % of the time is in gaps "
+                         f"(longest {q.longest_gap_s * 1e3:.1f} ms), bridged by linear interpolation")
+    if recovery is not None:
+        notes.append(f"recovered {recovery.bytes_recovered} of {recovery.bytes_total} bytes "
+                     f"({recovery.complete_chunks} complete chunks): {recovery.reason}")
+
+    dq = DataQuality(
+        path=str(path), source=source, topics=quality, sample_rate_hz=rate_hz, n_samples=int(n_samples),
+        duration_s=(n_samples - 1) / rate_hz, recovered=recovery is not None, recovery=recovery,
+        notes=tuple(notes))
+    return Trial(
+        path=str(path), t_s=(t_grid - t_start) * 1e-9, t0_ns=t_start, sample_rate_hz=rate_hz,
+        displacement_m=resampled["displacement"] - rest, force_n=resampled["force"],
+        reference_m=resampled.get("reference"), rest_position_m=rest, ground_truth=ground_truth,
+        quality=dq, topics=topics)
+
+
+def required_samples(nperseg: int, noverlap: int, min_averages: int) -> int:
+    """Samples that give ``min_averages`` Welch segments of ``nperseg`` with ``noverlap``."""
+    if min_averages < 1:
+        raise ValueError(f"{min_averages=} must be >= 1")
+    return nperseg + (min_averages - 1) * (nperseg - noverlap)
+
+
+__all__ = [
+    "BagError", "CorruptBagError", "DataQuality", "InsufficientDataError", "MissingTopicError",
+    "NonMonotonicStampsError", "RecoveryInfo", "TopicQuality", "Trial", "TrialTopics",
+    "TruncatedBagError", "decode_vector_stamped", "read_trial", "required_samples", "stamp_quality",
+]

@@ -12,7 +12,9 @@
    * the node's own loop: ``|interval between wake-ups - period|``, wake-up latency after the
      deadline and cycle time (take + step + publish), from ``/sim_bridge/diagnostics`` (1 s
      windows: the p50 is the median of the windows, the p99 the worst window's, the max the max);
-   * CPU of the node process: (user + system time) / wall time over the window (``/proc``);
+   * CPU of the node process: (user + system time) / wall time over the window (``/proc``), and
+     of its loop thread alone (``loop_cpu_share`` of the diagnostics: median of the windows; the
+     rest is the DDS threads and the executor);
    * lost samples (stamp gaps) and safety stops (there must be none).
 
 Run: ``.venv/bin/python benchmarks/sim_bench.py [--quick] [--duration 10] [--rates 500 1000]``.
@@ -83,8 +85,9 @@ def bench_core(n_steps: int) -> list[tuple[str, float, float]]:
 
 
 # ------------------------------------------------------------------------------------------ node
-def bench_node(rate_hz: float, duration_s: float, spin_wait_s: float, warm_up_s: float = WARM_UP_S
-               ) -> dict[str, str | float]:
+def bench_node(rate_hz: float, duration_s: float, spin_wait_s: float | None = None, realtime_priority: int = 0,
+               warm_up_s: float = WARM_UP_S) -> dict[str, str | float]:
+    """One run of the node at ``rate_hz``; ``spin_wait_s`` None: the node's default."""
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from sensor_msgs.msg import JointState
@@ -94,8 +97,11 @@ def bench_node(rate_hz: float, duration_s: float, spin_wait_s: float, warm_up_s:
 
     period_s = 1.0 / rate_hz
     period_ns = int(round(period_s * 1e9))
-    node = subprocess.Popen([sys.executable, "-m", "sim_bridge.bridge_node", "--ros-args",
-                             "-p", f"period_s:={period_s}", "-p", f"spin_wait_s:={spin_wait_s}"], env=bench_env())
+    parameters = {"period_s": period_s, "realtime_priority": realtime_priority}
+    if spin_wait_s is not None:
+        parameters["spin_wait_s"] = spin_wait_s
+    arguments = [argument for name, value in parameters.items() for argument in ("-p", f"{name}:={value}")]
+    node = subprocess.Popen([sys.executable, "-m", "sim_bridge.bridge_node", "--ros-args", *arguments], env=bench_env())
     context = rclpy.Context()
     rclpy.init(context=context)
     client = rclpy.create_node("sim_bench_client", context=context)
@@ -170,12 +176,15 @@ def bench_node(rate_hz: float, duration_s: float, spin_wait_s: float, warm_up_s:
         peak = max(float(d[f"{name}_max_s"]) for d in windows)
         return f"{p50 * 1e3:.3f} / {p99 * 1e3:.3f} / {peak * 1e3:.3f}"
 
+    loop_cpu = [float(d["loop_cpu_share"]) for d in diagnostics if "loop_cpu_share" in d]
     last = fri_states[-1] if fri_states else {}
     return {
         "rate": f"{rate_hz:g} Hz", "received": f"{len(stamps)} / {expected:.0f}", "lost": lost,
         "arrival": percentiles_ms(arrival_error), "loop": node_stat("period_error"),
         "wake": node_stat("wake_latency"), "cycle": node_stat("cycle_time"), "cpu": f"{100 * cpu:.1f} %",
-        "fri": f"{last.get('session_state', '?')}, stops {last.get('safety_stops', '?')}",
+        "loop_cpu": f"{100 * np.median(loop_cpu):.1f} %" if loop_cpu else "-",
+        "fri": f"{last.get('session_state', '?')}, stops {last.get('safety_stops', '?')}"
+               + (f" ({last['last_stop_reason']})" if last.get("last_stop_reason") else ""),
     }
 
 
@@ -184,7 +193,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="short smoke run (about 15 s)")
     parser.add_argument("--duration", type=float, default=None, help="node measurement window per rate [s]")
     parser.add_argument("--rates", type=float, nargs="+", default=[500.0, 1000.0], help="node rates [Hz]")
-    parser.add_argument("--spin-wait", type=float, default=0.0, help="the node's spin_wait_s parameter [s]")
+    parser.add_argument("--spin-wait", type=float, default=None,
+                        help="the node's spin_wait_s parameter [s] (default: the node's default)")
+    parser.add_argument("--realtime-priority", type=int, default=0,
+                        help="the node's realtime_priority parameter (SCHED_FIFO of its loop; 0: off)")
     parser.add_argument("--core-steps", type=int, default=None, help="steps of the core benchmark")
     args = parser.parse_args(argv)
     os.environ.update(bench_env())  # this process and the node: same domain, discovery on this machine
@@ -195,14 +207,19 @@ def main(argv: list[str] | None = None) -> int:
     print("| case | us / step | simulated s / wall s |\n|---|---|---|")
     for case, us, speed in bench_core(core_steps):
         print(f"| {case} | {us:.1f} | {speed:.0f} |")
-    print(f"\n## sim_bridge node, {duration:g} s per rate, spin_wait_s = {args.spin_wait:g}\n")
-    print("Period errors in ms as p50 / p99 / max; CPU of the node process in % of one core.\n")
+    from sim_bridge.sim_core import SimConfig
+
+    spin_wait_s = SimConfig.spin_wait_s if args.spin_wait is None else args.spin_wait
+    print(f"\n## sim_bridge node, {duration:g} s per rate, spin_wait_s = {spin_wait_s:g}, "
+          f"realtime_priority = {args.realtime_priority}\n")
+    print("Period errors in ms as p50 / p99 / max; CPU in % of one core (loop thread, whole node process).\n")
     print("| rate | received / expected | lost | arrival period error | loop period error | wake latency "
-          "| cycle time | node CPU | FRI at the end |\n|---|---|---|---|---|---|---|---|---|")
+          "| cycle time | loop thread CPU | node CPU | FRI at the end |\n|---|---|---|---|---|---|---|---|---|---|")
     for rate in args.rates:
-        row = bench_node(rate, duration, args.spin_wait, QUICK_WARM_UP_S if args.quick else WARM_UP_S)
+        row = bench_node(rate, duration, spin_wait_s, args.realtime_priority,
+                         QUICK_WARM_UP_S if args.quick else WARM_UP_S)
         print(f"| {row['rate']} | {row['received']} | {row['lost']} | {row['arrival']} | {row['loop']} | {row['wake']} "
-              f"| {row['cycle']} | {row['cpu']} | {row['fri']} |", flush=True)
+              f"| {row['cycle']} | {row['loop_cpu']} | {row['cpu']} | {row['fri']} |", flush=True)
     return 0
 
 

@@ -6,7 +6,9 @@ truth and the service client.
 """
 from __future__ import annotations
 
+import ctypes
 import json
+import os
 import threading
 import time
 from pathlib import Path
@@ -225,6 +227,20 @@ def test_follows_commands_and_a_jump_stops_until_the_service_restarts(make_graph
     assert graph.start_commanding().message.startswith("already commanding")
 
 
+def test_commands_in_any_joint_order_are_followed_and_a_missing_joint_stops(make_graph):
+    """The command reader's fallback path (names not in the node's order), and its errors."""
+    graph = make_graph(period_s=0.005)
+    q = graph.activate() + np.r_[0.002, 0.0, 0.0, -0.002, 0.0, 0.0, 0.001]
+    order = [6, 2, 0, 1, 5, 3, 4]
+    shuffled = JointState(name=[JOINT_NAMES[i] for i in order], position=q[order].tolist())
+    assert graph.wait_until(lambda: graph.command_pub.publish(shuffled)
+                            or np.max(np.abs(graph.measured_kuka() - q)) < 1e-4)
+    assert graph.state() == "COMMANDING_ACTIVE"
+    graph.command_pub.publish(JointState(name=list(JOINT_NAMES[:6]), position=q[:6].tolist()))
+    assert graph.wait_until(lambda: graph.state() == "MONITORING_READY")
+    assert graph.fri_states[-1]["last_stop_reason"] == "non_finite"
+
+
 def test_ground_truth_reaches_a_late_subscriber(make_graph):
     graph = make_graph(period_s=0.01, seed=5, force_noise_std_n=0.2)
     graph.activate()
@@ -250,6 +266,7 @@ def test_initial_pose_and_a_timeout_after_the_commands_stop(make_graph):
     ("period_s", 0.003, "period_s"), ("servo_bandwidth_hz", 600.0, "servo_bandwidth_hz"),
     ("initial_joint_positions", [0.0] * 6, "initial_joint_positions"), ("limb_stiffness_n_per_m", [1.0] * 8, "stiffness"),
     ("qos_depth", 0, "qos_depth"), ("perod_s", 0.002, "unknown parameters"),
+    ("realtime_priority", 100, "realtime_priority"), ("spin_wait_s", 0.002, "spin_wait_s"),
 ])
 def test_invalid_parameters_refuse_to_start(name, value, match):
     ctx = Context()
@@ -264,3 +281,49 @@ def test_invalid_parameters_refuse_to_start(name, value, match):
 def test_main_exits_1_with_the_reason(capsys):
     assert bridge_node.main(["--ros-args", "-p", "period_s:=0.003"]) == 1
     assert "period_s" in capsys.readouterr().err
+
+
+def in_new_thread(function):
+    """``function()``'s result, called in a new thread (timer slack and scheduling are per thread)."""
+    result = []
+    thread = threading.Thread(target=lambda: result.append(function()))
+    thread.start()
+    thread.join()
+    return result[0]
+
+
+@pytest.mark.skipif(not os.uname().sysname == "Linux", reason="prctl is Linux")
+def test_timer_slack_is_set_for_the_calling_thread_only():
+    pr_get_timerslack = 30
+    prctl = ctypes.CDLL(None).prctl
+    before = prctl(pr_get_timerslack, 0, 0, 0, 0)
+    assert in_new_thread(lambda: (bridge_node.set_thread_timer_slack(1), prctl(pr_get_timerslack, 0, 0, 0, 0))) == (
+        True, 1)
+    assert prctl(pr_get_timerslack, 0, 0, 0, 0) == before
+
+
+def test_realtime_priority_applies_to_the_thread_or_says_why_not(monkeypatch):
+    def try_fifo():
+        reason = bridge_node.set_thread_realtime_priority(1)
+        return reason, os.sched_getscheduler(0)
+
+    reason, policy = in_new_thread(try_fifo)
+    if reason:  # not permitted here
+        assert policy != os.SCHED_FIFO
+    else:
+        assert policy == os.SCHED_FIFO
+    assert os.sched_getscheduler(0) != os.SCHED_FIFO  # this thread is unchanged
+
+    def refuse(*args):
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "sched_setscheduler", refuse)
+    assert bridge_node.set_thread_realtime_priority(1).startswith("Operation not permitted (needs CAP_SYS_NICE")
+
+
+def test_a_refused_realtime_priority_leaves_the_loop_running_and_says_so(make_graph, monkeypatch):
+    monkeypatch.setattr(bridge_node, "set_thread_realtime_priority", lambda priority: "refused for the test")
+    graph = make_graph(period_s=0.005, realtime_priority=10)
+    assert graph.wait_until(lambda: len(graph.received[bridge_node.JOINT_STATE_TOPIC]) >= 20)
+    assert graph.sim.loop_scheduling == "SCHED_OTHER (SCHED_FIFO 10 refused: refused for the test)"
+    assert graph.sim.loop_timer_slack == ("1 ns" if os.uname().sysname == "Linux" else "default")

@@ -11,20 +11,29 @@ JSON, transient local: at start and when the rest position is set) and ``/sim_br
 (loop timing, 1 Hz). Service ``/iiwa/start_commanding`` (std_srvs/Trigger) restarts commanding.
 
 Threads: the cyclic loop runs in its own thread, paced on the monotonic clock like FRI itself
-(receive the newest command, step, publish); sleeping until each deadline (optionally a short
-busy-wait before it: ``spin_wait_s``). A late loop runs the missed periods back to back, so every
+(receive the newest command, step, publish); sleeping until ``spin_wait_s`` before each deadline
+and busy-waiting the rest. The loop thread sets its Linux timer slack to 1 ns (the default 50 us
+lets every sleep end up to that late) and, if ``realtime_priority`` > 0, runs SCHED_FIFO. A late
+loop runs the missed periods back to back, so every
 stamp of the grid is published; more than ``MAX_CATCH_UP_PERIODS`` behind, it skips ahead (a gap,
 counted). The loop also sends the 10 Hz / 1 Hz reports (an executor timer's wake-up would hold
 the GIL for about 0.5 ms: jitter of the loop). The executor serves only the service: a 1 kHz
 executor timer alone would cost 43 % of a core here (FEASIBILITY.md, section 8). ``main`` sets
 the GIL switch interval to 0.2 ms so that a service call delays the loop by at most that.
 
+Commands are taken as bytes and their positions read in place (``ros_io.JointStateCdrReader``).
+Publishing: the three per-period messages are serialized once (``ros_io.CdrTemplate``); each
+period writes the numbers and the stamp into those bytes (one compiled call,
+``sim_core.write_topic_values``) and publishes the bytes, which skips rclpy's conversion of a
+Python message to C (the larger part of a publish's CPU here).
+
 No lock-step / simulated-time (``/clock``) mode: the simulator runs in real time only.
 """
 from __future__ import annotations
 
-import array
+import ctypes
 import json
+import os
 import sys
 import threading
 import time
@@ -43,9 +52,9 @@ from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
 from iiwa_ik_node import ros_io
-from iiwa_ik_node.kinematics import BASE_FRAME, JOINT_NAMES, KUKA_JOINT_SIGN, dh_from_kuka, matrix_to_quaternion
+from iiwa_ik_node.kinematics import BASE_FRAME, JOINT_NAMES, dh_from_kuka
 
-from .sim_core import SimConfig, SimCore, SimSample, config_from_parameters
+from .sim_core import SimConfig, SimCore, SimSample, compile_kernels, config_from_parameters, write_topic_values
 
 COMMAND_TOPIC = "/iiwa/joint_command"
 JOINT_STATE_TOPIC = "/joint_states"
@@ -63,10 +72,43 @@ WARN_THROTTLE_S = 1.0
 GROUND_TRUTH_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
                               durability=DurabilityPolicy.TRANSIENT_LOCAL)
 _TIMING_WINDOW = 1 << 14  # samples of loop timing kept for the diagnostics (16 s at 1 kHz)
+#: prctl option of linux/prctl.h; the slack is per thread.
+PR_SET_TIMERSLACK = 29
+LOOP_TIMER_SLACK_NS = 1
+
+
+def set_thread_timer_slack(slack_ns: int) -> bool:
+    """Set the calling thread's timer slack [ns] (Linux); False where that is not possible.
+
+    Linux may end a sleep up to the slack late (50 us by default) to batch wake-ups; a cyclic
+    loop wants its deadline."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        prctl = ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):
+        return False
+    return prctl(ctypes.c_int(PR_SET_TIMERSLACK), ctypes.c_ulong(slack_ns), ctypes.c_ulong(0), ctypes.c_ulong(0),
+                 ctypes.c_ulong(0)) == 0
+
+
+def set_thread_realtime_priority(priority: int) -> str:
+    """Run the calling thread SCHED_FIFO at ``priority`` (1-99); '' on success, else why not.
+
+    On Linux ``sched_setscheduler(0, ...)`` applies to the calling thread only."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except AttributeError:
+        return "SCHED_FIFO is not available on this platform"
+    except OSError as err:
+        return f"{err.strerror} (needs CAP_SYS_NICE or an rtprio limit)"
+    return ""
 
 
 class LoopTiming:
-    """Ring buffers of the loop's wake-up times and cycle times [ns] (written by the loop thread only)."""
+    """Ring buffers of the loop's wake-up times and cycle times [ns], and the loop thread's CPU.
+
+    Used by the loop thread only (the CPU clock is that of the calling thread)."""
 
     def __init__(self) -> None:
         self.wake_ns = np.zeros(_TIMING_WINDOW, dtype=np.int64)
@@ -76,6 +118,12 @@ class LoopTiming:
         self.late_periods = 0
         self.skipped_periods = 0
         self._reported = 0
+        self._cpu_mark = (0, 0)
+        self.mark_cpu()
+
+    def mark_cpu(self) -> None:
+        """Start the CPU window of the next summary (call it where the loop starts)."""
+        self._cpu_mark = (time.thread_time_ns(), time.monotonic_ns())
 
     def add(self, deadline_ns: int, wake_ns: int, cycle_ns: int) -> None:
         index = self.count % _TIMING_WINDOW
@@ -86,12 +134,16 @@ class LoopTiming:
 
     def summary_and_reset(self, period_ns: int) -> dict[str, float | int]:
         """Period error (|interval between wake-ups - period|), wake latency and cycle time [s]
-        (p50 / p99 / max) since the previous call, and cumulative late / skipped periods."""
+        (p50 / p99 / max) and the loop thread's CPU (share of one core, busy-wait included) since
+        the previous call, and cumulative late / skipped periods."""
         count = self.count
         n = min(count - self._reported, _TIMING_WINDOW - 1)
         self._reported = count
+        (cpu_ns, wall_ns), previous = (time.thread_time_ns(), time.monotonic_ns()), self._cpu_mark
+        self._cpu_mark = (cpu_ns, wall_ns)
         values: dict[str, float | int] = {"periods": count, "late_periods": self.late_periods,
-                                          "skipped_periods": self.skipped_periods}
+                                          "skipped_periods": self.skipped_periods,
+                                          "loop_cpu_share": (cpu_ns - previous[0]) / max(1, wall_ns - previous[1])}
         if n < 2:
             return values
         index = np.arange(count - n, count) % _TIMING_WINDOW
@@ -136,13 +188,16 @@ class SimBridgeNode(Node):
             except InvalidParameterTypeException as err:
                 raise ValueError(f"{f.name}: {err}") from err
         config = config_from_parameters({f.name: self.get_parameter(f.name).value for f in SimConfig.parameter_fields()})
+        compile_kernels(config)  # here, not in the first periods of the loop
         self._core = SimCore(config)
         self._period_ns = int(round(config.period_s * 1e9))
         self.timing = LoopTiming()
 
         qos = ros_io.realtime_qos("reliable", config.qos_depth)
+        # taken as bytes, positions read in place: a third of the CPU of taking a JointState message
         self._command_sub = self.create_subscription(JointState, COMMAND_TOPIC, _unused, ros_io.REALTIME_QOS,
-                                                     callback_group=ros_io.DirectTakeCallbackGroup())
+                                                     callback_group=ros_io.DirectTakeCallbackGroup(), raw=True)
+        self._command_reader = ros_io.JointStateCdrReader(JOINT_NAMES)
         self._joint_state_pub = self.create_publisher(JointState, JOINT_STATE_TOPIC, qos)
         self._pose_pub = self.create_publisher(PoseStamped, EE_POSE_TOPIC, qos)
         self._wrench_pub = self.create_publisher(WrenchStamped, EE_WRENCH_TOPIC, qos)
@@ -155,16 +210,22 @@ class SimBridgeNode(Node):
         self._fri_state_every = max(1, round(1.0 / (FRI_STATE_RATE_HZ * config.period_s)))
         self._diagnostics_every = max(1, round(1.0 / (DIAGNOSTICS_RATE_HZ * config.period_s)))
 
-        # messages reused every period (rclpy message construction costs more than filling them)
-        self._joint_state = JointState(name=list(JOINT_NAMES))
-        self._pose = PoseStamped()
-        self._pose.header.frame_id = BASE_FRAME
-        self._wrench = WrenchStamped()
-        self._wrench.header.frame_id = BASE_FRAME
+        # the per-period messages, serialized once; each period rewrites their numbers and stamps
+        pose, wrench = PoseStamped(), WrenchStamped()
+        pose.header.frame_id = wrench.header.frame_id = BASE_FRAME
+        joint_state_cdr = ros_io.joint_state_template(JOINT_NAMES)
+        pose_cdr, wrench_cdr = ros_io.CdrTemplate(pose), ros_io.CdrTemplate(wrench)
+        self._sample_streams = ((joint_state_cdr, self._joint_state_pub), (pose_cdr, self._pose_pub),
+                                (wrench_cdr, self._wrench_pub))
+        self._sample_views = (joint_state_cdr.view("position"), joint_state_cdr.view("velocity"),
+                              joint_state_cdr.view("effort"), pose_cdr.view("pose"), wrench_cdr.view("wrench.force"))
         self._published_fri_version = -1
         self._published_truth_version = -1
         self._publish_ground_truth()
 
+        #: how the loop thread runs (set by it; in the diagnostics)
+        self.loop_scheduling = "SCHED_OTHER"
+        self.loop_timer_slack = "default"
         self._stop = threading.Event()
         self._loop_thread = threading.Thread(target=self._run_loop, name=f"{node_name}_fri_loop", daemon=True)
         self._loop_thread.start()
@@ -186,6 +247,20 @@ class SimBridgeNode(Node):
 
     # ------------------------------------------------------------------ cyclic loop (own thread)
     def _run_loop(self) -> None:
+        # both are per thread: set them in the loop thread itself
+        if set_thread_timer_slack(LOOP_TIMER_SLACK_NS):
+            self.loop_timer_slack = f"{LOOP_TIMER_SLACK_NS} ns"
+        else:
+            self.get_logger().info("cannot set the timer slack of the loop thread: sleeps may end up to 50 us late")
+        priority = self.config.realtime_priority
+        if priority:
+            refused = set_thread_realtime_priority(priority)
+            if refused:
+                self.loop_scheduling = f"SCHED_OTHER (SCHED_FIFO {priority} refused: {refused})"
+                self.get_logger().warning(f"realtime_priority {priority}: {refused}; the loop runs with normal "
+                                          "scheduling")
+            else:
+                self.loop_scheduling = f"SCHED_FIFO {priority}"
         try:
             self._loop()
         except Exception as err:  # noqa: BLE001 - report why the robot stopped, unless shutting down
@@ -196,6 +271,7 @@ class SimBridgeNode(Node):
         period_ns = self._period_ns
         spin_ns = int(self.config.spin_wait_s * 1e9)
         timing = self.timing
+        timing.mark_cpu()
         t0_mono_ns = time.monotonic_ns()
         t0_stamp_ns = self.get_clock().now().nanoseconds
         last_applied_ns = t0_mono_ns
@@ -239,29 +315,17 @@ class SimBridgeNode(Node):
         if taken is None:
             return None
         try:
-            return dh_from_kuka(ros_io.joint_positions(taken[0], JOINT_NAMES))
+            return dh_from_kuka(self._command_reader.positions(taken[0]))
         except ValueError as err:
             self.get_logger().warning(f"malformed joint command: {err}", throttle_duration_sec=WARN_THROTTLE_S)
             return np.full(len(JOINT_NAMES), np.nan)
 
     def _publish_sample(self, sample: SimSample, stamp_ns: int) -> None:
-        sec, nanosec = divmod(stamp_ns, 1_000_000_000)
-        joint_state, pose, wrench = self._joint_state, self._pose, self._wrench
-        for header in (joint_state.header, pose.header, wrench.header):
-            header.stamp.sec = sec
-            header.stamp.nanosec = nanosec
-        joint_state.position = array.array("d", (sample.q_measured * KUKA_JOINT_SIGN).tobytes())
-        joint_state.velocity = array.array("d", (sample.qdot * KUKA_JOINT_SIGN).tobytes())
-        joint_state.effort = array.array("d", (sample.tau_external * KUKA_JOINT_SIGN).tobytes())
-        T = sample.T_base_ee
-        position, orientation = pose.pose.position, pose.pose.orientation
-        position.x, position.y, position.z = T[0, 3].item(), T[1, 3].item(), T[2, 3].item()
-        orientation.x, orientation.y, orientation.z, orientation.w = matrix_to_quaternion(T[:3, :3]).tolist()
-        force = wrench.wrench.force
-        force.x, force.y, force.z = sample.forces.measured.tolist()
-        self._joint_state_pub.publish(joint_state)
-        self._pose_pub.publish(pose)
-        self._wrench_pub.publish(wrench)
+        """/joint_states, /iiwa/ee_pose and /iiwa/ee_wrench of ``sample``, all stamped ``stamp_ns``."""
+        write_topic_values(sample, *self._sample_views)
+        for template, publisher in self._sample_streams:
+            template.set_stamp(stamp_ns)
+            publisher.publish(template.to_bytes())
 
     # ------------------------------------------------------------------ reports (loop thread, 10 Hz / 1 Hz / on change)
     def _publish_fri_state(self, stamp_ns: int) -> None:
@@ -277,7 +341,8 @@ class SimBridgeNode(Node):
 
     def _publish_diagnostics(self) -> None:
         values = self.timing.summary_and_reset(self._period_ns)
-        values.update(self._core.fri.counters)
+        values.update(self._core.fri.counters, loop_scheduling=self.loop_scheduling,
+                      loop_timer_slack=self.loop_timer_slack)
         self._diagnostics_pub.publish(ros_io.diagnostic_array(
             self.get_clock().now().nanoseconds, f"{self.get_name()}: FRI loop", "iiwa14_sim", "OK", "running", values))
 

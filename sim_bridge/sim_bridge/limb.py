@@ -28,6 +28,7 @@ from numpy.typing import ArrayLike, NDArray
 CONVENTION = "F_hand_on_robot = -(I a + B v + K x), x = ee position - rest position, base frame"
 #: Random numbers are drawn in blocks of this many samples (one call per block, not per period).
 _NOISE_BLOCK = 1024
+_ZERO3 = np.zeros(3)  # stands in for a vector that is absent (no rest position, no noise)
 
 
 @numba.njit(cache=True)
@@ -38,6 +39,25 @@ def _force_kernel(inertia, viscosity, stiffness, x, v, a, out):
         for c in range(3):
             total += inertia[r, c] * a[c] + viscosity[r, c] * v[c] + stiffness[r, c] * x[c]
         out[r] = -total
+
+
+@numba.njit(cache=True)
+def _limb_forces_kernel(inertia, viscosity, stiffness, engaged, rest_position, position, velocity, acceleration,
+                        drift, noise, noise_std, forces):
+    """One sample of :class:`LimbForces` into ``forces`` (3, 3), rows impedance, true, measured.
+
+    The impedance force is zero until the hand is ``engaged`` (a rest position is set);
+    ``noise`` (3,) standard normal samples are scaled by ``noise_std``."""
+    x = np.empty(3)
+    for r in range(3):
+        x[r] = position[r] - rest_position[r]
+    if engaged:
+        _force_kernel(inertia, viscosity, stiffness, x, velocity, acceleration, forces[0])
+    else:
+        forces[0, :] = 0.0
+    for r in range(3):
+        forces[1, r] = forces[0, r] + drift[r]
+        forces[2, r] = forces[1, r] + noise[r] * noise_std
 
 
 def _matrix3(name: str, values: ArrayLike) -> NDArray[np.float64]:
@@ -194,16 +214,15 @@ class HumanLimb:
     def step(self, position: ArrayLike, velocity: ArrayLike, acceleration: ArrayLike) -> LimbForces:
         """Forces at one sample for the end-effector position [m], velocity [m/s], acceleration [m/s^2]."""
         drift = self._next_drift()
-        if self.rest_position is None:
-            impedance = np.zeros(3)
-        else:
-            impedance = np.empty(3)
-            z = self.impedance
-            _force_kernel(z.inertia, z.viscosity, z.stiffness, np.asarray(position, dtype=np.float64) - self.rest_position,
-                          np.asarray(velocity, dtype=np.float64), np.asarray(acceleration, dtype=np.float64), impedance)
-        true = impedance + drift
-        measured = true + self._noise.next() * self.force_noise_std_n if self.force_noise_std_n else true.copy()
-        return LimbForces(impedance, true, measured)
+        # without sensor noise no sample is drawn (as before the kernel: the same streams)
+        noise = self._noise.next() if self.force_noise_std_n else _ZERO3
+        rest = self.rest_position
+        z = self.impedance
+        forces = np.empty((3, 3))  # new arrays every sample: callers may keep them
+        _limb_forces_kernel(z.inertia, z.viscosity, z.stiffness, rest is not None, _ZERO3 if rest is None else rest,
+                            np.asarray(position, dtype=np.float64), np.asarray(velocity, dtype=np.float64),
+                            np.asarray(acceleration, dtype=np.float64), drift, noise, self.force_noise_std_n, forces)
+        return LimbForces(*forces)
 
 
 def ground_truth(limb: HumanLimb, position_noise_std_rad: float, seed: int, period_s: float,

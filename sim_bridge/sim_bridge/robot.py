@@ -32,7 +32,11 @@ velocity ``v = J qdot``; acceleration ``a = J qddot + Jdot qdot``, where ``qddot
 acceleration at the end of the period (from the dynamics above, not a finite difference) and
 ``Jdot qdot = d^2/ds^2 p(q + s qdot)`` at s = 0, a central second difference of the FK along
 ``qdot`` (accurate to about 1e-6 relative). The FK and Jacobian are the project's compiled
-kernels (``iiwa_ik_node.kinematics``), about 1.5 us per call.
+kernels (``iiwa_ik_node.kinematics``). A period of the stiff servo is two compiled calls (servo
+step with limits and acceleration; end-effector motion): at 1 kHz every numpy call costs about
+1 us of the loop's budget, so the per-period path avoids them (the compliant servo keeps numpy).
+
+Every step makes new state arrays (``q``, ``qdot``, ``T_base_ee``, ...): a caller may keep them.
 
 Joint angles here are in the DH convention of ``iiwa_ik_node.kinematics``; the node converts
 to KUKA's at the topic boundary.
@@ -74,19 +78,55 @@ class HandCoupling:
     exogenous_force: NDArray[np.float64]
 
 
+#: Rows of the (4, 3) end-effector motion array that :class:`EndEffectorKinematics` fills.
+EE_POSITION, EE_VELOCITY, EE_ACCELERATION, EE_JDOT_QDOT = range(4)
+
+
+@numba.njit(cache=True)
+def _ee_motion_kernel(q, qdot, qddot, a, cos_alpha, sin_alpha, d, frames, jacobian6, T, jacobian, motion):
+    """FK ``T`` (4, 4), linear Jacobian (3, 7) and ``motion`` (4, 3) of frame 7 at ``(q, qdot, qddot)``.
+
+    ``motion`` rows: position, velocity ``J qdot``, acceleration ``J qddot + Jdot qdot``,
+    ``Jdot qdot`` (the second difference of the FK along ``qdot``). ``frames`` (8, 4, 4) and
+    ``jacobian6`` (6, 7) are scratch."""
+    _frames_kernel(q, a, cos_alpha, sin_alpha, d, frames)
+    _geometric_jacobian_kernel(frames, jacobian6)
+    T[:, :] = frames[N_JOINTS]
+    jacobian[:, :] = jacobian6[:3]
+    speed_squared = 0.0
+    for i in range(q.shape[0]):
+        speed_squared += qdot[i] * qdot[i]
+    speed = math.sqrt(speed_squared)
+    for r in range(3):
+        motion[EE_POSITION, r] = T[r, 3]
+        motion[EE_JDOT_QDOT, r] = 0.0
+    if speed >= 1e-12:
+        q_step = qdot * (_JDOT_STEP_RAD / speed)
+        _frames_kernel(q + q_step, a, cos_alpha, sin_alpha, d, frames)
+        for r in range(3):
+            motion[EE_JDOT_QDOT, r] = frames[N_JOINTS, r, 3] - 2.0 * T[r, 3]
+        _frames_kernel(q - q_step, a, cos_alpha, sin_alpha, d, frames)
+        for r in range(3):
+            curvature = (motion[EE_JDOT_QDOT, r] + frames[N_JOINTS, r, 3]) / _JDOT_STEP_RAD ** 2
+            motion[EE_JDOT_QDOT, r] = curvature * speed ** 2
+    for r in range(3):
+        velocity = 0.0
+        acceleration = motion[EE_JDOT_QDOT, r]
+        for i in range(q.shape[0]):
+            velocity += jacobian[r, i] * qdot[i]
+            acceleration += jacobian[r, i] * qddot[i]
+        motion[EE_VELOCITY, r] = velocity
+        motion[EE_ACCELERATION, r] = acceleration
+
+
 class EndEffectorKinematics:
-    """FK, 3x7 linear Jacobian and ``Jdot qdot`` of frame 7 with preallocated buffers (one thread)."""
+    """FK, 3x7 linear Jacobian, ``Jdot qdot`` and end-effector motion of frame 7 (scratch buffers: one thread)."""
 
     def __init__(self, model: RobotModel = IIWA14) -> None:
         self._model = model
         self._frames = np.empty((N_JOINTS + 1, 4, 4))
-        self._jacobian = np.empty((6, N_JOINTS))
+        self._jacobian6 = np.empty((6, N_JOINTS))
         self._q = np.empty(N_JOINTS)
-
-    def _position(self, q: NDArray[np.float64]) -> NDArray[np.float64]:
-        m = self._model
-        _frames_kernel(q, m.a, m.cos_alpha, m.sin_alpha, m.d, self._frames)
-        return self._frames[N_JOINTS, :3, 3].copy()
 
     def pose(self, q: NDArray[np.float64]) -> NDArray[np.float64]:
         """4x4 ``T_base_ee`` for DH joints ``q``."""
@@ -95,22 +135,25 @@ class EndEffectorKinematics:
         _frames_kernel(self._q, m.a, m.cos_alpha, m.sin_alpha, m.d, self._frames)
         return self._frames[N_JOINTS].copy()
 
+    def motion(self, q: NDArray[np.float64], qdot: NDArray[np.float64], qddot: NDArray[np.float64]
+               ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """New arrays ``(T_base_ee (4, 4), J_linear (3, 7), motion (4, 3))`` at ``(q, qdot, qddot)``.
+
+        ``motion`` rows (:data:`EE_POSITION`, ...): position [m], velocity [m/s], acceleration
+        [m/s^2] of the end effector, and ``Jdot qdot`` [m/s^2], base frame. One compiled call.
+        """
+        m = self._model
+        T, jacobian, motion = np.empty((4, 4)), np.empty((3, N_JOINTS)), np.empty((4, 3))
+        _ee_motion_kernel(q, qdot, qddot, m.a, m.cos_alpha, m.sin_alpha, m.d, self._frames, self._jacobian6,
+                          T, jacobian, motion)
+        return T, jacobian, motion
+
     def evaluate(self, q: NDArray[np.float64], qdot: NDArray[np.float64]
                  ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
         """``(T_base_ee (4, 4), J_linear (3, 7), Jdot qdot (3,))`` at ``(q, qdot)``."""
-        m = self._model
-        self._q[:] = q
-        _frames_kernel(self._q, m.a, m.cos_alpha, m.sin_alpha, m.d, self._frames)
-        _geometric_jacobian_kernel(self._frames, self._jacobian)
-        T = self._frames[N_JOINTS].copy()
-        jacobian = self._jacobian[:3].copy()
-        speed = math.sqrt(float(qdot @ qdot))
-        if speed < 1e-12:
-            return T, jacobian, np.zeros(3)
-        step = qdot * (_JDOT_STEP_RAD / speed)
-        p = T[:3, 3]
-        curvature = (self._position(self._q + step) - 2.0 * p + self._position(self._q - step)) / _JDOT_STEP_RAD ** 2
-        return T, jacobian, curvature * speed ** 2
+        q, qdot = (np.ascontiguousarray(v, dtype=np.float64) for v in (q, qdot))
+        T, jacobian, motion = self.motion(q, qdot, np.zeros(N_JOINTS))
+        return T, jacobian, motion[EE_JDOT_QDOT]
 
 
 @numba.njit(cache=True)
@@ -144,6 +187,18 @@ def _servo_step_kernel(q, qdot, r, phi, q_new, qdot_new):
         error = q[i] - r[i]
         q_new[i] = r[i] + phi[0, 0] * error + phi[0, 1] * qdot[i]
         qdot_new[i] = phi[1, 0] * error + phi[1, 1] * qdot[i]
+
+
+@numba.njit(cache=True)
+def _stiff_step_kernel(q, qdot, r, phi, wn, zeta, max_step, v_max, q_min, q_max, limited, state):
+    """One period of the stiff servo into ``state`` (3, 7) = new q, qdot, qddot: the exact step,
+    the limits, and the servo acceleration at the end of the period (zero where limited)."""
+    q_new, qdot_new, qddot_new = state[0], state[1], state[2]
+    _servo_step_kernel(q, qdot, r, phi, q_new, qdot_new)
+    _limit_step_kernel(q, q_new, qdot_new, max_step, v_max, q_min, q_max, limited)
+    for i in range(q.shape[0]):
+        # the same expression as SimulatedRobot._acceleration, in the same order (same rounding)
+        qddot_new[i] = 0.0 if limited[i] else wn * wn * (r[i] - q_new[i]) - 2.0 * zeta * wn * qdot_new[i]
 
 
 def servo_transition(bandwidth_hz: float, damping_ratio: float, period_s: float) -> NDArray[np.float64]:
@@ -209,25 +264,26 @@ class SimulatedRobot:
         return self.joint_stiffness_nm_per_rad > 0.0
 
     def _update_kinematics(self) -> None:
-        self.T_base_ee, self.jacobian, jdot_qdot = self._kinematics.evaluate(self.q, self.qdot)
-        self.ee_position = self.T_base_ee[:3, 3].copy()
-        self.ee_velocity = self.jacobian @ self.qdot
-        self.ee_acceleration = self.jacobian @ self.qddot + jdot_qdot
-        self._jdot_qdot = jdot_qdot
+        """End-effector pose, Jacobian and motion of the current ``q``, ``qdot``, ``qddot`` (new arrays)."""
+        self.T_base_ee, self.jacobian, motion = self._kinematics.motion(self.q, self.qdot, self.qddot)
+        self.ee_position, self.ee_velocity, self.ee_acceleration, self._jdot_qdot = motion
 
     def step(self, q_reference: NDArray[np.float64], hand: HandCoupling | None = None) -> None:
         """Advance one period toward ``q_reference`` (DH, rad), held over the period.
 
         ``hand`` acts only on a compliant servo (ignored by a stiff one).
         """
-        r = np.asarray(q_reference, dtype=np.float64)
-        if self.compliant and hand is not None:
-            q_new, qdot_new = self._trapezoidal_step(r, hand)
-        else:
-            q_new, qdot_new = np.empty(N_JOINTS), np.empty(N_JOINTS)
-            _servo_step_kernel(self.q, self.qdot, r, self._phi, q_new, qdot_new)
+        r = np.ascontiguousarray(q_reference, dtype=np.float64)
         limited = self._limited
         m = self.model
+        if not (self.compliant and hand is not None):
+            state = np.empty((3, N_JOINTS))
+            _stiff_step_kernel(self.q, self.qdot, r, self._phi, self._wn, self.damping_ratio, self._max_step,
+                               m.v_max, m.q_min, m.q_max, limited, state)
+            self.q, self.qdot, self.qddot = state
+            self._update_kinematics()
+            return
+        q_new, qdot_new = self._trapezoidal_step(r, hand)
         _limit_step_kernel(self.q, q_new, qdot_new, self._max_step, m.v_max, m.q_min, m.q_max, limited)
         self.q, self.qdot = q_new, qdot_new
         self._update_kinematics()  # the hand's terms in the acceleration need the new Jacobian

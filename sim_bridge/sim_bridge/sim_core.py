@@ -14,7 +14,8 @@ One period ``k`` (sample time ``t_k = t_0 + k * period_s``)
 4. the encoders measure ``q(t_k)`` (plus noise); the pose is the FK of the measured joints;
    the external joint torque is ``J^T F_measured``.
 
-Joint angles in the DH convention (the node converts to KUKA's at the topic boundary). The rest
+Joint angles in the DH convention (the node converts to KUKA's at the topic boundary, with
+:func:`write_topic_values`, straight into the serialized messages). The rest
 position of the hand is set each time the session enters COMMANDING_ACTIVE (the hand relaxes where
 the experiment starts); :attr:`SimCore.ground_truth_version` counts its changes.
 """
@@ -25,10 +26,11 @@ import threading
 from dataclasses import dataclass, field, fields, replace
 from typing import Any, Mapping, NamedTuple
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from iiwa_ik_node.kinematics import N_JOINTS, RobotModel, dh_from_kuka, iiwa14_model
+from iiwa_ik_node.kinematics import KUKA_JOINT_SIGN, N_JOINTS, RobotModel, dh_from_kuka, iiwa14_model
 
 from .fri import FriConfig, FriSession, SessionState
 from .limb import DEFAULT_LIMB, HumanLimb, LimbForces, LimbImpedance, ground_truth
@@ -86,7 +88,11 @@ class SimConfig:
         True, "Go to COMMANDING_WAIT by itself when the session is first MONITORING_READY (no service call).")
     qos_depth: int = _param(10, "History depth of the published topics (reliable, keep-last).")
     spin_wait_s: float = _param(
-        0.0, "Busy-wait this long before each deadline instead of sleeping [s] (less jitter, more CPU).")
+        5e-5, "Busy-wait this long before each deadline instead of sleeping [s] (less jitter, more CPU: at 1 kHz "
+        "0.05 ms costs about 4 % of a core, 0.1 ms about 8 %).")
+    realtime_priority: int = _param(
+        0, "SCHED_FIFO priority (1-99) of the cyclic loop thread; 0 = normal scheduling. Needs CAP_SYS_NICE or "
+        "an rtprio limit; if refused, the node warns and runs with normal scheduling.")
 
     model: RobotModel = field(init=False, repr=False, compare=False)
     impedance: LimbImpedance = field(init=False, repr=False, compare=False)
@@ -116,7 +122,7 @@ class SimConfig:
                              f"{0.5 / self.period_s:g} Hz")
         if self.spin_wait_s >= self.period_s:
             raise ValueError(f"spin_wait_s={self.spin_wait_s!r} must be below period_s={self.period_s!r}")
-        for name in ("seed", "command_timeout_periods", "qos_depth"):
+        for name in ("seed", "command_timeout_periods", "qos_depth", "realtime_priority"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool):
                 raise ValueError(f"{name}={value!r} must be an integer")
@@ -126,6 +132,8 @@ class SimConfig:
             raise ValueError(f"command_timeout_periods={self.command_timeout_periods!r} must be >= 1")
         if not 1 <= self.qos_depth <= 10_000:
             raise ValueError(f"qos_depth={self.qos_depth!r} must be in [1, 10000]")
+        if not 0 <= self.realtime_priority <= 99:
+            raise ValueError(f"realtime_priority={self.realtime_priority!r} must be in [0, 99] (0: normal scheduling)")
         if not isinstance(self.auto_start_commanding, bool):
             raise ValueError(f"auto_start_commanding={self.auto_start_commanding!r} must be a bool")
         model = iiwa14_model(self.tool_length_m)
@@ -195,7 +203,10 @@ def config_yaml(node_name: str = "sim_bridge") -> str:
         if isinstance(value, tuple):
             return "[" + ", ".join(literal(v) for v in value) + "]"
         if isinstance(value, float):
-            return repr(value)
+            text = repr(value)
+            # YAML 1.1 (PyYAML) reads an exponent without a decimal point ("5e-05") as a string
+            mantissa, e, exponent = text.partition("e")
+            return f"{mantissa}.0e{exponent}" if e and "." not in mantissa else text
         return str(value)
 
     for f in SimConfig.parameter_fields():
@@ -225,6 +236,50 @@ class SimSample(NamedTuple):
     ee_velocity: NDArray[np.float64]
     ee_acceleration: NDArray[np.float64]
     forces: LimbForces
+
+
+@numba.njit(cache=True)
+def _topic_values_kernel(sign, q_measured, qdot, tau_external, T, force, position, velocity, effort, pose, wrench_force):
+    """The body of :func:`write_topic_values`; the quaternion as ``kinematics.matrix_to_quaternion``."""
+    for i in range(q_measured.shape[0]):
+        position[i] = q_measured[i] * sign[i]
+        velocity[i] = qdot[i] * sign[i]
+        effort[i] = tau_external[i] * sign[i]
+    for r in range(3):
+        pose[r] = T[r, 3]
+        wrench_force[r] = force[r]
+    # Shepperd's method, branching on the largest diagonal term (never the root of a small number)
+    trace = T[0, 0] + T[1, 1] + T[2, 2]
+    if trace > max(T[0, 0], T[1, 1], T[2, 2]):
+        s = 2.0 * math.sqrt(1.0 + trace)
+        x, y, z, w = (T[2, 1] - T[1, 2]) / s, (T[0, 2] - T[2, 0]) / s, (T[1, 0] - T[0, 1]) / s, 0.25 * s
+    elif T[0, 0] >= T[1, 1] and T[0, 0] >= T[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + T[0, 0] - T[1, 1] - T[2, 2])
+        x, y, z, w = 0.25 * s, (T[0, 1] + T[1, 0]) / s, (T[0, 2] + T[2, 0]) / s, (T[2, 1] - T[1, 2]) / s
+    elif T[1, 1] >= T[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + T[1, 1] - T[0, 0] - T[2, 2])
+        x, y, z, w = (T[0, 1] + T[1, 0]) / s, 0.25 * s, (T[1, 2] + T[2, 1]) / s, (T[0, 2] - T[2, 0]) / s
+    else:
+        s = 2.0 * math.sqrt(1.0 + T[2, 2] - T[0, 0] - T[1, 1])
+        x, y, z, w = (T[0, 2] + T[2, 0]) / s, (T[1, 2] + T[2, 1]) / s, 0.25 * s, (T[1, 0] - T[0, 1]) / s
+    norm = math.sqrt(x * x + y * y + z * z + w * w)
+    if w < 0.0:
+        norm = -norm  # the hemisphere w >= 0
+    pose[3], pose[4], pose[5], pose[6] = x / norm, y / norm, z / norm, w / norm
+
+
+def write_topic_values(sample: SimSample, joint_position: NDArray[np.float64], joint_velocity: NDArray[np.float64],
+                       joint_effort: NDArray[np.float64], pose: NDArray[np.float64],
+                       force: NDArray[np.float64]) -> None:
+    """Write what the node publishes of ``sample`` into the given arrays (e.g. views of serialized messages).
+
+    ``joint_position``, ``joint_velocity``, ``joint_effort`` (7,): measured positions, velocities and
+    external torques ``J^T F_measured`` in KUKA's joint convention; ``pose`` (7,): position and
+    quaternion (x, y, z, w; w >= 0) of ``T_base_ee``; ``force`` (3,): the measured hand force,
+    base frame. One compiled call.
+    """
+    _topic_values_kernel(KUKA_JOINT_SIGN, sample.q_measured, sample.qdot, sample.tau_external, sample.T_base_ee,
+                         sample.forces.measured, joint_position, joint_velocity, joint_effort, pose, force)
 
 
 class SimCore:
@@ -298,3 +353,17 @@ class SimCore:
                                 joint_stiffness_nm_per_rad=self.config.joint_stiffness_nm_per_rad,
                                 servo_bandwidth_hz=self.config.servo_bandwidth_hz,
                                 servo_damping_ratio=self.config.servo_damping_ratio)
+
+
+def compile_kernels(config: SimConfig) -> None:
+    """Run every compiled kernel of a period once, on a scratch core of ``config``.
+
+    numba compiles a kernel (or loads it from its cache: milliseconds) at its first call; done
+    before the cyclic loop starts, the first periods are not late for it.
+    """
+    scratch = SimCore(config)
+    sample = scratch.step(None)
+    scratch.fri.check_command(sample.q_measured, sample.q_measured, config.period_s)
+    scratch.limb.start(sample.ee_position)
+    scratch.limb.step(sample.ee_position, sample.ee_velocity, sample.ee_acceleration)
+    write_topic_values(sample, *(np.empty(n) for n in (N_JOINTS, N_JOINTS, N_JOINTS, 7, 3)))

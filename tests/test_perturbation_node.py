@@ -118,10 +118,11 @@ def test_publishes_nominal_plus_offset_at_its_rate_then_ends(graph_factory):
     assert len(g.targets) == len(g.offsets)
     np.testing.assert_array_equal(stamps(g.targets), stamps(g.offsets))
     assert {m.header.frame_id for m in g.targets + g.offsets} == {"iiwa_link_0"}
-    # the rate: 1.4 s of ticks at 500 Hz (a late tick is skipped, not caught up)
+    # the rate: 1.4 s of ticks at 500 Hz, stamped with their scheduled times (late ticks caught up)
     ticks = schedule.total_s * RATE_HZ
     assert 0.95 * ticks <= len(g.targets) <= ticks + 1
-    assert np.median(np.diff(stamps(g.targets))) == pytest.approx(1e9 / RATE_HZ, rel=0.05)
+    periods = np.diff(stamps(g.targets))
+    assert np.all(periods % round(1e9 / RATE_HZ) == 0) and np.mean(periods == round(1e9 / RATE_HZ)) > 0.99
     # target = nominal + offset, nominal orientation
     nominal = np.array(NOMINAL["nominal_position"])
     np.testing.assert_allclose(positions(g.targets) - nominal, vectors(g.offsets), atol=1e-12)

@@ -22,3 +22,4 @@ def test_quick_benchmark_prints_both_tables():
         assert received >= 0.8 * expected, row
         assert cells[-1] == "COMMANDING_ACTIVE, stops 0", row
         assert float(cells[-2].rstrip(" %")) > 0.0, row  # CPU was measured
+        assert float(cells[-3].rstrip(" %")) > 0.0, row  # the loop thread's CPU was reported

@@ -5,7 +5,7 @@
 perturbation:
   ros__parameters:
     # Low-pass cutoff of the perturbation [Hz] (brick wall; the thesis example used 5).
-    cutoff_hz: 15.0
+    cutoff_hz: 10.0
     # Sample (and publish) rate of the perturbation [Hz]; the FRI rate.
     sample_rate_hz: 500.0
     # RMS displacement per perturbed axis over the full-amplitude part [m] (used when peak_m is 0).

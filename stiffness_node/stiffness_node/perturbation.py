@@ -23,13 +23,14 @@ largest ``|offset|`` is ``peak_m`` (``rms_m`` is then not used).
 Reproducibility: axis ``i`` (x, y, z) draws from child ``i`` of ``numpy.random.SeedSequence(seed)``,
 so the axes are independent streams and disabling one axis does not change the others.
 
-Default cutoff, 15 Hz (the thesis's example used 5 Hz at 50 Hz; ``cutoff_hz=5`` remains
+Default cutoff, 10 Hz (the thesis's example used 5 Hz at 50 Hz; ``cutoff_hz=5`` remains
 available): for the fit of H(f) = I s^2 + B s + K the band must reach well past where inertia
-takes over, |K| = (2 pi f)^2 |I|, about 2-2.8 Hz for K = 150-300 N/m and I ~ 1 kg. At 15 Hz the
-inertial term is ~30-50 x the elastic one, and 1.5 mm RMS flat to 15 Hz asks for about
-82 mm/s RMS velocity and 6 m/s^2 RMS acceleration (x_rms 2 pi f_c / sqrt 3 and
-x_rms (2 pi)^2 f_c^2 / sqrt 5), which the arm's joint velocity limits allow; 20 Hz would nearly
-double the acceleration for little identification gain.
+takes over, |K| = (2 pi f)^2 |I|, about 2-2.8 Hz for K = 150-300 N/m and I ~ 1 kg; at 10 Hz the
+inertial term is ~13-25 x the elastic one. The ceiling is the robot: 1.5 mm RMS flat to f_c asks
+for x_rms 2 pi f_c / sqrt 3 of velocity per axis, and at the experiment's pose (sim_bridge's
+initial joints) the joint speeds q' = J^+ x' of the 45 s signal reach, at their maximum,
+0.67 x the iiwa 14's velocity limit (joint 4) at 10 Hz but 1.17 x at 15 Hz: a 15 Hz, 1.5 mm
+perturbation is not something the arm can follow (measured with the default seed).
 """
 from __future__ import annotations
 
@@ -48,7 +49,7 @@ __all__ = ["AXES", "PerturbationSpec", "perturbation_signal", "fade_envelope", "
            "PerturbationSchedule", "DEFAULT_CUTOFF_HZ", "NominalSource", "EndAction", "PerturbationNodeConfig"]
 
 AXES = ("x", "y", "z")
-DEFAULT_CUTOFF_HZ = 15.0
+DEFAULT_CUTOFF_HZ = 10.0
 # Bins in the band: fewer and the "band-limited white noise" is a handful of sines.
 MIN_BAND_BINS = 10
 

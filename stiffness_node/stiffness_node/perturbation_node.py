@@ -2,7 +2,7 @@
 
 Publishes ``/teleop/ee_target`` (geometry_msgs/PoseStamped: nominal pose + offset, nominal
 orientation) and ``/perturbation/offset`` (geometry_msgs/Vector3Stamped: the offset alone [m], base
-frame) with the same stamp (node clock at publishing), both reliable keep-last ``qos_depth``; and
+frame) with the same stamp (the sample's scheduled time on the node clock), both reliable keep-last ``qos_depth``; and
 ``/perturbation/diagnostics`` (diagnostic_msgs/DiagnosticArray: phase, elapsed and remaining time,
 samples published and skipped) at ``diagnostics_rate_hz``. With ``nominal_source='measured'`` it
 first takes the nominal pose from the first ``/iiwa/ee_pose`` (geometry_msgs/PoseStamped).
@@ -14,9 +14,10 @@ nominal pose, the ``duration_s`` perturbation, ``hold_s`` of the nominal pose; t
 are published on every tick of every phase (offset zero outside the perturbation).
 
 Threads: a cyclic loop thread, paced on the monotonic clock at ``sample_rate_hz``, publishes; it
-never waits on the executor. A late tick publishes the sample due at that time (the signal keeps
-its timing; the missed samples are counted as skipped). The executor serves only parameters and
-the diagnostics timer.
+never waits on the executor. Tick k is stamped with its scheduled time, start + k / sample_rate_hz,
+so the offsets are exactly uniform in time; a loop that wakes late publishes the ticks it owes back
+to back, and only beyond ``MAX_CATCH_UP_TICKS`` it skips ahead (the skipped samples are counted).
+The executor serves only parameters and the diagnostics timer.
 """
 from __future__ import annotations
 
@@ -42,6 +43,8 @@ OFFSET_TOPIC = "/perturbation/offset"
 MEASURED_POSE_TOPIC = "/iiwa/ee_pose"
 DIAGNOSTICS_TOPIC = "/perturbation/diagnostics"
 WARN_THROTTLE_S = 1.0
+#: a loop more ticks late than this (20 ms at 500 Hz) skips ahead instead of catching up
+MAX_CATCH_UP_TICKS = 10
 
 
 def vector3_stamped(vector: np.ndarray, frame_id: str, stamp_ns: int) -> Vector3Stamped:
@@ -185,24 +188,33 @@ class PerturbationNode(Node):
         return None
 
     def _publish_loop(self, T_nominal: np.ndarray) -> None:
+        """Publish tick k at ``start + k * period`` with that time as its stamp (node clock).
+
+        The stamps are the samples' scheduled times, so the recorded offset is exactly uniform
+        whatever the scheduler does. A loop that wakes late publishes the ticks it owes back to back
+        (the IK node solves only the newest); more than ``MAX_CATCH_UP_TICKS`` late, it skips to the
+        tick due now and counts the skipped perturbation samples.
+        """
         config, schedule = self._config, self._schedule
-        frame_id, clock = config.frame_id, self.get_clock()
+        frame_id = config.frame_id
         hold_forever = config.end_action == EndAction.HOLD.value
+        period_ns = schedule.tick_ns(0)
         T = T_nominal.copy()
         start_ns = time.monotonic_ns()
-        tick_ns = 0
-        last_index = -1
+        start_stamp_ns = self.get_clock().now().nanoseconds
+        tick = 0
         while not self._stop.is_set():
-            elapsed_ns = time.monotonic_ns() - start_ns
-            self.max_lateness_s = max(self.max_lateness_s, (elapsed_ns - tick_ns) * 1e-9)
-            self._elapsed_ns = elapsed_ns
-            phase, index = schedule.at(elapsed_ns)
+            behind_ticks = (time.monotonic_ns() - start_ns) // period_ns - tick
+            if behind_ticks > MAX_CATCH_UP_TICKS:
+                tick += behind_ticks
+                self.samples_skipped += self._perturbation_samples_between(tick - behind_ticks, tick)
+            due_ns = tick * period_ns
+            self.max_lateness_s = max(self.max_lateness_s, (time.monotonic_ns() - start_ns - due_ns) * 1e-9)
+            self._elapsed_ns = due_ns
+            phase, index = schedule.at(due_ns)
             if index >= 0:
-                self.samples_skipped += index - last_index - 1
-                last_index = index
                 self.samples_published += 1
-            elif phase in (Phase.HOLDING, Phase.DONE) and not self.perturbation_done.is_set():
-                self.samples_skipped += len(schedule) - 1 - last_index
+            elif phase in (Phase.HOLDING, Phase.DONE):
                 self.perturbation_done.set()
             if phase is Phase.DONE and not hold_forever:
                 self.phase = phase
@@ -210,11 +222,16 @@ class PerturbationNode(Node):
             self.phase = Phase.HOLDING if phase is Phase.DONE else phase
             offset = schedule.offset(index)
             T[:3, 3] = T_nominal[:3, 3] + offset
-            stamp_ns = clock.now().nanoseconds
+            stamp_ns = start_stamp_ns + due_ns
             self._target_pub.publish(ros_io.pose_stamped(T, frame_id, stamp_ns))
             self._offset_pub.publish(vector3_stamped(offset, frame_id, stamp_ns))
-            tick_ns = schedule.tick_ns(time.monotonic_ns() - start_ns)
-            self._stop.wait(max(0.0, (start_ns + tick_ns - time.monotonic_ns()) * 1e-9))
+            tick += 1
+            self._stop.wait(max(0.0, (start_ns + tick * period_ns - time.monotonic_ns()) * 1e-9))
+
+    def _perturbation_samples_between(self, first_tick: int, end_tick: int) -> int:
+        """How many perturbation samples (not pre-roll / hold ticks) the ticks [first, end) hold."""
+        period_ns = self._schedule.tick_ns(0)
+        return sum(self._schedule.at(k * period_ns)[1] >= 0 for k in range(first_tick, end_tick))
 
     # ------------------------------------------------------------------ diagnostics (executor)
     def _publish_diagnostics(self) -> None:

@@ -14,10 +14,23 @@ Q_HOME = np.array([0.0, -0.6, 0.0, 1.3, 0.0, -1.2, 0.0])  # DH (the sim's defaul
 STEP_RAD = 0.005  # small enough that no joint reaches its velocity limit
 
 
+def servo_system(bandwidth_hz: float, damping_ratio: float) -> tuple[list[float], list[float]]:
+    wn = 2 * np.pi * bandwidth_hz
+    return [wn ** 2], [1.0, 2 * damping_ratio * wn, wn ** 2]
+
+
 def analytic_step(bandwidth_hz: float, damping_ratio: float, t: np.ndarray) -> np.ndarray:
     """Unit step response of wn^2 / (s^2 + 2 zeta wn s + wn^2) (scipy, the independent oracle)."""
-    wn = 2 * np.pi * bandwidth_hz
-    _, y = scipy.signal.step(([wn ** 2], [1.0, 2 * damping_ratio * wn, wn ** 2]), T=t)
+    _, y = scipy.signal.step(servo_system(bandwidth_hz, damping_ratio), T=t)
+    return y
+
+
+def analytic_commanded_step(bandwidth_hz: float, damping_ratio: float, t: np.ndarray) -> np.ndarray:
+    """Response to a unit step command at the first sample, the reference ramping over the first
+    period (the robot's first-order hold): scipy's lsim with linearly interpolated input."""
+    command = np.ones_like(t)
+    command[0] = 0.0
+    _, y, _ = scipy.signal.lsim(servo_system(bandwidth_hz, damping_ratio), command, t, interp=True)
     return y
 
 
@@ -37,8 +50,21 @@ def test_step_response_equals_the_analytic_second_order_response(period_s, bandw
     n = int(round(0.6 / period_s))
     step = STEP_RAD * np.linspace(-1.0, 1.0, 7)  # each joint its own amplitude and sign
     response = simulate_step(robot, step, n)
-    y = analytic_step(bandwidth_hz, damping_ratio, np.arange(n + 1) * period_s)
+    y = analytic_commanded_step(bandwidth_hz, damping_ratio, np.arange(n + 1) * period_s)
     np.testing.assert_allclose(response, np.outer(y, step), atol=1e-9 * STEP_RAD, rtol=0)
+
+
+def test_the_reference_ramps_so_the_acceleration_is_continuous_at_the_samples():
+    """With a new command every period, the servo acceleration at the end of a period equals the
+    one at the start of the next (no jump of wn^2 * command step), unlike a held reference."""
+    robot = SimulatedRobot(Q_HOME, 0.002, 20.0, 0.7)
+    commands = Q_HOME + 0.01 * np.sin(2 * np.pi * 5.0 * 0.002 * np.arange(200))[:, None] * np.linspace(-1, 1, 7)
+    wn, zeta = 2 * np.pi * 20.0, 0.7
+    for command in commands:
+        before = robot.qddot.copy()  # end of the previous period
+        start_of_this_period = wn ** 2 * (robot.reference - robot.q) - 2 * zeta * wn * robot.qdot
+        np.testing.assert_allclose(start_of_this_period, before, atol=1e-9)
+        robot.step(command)
 
 
 def test_overshoot_and_rise_time_of_the_sampled_response():
@@ -145,7 +171,7 @@ def test_compliant_servo_without_a_hand_force_has_the_same_response():
     for _ in range(300):
         robot.step(q0 + STEP_RAD, hand)
         response.append(robot.q - q0)
-    y = analytic_step(20.0, 0.7, np.arange(301) * period_s)
+    y = analytic_commanded_step(20.0, 0.7, np.arange(301) * period_s)
     # the trapezoidal rule is second order: 1 % at wn dt = 0.13
     np.testing.assert_allclose(np.array(response)[:, 3], STEP_RAD * y, atol=1e-2 * STEP_RAD)
 

@@ -2,17 +2,27 @@
 
 Servo model
 -----------
-Each joint follows its reference ``r`` (held constant over a period, as a position command is) as
+Each joint follows its reference ``r(t)`` as
 
     qddot = wn^2 (r - q) - 2 zeta wn qdot,        wn = 2 pi bandwidth_hz,
 
 i.e. ``bandwidth_hz`` is the undamped natural frequency. All seven joints share ``wn`` and
 ``zeta``, so one 2x2 transition matrix serves them all (vectorised over joints).
 
+The reference ramps over each period from the previous command to the new one (first-order hold),
+as a robot controller interpolates position commands between its FRI cycles. Why not hold it
+(zero-order hold): a held reference jumps at every sample, so does the servo's acceleration (by
+``wn^2 (r_new - r_old)``), and the hand's force ``-(I a + ...)`` at a sample would depend on which
+side of the jump it is taken; against the sampled displacement that bias looks like a viscosity
+of about ``wn^2 dt / 2 * I`` (24 N s/m for I = 1.5 kg at 20 Hz, 2 ms: more than the arm's own).
+With the ramp, the acceleration is continuous and the sampled motion is one smooth trajectory.
+
 * **Stiff servo** (``joint_stiffness_nm_per_rad = 0``, the default): the hand cannot move the
-  robot. The step is the exact discretisation (zero-order hold on ``r``): ``[e, qdot]_{k+1} =
-  Phi [e, qdot]_k`` with ``e = q - r`` and ``Phi = expm(A dt)``; a step response sampled at the
-  period equals the analytic second-order response to round-off.
+  robot. The step is the exact discretisation of the servo with the ramp: with ``e = q - r(t)``
+  and the ramp's slope ``s``, ``[e, e']' = A [e, e'] + [0, -2 zeta wn s]``, so
+  ``[e, e']_{k+1} = Phi [e, e']_k + gamma (-2 zeta wn s)``, ``Phi = expm(A dt)``,
+  ``gamma = A^-1 (Phi - I) [0, 1]``; a response sampled at the period equals the analytic response
+  of the servo to the linearly interpolated commands to round-off (``scipy.signal.lsim``).
 * **Compliant servo** (``joint_stiffness_nm_per_rad = k > 0``): each joint is the mass-spring-
   damper with the same poles, ``M_s qddot + C_s qdot + k (q - r) = tau_ext``, ``M_s = k / wn^2``,
   ``C_s = 2 zeta wn M_s``, and the hand acts through ``tau_ext = J^T F``,
@@ -181,31 +191,39 @@ def _limit_step_kernel(q, q_new, qdot_new, max_step, v_max, q_min, q_max, limite
 
 
 @numba.njit(cache=True)
-def _servo_step_kernel(q, qdot, r, phi, q_new, qdot_new):
-    """Exact zero-order-hold step of every joint's ``e = q - r``: ``[e, qdot]' = Phi [e, qdot]``."""
+def _servo_step_kernel(q, qdot, r_start, r, phi, gamma, zeta_wn, period_s, q_new, qdot_new):
+    """Exact step of every joint with the reference ramping from ``r_start`` to ``r`` (module notes)."""
     for i in range(q.shape[0]):
-        error = q[i] - r[i]
-        q_new[i] = r[i] + phi[0, 0] * error + phi[0, 1] * qdot[i]
-        qdot_new[i] = phi[1, 0] * error + phi[1, 1] * qdot[i]
+        slope = (r[i] - r_start[i]) / period_s
+        error = q[i] - r_start[i]
+        error_rate = qdot[i] - slope
+        forcing = -2.0 * zeta_wn * slope
+        q_new[i] = r[i] + phi[0, 0] * error + phi[0, 1] * error_rate + gamma[0] * forcing
+        qdot_new[i] = slope + phi[1, 0] * error + phi[1, 1] * error_rate + gamma[1] * forcing
 
 
 @numba.njit(cache=True)
-def _stiff_step_kernel(q, qdot, r, phi, wn, zeta, max_step, v_max, q_min, q_max, limited, state):
+def _stiff_step_kernel(q, qdot, r_start, r, phi, gamma, period_s, wn, zeta, max_step, v_max, q_min, q_max,
+                       limited, state):
     """One period of the stiff servo into ``state`` (3, 7) = new q, qdot, qddot: the exact step,
     the limits, and the servo acceleration at the end of the period (zero where limited)."""
     q_new, qdot_new, qddot_new = state[0], state[1], state[2]
-    _servo_step_kernel(q, qdot, r, phi, q_new, qdot_new)
+    _servo_step_kernel(q, qdot, r_start, r, phi, gamma, zeta * wn, period_s, q_new, qdot_new)
     _limit_step_kernel(q, q_new, qdot_new, max_step, v_max, q_min, q_max, limited)
     for i in range(q.shape[0]):
         # the same expression as SimulatedRobot._acceleration, in the same order (same rounding)
         qddot_new[i] = 0.0 if limited[i] else wn * wn * (r[i] - q_new[i]) - 2.0 * zeta * wn * qdot_new[i]
 
 
-def servo_transition(bandwidth_hz: float, damping_ratio: float, period_s: float) -> NDArray[np.float64]:
-    """2x2 ``Phi = expm(A dt)`` of ``[e, edot]' = [[0, 1], [-wn^2, -2 zeta wn]] [e, edot]``."""
+def servo_transition(bandwidth_hz: float, damping_ratio: float, period_s: float
+                     ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """``(Phi, gamma)``: ``Phi = expm(A dt)`` of ``[e, edot]' = [[0, 1], [-wn^2, -2 zeta wn]] [e, edot]``
+    and ``gamma = A^-1 (Phi - I) [0, 1]``, the response to a constant unit forcing of ``edot'``."""
     wn = 2.0 * math.pi * bandwidth_hz
     A = np.array([[0.0, 1.0], [-wn * wn, -2.0 * damping_ratio * wn]])
-    return scipy.linalg.expm(A * period_s)
+    phi = scipy.linalg.expm(A * period_s)
+    gamma = np.linalg.solve(A, (phi - np.eye(2)) @ np.array([0.0, 1.0]))
+    return phi, gamma
 
 
 class SimulatedRobot:
@@ -248,12 +266,13 @@ class SimulatedRobot:
         self.joint_stiffness_nm_per_rad = float(joint_stiffness_nm_per_rad)
         self.position_noise_std_rad = float(position_noise_std_rad)
         self._wn = 2.0 * math.pi * bandwidth_hz
-        self._phi = servo_transition(bandwidth_hz, damping_ratio, period_s)
+        self._phi, self._gamma = servo_transition(bandwidth_hz, damping_ratio, period_s)
         self._max_step = model.v_max * period_s
         self._rng = np.random.default_rng(seed)
         self._kinematics = EndEffectorKinematics(model)
         self._limited = np.zeros(N_JOINTS, dtype=np.bool_)
         self.q = q0
+        self.reference = q0.copy()  # the last command: where the next period's ramp starts
         self.qdot = np.zeros(N_JOINTS)
         self.qddot = np.zeros(N_JOINTS)
         self._update_kinematics()
@@ -269,21 +288,22 @@ class SimulatedRobot:
         self.ee_position, self.ee_velocity, self.ee_acceleration, self._jdot_qdot = motion
 
     def step(self, q_reference: NDArray[np.float64], hand: HandCoupling | None = None) -> None:
-        """Advance one period toward ``q_reference`` (DH, rad), held over the period.
+        """Advance one period; the reference ramps from the previous ``q_reference`` to this one (DH, rad).
 
         ``hand`` acts only on a compliant servo (ignored by a stiff one).
         """
-        r = np.ascontiguousarray(q_reference, dtype=np.float64)
+        r = np.array(q_reference, dtype=np.float64)
+        r_start, self.reference = self.reference, r
         limited = self._limited
         m = self.model
         if not (self.compliant and hand is not None):
             state = np.empty((3, N_JOINTS))
-            _stiff_step_kernel(self.q, self.qdot, r, self._phi, self._wn, self.damping_ratio, self._max_step,
-                               m.v_max, m.q_min, m.q_max, limited, state)
+            _stiff_step_kernel(self.q, self.qdot, r_start, r, self._phi, self._gamma, self.period_s, self._wn,
+                               self.damping_ratio, self._max_step, m.v_max, m.q_min, m.q_max, limited, state)
             self.q, self.qdot, self.qddot = state
             self._update_kinematics()
             return
-        q_new, qdot_new = self._trapezoidal_step(r, hand)
+        q_new, qdot_new = self._trapezoidal_step(0.5 * (r_start + r), hand)  # the ramp's mean: trapezoidal FOH
         _limit_step_kernel(self.q, q_new, qdot_new, self._max_step, m.v_max, m.q_min, m.q_max, limited)
         self.q, self.qdot = q_new, qdot_new
         self._update_kinematics()  # the hand's terms in the acceleration need the new Jacobian
@@ -313,7 +333,8 @@ class SimulatedRobot:
 
     def _trapezoidal_step(self, r: NDArray[np.float64], hand: HandCoupling
                           ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """Trapezoidal step of ``M qddot + C qdot + k (q - r) = J^T g`` with J, M, C, g frozen."""
+        """Trapezoidal step of ``M qddot + C qdot + k (q - r) = J^T g`` with J, M, C, g frozen; ``r`` is
+        the mean of the reference at the period's two ends (the rule evaluates ``k (r - q)`` at both)."""
         dt = self.period_s
         k = self.joint_stiffness_nm_per_rad
         wn = self._wn

@@ -160,6 +160,27 @@ def test_stream_of_targets_yields_commands_whose_fk_matches(make_graph):
     assert position_error < 1e-4 and rotation_error < 1e-3
 
 
+def test_joint_state_trigger_answers_each_robot_state_once(make_graph):
+    """command_trigger joint_state: one command per joint state (the fake robot's 100 Hz), none between,
+    even when targets come three times as fast; the FK of the commands follows the targets."""
+    graph = make_graph(**RELIABLE, command_trigger="joint_state")
+    model = graph.ik.config.model
+    joint_states = []
+    graph.robot.create_subscription(JointState, ik_node.JOINT_STATE_TOPIC, joint_states.append,
+                                    ros_io.realtime_qos("reliable", 100))
+    sent = {}
+    for k in range(90):  # 0.1 mm steps at ~300 Hz
+        T = home_pose(model, (0.0002 * k / 2, 0.0, 0.0))
+        sent[graph.send(T)] = T
+        graph.spin_for(1 / 300)
+    graph.spin_for(0.1)
+    states, commands = len(joint_states), len(graph.commands)
+    assert 0.5 * states <= commands <= states + 1  # at most one answer per state
+    assert commands < 0.7 * len(sent)  # targets were superseded, not answered one by one
+    last_stamp, q = graph.commands[-1]
+    assert pose_error(forward_kinematics(q, model), sent[last_stamp])[0] < 1e-4
+
+
 def test_elbow_target_is_honoured(make_graph):
     graph = make_graph(weight_elbow=1.0, **RELIABLE)
     model = graph.ik.config.model

@@ -25,6 +25,8 @@ iiwa_ik:
     velocity_limit_scale: 0.5
     # Command loop period [s]: longest wait for a target, and the dt cap of the rate limit.
     command_period_s: 0.001
+    # What a command answers: target (each new target, and every command_period_s while the arm is on its way) or joint_state (each measured joint state, once, as an FRI client answers each robot cycle: at most one command per robot period, never a burst after a stall). (read-only)
+    command_trigger: target
     # A target (or elbow target, joint state) older than this is stale: hold the last command [s].
     stale_timeout_s: 0.2
     # Expected frame_id of targets; others are rejected.

@@ -40,6 +40,7 @@ METHODS = ("lm", "nr", "bfgs")
 # Targets further than this from the base are no poses of this robot's world (its reach is 1.3 m).
 MAX_TARGET_DISTANCE_M = 10.0
 RELIABILITIES = ("best_effort", "reliable")
+COMMAND_TRIGGERS = ("target", "joint_state")
 
 
 def _param(default: Any, description: str, *, read_only: bool = False) -> Any:
@@ -72,6 +73,10 @@ class IKConfig:
         0.5, "Fraction (0, 1] of the joint velocity limits that commands may use.")
     command_period_s: float = _param(
         0.001, "Command loop period [s]: longest wait for a target, and the dt cap of the rate limit.")
+    command_trigger: str = _param(
+        "target", "What a command answers: target (each new target, and every command_period_s while the arm "
+        "is on its way) or joint_state (each measured joint state, once, as an FRI client answers each robot "
+        "cycle: at most one command per robot period, never a burst after a stall).", read_only=True)
     stale_timeout_s: float = _param(
         0.2, "A target (or elbow target, joint state) older than this is stale: hold the last command [s].")
     frame_id: str = _param(BASE_FRAME, "Expected frame_id of targets; others are rejected.")
@@ -109,6 +114,8 @@ class IKConfig:
 
         if self.method not in METHODS:
             raise ValueError(f"method={self.method!r} must be one of {METHODS}")
+        if self.command_trigger not in COMMAND_TRIGGERS:
+            raise ValueError(f"command_trigger={self.command_trigger!r} must be one of {COMMAND_TRIGGERS}")
         if self.qos_reliability not in RELIABILITIES:
             raise ValueError(f"qos_reliability={self.qos_reliability!r} must be one of {RELIABILITIES}")
         for name in ("position_tolerance_m", "rotation_tolerance_rad", "weight_position", "weight_orientation",
@@ -504,6 +511,14 @@ class IKCore:
             self.counters["goals_clamped"] += 1
         self._q_goal = goal
         return True
+
+    def repeat_last_command(self) -> Command | None:
+        """The last command again (same position and stamp) while tracking, else None: the answer of a
+        node that must answer every robot cycle (command_trigger joint_state) when nothing moved."""
+        if self.status is not Status.TRACKING or self._q_command is None or self._target is None:
+            return None
+        self.counters["repeated_commands"] += 1
+        return Command(self._q_command.copy(), self._target.stamp_ns, False, False, self._reachable, False)
 
     # ---------------------------------------------------------------- diagnostics
     @property

@@ -7,8 +7,9 @@ optionally ``/forward_position_controller/commands`` (std_msgs/Float64MultiArray
 ``/iiwa_ik/diagnostics`` (diagnostic_msgs/DiagnosticArray).
 
 Threads: the command loop runs in its own thread. It waits on the target subscription (an rcl wait
-set, no executor) for at most one command period, takes the newest target directly, runs
-:meth:`IKCore.step` and publishes, then takes the newest elbow target and joint state. The executor (spun in :func:`main`)
+set, no executor) for at most one command period, takes every queued target directly (each is
+validated; the newest valid one counts), runs :meth:`IKCore.step` and publishes, then takes the
+newest elbow target and joint state. The executor (spun in :func:`main`)
 serves only parameters and the diagnostics timer. Joint topics use KUKA's joint convention; the
 core works in the DH convention: :func:`kuka_from_dh` / :func:`dh_from_kuka` convert here.
 """
@@ -39,6 +40,34 @@ COMMAND_TOPIC = "/iiwa/joint_command"
 FORWARD_COMMAND_TOPIC = "/forward_position_controller/commands"
 DIAGNOSTICS_TOPIC = "/iiwa_ik/diagnostics"
 WARN_THROTTLE_S = 1.0
+#: Most targets validated in one cycle (a flood cannot hold the loop off the command for long).
+MAX_TARGETS_PER_CYCLE = 32
+
+
+class ThrottledWarnings:
+    """Warnings of the command loop, at most one per ``period_s`` per kind, with the count suppressed.
+
+    rclpy's ``throttle_duration_sec`` costs about 0.2 ms per call even when it suppresses the
+    message (it inspects the caller first): a 5 kHz stream of invalid targets, one warning call
+    each, took more than a core and starved the valid targets (tests/test_system_faults.py). Here a
+    suppressed warning costs a dict lookup. Used from the command loop thread only.
+    """
+
+    def __init__(self, logger, period_s: float = WARN_THROTTLE_S) -> None:
+        self._logger = logger
+        self._period_ns = int(period_s * 1e9)
+        self._last: dict[str, list[int]] = {}  # kind -> [monotonic ns of the last warning, suppressed since]
+
+    def warning(self, kind: str, text: str) -> None:
+        now_ns = time.monotonic_ns()
+        entry = self._last.get(kind)
+        if entry is not None and now_ns - entry[0] < self._period_ns:
+            entry[1] += 1
+            return
+        if entry is not None and entry[1]:
+            text += f" (and {entry[1]} more in the last {(now_ns - entry[0]) * 1e-9:.1f} s)"
+        self._last[kind] = [now_ns, 0]
+        self._logger.warning(text)
 
 
 class IKNode(Node):
@@ -91,6 +120,7 @@ class IKNode(Node):
         self._diagnostics_timer = self.create_timer(1.0 / config.diagnostics_rate_hz, self._publish_diagnostics)
 
         solvers.warm_up(config.model)  # compile the kernels before the first target, not at it
+        self._warnings = ThrottledWarnings(self.get_logger())
         self._stop = threading.Event()
         self._loop_thread = threading.Thread(target=self._command_loop, name=f"{node_name}_command_loop",
                                              daemon=True)
@@ -129,11 +159,17 @@ class IKNode(Node):
     # ------------------------------------------------------------------ command loop (own thread)
     def _command_loop(self) -> None:
         waiter = None  # owned by this thread
+        answers_joint_states = self._core.config.command_trigger == "joint_state"  # read-only parameter
         while not self._stop.is_set():
             try:
+                if answers_joint_states:
+                    if waiter is None:
+                        waiter = ros_io.SubscriptionWaiter(self._joint_state_sub, self.context)
+                    self._answer_joint_state(waiter)
+                    continue
                 if waiter is None:
                     waiter = ros_io.SubscriptionWaiter(self._target_sub, self.context)
-                self._cycle(self._wait_for_target(waiter, self._core.config.command_period_s))
+                self._cycle(self._wait_for_targets(waiter, self._core.config.command_period_s))
             except Exception as err:  # noqa: BLE001 - the loop must keep serving whatever happens
                 if self._stop.is_set() or not self.context.ok():
                     return  # the node is being destroyed or the context shut down
@@ -142,21 +178,53 @@ class IKNode(Node):
                                         throttle_duration_sec=WARN_THROTTLE_S)
                 self._stop.wait(self._core.config.command_period_s)  # no hot loop on a persistent error
 
-    def _wait_for_target(self, waiter: ros_io.SubscriptionWaiter, timeout_s: float):
-        """The newest target ``(msg, info)`` as soon as one is queued, or None after ``timeout_s``.
+    def _wait_for_targets(self, waiter: ros_io.SubscriptionWaiter, timeout_s: float):
+        """Every queued target ``[(msg, info), ...]`` (oldest first, at most ``MAX_TARGETS_PER_CYCLE``)
+        as soon as one is queued, or ``[]`` after ``timeout_s``.
+
+        All of them, not only the newest: under a stream of invalid targets the newest is mostly
+        invalid, and a valid target queued before it would be dropped unseen (measured: 19 % of the
+        valid targets served under a 5 kHz garbage flood, tests/test_system_faults.py). Each one is
+        validated (and a rejection counted); the core keeps the newest valid one.
 
         Blocks in an rcl wait set (GIL released), which wakes when DDS delivers: measured here,
         about 8 % of a core idle and 30 % at 500 Hz, against 23 % and 40 % for polling direct takes
         every 100 us, with less latency too (benchmarks/README.md).
         """
-        taken = ros_io.take_newest(self._target_sub)
-        if taken is not None:
+        taken = ros_io.take_all(self._target_sub, MAX_TARGETS_PER_CYCLE)
+        if taken:
             return taken
         waiter.wait(timeout_s)
-        return ros_io.take_newest(self._target_sub)
+        return ros_io.take_all(self._target_sub, MAX_TARGETS_PER_CYCLE)
 
-    def _cycle(self, target) -> None:
-        """Step the core on the newest target (if any) and publish; then take the other inputs.
+    def _answer_joint_state(self, waiter: ros_io.SubscriptionWaiter) -> None:
+        """command_trigger joint_state: wait for the robot's next joint state, then answer it with one
+        command for the newest valid target (FRI style).
+
+        Only the newest joint state is answered: after a stall the node sends one command, not one
+        per missed cycle, so the robot never receives a burst of steps within one of its periods.
+        """
+        taken = ros_io.take_newest(self._joint_state_sub)
+        if taken is None:
+            waiter.wait(self._core.config.stale_timeout_s)
+            taken = ros_io.take_newest(self._joint_state_sub)
+            if taken is None:
+                return
+        self._on_joint_state(taken[0])
+        self._cycle(ros_io.take_all(self._target_sub, MAX_TARGETS_PER_CYCLE), take_joint_state=False,
+                    answer_every_cycle=True)
+
+    def _on_joint_state(self, msg: JointState) -> None:
+        try:
+            q_measured = dh_from_kuka(ros_io.joint_positions(msg, JOINT_NAMES))
+        except ValueError:
+            q_measured = None
+        if self._core.on_measurement(q_measured, time.monotonic_ns()) is not None:
+            self._warnings.warning("joint_state", "rejected a joint state (missing joints or non-finite)")
+
+    def _cycle(self, targets, take_joint_state: bool = True, answer_every_cycle: bool = False) -> None:
+        """Validate the queued targets, step the core on the newest valid one (if any) and publish;
+        then take the other inputs.
 
         The target goes first so that the joint state and elbow takes stay off the latency path;
         they are used from the next step on (one period old at most).
@@ -166,40 +234,33 @@ class IKNode(Node):
         # clock, or a paused sim time, must not change them); stamps are checked against the node clock
         now_ns = time.monotonic_ns()
         clock_ns = self.get_clock().now().nanoseconds
-        if target is not None:
-            msg = target[0]
+        for msg, _ in targets:
             position, quaternion = ros_io.pose_to_arrays(msg.pose)
             rejection = core.on_target(position, quaternion, msg.header.frame_id,
                                        ros_io.stamp_to_ns(msg.header.stamp), now_ns, clock_ns)
             if rejection is not None:
-                self.get_logger().warning(f"rejected a target: {rejection.value}",
-                                          throttle_duration_sec=WARN_THROTTLE_S)
+                self._warnings.warning("target", f"rejected a target: {rejection.value}")
         command = core.step(now_ns, clock=time.monotonic_ns)
+        if command is None and answer_every_cycle:
+            command = core.repeat_last_command()  # nothing new (the target of this cycle is not in yet)
         if command is not None:
             q_kuka = kuka_from_dh(command.q)
             self._command_pub.publish(ros_io.joint_state(JOINT_NAMES, q_kuka, command.stamp_ns))
             if self._forward_pub is not None:
                 self._forward_pub.publish(ros_io.float64_multi_array(q_kuka))
             if not command.reachable and command.solved:
-                self.get_logger().warning(f"target not reached, moving to the best pose: {core.last_error}",
-                                          throttle_duration_sec=WARN_THROTTLE_S)
-        taken = ros_io.take_newest(self._joint_state_sub)
-        if taken is not None:
-            try:
-                q_measured = dh_from_kuka(ros_io.joint_positions(taken[0], JOINT_NAMES))
-            except ValueError:
-                q_measured = None
-            if core.on_measurement(q_measured, time.monotonic_ns()) is not None:
-                self.get_logger().warning("rejected a joint state (missing joints or non-finite)",
-                                          throttle_duration_sec=WARN_THROTTLE_S)
+                self._warnings.warning("unreachable", f"target not reached, moving to the best pose: {core.last_error}")
+        if take_joint_state:
+            taken = ros_io.take_newest(self._joint_state_sub)
+            if taken is not None:
+                self._on_joint_state(taken[0])
         taken = ros_io.take_newest(self._elbow_sub)
         if taken is not None:
             msg = taken[0]
             rejection = core.on_elbow_target(ros_io.point_to_array(msg.point), msg.header.frame_id,
                                              ros_io.stamp_to_ns(msg.header.stamp), time.monotonic_ns(), clock_ns)
             if rejection is not None:
-                self.get_logger().warning(f"rejected an elbow target: {rejection.value}",
-                                          throttle_duration_sec=WARN_THROTTLE_S)
+                self._warnings.warning("elbow_target", f"rejected an elbow target: {rejection.value}")
 
     # ------------------------------------------------------------------ diagnostics (executor)
     def _publish_diagnostics(self) -> None:

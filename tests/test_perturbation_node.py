@@ -21,12 +21,13 @@ from rclpy.parameter import Parameter
 
 from iiwa_ik_node import ros_io
 from stiffness_node import perturbation_node
+from stiffness_node.perturbation import Phase
 from stiffness_node.perturbation_node import PerturbationNode
 
 RATE_HZ = 500.0
 # 1 s of perturbation between 0.2 s of pre-roll and hold: ~700 ticks
 SHORT = {"duration_s": 1.0, "fade_s": 0.2, "start_delay_s": 0.2, "hold_s": 0.2, "wait_for_subscribers": 1}
-NOMINAL = {"nominal_source": "parameter", "nominal_position": [0.45, -0.1, 0.55],
+NOMINAL = {"clock_source": "monotonic", "nominal_source": "parameter", "nominal_position": [0.45, -0.1, 0.55],
            "nominal_orientation": [0.0, 1.0, 0.0, 0.0]}
 T_MEASURED = np.array([[0.0, -1.0, 0.0, 0.5], [1.0, 0.0, 0.0, 0.2], [0.0, 0.0, 1.0, 0.7], [0.0, 0.0, 0.0, 1.0]])
 
@@ -34,7 +35,7 @@ T_MEASURED = np.array([[0.0, -1.0, 0.0, 0.5], [1.0, 0.0, 0.0, 0.2], [0.0, 0.0, 1
 class Graph:
     """The perturbation node, a listener of its two topics and a fake robot publishing /iiwa/ee_pose."""
 
-    def __init__(self, measured_pose: bool = False, **overrides):
+    def __init__(self, measured_pose: bool = False, robot_rate_hz: float = 100.0, **overrides):
         self.ctx = Context()
         rclpy.init(context=self.ctx)
         self.node = self.peer = self.executor = None
@@ -46,10 +47,16 @@ class Graph:
                                                             callback_group=direct)
             self.offset_sub = self.peer.create_subscription(Vector3Stamped, perturbation_node.OFFSET_TOPIC, print,
                                                             qos, callback_group=direct)
+            self.robot_stamps: list[int] = []  # the fake robot's samples: exactly periodic stamps, as sim_bridge's
             if measured_pose:
                 pose_pub = self.peer.create_publisher(PoseStamped, perturbation_node.MEASURED_POSE_TOPIC, 10)
-                self.peer.create_timer(0.01, lambda: pose_pub.publish(ros_io.pose_stamped(
-                    T_MEASURED, "iiwa_link_0", self.peer.get_clock().now().nanoseconds)))
+                period_ns, t0_ns = int(1e9 / robot_rate_hz), self.peer.get_clock().now().nanoseconds
+
+                def publish_robot_sample():
+                    self.robot_stamps.append(t0_ns + len(self.robot_stamps) * period_ns)
+                    pose_pub.publish(ros_io.pose_stamped(T_MEASURED, "iiwa_link_0", self.robot_stamps[-1]))
+
+                self.robot_timer = self.peer.create_timer(1.0 / robot_rate_hz, publish_robot_sample)
             self.node = PerturbationNode(context=self.ctx,
                                          parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()])
             self.executor = SingleThreadedExecutor(context=self.ctx)
@@ -186,7 +193,7 @@ def test_invalid_parameters_are_refused(overrides, match):
 
 
 @pytest.mark.parametrize("arguments, returncode, stderr", [
-    (["-p", "nominal_source:=parameter", "-p", "duration_s:=1", "-p", "fade_s:=0.2", "-p", "start_delay_s:=0",
+    (["-p", "clock_source:=monotonic", "-p", "nominal_source:=parameter", "-p", "duration_s:=1", "-p", "fade_s:=0.2", "-p", "start_delay_s:=0",
       "-p", "hold_s:=0"], 0, ""),
     (["-p", "cutoff_hz:=300.0"], 1, "invalid parameters: cutoff_hz=300.0 must be below the Nyquist"),
 ])
@@ -199,3 +206,24 @@ def test_console_script_exits_after_the_trial_or_on_invalid_parameters(arguments
     assert stderr in completed.stderr
     if returncode == 0:
         assert time.monotonic() - started >= 1.0  # it ran the whole trial
+
+
+def test_robot_clock_answers_each_robot_sample_with_its_stamp(graph_factory):
+    """clock_source robot: one target per /iiwa/ee_pose sample, stamped with it, the signal indexed by
+    the robot's sample times; the robot falling silent ends the trial with exit code 1."""
+    g = graph_factory(measured_pose=True, robot_rate_hz=RATE_HZ, **SHORT, robot_timeout_s=0.3)
+    assert g.spin_until(lambda: g.node.phase is Phase.HOLDING, timeout_s=15.0)
+    g.take()
+    target_stamps = stamps(g.targets)
+    np.testing.assert_array_equal(target_stamps, stamps(g.offsets))
+    assert np.all(np.isin(target_stamps, g.robot_stamps)) and np.all(np.diff(target_stamps) > 0)
+    assert len(np.unique(target_stamps)) == len(target_stamps)  # each robot sample answered once
+    # the offset of a target is the signal's sample at that robot time since the first answered one
+    schedule = g.node.schedule
+    elapsed = target_stamps - target_stamps[0]
+    expected = np.array([schedule.offset(schedule.at(int(e))[1]) for e in elapsed])
+    np.testing.assert_allclose(vectors(g.offsets), expected, atol=1e-15)
+    assert g.node.samples_published + g.node.samples_skipped <= len(schedule)
+    g.peer.destroy_timer(g.robot_timer)  # the robot stops: the trial ends, as a failure
+    assert g.spin_until(g.node.finished.is_set, timeout_s=5.0)
+    assert g.node.exit_code == 1

@@ -26,6 +26,10 @@ perturbation:
     nominal_position: [0.5, 0.0, 0.5]
     # Nominal orientation quaternion x, y, z, w (normalised; nominal_source parameter).
     nominal_orientation: [0.0, 1.0, 0.0, 0.0]
+    # What paces the samples: robot (one target per /iiwa/ee_pose sample, stamped with its stamp: locked to the robot's period, as an FRI client answers each state) or monotonic (its own loop at sample_rate_hz, stamped with the node clock).
+    clock_source: "robot"
+    # With clock_source robot: end the trial (exit 1) when no /iiwa/ee_pose came for this long [s].
+    robot_timeout_s: 0.5
     # Before starting, wait until the target and offset topics each have this many subscriptions (e.g. 2: iiwa_ik and the recorder).
     wait_for_subscribers: 0
     # Give up (exit 1) if the subscribers or, with nominal_source measured, an /iiwa/ee_pose have not come within this time [s].

@@ -225,6 +225,13 @@ class NominalSource(enum.Enum):
     PARAMETER = "parameter"  # nominal_position and nominal_orientation
 
 
+class ClockSource(enum.Enum):
+    """What paces the perturbation node's samples."""
+
+    ROBOT = "robot"  # one target per measured robot sample (/iiwa/ee_pose), stamped with its stamp
+    MONOTONIC = "monotonic"  # its own loop on the monotonic clock at sample_rate_hz
+
+
 class EndAction(enum.Enum):
     """What the perturbation node does after the hold."""
 
@@ -248,6 +255,12 @@ class PerturbationNodeConfig(PerturbationSpec):
     nominal_orientation: tuple[float, ...] = param((0.0, 1.0, 0.0, 0.0),
                                                    "Nominal orientation quaternion x, y, z, w (normalised; "
                                                    "nominal_source parameter).")
+    clock_source: str = param(ClockSource.ROBOT.value,
+                              "What paces the samples: robot (one target per /iiwa/ee_pose sample, stamped with "
+                              "its stamp: locked to the robot's period, as an FRI client answers each state) or "
+                              "monotonic (its own loop at sample_rate_hz, stamped with the node clock).")
+    robot_timeout_s: float = param(0.5, "With clock_source robot: end the trial (exit 1) when no /iiwa/ee_pose came "
+                                        "for this long [s].")
     wait_for_subscribers: int = param(0, "Before starting, wait until the target and offset topics each have this "
                                          "many subscriptions (e.g. 2: iiwa_ik and the recorder).")
     start_timeout_s: float = param(15.0, "Give up (exit 1) if the subscribers or, with nominal_source measured, "
@@ -264,7 +277,9 @@ class PerturbationNodeConfig(PerturbationSpec):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        for name, enum_type in (("nominal_source", NominalSource), ("end_action", EndAction)):
+        check_finite("robot_timeout_s", self.robot_timeout_s, low=0.0, low_open=True)
+        for name, enum_type in (("nominal_source", NominalSource), ("end_action", EndAction),
+                                ("clock_source", ClockSource)):
             values = tuple(e.value for e in enum_type)
             if getattr(self, name) not in values:
                 raise ValueError(f"{name}={getattr(self, name)!r} must be one of {values}")

@@ -35,7 +35,7 @@ from rclpy.node import Node
 from iiwa_ik_node import ros_io
 
 from .parameters import declare_config, parameters_yaml
-from .perturbation import EndAction, NominalSource, PerturbationNodeConfig, PerturbationSchedule, Phase
+from .perturbation import ClockSource, EndAction, NominalSource, PerturbationNodeConfig, PerturbationSchedule, Phase
 
 NODE_NAME = "perturbation"
 TARGET_TOPIC = "/teleop/ee_target"
@@ -86,7 +86,8 @@ class PerturbationNode(Node):
         self._offset_pub = self.create_publisher(Vector3Stamped, OFFSET_TOPIC, qos)
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, ros_io.DIAGNOSTICS_QOS)
         self._measured_sub = None
-        if config.nominal_source == NominalSource.MEASURED.value:
+        self._follows_robot = config.clock_source == ClockSource.ROBOT.value
+        if config.nominal_source == NominalSource.MEASURED.value or self._follows_robot:
             self._measured_sub = self.create_subscription(
                 PoseStamped, MEASURED_POSE_TOPIC, _unused, ros_io.REALTIME_QOS,
                 callback_group=ros_io.DirectTakeCallbackGroup())  # taken by the loop thread
@@ -133,8 +134,11 @@ class PerturbationNode(Node):
             if self.T_nominal is None:
                 self._finish(1)
                 return
-            self._publish_loop(self.T_nominal)
-            self._finish(0)
+            if self._follows_robot:
+                self._finish(0 if self._follow_robot_loop(self.T_nominal) else 1)
+            else:
+                self._publish_loop(self.T_nominal)
+                self._finish(0)
         except Exception as err:  # noqa: BLE001 - report and end the trial, whatever happened
             if self._stop.is_set() or not self.context.ok():
                 self._finish(0 if self.perturbation_done.is_set() else 1)
@@ -160,7 +164,7 @@ class PerturbationNode(Node):
     def _nominal_pose(self, deadline: float) -> np.ndarray | None:
         """The nominal 4x4 pose: from the parameters, or the first measured pose in ``frame_id``."""
         config = self._config
-        if self._measured_sub is None:
+        if config.nominal_source == NominalSource.PARAMETER.value:
             return config.T_nominal
         waiter = ros_io.SubscriptionWaiter(self._measured_sub, self.context)
         while not self._stop.is_set() and time.monotonic() < deadline:
@@ -178,8 +182,9 @@ class PerturbationNode(Node):
             except ValueError as err:
                 self.get_logger().warning(f"{MEASURED_POSE_TOPIC}: {err}", throttle_duration_sec=WARN_THROTTLE_S)
                 continue
-            self.destroy_subscription(self._measured_sub)  # not needed any more; spare DDS the 500 Hz
-            self._measured_sub = None
+            if not self._follows_robot:
+                self.destroy_subscription(self._measured_sub)  # not needed any more; spare DDS the 500 Hz
+                self._measured_sub = None
             self.get_logger().info(f"nominal position from {MEASURED_POSE_TOPIC}: {np.round(T[:3, 3], 4).tolist()}")
             return T
         if not self._stop.is_set():
@@ -210,23 +215,73 @@ class PerturbationNode(Node):
                 self.samples_skipped += self._perturbation_samples_between(tick - behind_ticks, tick)
             due_ns = tick * period_ns
             self.max_lateness_s = max(self.max_lateness_s, (time.monotonic_ns() - start_ns - due_ns) * 1e-9)
-            self._elapsed_ns = due_ns
-            phase, index = schedule.at(due_ns)
-            if index >= 0:
-                self.samples_published += 1
-            elif phase in (Phase.HOLDING, Phase.DONE):
-                self.perturbation_done.set()
-            if phase is Phase.DONE and not hold_forever:
-                self.phase = phase
+            if not self._publish_tick(T, T_nominal, due_ns, start_stamp_ns + due_ns, hold_forever):
                 return
-            self.phase = Phase.HOLDING if phase is Phase.DONE else phase
-            offset = schedule.offset(index)
-            T[:3, 3] = T_nominal[:3, 3] + offset
-            stamp_ns = start_stamp_ns + due_ns
-            self._target_pub.publish(ros_io.pose_stamped(T, frame_id, stamp_ns))
-            self._offset_pub.publish(vector3_stamped(offset, frame_id, stamp_ns))
             tick += 1
             self._stop.wait(max(0.0, (start_ns + tick * period_ns - time.monotonic_ns()) * 1e-9))
+
+    def _follow_robot_loop(self, T_nominal: np.ndarray) -> bool:
+        """One target per measured robot sample: sample time = its stamp minus the first one's.
+
+        The robot's stamps are its sample times, so the perturbation is locked to the robot's period
+        and the IK node answers each robot sample once, like an FRI client. A missed robot sample
+        (only the newest is taken) skips the perturbation samples of its time (counted). False if the
+        robot went silent for ``robot_timeout_s``.
+        """
+        config = self._config
+        hold_forever = config.end_action == EndAction.HOLD.value
+        sub = self._measured_sub
+        waiter = ros_io.SubscriptionWaiter(sub, self.context)
+        T = T_nominal.copy()
+        period_ns = self._schedule.tick_ns(0)
+        start_stamp_ns = None
+        last_elapsed_ns = -1
+        last_sample_at = time.monotonic()
+        while not self._stop.is_set():
+            taken = ros_io.take_newest(sub)
+            if taken is None:
+                # the first sample may take as long as the start; after that the robot must keep its period
+                timeout_s = config.robot_timeout_s if start_stamp_ns is not None else config.start_timeout_s
+                if time.monotonic() - last_sample_at > timeout_s:
+                    self.get_logger().error(f"no {MEASURED_POSE_TOPIC} for {timeout_s} s (robot_timeout_s, or "
+                                            "start_timeout_s before the first): ending the trial")
+                    return False
+                waiter.wait(config.robot_timeout_s / 10)
+                continue
+            last_sample_at = time.monotonic()
+            stamp_ns = ros_io.stamp_to_ns(taken[0].header.stamp)
+            if start_stamp_ns is None:
+                start_stamp_ns = stamp_ns
+            elapsed_ns = stamp_ns - start_stamp_ns
+            if elapsed_ns <= last_elapsed_ns:
+                continue  # a repeated or older robot sample: it was answered already
+            if last_elapsed_ns >= 0:
+                self.samples_skipped += self._perturbation_samples_between(
+                    last_elapsed_ns // period_ns + 1, elapsed_ns // period_ns)
+            last_elapsed_ns = elapsed_ns
+            if not self._publish_tick(T, T_nominal, elapsed_ns, stamp_ns, hold_forever):
+                return True
+        return True
+
+    def _publish_tick(self, T: np.ndarray, T_nominal: np.ndarray, elapsed_ns: int, stamp_ns: int,
+                      hold_forever: bool) -> bool:
+        """Publish the target and offset due ``elapsed_ns`` into the trial; False once it is over."""
+        self._elapsed_ns = elapsed_ns
+        phase, index = self._schedule.at(elapsed_ns)
+        if index >= 0:
+            self.samples_published += 1
+        elif phase in (Phase.HOLDING, Phase.DONE):
+            self.perturbation_done.set()
+        if phase is Phase.DONE and not hold_forever:
+            self.phase = phase
+            return False
+        self.phase = Phase.HOLDING if phase is Phase.DONE else phase
+        offset = self._schedule.offset(index)
+        T[:3, 3] = T_nominal[:3, 3] + offset
+        frame_id = self._config.frame_id
+        self._target_pub.publish(ros_io.pose_stamped(T, frame_id, stamp_ns))
+        self._offset_pub.publish(vector3_stamped(offset, frame_id, stamp_ns))
+        return True
 
     def _perturbation_samples_between(self, first_tick: int, end_tick: int) -> int:
         """How many perturbation samples (not pre-roll / hold ticks) the ticks [first, end) hold."""

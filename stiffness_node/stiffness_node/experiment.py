@@ -35,6 +35,7 @@ from pathlib import Path
 from typing import Any, Callable, Mapping
 
 from .graph import NodeSpec, ProcessGraph, graph_environment
+from .perturbation import DEFAULT_CUTOFF_HZ
 
 __all__ = ["TrialOptions", "trial_node_specs", "run_trial", "main"]
 
@@ -42,8 +43,10 @@ RECORDER_STATUS_TOPIC = "/recorder/status"
 FRI_STATE_TOPIC = "/iiwa/fri_state"
 IK_DIAGNOSTICS_TOPIC = "/iiwa_ik/diagnostics"
 PERTURBATION_DIAGNOSTICS_TOPIC = "/perturbation/diagnostics"
+PERTURBATION_TOPICS = ("/teleop/ee_target", "/perturbation/offset")
 STATUS_TOPICS = (RECORDER_STATUS_TOPIC, FRI_STATE_TOPIC, IK_DIAGNOSTICS_TOPIC, PERTURBATION_DIAGNOSTICS_TOPIC)
 READY_STATES = ("COMMANDING_WAIT", "COMMANDING_ACTIVE")
+SHORT_TRIAL_S = 24.0  # below this, 2 s Welch segments give fewer than the 11 averages the analysis needs
 
 
 class TrialError(RuntimeError):
@@ -89,13 +92,22 @@ def trial_node_specs(options: TrialOptions) -> list[NodeSpec]:
         "rms_m": options.rms_m,
         "seed": options.seed,
         "nominal_source": "measured",
+        # Discovery across processes takes up to ~3 s and volatile samples sent before a match are
+        # lost: wait for the recorder's subscription and start with a pre-roll at the nominal pose.
+        "wait_for_subscribers": 1,
+        "start_delay_s": 2.0,
     }
     if options.cutoff_hz is not None:
         perturbation["cutoff_hz"] = options.cutoff_hz
     parameters: dict[str, dict[str, Any]] = {
         "recorder": {"output_path": str(options.trial_dir), "compression": options.compression},
         "sim_bridge": {"period_s": options.period_s, "seed": options.seed},
-        "iiwa_ik": {"command_period_s": options.period_s, "qos_reliability": "reliable", "qos_depth": 10},
+        # The IK node answers each robot sample once (FRI style): at most one step per robot period,
+        # so the robot's velocity guard sees each step over a full period however the messages are
+        # delayed. The perturbation's fastest joint moves at up to 0.67 v_max (perturbation.py): a
+        # scale of 0.8 keeps the rate limit from reshaping it; the robot's guard still stops at v_max.
+        "iiwa_ik": {"command_period_s": options.period_s, "qos_reliability": "reliable", "qos_depth": 10,
+                    "command_trigger": "joint_state", "velocity_limit_scale": 0.8},
         "perturbation": perturbation,
     }
     for name, values in options.node_overrides.items():
@@ -125,6 +137,11 @@ class TrialMonitor:
         self.node = rclpy.create_node("stiffness_experiment", context=self.context)
         self.latest: dict[str, dict[str, str]] = {}
         self.fri_states_seen: set[str] = set()
+        # Safety stops of the trial. Once the perturbation's targets end, the IK node goes quiet and
+        # the robot drops out on its command timeout: that is the end of the trial, not a fault, so a
+        # timeout counts only while the perturbation is perturbing.
+        self.safety_stops_in_trial = 0
+        self._fri_stops_seen = 0
         self.lock = threading.Lock()
         for topic in STATUS_TOPICS:
             self.node.create_subscription(DiagnosticArray, topic,
@@ -154,6 +171,12 @@ class TrialMonitor:
             self.latest[topic] = values
             if topic == FRI_STATE_TOPIC:
                 self.fri_states_seen.add(values.get("session_state", status.message))
+                stops = int(values.get("safety_stops", "0"))
+                if stops > self._fri_stops_seen:
+                    phase = self.latest.get(PERTURBATION_DIAGNOSTICS_TOPIC, {}).get("phase")
+                    if values.get("last_stop_reason") != "command_timeout" or phase == "perturbing":
+                        self.safety_stops_in_trial += stops - self._fri_stops_seen
+                    self._fri_stops_seen = stops
 
     def get(self, topic: str) -> dict[str, str]:
         with self.lock:
@@ -241,6 +264,13 @@ def run_trial(options: TrialOptions, log: Callable[[str], None] = print) -> Tria
         log("graph up: " + ", ".join(f"{p.name} (pid {p.pid})" for p in graph.processes.values()))
 
         perturbation = graph.start("perturbation")
+        recorder_matched = lambda: all(int(monitor.get(RECORDER_STATUS_TOPIC).get(f"{topic} publishers", "0")) > 0
+                                       for topic in PERTURBATION_TOPICS)
+        if not monitor.wait_for(recorder_matched, options.start_timeout_s, check_alive):
+            raise TrialError("the recorder did not connect to the perturbation's topics in time")
+        if monitor.get(PERTURBATION_DIAGNOSTICS_TOPIC).get("phase") not in (None, "starting", "pre_roll"):
+            log("warning: the recorder connected to the perturbation only after the perturbation had started; "
+                "the bag misses its first samples")
         started = time.monotonic()
         next_report = started + 1.0
         deadline = started + options.duration_s + options.start_timeout_s
@@ -254,9 +284,8 @@ def run_trial(options: TrialOptions, log: Callable[[str], None] = print) -> Tria
             time.sleep(0.05)
         if perturbation.returncode() != 0:
             raise TrialError(f"perturbation exited with code {perturbation.returncode()}:\n{perturbation.log_tail()}")
-        # read now: once the targets end, the IK node goes quiet and the robot drops out on its timeout
-        safety_stops = int(monitor.get(FRI_STATE_TOPIC).get("safety_stops", "0"))
         time.sleep(0.3)  # the last samples reach the recorder
+        safety_stops = monitor.safety_stops_in_trial
     finally:
         codes = graph.stop_all()
         monitor.close()
@@ -267,15 +296,26 @@ def run_trial(options: TrialOptions, log: Callable[[str], None] = print) -> Tria
     analysis_dir = report_path = None
     if options.analysis:
         analysis_dir = trial_dir / "analysis"
-        report_path = run_analysis(trial_dir, analysis_dir, log)
+        report_path = run_analysis(trial_dir, analysis_dir, analysis_arguments(options), log)
     return TrialResult(trial_dir, codes, safety_stops, analysis_dir, report_path)
 
 
-def run_analysis(bag_dir: Path, out_dir: Path, log: Callable[[str], None] = print) -> Path:
+def analysis_arguments(options: TrialOptions) -> list[str]:
+    """``stiffness`` options for a trial: the fit band is the perturbation's band; short trials
+    use 1 s segments (the analysis needs at least 11 averages)."""
+    cutoff_hz = options.cutoff_hz if options.cutoff_hz is not None else DEFAULT_CUTOFF_HZ
+    arguments = ["--band", "1", f"{cutoff_hz:g}"]
+    if options.duration_s < SHORT_TRIAL_S:
+        arguments += ["--nperseg", str(int(options.rate_hz))]
+    return arguments
+
+
+def run_analysis(bag_dir: Path, out_dir: Path, arguments: list[str] = (),
+                 log: Callable[[str], None] = print) -> Path:
     """The stiffness analysis of a recorded trial; returns the report's path."""
     from . import analysis_cli
 
-    code = analysis_cli.main([str(bag_dir), "--out", str(out_dir)])
+    code = analysis_cli.main([str(bag_dir), "--out", str(out_dir), *arguments])
     if code not in (0, None):
         raise TrialError(f"the stiffness analysis of {bag_dir} failed (exit code {code})")
     return out_dir / "report.md"

@@ -97,7 +97,11 @@ class NodeProcess:
     def __init__(self, spec: NodeSpec, parameter_file: Path | None, log_dir: Path, env: Mapping[str, str]) -> None:
         self.spec = spec
         self.log_path = log_dir / f"{spec.node_name}.log"
-        self._log = self.log_path.open("wb")
+        # append: a node started again (fault tests) keeps the log of its previous process above
+        self._log = self.log_path.open("ab")
+        if self._log.tell():
+            self._log.write(f"--- {spec.node_name} started again ---\n".encode())
+            self._log.flush()
         self.started_at = time.monotonic()
         self.process = subprocess.Popen(spec.argv(parameter_file), stdout=self._log, stderr=subprocess.STDOUT,
                                         env=dict(env), start_new_session=True)
@@ -139,7 +143,8 @@ class NodeProcess:
         return code
 
     def log_tail(self, lines: int = 20) -> str:
-        self._log.flush()
+        if not self._log.closed:  # closed once the node was stopped or killed
+            self._log.flush()
         text = self.log_path.read_text(errors="replace").splitlines()
         return "\n".join(text[-lines:])
 

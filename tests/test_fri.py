@@ -170,6 +170,18 @@ def test_no_command_for_the_timeout_stops_commanding():
     np.testing.assert_array_equal(session.reference, held + 0.001)
 
 
+def test_periods_run_back_to_back_after_a_stall_are_not_a_timeout():
+    """A loop that catches up late periods finds no new command in them: with the time since the last
+    applied command on its clock (short), that is not the client's silence; with that time long, it is."""
+    session = session_in(SessionState.COMMANDING_ACTIVE)
+    held = session.reference
+    for k in range(2 * CONFIG.command_timeout_periods):
+        session.cycle(None, held, elapsed_s=0.3 * CONFIG.command_timeout_periods * PERIOD_S)
+    assert session.state is SessionState.COMMANDING_ACTIVE
+    session.cycle(None, held, elapsed_s=CONFIG.command_timeout_periods * PERIOD_S)
+    assert session.last_stop_reason == StopReason.COMMAND_TIMEOUT.value
+
+
 def test_restart_after_a_stop_goes_through_commanding_wait():
     session = session_in(SessionState.COMMANDING_ACTIVE)
     q_measured = session.reference

@@ -26,6 +26,7 @@ COMMANDING_ACTIVE      ``|command - previous reference| > v_max * elapsed``  MON
                        (any joint; elapsed = time since the previous
                        applied command)
 COMMANDING_ACTIVE      no command for ``command_timeout_periods`` periods    MONITORING_READY       safety stop ``command_timeout``
+                       (and, with a clock, for that long)
 COMMANDING_WAIT/ACTIVE ``request_commanding()``                              unchanged              returns (True, "already commanding")
 IDLE/MONITORING_WAIT   ``request_commanding()``                              unchanged              returns (False, reason)
 any                    ``close()``                                           IDLE                   reference = measured position
@@ -263,7 +264,12 @@ class FriSession:
         if state is SessionState.COMMANDING_ACTIVE:
             if command is None:
                 self._idle_periods += 1
-                if self._idle_periods >= self.config.command_timeout_periods:
+                # Counted periods and, when the caller knows it, the time on its clock: a loop that
+                # runs late periods back to back (after a stall of its own) finds no new command in
+                # them, which is not the client's silence.
+                silent_s = self._idle_periods * self.config.period_s if elapsed_s is None else elapsed_s
+                if (self._idle_periods >= self.config.command_timeout_periods
+                        and silent_s >= self.config.command_timeout_periods * self.config.period_s):
                     self._stop(StopReason.COMMAND_TIMEOUT, q_measured)
             else:
                 elapsed = self._elapsed_since_applied_s if elapsed_s is None else max(

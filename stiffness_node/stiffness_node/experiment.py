@@ -102,12 +102,13 @@ def trial_node_specs(options: TrialOptions) -> list[NodeSpec]:
     parameters: dict[str, dict[str, Any]] = {
         "recorder": {"output_path": str(options.trial_dir), "compression": options.compression},
         "sim_bridge": {"period_s": options.period_s, "seed": options.seed},
-        # The IK node answers each robot sample once (FRI style): at most one step per robot period,
-        # so the robot's velocity guard sees each step over a full period however the messages are
-        # delayed. The perturbation's fastest joint moves at up to 0.67 v_max (perturbation.py): a
-        # scale of 0.8 keeps the rate limit from reshaping it; the robot's guard still stops at v_max.
+        # The IK node answers each robot sample once (FRI style): at most one step per robot period.
+        # Its default velocity_limit_scale (0.5) leaves the robot's guard (v_max over the period) a
+        # factor 2 for two commands that a loaded machine delivers within one period; the
+        # perturbation's fastest joint needs more than 0.5 v_max in 0.2 % of its samples only
+        # (perturbation.py), which the rate limit then smooths (the analysis uses the measured motion).
         "iiwa_ik": {"command_period_s": options.period_s, "qos_reliability": "reliable", "qos_depth": 10,
-                    "command_trigger": "joint_state", "velocity_limit_scale": 0.8},
+                    "command_trigger": "joint_state"},
         "perturbation": perturbation,
     }
     for name, values in options.node_overrides.items():

@@ -216,7 +216,8 @@ def test_robot_clock_answers_each_robot_sample_with_its_stamp(graph_factory):
     g.take()
     target_stamps = stamps(g.targets)
     np.testing.assert_array_equal(target_stamps, stamps(g.offsets))
-    assert np.all(np.isin(target_stamps, g.robot_stamps)) and np.all(np.diff(target_stamps) > 0)
+    # each target is for the robot sample one period after the one it answers (robot_lead_periods 1)
+    assert np.all(np.isin(target_stamps - round(1e9 / RATE_HZ), g.robot_stamps)) and np.all(np.diff(target_stamps) > 0)
     assert len(np.unique(target_stamps)) == len(target_stamps)  # each robot sample answered once
     # the offset of a target is the signal's sample at that robot time since the first answered one
     schedule = g.node.schedule

@@ -134,3 +134,13 @@ def test_joint_state_with_a_duplicate_name_is_refused():
     msg = JointState(name=["iiwa_joint_2", *JOINT_NAMES], position=[2.0, *range(7)])
     with pytest.raises(ValueError, match="twice"):
         ros_io.joint_positions(msg, JOINT_NAMES)
+
+
+def test_stamp_of_serialized_messages_with_a_header():
+    from rclpy.serialization import serialize_message
+
+    for msg in (ros_io.pose_stamped(np.eye(4), "iiwa_link_0", 1_234_567_890_123_456_789),
+                ros_io.joint_state(["a", "b"], np.zeros(2), 42)):
+        assert ros_io.stamp_ns_of_cdr(serialize_message(msg)) == ros_io.stamp_to_ns(msg.header.stamp)
+    with pytest.raises(ValueError, match="CDR"):
+        ros_io.stamp_ns_of_cdr(b"\x00\x00\x00\x00" + bytes(8))

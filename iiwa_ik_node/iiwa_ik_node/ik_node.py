@@ -42,6 +42,9 @@ DIAGNOSTICS_TOPIC = "/iiwa_ik/diagnostics"
 WARN_THROTTLE_S = 1.0
 #: Most targets validated in one cycle (a flood cannot hold the loop off the command for long).
 MAX_TARGETS_PER_CYCLE = 32
+#: command_trigger joint_state: a target stamped up to this far after the answered joint state is kept
+#: for a later state's answer (further ahead, it goes to validation at once, which may reject it).
+EARLY_TARGET_HOLD_NS = 50_000_000
 
 
 class ThrottledWarnings:
@@ -109,9 +112,14 @@ class IKNode(Node):
                                                     callback_group=direct)
         self._elbow_sub = self.create_subscription(PointStamped, ELBOW_TARGET_TOPIC, _unused, qos,
                                                    callback_group=direct)
+        # joint states taken raw and commands published from a CDR template: the per-cycle message
+        # conversions are the largest Python cost of the loop after the solve
         self._joint_state_sub = self.create_subscription(JointState, JOINT_STATE_TOPIC, _unused, qos,
-                                                         callback_group=direct)
+                                                         callback_group=direct, raw=True)
+        self._joint_state_reader = ros_io.JointStateCdrReader(JOINT_NAMES)
         self._command_pub = self.create_publisher(JointState, COMMAND_TOPIC, qos)
+        self._command_cdr = ros_io.joint_state_template(JOINT_NAMES, ("position",))
+        self._command_positions = self._command_cdr.view("position")
         # ros2_control's forward command controller subscribes reliably: a best-effort publisher would not match.
         self._forward_pub = (self.create_publisher(Float64MultiArray, FORWARD_COMMAND_TOPIC,
                                                    ros_io.RELIABLE_REALTIME_QOS)
@@ -121,6 +129,7 @@ class IKNode(Node):
 
         solvers.warm_up(config.model)  # compile the kernels before the first target, not at it
         self._warnings = ThrottledWarnings(self.get_logger())
+        self._early_targets: list = []  # command_trigger joint_state: targets for later robot samples
         self._stop = threading.Event()
         self._loop_thread = threading.Thread(target=self._command_loop, name=f"{node_name}_command_loop",
                                              daemon=True)
@@ -211,12 +220,20 @@ class IKNode(Node):
             if taken is None:
                 return
         self._on_joint_state(taken[0])
-        self._cycle(ros_io.take_all(self._target_sub, MAX_TARGETS_PER_CYCLE), take_joint_state=False,
-                    answer_every_cycle=True)
+        # Answer the state with the newest target not later than it: a target stamped for a later
+        # robot sample (a perturbation that runs a period ahead) waits for that sample's answer.
+        state_ns = ros_io.stamp_ns_of_cdr(taken[0])
+        targets = self._early_targets + ros_io.take_all(self._target_sub, MAX_TARGETS_PER_CYCLE)
+        due, self._early_targets = [], []
+        for target in targets:
+            ahead_ns = ros_io.stamp_to_ns(target[0].header.stamp) - state_ns
+            (self._early_targets if 0 < ahead_ns <= EARLY_TARGET_HOLD_NS else due).append(target)
+        del self._early_targets[:-MAX_TARGETS_PER_CYCLE]  # bounded, whatever arrives
+        self._cycle(due, take_joint_state=False, answer_every_cycle=True)
 
-    def _on_joint_state(self, msg: JointState) -> None:
+    def _on_joint_state(self, raw: bytes) -> None:
         try:
-            q_measured = dh_from_kuka(ros_io.joint_positions(msg, JOINT_NAMES))
+            q_measured = dh_from_kuka(self._joint_state_reader.positions(raw))
         except ValueError:
             q_measured = None
         if self._core.on_measurement(q_measured, time.monotonic_ns()) is not None:
@@ -245,7 +262,9 @@ class IKNode(Node):
             command = core.repeat_last_command()  # nothing new (the target of this cycle is not in yet)
         if command is not None:
             q_kuka = kuka_from_dh(command.q)
-            self._command_pub.publish(ros_io.joint_state(JOINT_NAMES, q_kuka, command.stamp_ns))
+            self._command_positions[:] = q_kuka
+            self._command_cdr.set_stamp(command.stamp_ns)
+            self._command_pub.publish(self._command_cdr.to_bytes())
             if self._forward_pub is not None:
                 self._forward_pub.publish(ros_io.float64_multi_array(q_kuka))
             if not command.reachable and command.solved:

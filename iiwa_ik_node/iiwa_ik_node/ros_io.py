@@ -58,7 +58,7 @@ __all__ = [
     "ns_to_stamp", "stamp_to_ns", "quaternion_to_matrix", "matrix_to_quaternion",
     "pose_to_arrays", "pose_to_matrix", "matrix_to_pose", "pose_stamped", "point_to_array",
     "joint_state", "joint_positions", "float64_multi_array", "diagnostic_array",
-    "DirectTakeCallbackGroup", "take_newest", "take_all", "SubscriptionWaiter",
+    "DirectTakeCallbackGroup", "take_newest", "take_all", "SubscriptionWaiter", "stamp_ns_of_cdr",
     "CdrField", "CdrTemplate", "cdr_layout", "joint_state_template", "JointStateCdrReader",
 ]
 
@@ -467,6 +467,14 @@ def joint_state_template(names: Sequence[str], arrays: Sequence[str] = ("positio
     for name in arrays:
         setattr(msg, name, array.array("d", bytes(8 * len(names))))
     return CdrTemplate(msg)
+
+
+def stamp_ns_of_cdr(raw: bytes) -> int:
+    """Header stamp [ns] of a serialized (little-endian CDR) message whose first field is a std_msgs/Header."""
+    if raw[:_CDR_ORIGIN] != CDR_HEADER or len(raw) < _CDR_ORIGIN + 8:
+        raise ValueError("not a little-endian CDR message with a header")
+    sec, nanosec = struct.unpack_from("<iI", raw, _CDR_ORIGIN)
+    return sec * 1_000_000_000 + nanosec
 
 
 class JointStateCdrReader:

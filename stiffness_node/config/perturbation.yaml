@@ -28,6 +28,8 @@ perturbation:
     nominal_orientation: [0.0, 1.0, 0.0, 0.0]
     # What paces the samples: robot (one target per /iiwa/ee_pose sample, stamped with its stamp: locked to the robot's period, as an FRI client answers each state) or monotonic (its own loop at sample_rate_hz, stamped with the node clock).
     clock_source: "robot"
+    # With clock_source robot: the target answering a robot sample is for the sample this many periods (1 / sample_rate_hz) later, and stamped with its time, so it is at the IK node before that sample is (0: the same sample).
+    robot_lead_periods: 1
     # With clock_source robot: end the trial (exit 1) when no /iiwa/ee_pose came for this long [s].
     robot_timeout_s: 0.5
     # Before starting, wait until the target and offset topics each have this many subscriptions (e.g. 2: iiwa_ik and the recorder).

@@ -259,6 +259,9 @@ class PerturbationNodeConfig(PerturbationSpec):
                               "What paces the samples: robot (one target per /iiwa/ee_pose sample, stamped with "
                               "its stamp: locked to the robot's period, as an FRI client answers each state) or "
                               "monotonic (its own loop at sample_rate_hz, stamped with the node clock).")
+    robot_lead_periods: int = param(1, "With clock_source robot: the target answering a robot sample is for the "
+                                       "sample this many periods (1 / sample_rate_hz) later, and stamped with its "
+                                       "time, so it is at the IK node before that sample is (0: the same sample).")
     robot_timeout_s: float = param(0.5, "With clock_source robot: end the trial (exit 1) when no /iiwa/ee_pose came "
                                         "for this long [s].")
     wait_for_subscribers: int = param(0, "Before starting, wait until the target and offset topics each have this "
@@ -278,6 +281,8 @@ class PerturbationNodeConfig(PerturbationSpec):
     def __post_init__(self) -> None:
         super().__post_init__()
         check_finite("robot_timeout_s", self.robot_timeout_s, low=0.0, low_open=True)
+        if not (isinstance(self.robot_lead_periods, int) and 0 <= self.robot_lead_periods <= 100):
+            raise ValueError(f"robot_lead_periods={self.robot_lead_periods!r} must be an integer in [0, 100]")
         for name, enum_type in (("nominal_source", NominalSource), ("end_action", EndAction),
                                 ("clock_source", ClockSource)):
             values = tuple(e.value for e in enum_type)

@@ -221,12 +221,15 @@ class PerturbationNode(Node):
             self._stop.wait(max(0.0, (start_ns + tick * period_ns - time.monotonic_ns()) * 1e-9))
 
     def _follow_robot_loop(self, T_nominal: np.ndarray) -> bool:
-        """One target per measured robot sample: sample time = its stamp minus the first one's.
+        """One target per measured robot sample, for the sample ``robot_lead_periods`` later.
 
-        The robot's stamps are its sample times, so the perturbation is locked to the robot's period
-        and the IK node answers each robot sample once, like an FRI client. A missed robot sample
-        (only the newest is taken) skips the perturbation samples of its time (counted). False if the
-        robot went silent for ``robot_timeout_s``.
+        The robot's stamps are its sample times, so the perturbation is locked to the robot's period.
+        The target answering sample k is the one for sample k + lead, stamped with that sample's time:
+        it reaches the IK node before sample k + lead does, so an IK node answering robot samples
+        (command_trigger joint_state) finds the target of the very sample it answers. Sample time =
+        stamp minus the first one's. A missed robot sample (only the newest is taken) skips the
+        perturbation samples of its time (counted). False if the robot went silent for
+        ``robot_timeout_s``.
         """
         config = self._config
         hold_forever = config.end_action == EndAction.HOLD.value
@@ -234,6 +237,7 @@ class PerturbationNode(Node):
         waiter = ros_io.SubscriptionWaiter(sub, self.context)
         T = T_nominal.copy()
         period_ns = self._schedule.tick_ns(0)
+        lead_ns = config.robot_lead_periods * period_ns
         start_stamp_ns = None
         last_elapsed_ns = -1
         last_sample_at = time.monotonic()
@@ -249,7 +253,7 @@ class PerturbationNode(Node):
                 waiter.wait(config.robot_timeout_s / 10)
                 continue
             last_sample_at = time.monotonic()
-            stamp_ns = ros_io.stamp_to_ns(taken[0].header.stamp)
+            stamp_ns = ros_io.stamp_to_ns(taken[0].header.stamp) + lead_ns
             if start_stamp_ns is None:
                 start_stamp_ns = stamp_ns
             elapsed_ns = stamp_ns - start_stamp_ns

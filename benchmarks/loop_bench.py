@@ -1,0 +1,153 @@
+"""Closed loop sim_bridge <-> iiwa_ik (+ perturbation) in separate processes at FRI rates.
+
+The graph is the experiment's (``stiffness_node.graph``, console scripts, one process per node,
+Fast DDS on loopback, a private ROS_DOMAIN_ID), without the recorder: the perturbation publishes
+targets at the rate under test, the IK node answers each with a joint command, the simulated robot
+executes them at its FRI period and publishes its state, which the IK node reads back.
+
+This process takes every ``/iiwa/joint_command`` directly (raw CDR, deep best-effort queue, batches
+every 20 ms, so the observer costs little) and measures, per command:
+
+* end-to-end latency = DDS reception time of the command minus its header stamp, which the IK
+  node copies from the target it answers, and the perturbation stamps with its clock at publish
+  (both system clock): perturbation -> IK -> here, two DDS hops plus the solve;
+* late = latency over one period: the command would miss the FRI cycle after its target;
+* gaps = targets with no command (the perturbation's sample counter against the commands seen).
+
+CPU = user + system time of each process over the measurement window, in % of one core.
+
+Run: ``.venv/bin/python benchmarks/loop_bench.py [--duration 60] [--rates 500 1000] [--quick]``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+CLOCK_TICK_S = 1.0 / os.sysconf("SC_CLK_TCK")
+WARM_UP_S = 3.0
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time [s] of a process (Linux /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) * CLOCK_TICK_S
+
+
+def run_rate(rate_hz: float, duration_s: float, domain_id: int, trigger: str) -> dict:
+    import rclpy
+    from rclpy.context import Context
+    from sensor_msgs.msg import JointState
+
+    from iiwa_ik_node import ros_io
+    from stiffness_node.experiment import TrialOptions, trial_node_specs
+    from stiffness_node.graph import ProcessGraph, graph_environment
+
+    period_s = 1.0 / rate_hz
+    work = Path(tempfile.mkdtemp(prefix=f"loop_bench_{int(rate_hz)}_"))
+    # no recorder here: the perturbation starts without waiting for a subscription to its offsets
+    options = TrialOptions(trial_dir=work / "unused", duration_s=duration_s + WARM_UP_S + 5.0, rate_hz=rate_hz,
+                           analysis=False, node_overrides={"perturbation": {"wait_for_subscribers": 0},
+                                                           "iiwa_ik": {"command_trigger": trigger}})
+    specs = [spec for spec in trial_node_specs(options) if spec.node_name != "recorder"]
+    env = graph_environment(domain_id=domain_id)
+    context = Context()
+    rclpy.init(context=context, domain_id=domain_id, args=["--ros-args", "--disable-external-lib-logs"])
+    node = rclpy.create_node("loop_bench", context=context)
+    commands = node.create_subscription(JointState, "/iiwa/joint_command", lambda m: None,
+                                        ros_io.realtime_qos("best_effort", 10000), raw=True,
+                                        callback_group=ros_io.DirectTakeCallbackGroup())
+    graph = ProcessGraph(specs, work, env)
+    try:
+        for name in ("sim_bridge", "iiwa_ik", "perturbation"):
+            graph.start(name)
+        # wait until commands flow (the perturbation waits for the robot's pose, the IK node compiles)
+        deadline = time.monotonic() + 60.0
+        while not ros_io.take_all(commands):
+            if time.monotonic() > deadline or graph.exited():
+                raise RuntimeError(f"no commands; exited: {graph.exited()}\n"
+                                   + "\n".join(p.log_tail(5) for p in graph.processes.values()))
+            time.sleep(0.05)
+        time.sleep(WARM_UP_S)
+        ros_io.take_all(commands)
+        pids = {name: p.pid for name, p in graph.processes.items()}
+        pids["observer"] = os.getpid()
+        cpu0 = {name: cpu_seconds(pid) for name, pid in pids.items()}
+        wall0 = time.monotonic()
+        latencies, stamps = [], []
+        while time.monotonic() - wall0 < duration_s:
+            time.sleep(0.02)
+            for raw, info in ros_io.take_all(commands):
+                stamp = ros_io.stamp_ns_of_cdr(raw)
+                stamps.append(stamp)
+                latencies.append(info["received_timestamp"] - stamp)
+        wall = time.monotonic() - wall0
+        cpu = {name: 100.0 * (cpu_seconds(pid) - cpu0[name]) / wall for name, pid in pids.items()}
+        if graph.exited():
+            raise RuntimeError(f"nodes exited during the run: {graph.exited()}")
+    finally:
+        graph.stop_all()
+        node.destroy_node()
+        context.try_shutdown()
+    latency_us = np.asarray(latencies, dtype=float) / 1e3
+    unique_stamps = np.unique(np.asarray(stamps))
+    # the perturbation publishes one target per period: missing stamps are targets never answered
+    expected = int(round((unique_stamps[-1] - unique_stamps[0]) / (period_s * 1e9))) + 1
+    return {
+        "rate_hz": rate_hz,
+        "trigger": trigger,
+        "duration_s": wall,
+        "commands": int(latency_us.size),
+        "late_percent": float(100.0 * np.mean(latency_us > period_s * 1e6)),
+        "unanswered_percent": float(100.0 * (1.0 - unique_stamps.size / expected)),
+        "latency_median_us": float(np.median(latency_us)),
+        "latency_p99_us": float(np.percentile(latency_us, 99)),
+        "latency_max_us": float(latency_us.max()),
+        "cpu_percent": cpu,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--duration", type=float, default=60.0, help="measured seconds per rate (default 60)")
+    parser.add_argument("--rates", type=float, nargs="+", default=[500.0, 1000.0])
+    parser.add_argument("--triggers", nargs="+", default=["joint_state", "target"], choices=["joint_state", "target"],
+                        help="IK command_trigger values to compare (the experiment uses joint_state)")
+    parser.add_argument("--quick", action="store_true", help="3 s at 500 Hz, joint_state only (smoke test)")
+    parser.add_argument("--json", type=Path, default=None, help="also write the results here")
+    args = parser.parse_args()
+    if args.quick:
+        args.duration, args.rates, args.triggers = 3.0, [500.0], ["joint_state"]
+    domain_id = int(os.environ.get("ROS_DOMAIN_ID", str(150 + os.getpid() % 80)))
+    results = [run_rate(rate, args.duration, domain_id, trigger) for rate in args.rates for trigger in args.triggers]
+    targets = {500.0: (0.1, None), 1000.0: (1.0, 1000.0)}  # late % limit, p99 latency limit [us]
+    print(f"\nclosed loop sim_bridge <-> iiwa_ik + perturbation, separate processes, {args.duration:g} s per rate")
+    print(f"{'rate':>6} {'trigger':>11} {'commands':>9} {'late %':>7} {'unanswered %':>13} {'median us':>10} {'p99 us':>8} "
+          f"{'max us':>8}  CPU % (sim / ik / perturbation / observer)  target")
+    for r in results:
+        cpu = r["cpu_percent"]
+        late_limit, p99_limit = targets.get(r["rate_hz"], (None, None))
+        verdict = []
+        if late_limit is not None:
+            verdict.append(f"late < {late_limit:g} %: {'pass' if r['late_percent'] < late_limit else 'FAIL'}")
+        if p99_limit is not None:
+            verdict.append(f"p99 < {p99_limit:g} us: {'pass' if r['latency_p99_us'] < p99_limit else 'FAIL'}")
+        print(f"{r['rate_hz']:6.0f} {r['trigger']:>11} {r['commands']:9d} {r['late_percent']:7.2f} {r['unanswered_percent']:13.2f} "
+              f"{r['latency_median_us']:10.0f} {r['latency_p99_us']:8.0f} {r['latency_max_us']:8.0f}  "
+              f"{cpu['sim_bridge']:5.1f} / {cpu['iiwa_ik']:5.1f} / {cpu['perturbation']:5.1f} / "
+              f"{cpu['observer']:5.1f}  (total {sum(cpu.values()):5.1f} of 200)  {'; '.join(verdict)}")
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=2))
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    main()

@@ -15,6 +15,7 @@ import yaml
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
+from iiwa_ik_node.ik_core import IKConfig
 from iiwa_ik_node.kinematics import IIWA14, JOINT_NAMES, dh_from_kuka
 from stiffness_node import bag_io, fit, spectral
 from stiffness_node.experiment import TrialOptions, run_trial
@@ -103,8 +104,9 @@ def test_no_command_outside_the_limits_or_faster_than_the_velocity_limits(trial,
     # previous command capped at the command period (the trial's period); the receive times in a bag
     # jitter too much to stand in for dt, so check the bound per step.
     parameters = yaml.safe_load((trial[0].trial_dir / "parameters.yaml").read_text())["iiwa_ik"]["ros__parameters"]
-    step_bound = parameters["velocity_limit_scale"] * IIWA14.v_max * parameters["command_period_s"]
-    assert parameters["velocity_limit_scale"] <= 1.0
+    scale = parameters.get("velocity_limit_scale", IKConfig().velocity_limit_scale)
+    step_bound = scale * IIWA14.v_max * parameters["command_period_s"]
+    assert scale <= 1.0
     assert np.all(np.abs(np.diff(q, axis=0)) <= step_bound * (1 + 1e-9))
     # the robot itself never moved faster than its limits
     _, joint_stamps, joint_states = recorded["/joint_states"]
@@ -122,10 +124,12 @@ def test_the_command_stream_has_no_gaps(recorded):
     in_window = (state_log_ns >= log_ns[0]) & (state_log_ns <= log_ns[-1])
     assert len(log_ns) >= 0.95 * np.count_nonzero(in_window)  # a command for (nearly) every robot period
     assert len(log_ns) <= np.count_nonzero(in_window) + 1  # and never more than one
-    # never long without a command: half the robot's 0.2 s command timeout (a 2-core box shared by
-    # five processes stalls one for tens of ms now and then)
-    assert np.diff(log_ns).max() < 100e6
-    assert np.mean(np.diff(log_ns) > 10e6) < 0.002  # gaps over 5 periods are rare
+    # Never long without a command: between two commands, at most 50 robot samples (half the robot's
+    # 0.2 s command timeout). Counted in robot samples received, not in time: the times are the
+    # recorder's receive times, and a recorder held off the CPU sees a gap in every stream.
+    states_between = np.diff(np.searchsorted(state_log_ns, log_ns))
+    assert states_between.max() <= 50
+    assert np.mean(states_between > 5) < 0.002  # more than 5 periods without one is rare
     assert np.all(np.isin(command_stamps, target_stamps))  # each answers a target that was sent
     assert np.mean(np.isin(target_stamps, command_stamps)) > 0.8  # few targets superseded unanswered
     assert command_stamps[-1] == target_stamps[-1]  # the last target was answered

@@ -1,5 +1,5 @@
 # Two commands do all set-up on a fresh machine with Python 3.11:
-#   make demo   the main job (for now: the IK benchmark)
+#   make demo   the main job: a simulated stiffness trial through the ROS graph, then its analysis
 #   make test   the test suite
 # Both create .venv on first use.
 
@@ -17,7 +17,7 @@ export OPENBLAS_NUM_THREADS := 1
 
 PACKAGES := iiwa_ik_node sim_bridge stiffness_node
 
-.PHONY: demo test bench bench-peers venv clean
+.PHONY: demo test bench bench-all bench-peers venv clean
 
 venv: $(STAMP)
 
@@ -31,10 +31,18 @@ $(STAMP): requirements.txt $(foreach p,$(PACKAGES),$(p)/setup.py)
 test: $(STAMP)
 	$(PY) -m pytest
 
-demo: bench
+demo: $(STAMP)
+	$(VENV)/bin/stiffness_experiment $(DEMO_ARGS)
 
 bench: $(STAMP)
 	$(PY) benchmarks/ik_bench.py
+
+# every benchmark (several minutes); results are recorded in benchmarks/README.md
+bench-all: bench
+	$(PY) benchmarks/stiffness_accuracy.py
+	$(PY) benchmarks/sim_bench.py
+	$(PY) benchmarks/loop_bench.py
+	$(PY) benchmarks/ik_node_bench.py
 
 # optional peers (roboticstoolbox-python, TRAC-IK) for the IK benchmark
 bench-peers: $(STAMP)

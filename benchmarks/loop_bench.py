@@ -23,6 +23,8 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
+import subprocess
 import sys
 import tempfile
 import time
@@ -41,7 +43,45 @@ def cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) * CLOCK_TICK_S
 
 
-def run_rate(rate_hz: float, duration_s: float, domain_id: int, trigger: str) -> dict:
+ONE_PROCESS_NODES = {  # node name -> (module, class) of the nodes that one process hosts
+    "sim_bridge": ("sim_bridge.bridge_node", "SimBridgeNode"),
+    "iiwa_ik": ("iiwa_ik_node.ik_node", "IKNode"),
+    "perturbation": ("stiffness_node.perturbation_node", "PerturbationNode"),
+}
+
+
+def run_one_process(parameter_file: str) -> None:
+    """Child role ``--role one-process``: the three nodes in this one interpreter, one executor."""
+    import importlib
+    import signal
+
+    import rclpy
+    import yaml
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+
+    parameters = yaml.safe_load(Path(parameter_file).read_text())
+    sys.setswitchinterval(2e-4)  # as sim_bridge's main
+    rclpy.init()
+    nodes = []
+    for name, (module, cls) in ONE_PROCESS_NODES.items():
+        values = parameters.get(name, {}).get("ros__parameters", {})
+        node_class = getattr(importlib.import_module(module), cls)
+        nodes.append(node_class(parameter_overrides=[Parameter(k, value=v) for k, v in values.items()]))
+    executor = SingleThreadedExecutor()
+    for node in nodes:
+        executor.add_node(node)
+    signal.signal(signal.SIGTERM, lambda *_: rclpy.try_shutdown())
+    try:
+        executor.spin()
+    except BaseException:  # noqa: BLE001 - SIGINT / shutdown: destroy the nodes below
+        pass
+    for node in nodes:
+        node.destroy_node()
+    rclpy.try_shutdown()
+
+
+def run_rate(rate_hz: float, duration_s: float, domain_id: int, trigger: str, one_process: bool = False) -> dict:
     import rclpy
     from rclpy.context import Context
     from sensor_msgs.msg import JointState
@@ -65,19 +105,24 @@ def run_rate(rate_hz: float, duration_s: float, domain_id: int, trigger: str) ->
                                         ros_io.realtime_qos("best_effort", 10000), raw=True,
                                         callback_group=ros_io.DirectTakeCallbackGroup())
     graph = ProcessGraph(specs, work, env)
+    one = None
     try:
-        for name in ("sim_bridge", "iiwa_ik", "perturbation"):
-            graph.start(name)
+        if one_process:
+            one = subprocess.Popen([sys.executable, __file__, "--role", "one-process", str(graph.parameter_file)],
+                                   env=env, stdout=(work / "one_process.log").open("wb"), stderr=subprocess.STDOUT)
+        else:
+            for name in ("sim_bridge", "iiwa_ik", "perturbation"):
+                graph.start(name)
         # wait until commands flow (the perturbation waits for the robot's pose, the IK node compiles)
         deadline = time.monotonic() + 60.0
         while not ros_io.take_all(commands):
-            if time.monotonic() > deadline or graph.exited():
+            if time.monotonic() > deadline or graph.exited() or (one is not None and one.poll() is not None):
                 raise RuntimeError(f"no commands; exited: {graph.exited()}\n"
                                    + "\n".join(p.log_tail(5) for p in graph.processes.values()))
             time.sleep(0.05)
         time.sleep(WARM_UP_S)
         ros_io.take_all(commands)
-        pids = {name: p.pid for name, p in graph.processes.items()}
+        pids = {"one process": one.pid} if one is not None else {name: p.pid for name, p in graph.processes.items()}
         pids["observer"] = os.getpid()
         cpu0 = {name: cpu_seconds(pid) for name, pid in pids.items()}
         wall0 = time.monotonic()
@@ -94,6 +139,12 @@ def run_rate(rate_hz: float, duration_s: float, domain_id: int, trigger: str) ->
             raise RuntimeError(f"nodes exited during the run: {graph.exited()}")
     finally:
         graph.stop_all()
+        if one is not None and one.poll() is None:
+            one.send_signal(signal.SIGINT)
+            try:
+                one.wait(10)
+            except subprocess.TimeoutExpired:
+                one.kill()
         node.destroy_node()
         context.try_shutdown()
     latency_us = np.asarray(latencies, dtype=float) / 1e3
@@ -103,6 +154,7 @@ def run_rate(rate_hz: float, duration_s: float, domain_id: int, trigger: str) ->
     return {
         "rate_hz": rate_hz,
         "trigger": trigger,
+        "processes": "one" if one_process else "separate",
         "duration_s": wall,
         "commands": int(latency_us.size),
         "late_percent": float(100.0 * np.mean(latency_us > period_s * 1e6)),
@@ -118,19 +170,30 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--duration", type=float, default=60.0, help="measured seconds per rate (default 60)")
     parser.add_argument("--rates", type=float, nargs="+", default=[500.0, 1000.0])
-    parser.add_argument("--triggers", nargs="+", default=["joint_state", "target"], choices=["joint_state", "target"],
-                        help="IK command_trigger values to compare (the experiment uses joint_state)")
+    parser.add_argument("--triggers", nargs="+", default=["joint_state"], choices=["joint_state", "target"],
+                        help="IK command_trigger (default joint_state, as the experiment; with target the latency "
+                             "is relative to the target's stamp, which the robot-clocked perturbation sets one "
+                             "period ahead)")
     parser.add_argument("--quick", action="store_true", help="3 s at 500 Hz, joint_state only (smoke test)")
     parser.add_argument("--json", type=Path, default=None, help="also write the results here")
+    parser.add_argument("--one-process", action="store_true",
+                        help="also run the three nodes in one process (one executor, one GIL) for comparison")
+    parser.add_argument("--role", choices=["bench", "one-process"], default="bench", help=argparse.SUPPRESS)
+    parser.add_argument("parameter_file", nargs="?", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.role == "one-process":
+        run_one_process(args.parameter_file)
+        return
     if args.quick:
         args.duration, args.rates, args.triggers = 3.0, [500.0], ["joint_state"]
     domain_id = int(os.environ.get("ROS_DOMAIN_ID", str(150 + os.getpid() % 80)))
     results = [run_rate(rate, args.duration, domain_id, trigger) for rate in args.rates for trigger in args.triggers]
+    if args.one_process:
+        results += [run_rate(rate, args.duration, domain_id, args.triggers[0], one_process=True) for rate in args.rates]
     targets = {500.0: (0.1, None), 1000.0: (1.0, 1000.0)}  # late % limit, p99 latency limit [us]
-    print(f"\nclosed loop sim_bridge <-> iiwa_ik + perturbation, separate processes, {args.duration:g} s per rate")
-    print(f"{'rate':>6} {'trigger':>11} {'commands':>9} {'late %':>7} {'unanswered %':>13} {'median us':>10} {'p99 us':>8} "
-          f"{'max us':>8}  CPU % (sim / ik / perturbation / observer)  target")
+    print(f"\nclosed loop sim_bridge <-> iiwa_ik + perturbation, {args.duration:g} s per configuration")
+    print(f"{'rate':>6} {'trigger':>11} {'processes':>9} {'commands':>9} {'late %':>7} {'unanswered %':>13} "
+          f"{'median us':>10} {'p99 us':>8} {'max us':>8}  CPU % of a core  target")
     for r in results:
         cpu = r["cpu_percent"]
         late_limit, p99_limit = targets.get(r["rate_hz"], (None, None))
@@ -139,10 +202,10 @@ def main() -> None:
             verdict.append(f"late < {late_limit:g} %: {'pass' if r['late_percent'] < late_limit else 'FAIL'}")
         if p99_limit is not None:
             verdict.append(f"p99 < {p99_limit:g} us: {'pass' if r['latency_p99_us'] < p99_limit else 'FAIL'}")
-        print(f"{r['rate_hz']:6.0f} {r['trigger']:>11} {r['commands']:9d} {r['late_percent']:7.2f} {r['unanswered_percent']:13.2f} "
+        print(f"{r['rate_hz']:6.0f} {r['trigger']:>11} {r['processes']:>9} {r['commands']:9d} {r['late_percent']:7.2f} {r['unanswered_percent']:13.2f} "
               f"{r['latency_median_us']:10.0f} {r['latency_p99_us']:8.0f} {r['latency_max_us']:8.0f}  "
-              f"{cpu['sim_bridge']:5.1f} / {cpu['iiwa_ik']:5.1f} / {cpu['perturbation']:5.1f} / "
-              f"{cpu['observer']:5.1f}  (total {sum(cpu.values()):5.1f} of 200)  {'; '.join(verdict)}")
+              f"{', '.join(f'{name} {value:.1f}' for name, value in cpu.items())} "
+              f"(total {sum(cpu.values()):.1f} of 200)  {'; '.join(verdict)}")
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))
 

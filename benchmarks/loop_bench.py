@@ -1,22 +1,25 @@
-"""Closed loop sim_bridge <-> iiwa_ik (+ perturbation) in separate processes at FRI rates.
+"""Closed loop sim_bridge <-> iiwa_ik (+ perturbation) at FRI rates, in separate processes (or one).
 
-The graph is the experiment's (``stiffness_node.graph``, console scripts, one process per node,
-Fast DDS on loopback, a private ROS_DOMAIN_ID), without the recorder: the perturbation publishes
-targets at the rate under test, the IK node answers each with a joint command, the simulated robot
-executes them at its FRI period and publishes its state, which the IK node reads back.
+The graph is the experiment's (``stiffness_node.experiment.trial_node_specs``: console scripts, one
+process per node, Fast DDS on loopback, a private ROS_DOMAIN_ID), without the recorder. The robot
+publishes its state every period; the perturbation, clocked by the robot, answers each sample with
+the target for the next one (stamped with that sample's time); the IK node (command_trigger
+joint_state) answers each robot state once with the target of its time. So a command's header stamp
+is the robot sample it answers.
 
 This process takes every ``/iiwa/joint_command`` directly (raw CDR, deep best-effort queue, batches
 every 20 ms, so the observer costs little) and measures, per command:
 
-* end-to-end latency = DDS reception time of the command minus its header stamp, which the IK
-  node copies from the target it answers, and the perturbation stamps with its clock at publish
-  (both system clock): perturbation -> IK -> here, two DDS hops plus the solve;
-* late = latency over one period: the command would miss the FRI cycle after its target;
-* gaps = targets with no command (the perturbation's sample counter against the commands seen).
+* end-to-end latency = DDS reception time of the command minus its stamp: from the robot's sample
+  time to the command's arrival (the robot's step and publish, the hop to the IK node, the solve, the
+  hop back), both on the system clock;
+* late = latency over one period: the command arrives after the robot's next cycle began;
+* unanswered = robot samples (stamps of the period grid) with no command of their own.
 
 CPU = user + system time of each process over the measurement window, in % of one core.
+``--one-process`` also runs the three nodes in one interpreter on one executor (one GIL) to compare.
 
-Run: ``.venv/bin/python benchmarks/loop_bench.py [--duration 60] [--rates 500 1000] [--quick]``.
+Run: ``.venv/bin/python benchmarks/loop_bench.py [--duration 60] [--rates 500 1000] [--one-process] [--quick]``.
 """
 from __future__ import annotations
 
@@ -149,7 +152,7 @@ def run_rate(rate_hz: float, duration_s: float, domain_id: int, trigger: str, on
         context.try_shutdown()
     latency_us = np.asarray(latencies, dtype=float) / 1e3
     unique_stamps = np.unique(np.asarray(stamps))
-    # the perturbation publishes one target per period: missing stamps are targets never answered
+    # one robot sample per period: stamps missing from the grid are samples never answered
     expected = int(round((unique_stamps[-1] - unique_stamps[0]) / (period_s * 1e9))) + 1
     return {
         "rate_hz": rate_hz,

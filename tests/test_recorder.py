@@ -36,7 +36,8 @@ from std_msgs.msg import String
 
 from iiwa_ik_node import ros_io
 from stiffness_node import recorder_node
-from stiffness_node.parameters import CONFIG_DIR, parameter_fields
+from iiwa_ik_node.parameters import parameter_fields
+from stiffness_node.parameters import CONFIG_DIR
 from stiffness_node.recorder import (EXPERIMENT_TOPICS, TYPESTORE, BagWriter, Compression, Durability, RecorderConfig,
                                      RecorderError, Reliability, RequestedQos, TopicSpec, adapt_to_offers,
                                      parse_topic_spec, qos_from_profile)

@@ -42,8 +42,6 @@ import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped, WrenchStamped
-from rcl_interfaces.msg import ParameterDescriptor
-from rclpy.exceptions import InvalidParameterTypeException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -53,8 +51,9 @@ from std_srvs.srv import Trigger
 
 from iiwa_ik_node import ros_io
 from iiwa_ik_node.kinematics import BASE_FRAME, JOINT_NAMES, dh_from_kuka
+from iiwa_ik_node.parameters import declare_config
 
-from .sim_core import SimConfig, SimCore, SimSample, compile_kernels, config_from_parameters, write_topic_values
+from .sim_core import SimConfig, SimCore, SimSample, compile_kernels, write_topic_values
 
 COMMAND_TOPIC = "/iiwa/joint_command"
 JOINT_STATE_TOPIC = "/joint_states"
@@ -175,19 +174,7 @@ class SimBridgeNode(Node):
 
     def __init__(self, node_name: str = "sim_bridge", **kwargs) -> None:
         super().__init__(node_name, **kwargs)
-        unknown = sorted(set(self._parameter_overrides) - _PARAMETER_NAMES - {"use_sim_time"})
-        if unknown:  # rclpy drops undeclared overrides silently: a typo in a parameter file must not pass
-            raise ValueError(f"unknown parameters {unknown}; known: {sorted(_PARAMETER_NAMES)}")
-        for f in SimConfig.parameter_fields():
-            default = list(f.default) if isinstance(f.default, tuple) else f.default
-            # floats (and float lists) take integers too; SimConfig validates every value
-            descriptor = ParameterDescriptor(description=f.metadata["description"], read_only=True,
-                                             dynamic_typing=isinstance(f.default, (float, tuple)))
-            try:
-                self.declare_parameter(f.name, default, descriptor)
-            except InvalidParameterTypeException as err:
-                raise ValueError(f"{f.name}: {err}") from err
-        config = config_from_parameters({f.name: self.get_parameter(f.name).value for f in SimConfig.parameter_fields()})
+        config = declare_config(self, SimConfig)  # read-only parameters; unknown names refused
         compile_kernels(config)  # here, not in the first periods of the loop
         self._core = SimCore(config)
         self._period_ns = int(round(config.period_s * 1e9))
@@ -350,9 +337,6 @@ class SimBridgeNode(Node):
     def _on_start_commanding(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         response.success, response.message = self._core.request_commanding()
         return response
-
-
-_PARAMETER_NAMES = frozenset(f.name for f in SimConfig.parameter_fields())
 
 
 def _unused(msg) -> None:

@@ -43,7 +43,7 @@ from numpy.typing import NDArray
 
 from iiwa_ik_node.kinematics import BASE_FRAME, quaternion_to_matrix
 
-from .parameters import check_finite, param
+from iiwa_ik_node.parameters import check_finite, param
 
 __all__ = ["AXES", "PerturbationSpec", "perturbation_signal", "fade_envelope", "full_amplitude_mask", "Phase",
            "PerturbationSchedule", "DEFAULT_CUTOFF_HZ", "NominalSource", "EndAction", "PerturbationNodeConfig"]

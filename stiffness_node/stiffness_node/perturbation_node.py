@@ -34,7 +34,7 @@ from rclpy.node import Node
 
 from iiwa_ik_node import ros_io
 
-from .parameters import declare_config, parameters_yaml
+from iiwa_ik_node.parameters import declare_config, parameters_yaml
 from .perturbation import ClockSource, EndAction, NominalSource, PerturbationNodeConfig, PerturbationSchedule, Phase
 
 NODE_NAME = "perturbation"

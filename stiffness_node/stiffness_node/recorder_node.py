@@ -47,7 +47,7 @@ from rclpy.subscription import Subscription
 
 from iiwa_ik_node import ros_io
 
-from .parameters import declare_config, parameters_yaml
+from iiwa_ik_node.parameters import declare_config, parameters_yaml
 from .recorder import (BagWriter, Compression, Durability, RecorderConfig, RecorderError, Reliability, RequestedQos,
                        TopicSpec, adapt_to_offers, qos_from_profile)
 

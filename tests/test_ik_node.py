@@ -274,15 +274,18 @@ def test_a_30_cm_jump_is_followed_within_the_velocity_limits(make_graph):
 
 
 def test_stale_target_holds_the_last_command(make_graph):
-    graph = make_graph(stale_timeout_s=0.05, **RELIABLE)
+    # long enough for a loaded machine to start commanding; far shorter than the 30 cm move (> 1 s)
+    graph = make_graph(stale_timeout_s=0.3, **RELIABLE)
     T_far = home_pose(graph.ik.config.model, (0.0, 0.3, 0.0))
     graph.send(T_far)
     assert graph.spin_until(lambda: len(graph.commands) > 5)
-    graph.spin_for(0.15)  # the target went stale while the arm was still on its way
+    graph.spin_for(0.5)  # the target went stale while the arm was still on its way
     n_held = len(graph.commands)
-    graph.spin_for(0.2)
+    graph.spin_for(0.3)
     assert len(graph.commands) == n_held and graph.ik.core.status.name == "HOLDING_STALE"
-    assert n_held < 1000  # it stopped well before reaching the 30 cm target
+    # it stopped on the way, well before the 30 cm target
+    model = graph.ik.config.model
+    assert pose_error(forward_kinematics(graph.commands[-1][1], model), T_far)[0] > 0.05
 
 
 def test_parameter_overrides_and_runtime_changes(make_graph):

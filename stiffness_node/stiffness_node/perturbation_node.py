@@ -43,8 +43,8 @@ OFFSET_TOPIC = "/perturbation/offset"
 MEASURED_POSE_TOPIC = "/iiwa/ee_pose"
 DIAGNOSTICS_TOPIC = "/perturbation/diagnostics"
 WARN_THROTTLE_S = 1.0
-#: a loop more ticks late than this (20 ms at 500 Hz) skips ahead instead of catching up
-MAX_CATCH_UP_TICKS = 10
+#: a loop more ticks late than this (0.1 s at 500 Hz) skips ahead instead of catching up
+MAX_CATCH_UP_TICKS = 50
 
 
 def vector3_stamped(vector: np.ndarray, frame_id: str, stamp_ns: int) -> Vector3Stamped:

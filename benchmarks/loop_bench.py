@@ -84,7 +84,8 @@ def run_one_process(parameter_file: str) -> None:
     rclpy.try_shutdown()
 
 
-def run_rate(rate_hz: float, duration_s: float, domain_id: int, trigger: str, one_process: bool = False) -> dict:
+def run_rate(rate_hz: float, duration_s: float, domain_id: int, trigger: str, one_process: bool = False,
+             realtime_priority: int = 0) -> dict:
     import rclpy
     from rclpy.context import Context
     from sensor_msgs.msg import JointState
@@ -97,7 +98,7 @@ def run_rate(rate_hz: float, duration_s: float, domain_id: int, trigger: str, on
     work = Path(tempfile.mkdtemp(prefix=f"loop_bench_{int(rate_hz)}_"))
     # no recorder here: the perturbation starts without waiting for a subscription to its offsets
     options = TrialOptions(trial_dir=work / "unused", duration_s=duration_s + WARM_UP_S + 5.0, rate_hz=rate_hz,
-                           analysis=False, node_overrides={"perturbation": {"wait_for_subscribers": 0},
+                           analysis=False, realtime_priority=realtime_priority, node_overrides={"perturbation": {"wait_for_subscribers": 0},
                                                            "iiwa_ik": {"command_trigger": trigger}})
     specs = [spec for spec in trial_node_specs(options) if spec.node_name != "recorder"]
     env = graph_environment(domain_id=domain_id)
@@ -158,6 +159,7 @@ def run_rate(rate_hz: float, duration_s: float, domain_id: int, trigger: str, on
         "rate_hz": rate_hz,
         "trigger": trigger,
         "processes": "one" if one_process else "separate",
+        "scheduling": f"FIFO {realtime_priority}" if realtime_priority else "normal",
         "duration_s": wall,
         "commands": int(latency_us.size),
         "late_percent": float(100.0 * np.mean(latency_us > period_s * 1e6)),
@@ -179,6 +181,8 @@ def main() -> None:
                              "period ahead)")
     parser.add_argument("--quick", action="store_true", help="3 s at 500 Hz, joint_state only (smoke test)")
     parser.add_argument("--json", type=Path, default=None, help="also write the results here")
+    parser.add_argument("--realtime-priority", type=int, default=0,
+                        help="SCHED_FIFO priority of the three loops (needs CAP_SYS_NICE; default 0: normal)")
     parser.add_argument("--one-process", action="store_true",
                         help="also run the three nodes in one process (one executor, one GIL) for comparison")
     parser.add_argument("--role", choices=["bench", "one-process"], default="bench", help=argparse.SUPPRESS)
@@ -190,11 +194,13 @@ def main() -> None:
     if args.quick:
         args.duration, args.rates, args.triggers = 3.0, [500.0], ["joint_state"]
     domain_id = int(os.environ.get("ROS_DOMAIN_ID", str(150 + os.getpid() % 80)))
-    results = [run_rate(rate, args.duration, domain_id, trigger) for rate in args.rates for trigger in args.triggers]
+    results = [run_rate(rate, args.duration, domain_id, trigger, realtime_priority=args.realtime_priority)
+               for rate in args.rates for trigger in args.triggers]
     if args.one_process:
         results += [run_rate(rate, args.duration, domain_id, args.triggers[0], one_process=True) for rate in args.rates]
     targets = {500.0: (0.1, None), 1000.0: (1.0, 1000.0)}  # late % limit, p99 latency limit [us]
-    print(f"\nclosed loop sim_bridge <-> iiwa_ik + perturbation, {args.duration:g} s per configuration")
+    print(f"\nclosed loop sim_bridge <-> iiwa_ik + perturbation, {args.duration:g} s per configuration, "
+          f"scheduling {results[0]['scheduling']}")
     print(f"{'rate':>6} {'trigger':>11} {'processes':>9} {'commands':>9} {'late %':>7} {'unanswered %':>13} "
           f"{'median us':>10} {'p99 us':>8} {'max us':>8}  CPU % of a core  target")
     for r in results:

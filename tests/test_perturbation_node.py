@@ -77,6 +77,15 @@ class Graph:
             self.take()
         return True
 
+    def settle(self, quiet_s: float = 0.3, timeout_s: float = 5.0) -> None:
+        """Spin and take until no message came for ``quiet_s``."""
+        deadline, count, quiet_since = time.monotonic() + timeout_s, -1, time.monotonic()
+        while time.monotonic() < deadline and time.monotonic() - quiet_since < quiet_s:
+            self.executor.spin_once(timeout_sec=0.01)
+            self.take()
+            if len(self.targets) + len(self.offsets) != count:
+                count, quiet_since = len(self.targets) + len(self.offsets), time.monotonic()
+
     def take(self) -> None:
         self.targets += [m for m, _ in ros_io.take_all(self.target_sub)]
         self.offsets += [m for m, _ in ros_io.take_all(self.offset_sub)]
@@ -118,7 +127,7 @@ def stamps(msgs) -> np.ndarray:
 def test_publishes_nominal_plus_offset_at_its_rate_then_ends(graph_factory):
     g = graph_factory(**SHORT, **NOMINAL)
     assert g.spin_until(g.node.finished.is_set)
-    g.spin_until(lambda: len(g.offsets) >= len(g.targets) > 0, timeout_s=1.0)
+    g.settle()  # what is still in flight under load
     assert g.node.exit_code == 0 and g.node.perturbation_done.is_set()
     schedule = g.node.schedule
     # every tick publishes both topics with one stamp
@@ -126,8 +135,11 @@ def test_publishes_nominal_plus_offset_at_its_rate_then_ends(graph_factory):
     np.testing.assert_array_equal(stamps(g.targets), stamps(g.offsets))
     assert {m.header.frame_id for m in g.targets + g.offsets} == {"iiwa_link_0"}
     # the rate: 1.4 s of ticks at 500 Hz, stamped with their scheduled times (late ticks caught up)
+    # (the first ticks may go before the listener has matched the publisher: volatile, they are lost)
     ticks = schedule.total_s * RATE_HZ
-    assert 0.95 * ticks <= len(g.targets) <= ticks + 1
+    received_span = (stamps(g.targets)[-1] - stamps(g.targets)[0]) / (1e9 / RATE_HZ) + 1
+    assert 0.8 * ticks <= received_span <= ticks + 1
+    assert len(g.targets) >= 0.99 * received_span  # nothing lost once matched
     periods = np.diff(stamps(g.targets))
     assert np.all(periods % round(1e9 / RATE_HZ) == 0) and np.mean(periods == round(1e9 / RATE_HZ)) > 0.99
     # target = nominal + offset, nominal orientation
@@ -151,7 +163,7 @@ def test_publishes_nominal_plus_offset_at_its_rate_then_ends(graph_factory):
 def test_measured_nominal_is_the_first_ee_pose(graph_factory):
     g = graph_factory(measured_pose=True, **SHORT)
     assert g.spin_until(g.node.finished.is_set)
-    g.spin_until(lambda: len(g.offsets) >= len(g.targets) > 0, timeout_s=1.0)
+    g.settle()
     assert g.node.exit_code == 0
     np.testing.assert_allclose(g.node.T_nominal, T_MEASURED, atol=1e-12)
     np.testing.assert_allclose(positions(g.targets) - vectors(g.offsets), np.tile(T_MEASURED[:3, 3], (len(g.targets), 1)),
@@ -174,7 +186,7 @@ def test_end_action_hold_keeps_publishing_the_nominal(graph_factory):
     done_at = len(g.targets)
     assert g.spin_until(lambda: len(g.targets) > done_at + 0.4 * RATE_HZ, timeout_s=3.0)  # past the 0.2 s hold
     assert not g.node.finished.is_set()
-    g.spin_until(lambda: len(g.offsets) >= len(g.targets), timeout_s=1.0)
+    g.settle()
     np.testing.assert_array_equal(vectors(g.offsets[done_at:]), 0.0)
 
 

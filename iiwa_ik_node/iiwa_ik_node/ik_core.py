@@ -96,6 +96,8 @@ class IKConfig:
         False, "Also publish std_msgs/Float64MultiArray for a ros2_control forward command controller.",
         read_only=True)
     diagnostics_rate_hz: float = _param(2.0, "Rate of /iiwa_ik/diagnostics [Hz], 1 to 10.", read_only=True)
+    realtime_priority: int = _param(0, "SCHED_FIFO priority (1-99) of the command loop thread; 0: normal "
+                                       "scheduling (needs CAP_SYS_NICE or an rtprio limit).", read_only=True)
 
     model: RobotModel = field(init=False, repr=False, compare=False)
     weights: solvers.IKWeights = field(init=False, repr=False, compare=False)
@@ -133,6 +135,8 @@ class IKConfig:
             raise ValueError(f"velocity_limit_scale={self.velocity_limit_scale!r} must be in (0, 1]")
         if not (1e-4 <= self.command_period_s <= 0.1):
             raise ValueError(f"command_period_s={self.command_period_s!r} must be in [0.0001, 0.1] s")
+        if not (isinstance(self.realtime_priority, int) and 0 <= self.realtime_priority <= 99):
+            raise ValueError(f"realtime_priority={self.realtime_priority!r} must be an integer in [0, 99]")
         if not (1.0 <= self.diagnostics_rate_hz <= 10.0):
             raise ValueError(f"diagnostics_rate_hz={self.diagnostics_rate_hz!r} must be in [1, 10] Hz")
         if not self.frame_id:

@@ -32,6 +32,7 @@ from std_msgs.msg import Float64MultiArray
 from . import ros_io, solvers
 from .ik_core import IKConfig, IKCore, coerce_parameter_values, config_from_parameters
 from .kinematics import JOINT_NAMES, dh_from_kuka, kuka_from_dh
+from .realtime import prepare_loop_thread
 
 TARGET_TOPIC = "/teleop/ee_target"
 ELBOW_TARGET_TOPIC = "/teleop/elbow_target"
@@ -130,6 +131,7 @@ class IKNode(Node):
         solvers.warm_up(config.model)  # compile the kernels before the first target, not at it
         self._warnings = ThrottledWarnings(self.get_logger())
         self._early_targets: list = []  # command_trigger joint_state: targets for later robot samples
+        self.loop_scheduling = "starting"  # set by the loop thread (diagnostics)
         self._stop = threading.Event()
         self._loop_thread = threading.Thread(target=self._command_loop, name=f"{node_name}_command_loop",
                                              daemon=True)
@@ -167,6 +169,7 @@ class IKNode(Node):
 
     # ------------------------------------------------------------------ command loop (own thread)
     def _command_loop(self) -> None:
+        self.loop_scheduling = prepare_loop_thread(self._core.config.realtime_priority, self.get_logger())
         waiter = None  # owned by this thread
         answers_joint_states = self._core.config.command_trigger == "joint_state"  # read-only parameter
         while not self._stop.is_set():
@@ -284,6 +287,7 @@ class IKNode(Node):
     # ------------------------------------------------------------------ diagnostics (executor)
     def _publish_diagnostics(self) -> None:
         level, message, values = self._core.diagnostics()
+        values["loop_scheduling"] = self.loop_scheduling
         if not self._loop_thread.is_alive() and not self._stop.is_set():
             level, message = "ERROR", "command loop thread stopped: not commanding"
         self._diagnostics_pub.publish(ros_io.diagnostic_array(

@@ -31,9 +31,7 @@ No lock-step / simulated-time (``/clock``) mode: the simulator runs in real time
 """
 from __future__ import annotations
 
-import ctypes
 import json
-import os
 import sys
 import threading
 import time
@@ -52,6 +50,7 @@ from std_srvs.srv import Trigger
 from iiwa_ik_node import ros_io
 from iiwa_ik_node.kinematics import BASE_FRAME, JOINT_NAMES, dh_from_kuka
 from iiwa_ik_node.parameters import declare_config
+from iiwa_ik_node.realtime import LOOP_TIMER_SLACK_NS, set_thread_realtime_priority, set_thread_timer_slack
 
 from .sim_core import SimConfig, SimCore, SimSample, compile_kernels, write_topic_values
 
@@ -71,37 +70,6 @@ WARN_THROTTLE_S = 1.0
 GROUND_TRUTH_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
                               durability=DurabilityPolicy.TRANSIENT_LOCAL)
 _TIMING_WINDOW = 1 << 14  # samples of loop timing kept for the diagnostics (16 s at 1 kHz)
-#: prctl option of linux/prctl.h; the slack is per thread.
-PR_SET_TIMERSLACK = 29
-LOOP_TIMER_SLACK_NS = 1
-
-
-def set_thread_timer_slack(slack_ns: int) -> bool:
-    """Set the calling thread's timer slack [ns] (Linux); False where that is not possible.
-
-    Linux may end a sleep up to the slack late (50 us by default) to batch wake-ups; a cyclic
-    loop wants its deadline."""
-    if not sys.platform.startswith("linux"):
-        return False
-    try:
-        prctl = ctypes.CDLL(None, use_errno=True).prctl
-    except (OSError, AttributeError):
-        return False
-    return prctl(ctypes.c_int(PR_SET_TIMERSLACK), ctypes.c_ulong(slack_ns), ctypes.c_ulong(0), ctypes.c_ulong(0),
-                 ctypes.c_ulong(0)) == 0
-
-
-def set_thread_realtime_priority(priority: int) -> str:
-    """Run the calling thread SCHED_FIFO at ``priority`` (1-99); '' on success, else why not.
-
-    On Linux ``sched_setscheduler(0, ...)`` applies to the calling thread only."""
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except AttributeError:
-        return "SCHED_FIFO is not available on this platform"
-    except OSError as err:
-        return f"{err.strerror} (needs CAP_SYS_NICE or an rtprio limit)"
-    return ""
 
 
 class LoopTiming:

@@ -67,6 +67,7 @@ class TrialOptions:
     start_timeout_s: float = 60.0
     analysis: bool = True
     domain_id: int | None = None
+    realtime_priority: int = 0  # SCHED_FIFO of the robot, IK and perturbation loops; 0: normal scheduling
     node_overrides: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -74,6 +75,8 @@ class TrialOptions:
             raise ValueError(f"duration_s={self.duration_s} must be > 0")
         if self.rate_hz not in (100.0, 200.0, 500.0, 1000.0):
             raise ValueError(f"rate_hz={self.rate_hz} must be an FRI rate: 1000, 500, 200 or 100 Hz")
+        if not 0 <= self.realtime_priority <= 99:
+            raise ValueError(f"realtime_priority={self.realtime_priority} must be within 0..99")
         if not (math.isfinite(self.rms_m) and 0 < self.rms_m <= 0.01):
             raise ValueError(f"rms_m={self.rms_m} must be within (0, 0.01] m")
         if self.cutoff_hz is not None and not 0 < self.cutoff_hz < self.rate_hz / 2:
@@ -111,6 +114,9 @@ def trial_node_specs(options: TrialOptions) -> list[NodeSpec]:
                     "command_trigger": "joint_state"},
         "perturbation": perturbation,
     }
+    if options.realtime_priority:
+        for name in ("sim_bridge", "iiwa_ik", "perturbation"):
+            parameters[name]["realtime_priority"] = options.realtime_priority
     for name, values in options.node_overrides.items():
         if name not in parameters:
             raise ValueError(f"override for unknown node {name!r}; nodes: {sorted(parameters)}")
@@ -352,6 +358,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                         help="compression of the bag's chunks (default zstd: a 45 s trial is about 4 MB)")
     parser.add_argument("--no-analysis", action="store_true", help="record only")
     parser.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID of the graph (default: inherited)")
+    parser.add_argument("--realtime-priority", type=int, default=0,
+                        help="SCHED_FIFO priority of the robot, IK and perturbation loops (needs CAP_SYS_NICE; "
+                             "default 0: normal scheduling)")
     return parser.parse_args(argv)
 
 
@@ -361,7 +370,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         options = TrialOptions(trial_dir=trial_dir, duration_s=args.duration, rate_hz=args.rate, seed=args.seed,
                                cutoff_hz=args.cutoff, rms_m=args.rms_mm * 1e-3, compression=args.compression,
-                               analysis=not args.no_analysis, domain_id=args.domain_id)
+                               analysis=not args.no_analysis, domain_id=args.domain_id,
+                               realtime_priority=args.realtime_priority)
     except ValueError as err:
         print(f"stiffness_experiment: {err}", file=sys.stderr)
         return 2

@@ -274,6 +274,8 @@ class PerturbationNodeConfig(PerturbationSpec):
     end_action: str = param(EndAction.EXIT.value, "After the hold: exit (stop, exit code 0) or hold (keep "
                                                   "publishing the nominal pose until shut down).")
     qos_depth: int = param(10, "History depth of the reliable target and offset publishers.")
+    realtime_priority: int = param(0, "SCHED_FIFO priority (1-99) of the loop thread; 0: normal scheduling "
+                                      "(needs CAP_SYS_NICE or an rtprio limit).")
     diagnostics_rate_hz: float = param(2.0, "Rate of /perturbation/diagnostics (progress) [Hz], 0.1 to 10.")
 
     T_nominal: NDArray[np.float64] = field(init=False, repr=False, compare=False)
@@ -303,6 +305,8 @@ class PerturbationNodeConfig(PerturbationSpec):
         check_finite("start_delay_s", self.start_delay_s, low=0.0, high=3600.0)
         check_finite("hold_s", self.hold_s, low=0.0, high=3600.0)
         check_finite("diagnostics_rate_hz", self.diagnostics_rate_hz, low=0.1, high=10.0)
+        if not (isinstance(self.realtime_priority, int) and 0 <= self.realtime_priority <= 99):
+            raise ValueError(f"realtime_priority={self.realtime_priority!r} must be an integer in [0, 99]")
         if not (isinstance(self.qos_depth, int) and 1 <= self.qos_depth <= 10_000):
             raise ValueError(f"qos_depth={self.qos_depth!r} must be an integer in [1, 10000]")
         if not self.frame_id:

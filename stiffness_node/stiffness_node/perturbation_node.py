@@ -33,6 +33,7 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 
 from iiwa_ik_node import ros_io
+from iiwa_ik_node.realtime import prepare_loop_thread
 
 from iiwa_ik_node.parameters import declare_config, parameters_yaml
 from .perturbation import ClockSource, EndAction, NominalSource, PerturbationNodeConfig, PerturbationSchedule, Phase
@@ -125,6 +126,7 @@ class PerturbationNode(Node):
 
     # ------------------------------------------------------------------ loop (own thread)
     def _run(self) -> None:
+        prepare_loop_thread(self._config.realtime_priority, self.get_logger())
         try:
             deadline = time.monotonic() + self._config.start_timeout_s
             if not self._wait_for_subscribers(deadline):

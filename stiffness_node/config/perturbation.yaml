@@ -31,7 +31,7 @@ perturbation:
     # With clock_source robot: the target answering a robot sample is for the sample this many periods (1 / sample_rate_hz) later, and stamped with its time, so it is at the IK node before that sample is (0: the same sample).
     robot_lead_periods: 1
     # With clock_source robot: end the trial (exit 1) when no /iiwa/ee_pose came for this long [s].
-    robot_timeout_s: 0.5
+    robot_timeout_s: 2.0
     # Before starting, wait until the target and offset topics each have this many subscriptions (e.g. 2: iiwa_ik and the recorder).
     wait_for_subscribers: 0
     # Give up (exit 1) if the subscribers or, with nominal_source measured, an /iiwa/ee_pose have not come within this time [s].
@@ -44,8 +44,8 @@ perturbation:
     hold_s: 1.0
     # After the hold: exit (stop, exit code 0) or hold (keep publishing the nominal pose until shut down).
     end_action: "exit"
-    # History depth of the reliable target and offset publishers.
-    qos_depth: 10
+    # History depth of the reliable target and offset publishers (covers a burst of caught-up ticks, so that a reliable recorder loses none).
+    qos_depth: 100
     # SCHED_FIFO priority (1-99) of the loop thread; 0: normal scheduling (needs CAP_SYS_NICE or an rtprio limit).
     realtime_priority: 0
     # Rate of /perturbation/diagnostics (progress) [Hz], 0.1 to 10.

@@ -262,7 +262,7 @@ class PerturbationNodeConfig(PerturbationSpec):
     robot_lead_periods: int = param(1, "With clock_source robot: the target answering a robot sample is for the "
                                        "sample this many periods (1 / sample_rate_hz) later, and stamped with its "
                                        "time, so it is at the IK node before that sample is (0: the same sample).")
-    robot_timeout_s: float = param(0.5, "With clock_source robot: end the trial (exit 1) when no /iiwa/ee_pose came "
+    robot_timeout_s: float = param(2.0, "With clock_source robot: end the trial (exit 1) when no /iiwa/ee_pose came "
                                         "for this long [s].")
     wait_for_subscribers: int = param(0, "Before starting, wait until the target and offset topics each have this "
                                          "many subscriptions (e.g. 2: iiwa_ik and the recorder).")
@@ -273,7 +273,8 @@ class PerturbationNodeConfig(PerturbationSpec):
     hold_s: float = param(1.0, "Publish the nominal pose this long after the perturbation ends [s].")
     end_action: str = param(EndAction.EXIT.value, "After the hold: exit (stop, exit code 0) or hold (keep "
                                                   "publishing the nominal pose until shut down).")
-    qos_depth: int = param(10, "History depth of the reliable target and offset publishers.")
+    qos_depth: int = param(100, "History depth of the reliable target and offset publishers (covers a burst of "
+                                "caught-up ticks, so that a reliable recorder loses none).")
     realtime_priority: int = param(0, "SCHED_FIFO priority (1-99) of the loop thread; 0: normal scheduling "
                                       "(needs CAP_SYS_NICE or an rtprio limit).")
     diagnostics_rate_hz: float = param(2.0, "Rate of /perturbation/diagnostics (progress) [Hz], 0.1 to 10.")

@@ -3,7 +3,6 @@ applied or refused with the reason, and the loop is told what it runs with."""
 import ctypes
 import threading
 
-import pytest
 
 from iiwa_ik_node import realtime
 

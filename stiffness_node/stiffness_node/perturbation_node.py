@@ -57,6 +57,27 @@ def vector3_stamped(vector: np.ndarray, frame_id: str, stamp_ns: int) -> Vector3
     return msg
 
 
+class TargetMessages:
+    """The target and offset messages of a trial, serialized once (``ros_io.CdrTemplate``): each tick
+    writes the position, the offset and the stamp into the bytes and publishes them, which skips
+    rclpy's conversion of two Python messages per tick (the larger part of a publish's CPU)."""
+
+    def __init__(self, T_nominal: np.ndarray, frame_id: str) -> None:
+        self.nominal_position = T_nominal[:3, 3].copy()
+        self.target = ros_io.CdrTemplate(ros_io.pose_stamped(T_nominal, frame_id, 0))
+        self.offset = ros_io.CdrTemplate(vector3_stamped(np.zeros(3), frame_id, 0))
+        self._position = self.target.view("pose")[:3]  # x, y, z of (x, y, z, qx, qy, qz, qw)
+        self._vector = self.offset.view("vector")
+
+    def fill(self, offset: np.ndarray, stamp_ns: int) -> tuple[bytes, bytes]:
+        """Serialized target (nominal pose + ``offset``) and offset, both stamped ``stamp_ns``."""
+        self._position[:] = self.nominal_position + offset
+        self._vector[:] = offset
+        self.target.set_stamp(stamp_ns)
+        self.offset.set_stamp(stamp_ns)
+        return self.target.to_bytes(), self.offset.to_bytes()
+
+
 class PerturbationNode(Node):
     """One perturbation trial; the signal and the timeline are in :mod:`stiffness_node.perturbation`.
 
@@ -98,6 +119,7 @@ class PerturbationNode(Node):
         self.perturbation_done = threading.Event()
         self.exit_code: int | None = None
         self.T_nominal: np.ndarray | None = None  # the nominal pose in force, once known
+        self._messages: TargetMessages | None = None  # made with the nominal pose
         self.phase = Phase.PRE_ROLL
         self.samples_published = 0  # perturbation samples (not pre-roll / hold ticks)
         self.samples_skipped = 0  # perturbation samples whose tick the loop missed
@@ -136,10 +158,11 @@ class PerturbationNode(Node):
             if self.T_nominal is None:
                 self._finish(1)
                 return
+            self._messages = TargetMessages(self.T_nominal, self._config.frame_id)
             if self._follows_robot:
-                self._finish(0 if self._follow_robot_loop(self.T_nominal) else 1)
+                self._finish(0 if self._follow_robot_loop() else 1)
             else:
-                self._publish_loop(self.T_nominal)
+                self._publish_loop()
                 self._finish(0)
         except Exception as err:  # noqa: BLE001 - report and end the trial, whatever happened
             if self._stop.is_set() or not self.context.ok():
@@ -194,7 +217,7 @@ class PerturbationNode(Node):
                                     f"{config.start_timeout_s} s: not starting")
         return None
 
-    def _publish_loop(self, T_nominal: np.ndarray) -> None:
+    def _publish_loop(self) -> None:
         """Publish tick k at ``start + k * period`` with that time as its stamp (node clock).
 
         The stamps are the samples' scheduled times, so the recorded offset is exactly uniform
@@ -206,7 +229,6 @@ class PerturbationNode(Node):
         frame_id = config.frame_id
         hold_forever = config.end_action == EndAction.HOLD.value
         period_ns = schedule.tick_ns(0)
-        T = T_nominal.copy()
         start_ns = time.monotonic_ns()
         start_stamp_ns = self.get_clock().now().nanoseconds
         tick = 0
@@ -217,12 +239,12 @@ class PerturbationNode(Node):
                 self.samples_skipped += self._perturbation_samples_between(tick - behind_ticks, tick)
             due_ns = tick * period_ns
             self.max_lateness_s = max(self.max_lateness_s, (time.monotonic_ns() - start_ns - due_ns) * 1e-9)
-            if not self._publish_tick(T, T_nominal, due_ns, start_stamp_ns + due_ns, hold_forever):
+            if not self._publish_tick(due_ns, start_stamp_ns + due_ns, hold_forever):
                 return
             tick += 1
             self._stop.wait(max(0.0, (start_ns + tick * period_ns - time.monotonic_ns()) * 1e-9))
 
-    def _follow_robot_loop(self, T_nominal: np.ndarray) -> bool:
+    def _follow_robot_loop(self) -> bool:
         """One target per measured robot sample, for the sample ``robot_lead_periods`` later.
 
         The robot's stamps are its sample times, so the perturbation is locked to the robot's period.
@@ -237,7 +259,6 @@ class PerturbationNode(Node):
         hold_forever = config.end_action == EndAction.HOLD.value
         sub = self._measured_sub
         waiter = ros_io.SubscriptionWaiter(sub, self.context)
-        T = T_nominal.copy()
         period_ns = self._schedule.tick_ns(0)
         lead_ns = config.robot_lead_periods * period_ns
         start_stamp_ns = None
@@ -265,12 +286,11 @@ class PerturbationNode(Node):
                 self.samples_skipped += self._perturbation_samples_between(
                     last_elapsed_ns // period_ns + 1, elapsed_ns // period_ns)
             last_elapsed_ns = elapsed_ns
-            if not self._publish_tick(T, T_nominal, elapsed_ns, stamp_ns, hold_forever):
+            if not self._publish_tick(elapsed_ns, stamp_ns, hold_forever):
                 return True
         return True
 
-    def _publish_tick(self, T: np.ndarray, T_nominal: np.ndarray, elapsed_ns: int, stamp_ns: int,
-                      hold_forever: bool) -> bool:
+    def _publish_tick(self, elapsed_ns: int, stamp_ns: int, hold_forever: bool) -> bool:
         """Publish the target and offset due ``elapsed_ns`` into the trial; False once it is over."""
         self._elapsed_ns = elapsed_ns
         phase, index = self._schedule.at(elapsed_ns)
@@ -282,11 +302,9 @@ class PerturbationNode(Node):
             self.phase = phase
             return False
         self.phase = Phase.HOLDING if phase is Phase.DONE else phase
-        offset = self._schedule.offset(index)
-        T[:3, 3] = T_nominal[:3, 3] + offset
-        frame_id = self._config.frame_id
-        self._target_pub.publish(ros_io.pose_stamped(T, frame_id, stamp_ns))
-        self._offset_pub.publish(vector3_stamped(offset, frame_id, stamp_ns))
+        target, offset = self._messages.fill(self._schedule.offset(index), stamp_ns)
+        self._target_pub.publish(target)
+        self._offset_pub.publish(offset)
         return True
 
     def _perturbation_samples_between(self, first_tick: int, end_tick: int) -> int:

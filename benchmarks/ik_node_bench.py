@@ -25,31 +25,17 @@ import json
 import os
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 from pathlib import Path
 
 import numpy as np
 
+from bench_common import bench_env, cpu_seconds
+
 ECHO_TOPIC = "/bench/echo"
-CLOCK_TICK_S = 1.0 / os.sysconf("SC_CLK_TCK")
 
 
-def bench_env() -> dict[str, str]:
-    env = dict(os.environ)
-    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"  # never multicast out of the machine
-    env.setdefault("ROS_DOMAIN_ID", str(100 + os.getpid() % 100))
-    env.setdefault("ROS_LOG_DIR", os.path.join(tempfile.gettempdir(), "iiwa_bench_ros_log"))
-    env.setdefault("OMP_NUM_THREADS", "1")
-    env.setdefault("OPENBLAS_NUM_THREADS", "1")
-    return env
-
-
-def cpu_seconds(pid: int) -> float:
-    """User + system CPU time [s] of a process (Linux /proc)."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) * CLOCK_TICK_S
 
 
 # ------------------------------------------------------------------------------------------ echo role

@@ -35,15 +35,11 @@ from pathlib import Path
 
 import numpy as np
 
+from bench_common import cpu_seconds
+
 ROOT = Path(__file__).resolve().parents[1]
-CLOCK_TICK_S = 1.0 / os.sysconf("SC_CLK_TCK")
 WARM_UP_S = 3.0
 
-
-def cpu_seconds(pid: int) -> float:
-    """User + system CPU time [s] of a process (Linux /proc)."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) * CLOCK_TICK_S
 
 
 ONE_PROCESS_NODES = {  # node name -> (module, class) of the nodes that one process hosts

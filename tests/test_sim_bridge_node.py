@@ -292,7 +292,6 @@ def in_new_thread(function):
     return result[0]
 
 
-@pytest.mark.skipif(not os.uname().sysname == "Linux", reason="prctl is Linux")
 def test_timer_slack_is_set_for_the_calling_thread_only():
     pr_get_timerslack = 30
     prctl = ctypes.CDLL(None).prctl

@@ -47,6 +47,7 @@ from stiffness_node import analysis_cli, bag_io
 from stiffness_node.experiment import (FRI_STATE_TOPIC, IK_DIAGNOSTICS_TOPIC, PERTURBATION_DIAGNOSTICS_TOPIC,
                                        READY_STATES, RECORDER_STATUS_TOPIC, TrialOptions, trial_node_specs)
 from stiffness_node.graph import ProcessGraph, graph_environment
+from stiffness_node.perturbation import DEFAULT_CUTOFF_HZ
 from stiffness_node.recorder import RecorderConfig
 
 RATE_HZ = 500.0
@@ -482,8 +483,8 @@ def test_ik_node_restart_reseeds_from_joint_states_without_a_jump(tmp_path):
 
 
 # ------------------------------------------------------------------------------------------ 3. recorder killed
-KILL_RECORDER_AT_S = 6.0  # perturbation elapsed time (0.5 s pre-roll, 0.5 s fade-in) at the kill
-ANALYSIS_NPERSEG = 250  # 0.5 s segments (2 Hz bins): 1500 samples give the 11 averages the fit needs
+KILL_RECORDER_AT_S = 12.0  # perturbation elapsed time (0.5 s pre-roll, 0.5 s fade-in) at the kill
+ANALYSIS_NPERSEG = 500  # 1 s segments (1 Hz bins, 9 in the perturbation's 10 Hz band); ~12 s give 23 averages
 
 
 def test_killed_recorder_leaves_an_analysable_bag(tmp_path):
@@ -491,7 +492,7 @@ def test_killed_recorder_leaves_an_analysable_bag(tmp_path):
     with running_trial(tmp_path, offset=2) as system:
         obs = system.observer
         system.wait_for(lambda: float(obs.latest(PERTURBATION_DIAGNOSTICS_TOPIC)["elapsed_s"]) >= KILL_RECORDER_AT_S,
-                        f"{KILL_RECORDER_AT_S} s into the perturbation")
+                        f"{KILL_RECORDER_AT_S} s into the perturbation", KILL_RECORDER_AT_S + WAIT_TIMEOUT_S)
         system.expected_exits.add("recorder")
         t_kill = time.time_ns()
         assert system.graph.processes["recorder"].kill() == -signal.SIGKILL
@@ -510,7 +511,7 @@ def test_killed_recorder_leaves_an_analysable_bag(tmp_path):
     bound_s = recorder.chunk_period_s + recorder.take_period_s + 0.2  # + scheduling on 2 shared cores
     args = analysis_cli.build_parser().parse_args([str(bag), "--out", str(tmp_path / "analysis"), "--no-plots",
                                                    "--quiet", "--nperseg", str(ANALYSIS_NPERSEG),
-                                                   "--symmetric"])
+                                                   "--band", "1", f"{DEFAULT_CUTOFF_HZ:g}", "--symmetric"])
     output = analysis_cli.analyse(args)
     k = np.array(output.report["fit"]["stiffness"]["value"], dtype=float)
     k_true = np.array(trial.ground_truth["stiffness"], dtype=float)
@@ -522,7 +523,7 @@ def test_killed_recorder_leaves_an_analysable_bag(tmp_path):
           f"{np.round(np.diag(k)).tolist()} vs truth {np.diag(k_true).tolist()}, relative (Frobenius) error {k_error:.1%}")
     assert 0 <= lost_s < bound_s, f"the bag ends {lost_s:.3f} s before the kill (bound {bound_s:.3f} s)"
     assert np.all(np.isfinite(k)) and np.all(np.linalg.eigvalsh(0.5 * (k + k.T)) > 0), k
-    # an estimate from ~5 s (the 15 % is for a whole trial): the diagonal within 35 %
+    # an estimate from ~12 s, recovered from a killed recorder: the diagonal within 35 %
     diagonal_error = np.abs(np.diag(k) / np.diag(k_true) - 1)
     assert np.all(diagonal_error < 0.35), f"K = {k.tolist()} vs the truth {k_true.tolist()}"
 

@@ -1,6 +1,7 @@
 """Loop-thread scheduling (iiwa_ik_node.realtime): the timer slack is set per thread, SCHED_FIFO is
 applied or refused with the reason, and the loop is told what it runs with."""
 import ctypes
+import os
 import threading
 
 
@@ -34,7 +35,7 @@ def test_normal_scheduling_sets_the_timer_slack_of_the_calling_thread_only():
     slack_before = prctl(PR_GET_TIMERSLACK, 0, 0, 0, 0)
     scheduling, slack = in_new_thread(lambda: (realtime.prepare_loop_thread(0, logger),
                                                prctl(PR_GET_TIMERSLACK, 0, 0, 0, 0)))
-    assert scheduling == "SCHED_OTHER" and slack == realtime.LOOP_TIMER_SLACK_NS
+    assert scheduling == ("SCHED_OTHER", "1 ns") and slack == realtime.LOOP_TIMER_SLACK_NS
     assert prctl(PR_GET_TIMERSLACK, 0, 0, 0, 0) == slack_before  # this thread untouched
     assert not logger.warnings
 
@@ -43,10 +44,25 @@ def test_a_refused_priority_is_reported_and_the_loop_runs_on(monkeypatch):
     monkeypatch.setattr(realtime, "set_thread_realtime_priority", lambda priority: "not permitted here")
     logger = Logger()
     scheduling = in_new_thread(lambda: realtime.prepare_loop_thread(20, logger))
-    assert scheduling == "SCHED_OTHER (SCHED_FIFO 20 refused: not permitted here)"
+    assert scheduling.scheduling == "SCHED_OTHER (SCHED_FIFO 20 refused: not permitted here)"
     assert logger.warnings and "realtime_priority 20" in logger.warnings[0]
 
 
 def test_an_accepted_priority_is_reported(monkeypatch):
     monkeypatch.setattr(realtime, "set_thread_realtime_priority", lambda priority: "")
-    assert in_new_thread(lambda: realtime.prepare_loop_thread(20, Logger())) == "SCHED_FIFO 20"
+    assert in_new_thread(lambda: realtime.prepare_loop_thread(20, Logger())).scheduling == "SCHED_FIFO 20"
+
+
+def test_realtime_priority_applies_to_the_thread_or_says_why_not(monkeypatch):
+    def try_fifo():
+        return realtime.set_thread_realtime_priority(1), os.sched_getscheduler(0)
+
+    reason, policy = in_new_thread(try_fifo)
+    assert (policy != os.SCHED_FIFO) if reason else (policy == os.SCHED_FIFO)
+    assert os.sched_getscheduler(0) != os.SCHED_FIFO  # this thread is unchanged
+
+    def refuse(*args):
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "sched_setscheduler", refuse)
+    assert realtime.set_thread_realtime_priority(1).startswith("Operation not permitted (needs CAP_SYS_NICE")

@@ -6,9 +6,7 @@ truth and the service client.
 """
 from __future__ import annotations
 
-import ctypes
 import json
-import os
 import threading
 import time
 from pathlib import Path
@@ -26,7 +24,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
-from iiwa_ik_node import ros_io
+from iiwa_ik_node import realtime, ros_io
 from iiwa_ik_node.kinematics import JOINT_NAMES, KUKA_JOINT_SIGN, dh_from_kuka, forward_kinematics, geometric_jacobian
 from sim_bridge import bridge_node
 from sim_bridge.bridge_node import SimBridgeNode
@@ -283,46 +281,9 @@ def test_main_exits_1_with_the_reason(capsys):
     assert "period_s" in capsys.readouterr().err
 
 
-def in_new_thread(function):
-    """``function()``'s result, called in a new thread (timer slack and scheduling are per thread)."""
-    result = []
-    thread = threading.Thread(target=lambda: result.append(function()))
-    thread.start()
-    thread.join()
-    return result[0]
-
-
-def test_timer_slack_is_set_for_the_calling_thread_only():
-    pr_get_timerslack = 30
-    prctl = ctypes.CDLL(None).prctl
-    before = prctl(pr_get_timerslack, 0, 0, 0, 0)
-    assert in_new_thread(lambda: (bridge_node.set_thread_timer_slack(1), prctl(pr_get_timerslack, 0, 0, 0, 0))) == (
-        True, 1)
-    assert prctl(pr_get_timerslack, 0, 0, 0, 0) == before
-
-
-def test_realtime_priority_applies_to_the_thread_or_says_why_not(monkeypatch):
-    def try_fifo():
-        reason = bridge_node.set_thread_realtime_priority(1)
-        return reason, os.sched_getscheduler(0)
-
-    reason, policy = in_new_thread(try_fifo)
-    if reason:  # not permitted here
-        assert policy != os.SCHED_FIFO
-    else:
-        assert policy == os.SCHED_FIFO
-    assert os.sched_getscheduler(0) != os.SCHED_FIFO  # this thread is unchanged
-
-    def refuse(*args):
-        raise PermissionError(1, "Operation not permitted")
-
-    monkeypatch.setattr(os, "sched_setscheduler", refuse)
-    assert bridge_node.set_thread_realtime_priority(1).startswith("Operation not permitted (needs CAP_SYS_NICE")
-
-
 def test_a_refused_realtime_priority_leaves_the_loop_running_and_says_so(make_graph, monkeypatch):
-    monkeypatch.setattr(bridge_node, "set_thread_realtime_priority", lambda priority: "refused for the test")
+    monkeypatch.setattr(realtime, "set_thread_realtime_priority", lambda priority: "refused for the test")
     graph = make_graph(period_s=0.005, realtime_priority=10)
     assert graph.wait_until(lambda: len(graph.received[bridge_node.JOINT_STATE_TOPIC]) >= 20)
     assert graph.sim.loop_scheduling == "SCHED_OTHER (SCHED_FIFO 10 refused: refused for the test)"
-    assert graph.sim.loop_timer_slack == ("1 ns" if os.uname().sysname == "Linux" else "default")
+    assert graph.sim.loop_timer_slack == "1 ns"

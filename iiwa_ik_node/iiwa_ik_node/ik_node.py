@@ -169,7 +169,7 @@ class IKNode(Node):
 
     # ------------------------------------------------------------------ command loop (own thread)
     def _command_loop(self) -> None:
-        self.loop_scheduling = prepare_loop_thread(self._core.config.realtime_priority, self.get_logger())
+        self.loop_scheduling = prepare_loop_thread(self._core.config.realtime_priority, self.get_logger()).scheduling
         waiter = None  # owned by this thread
         answers_joint_states = self._core.config.command_trigger == "joint_state"  # read-only parameter
         while not self._stop.is_set():

@@ -13,10 +13,10 @@ from __future__ import annotations
 import ctypes
 import os
 import sys
-from typing import Any
+from typing import Any, NamedTuple
 
 __all__ = ["PR_SET_TIMERSLACK", "LOOP_TIMER_SLACK_NS", "set_thread_timer_slack", "set_thread_realtime_priority",
-           "prepare_loop_thread"]
+           "LoopScheduling", "prepare_loop_thread"]
 
 #: prctl option of linux/prctl.h; the slack is per thread.
 PR_SET_TIMERSLACK = 29
@@ -51,15 +51,25 @@ def set_thread_realtime_priority(priority: int) -> str:
     return ""
 
 
-def prepare_loop_thread(realtime_priority: int, logger: Any) -> str:
+class LoopScheduling(NamedTuple):
+    """How a loop thread runs, for its diagnostics."""
+
+    scheduling: str  # "SCHED_OTHER", "SCHED_FIFO <p>" or "SCHED_OTHER (SCHED_FIFO <p> refused: <why>)"
+    timer_slack: str  # "1 ns", or "default" where it could not be set
+
+
+def prepare_loop_thread(realtime_priority: int, logger: Any) -> LoopScheduling:
     """Timer slack 1 ns and, if ``realtime_priority`` > 0, SCHED_FIFO for the calling thread; a
-    refusal is logged as a warning (the loop runs on). Returns the scheduling in force, for diagnostics."""
-    if not set_thread_timer_slack(LOOP_TIMER_SLACK_NS):
+    refusal is logged as a warning (the loop runs on)."""
+    if set_thread_timer_slack(LOOP_TIMER_SLACK_NS):
+        timer_slack = f"{LOOP_TIMER_SLACK_NS} ns"
+    else:
+        timer_slack = "default"
         logger.info("cannot set the timer slack of the loop thread: sleeps may end up to 50 us late")
     if not realtime_priority:
-        return "SCHED_OTHER"
+        return LoopScheduling("SCHED_OTHER", timer_slack)
     refused = set_thread_realtime_priority(realtime_priority)
     if refused:
         logger.warning(f"realtime_priority {realtime_priority}: {refused}; the loop runs with normal scheduling")
-        return f"SCHED_OTHER (SCHED_FIFO {realtime_priority} refused: {refused})"
-    return f"SCHED_FIFO {realtime_priority}"
+        return LoopScheduling(f"SCHED_OTHER (SCHED_FIFO {realtime_priority} refused: {refused})", timer_slack)
+    return LoopScheduling(f"SCHED_FIFO {realtime_priority}", timer_slack)

@@ -50,7 +50,7 @@ from std_srvs.srv import Trigger
 from iiwa_ik_node import ros_io
 from iiwa_ik_node.kinematics import BASE_FRAME, JOINT_NAMES, dh_from_kuka
 from iiwa_ik_node.parameters import declare_config
-from iiwa_ik_node.realtime import LOOP_TIMER_SLACK_NS, set_thread_realtime_priority, set_thread_timer_slack
+from iiwa_ik_node.realtime import prepare_loop_thread
 
 from .sim_core import SimConfig, SimCore, SimSample, compile_kernels, write_topic_values
 
@@ -202,20 +202,9 @@ class SimBridgeNode(Node):
 
     # ------------------------------------------------------------------ cyclic loop (own thread)
     def _run_loop(self) -> None:
-        # both are per thread: set them in the loop thread itself
-        if set_thread_timer_slack(LOOP_TIMER_SLACK_NS):
-            self.loop_timer_slack = f"{LOOP_TIMER_SLACK_NS} ns"
-        else:
-            self.get_logger().info("cannot set the timer slack of the loop thread: sleeps may end up to 50 us late")
-        priority = self.config.realtime_priority
-        if priority:
-            refused = set_thread_realtime_priority(priority)
-            if refused:
-                self.loop_scheduling = f"SCHED_OTHER (SCHED_FIFO {priority} refused: {refused})"
-                self.get_logger().warning(f"realtime_priority {priority}: {refused}; the loop runs with normal "
-                                          "scheduling")
-            else:
-                self.loop_scheduling = f"SCHED_FIFO {priority}"
+        # per thread: set in the loop thread itself
+        self.loop_scheduling, self.loop_timer_slack = prepare_loop_thread(self.config.realtime_priority,
+                                                                          self.get_logger())
         try:
             self._loop()
         except Exception as err:  # noqa: BLE001 - report why the robot stopped, unless shutting down

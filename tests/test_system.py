@@ -81,10 +81,13 @@ def test_every_topic_is_recorded_at_its_rate(recorded, topic, rate_hz):
 
 def test_robot_samples_are_exactly_periodic_and_share_stamps(recorded):
     stamps = {topic: recorded[topic][1] for topic in ("/joint_states", "/iiwa/ee_pose", "/iiwa/ee_wrench")}
-    # the node stopped by SIGINT may have sent only some of its last period's three messages
-    n = min(len(s) for s in stamps.values())
-    assert max(len(s) for s in stamps.values()) - n <= 1
-    assert all(np.array_equal(stamps["/joint_states"][:n], s[:n]) for s in stamps.values())
+    # The recorder matches each topic on its own (the first samples of one may come before another's
+    # match), and the node stopped by SIGINT may have sent only some of its last period's messages:
+    # within the window all three cover, they carry the same stamps.
+    first, last = max(s[0] for s in stamps.values()), min(s[-1] for s in stamps.values())
+    window = {topic: s[(s >= first) & (s <= last)] for topic, s in stamps.items()}
+    assert all(np.array_equal(window["/joint_states"], s) for s in window.values())
+    assert (last - first) * 1e-9 > DURATION_S
     periods = np.diff(stamps["/joint_states"])
     assert np.all(periods % int(1e9 / RATE_HZ) == 0)  # simulated sample times (a skipped one is a multiple)
     assert np.mean(periods == int(1e9 / RATE_HZ)) > 0.99

@@ -5,16 +5,23 @@ process per node, Fast DDS on loopback, a private ROS_DOMAIN_ID), without the re
 publishes its state every period; the perturbation, clocked by the robot, answers each sample with
 the target for the next one (stamped with that sample's time); the IK node (command_trigger
 joint_state) answers each robot state once with the target of its time. So a command's header stamp
-is the robot sample it answers.
+is the robot sample it answers, unless the perturbation's target for that sample was not in yet (the
+IK node then answers with the previous target again: "held target").
 
-This process takes every ``/iiwa/joint_command`` directly (raw CDR, deep best-effort queue, batches
-every 20 ms, so the observer costs little) and measures, per command:
+This process takes every ``/iiwa/joint_command`` and ``/joint_states`` directly (raw CDR, deep
+best-effort queues, batches every 20 ms, so the observer costs little) and measures, per command:
 
-* end-to-end latency = DDS reception time of the command minus its stamp: from the robot's sample
-  time to the command's arrival (the robot's step and publish, the hop to the IK node, the solve, the
-  hop back), both on the system clock;
+* the state it answers: the newest joint state the robot published (DDS source timestamp) before
+  the command was published;
+* end-to-end latency = DDS reception time of the command minus that state's stamp: from the
+  robot's sample time to the command's arrival (the robot's publish, the hop to the IK node, its
+  step, the hop back), all on the system clock;
 * late = latency over one period: the command arrives after the robot's next cycle began;
-* unanswered = robot samples (stamps of the period grid) with no command of their own.
+* held target = the command carries an earlier sample's target (the perturbation was late);
+* unanswered = robot samples (stamps of the period grid) that no command answered.
+
+With ``--triggers target`` a command answers the target of its stamp, and the latency is from that
+stamp.
 
 CPU = user + system time of each process over the measurement window, in % of one core.
 ``--one-process`` also runs the three nodes in one interpreter on one executor (one GIL) to compare.
@@ -60,7 +67,9 @@ def run_one_process(parameter_file: str) -> None:
     from rclpy.parameter import Parameter
 
     parameters = yaml.safe_load(Path(parameter_file).read_text())
-    sys.setswitchinterval(2e-4)  # as sim_bridge's main
+    from iiwa_ik_node.realtime import GIL_SWITCH_INTERVAL_S
+
+    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)  # as the nodes' mains
     rclpy.init()
     nodes = []
     for name, (module, cls) in ONE_PROCESS_NODES.items():
@@ -87,6 +96,7 @@ def run_rate(rate_hz: float, duration_s: float, domain_id: int, trigger: str, on
     from sensor_msgs.msg import JointState
 
     from iiwa_ik_node import ros_io
+    from iiwa_ik_node.realtime import set_process_realtime_priority
     from stiffness_node.experiment import TrialOptions, trial_node_specs
     from stiffness_node.graph import ProcessGraph, graph_environment
 
@@ -101,9 +111,10 @@ def run_rate(rate_hz: float, duration_s: float, domain_id: int, trigger: str, on
     context = Context()
     rclpy.init(context=context, domain_id=domain_id, args=["--ros-args", "--disable-external-lib-logs"])
     node = rclpy.create_node("loop_bench", context=context)
-    commands = node.create_subscription(JointState, "/iiwa/joint_command", lambda m: None,
-                                        ros_io.realtime_qos("best_effort", 10000), raw=True,
-                                        callback_group=ros_io.DirectTakeCallbackGroup())
+    commands, states = (node.create_subscription(JointState, topic, lambda m: None,
+                                                 ros_io.realtime_qos("best_effort", 10000), raw=True,
+                                                 callback_group=ros_io.DirectTakeCallbackGroup())
+                        for topic in ("/iiwa/joint_command", "/joint_states"))
     graph = ProcessGraph(specs, work, env)
     one = None
     try:
@@ -120,19 +131,23 @@ def run_rate(rate_hz: float, duration_s: float, domain_id: int, trigger: str, on
                 raise RuntimeError(f"no commands; exited: {graph.exited()}\n"
                                    + "\n".join(p.log_tail(5) for p in graph.processes.values()))
             time.sleep(0.05)
+        if realtime_priority:  # the observer's DDS threads stamp the arrivals: they must not wait behind the graph
+            refused = set_process_realtime_priority(realtime_priority)
+            if refused:
+                raise RuntimeError(f"--realtime-priority {realtime_priority}: {refused}")
         time.sleep(WARM_UP_S)
         ros_io.take_all(commands)
+        ros_io.take_all(states)
         pids = {"one process": one.pid} if one is not None else {name: p.pid for name, p in graph.processes.items()}
         pids["observer"] = os.getpid()
         cpu0 = {name: cpu_seconds(pid) for name, pid in pids.items()}
         wall0 = time.monotonic()
-        latencies, stamps = [], []
+        command_rows, state_rows = [], []  # (stamp, source timestamp, reception), (stamp, source timestamp)
         while time.monotonic() - wall0 < duration_s:
             time.sleep(0.02)
-            for raw, info in ros_io.take_all(commands):
-                stamp = ros_io.stamp_ns_of_cdr(raw)
-                stamps.append(stamp)
-                latencies.append(info["received_timestamp"] - stamp)
+            command_rows += [(ros_io.stamp_ns_of_cdr(raw), info["source_timestamp"], info["received_timestamp"])
+                             for raw, info in ros_io.take_all(commands)]
+            state_rows += [(ros_io.stamp_ns_of_cdr(raw), info["source_timestamp"]) for raw, info in ros_io.take_all(states)]
         wall = time.monotonic() - wall0
         cpu = {name: 100.0 * (cpu_seconds(pid) - cpu0[name]) / wall for name, pid in pids.items()}
         if graph.exited():
@@ -147,10 +162,21 @@ def run_rate(rate_hz: float, duration_s: float, domain_id: int, trigger: str, on
                 one.kill()
         node.destroy_node()
         context.try_shutdown()
-    latency_us = np.asarray(latencies, dtype=float) / 1e3
-    unique_stamps = np.unique(np.asarray(stamps))
-    # one robot sample per period: stamps missing from the grid are samples never answered
-    expected = int(round((unique_stamps[-1] - unique_stamps[0]) / (period_s * 1e9))) + 1
+    stamp, sent, received = np.asarray(command_rows, dtype=np.int64).T
+    if trigger == "joint_state":
+        # the state a command answers: the newest one the robot published before the command was sent
+        state_stamp, state_sent = np.asarray(state_rows, dtype=np.int64).T
+        order = np.argsort(state_sent)
+        answered = np.searchsorted(state_sent[order], sent, side="right") - 1
+        known = answered >= 0
+        answered_stamp = state_stamp[order][answered[known]]
+        latency_us = (received[known] - answered_stamp) / 1e3
+        held_percent = float(100.0 * np.mean(stamp[known] < answered_stamp))
+    else:  # a command answers the target of its stamp
+        answered_stamp, latency_us, held_percent = stamp, (received - stamp) / 1e3, float("nan")
+    answered_stamps = np.unique(answered_stamp)
+    # one robot sample per period: samples of the grid that no command answered
+    expected = int(round((answered_stamps[-1] - answered_stamps[0]) / (period_s * 1e9))) + 1
     return {
         "rate_hz": rate_hz,
         "trigger": trigger,
@@ -159,7 +185,8 @@ def run_rate(rate_hz: float, duration_s: float, domain_id: int, trigger: str, on
         "duration_s": wall,
         "commands": int(latency_us.size),
         "late_percent": float(100.0 * np.mean(latency_us > period_s * 1e6)),
-        "unanswered_percent": float(100.0 * (1.0 - unique_stamps.size / expected)),
+        "held_target_percent": held_percent,
+        "unanswered_percent": float(100.0 * (1.0 - answered_stamps.size / expected)),
         "latency_median_us": float(np.median(latency_us)),
         "latency_p99_us": float(np.percentile(latency_us, 99)),
         "latency_max_us": float(latency_us.max()),
@@ -178,7 +205,8 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="3 s at 500 Hz, joint_state only (smoke test)")
     parser.add_argument("--json", type=Path, default=None, help="also write the results here")
     parser.add_argument("--realtime-priority", type=int, default=0,
-                        help="SCHED_FIFO priority of the three loops (needs CAP_SYS_NICE; default 0: normal)")
+                        help="SCHED_FIFO priority of the three node processes and the observer (needs "
+                             "CAP_SYS_NICE; default 0: normal)")
     parser.add_argument("--one-process", action="store_true",
                         help="also run the three nodes in one process (one executor, one GIL) for comparison")
     parser.add_argument("--role", choices=["bench", "one-process"], default="bench", help=argparse.SUPPRESS)
@@ -197,7 +225,8 @@ def main() -> None:
     targets = {500.0: (0.1, None), 1000.0: (1.0, 1000.0)}  # late % limit, p99 latency limit [us]
     print(f"\nclosed loop sim_bridge <-> iiwa_ik + perturbation, {args.duration:g} s per configuration, "
           f"scheduling {results[0]['scheduling']}")
-    print(f"{'rate':>6} {'trigger':>11} {'processes':>9} {'commands':>9} {'late %':>7} {'unanswered %':>13} "
+    print(f"{'rate':>6} {'trigger':>11} {'processes':>9} {'commands':>9} {'late %':>7} {'held target %':>14} "
+          f"{'unanswered %':>13} "
           f"{'median us':>10} {'p99 us':>8} {'max us':>8}  CPU % of a core  target")
     for r in results:
         cpu = r["cpu_percent"]
@@ -207,7 +236,8 @@ def main() -> None:
             verdict.append(f"late < {late_limit:g} %: {'pass' if r['late_percent'] < late_limit else 'FAIL'}")
         if p99_limit is not None:
             verdict.append(f"p99 < {p99_limit:g} us: {'pass' if r['latency_p99_us'] < p99_limit else 'FAIL'}")
-        print(f"{r['rate_hz']:6.0f} {r['trigger']:>11} {r['processes']:>9} {r['commands']:9d} {r['late_percent']:7.2f} {r['unanswered_percent']:13.2f} "
+        print(f"{r['rate_hz']:6.0f} {r['trigger']:>11} {r['processes']:>9} {r['commands']:9d} {r['late_percent']:7.2f} "
+              f"{r['held_target_percent']:14.2f} {r['unanswered_percent']:13.2f} "
               f"{r['latency_median_us']:10.0f} {r['latency_p99_us']:8.0f} {r['latency_max_us']:8.0f}  "
               f"{', '.join(f'{name} {value:.1f}' for name, value in cpu.items())} "
               f"(total {sum(cpu.values()):.1f} of 200)  {'; '.join(verdict)}")

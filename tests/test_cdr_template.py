@@ -288,3 +288,38 @@ def test_reader_ignores_whatever_is_in_the_padding(monkeypatch):
         raw[start:stop] = b"\xaa" * (stop - start)
     monkeypatch.setattr(ros_io, "deserialize_message", lambda *a: pytest.fail("deserialized"))
     np.testing.assert_array_equal(ros_io.JointStateCdrReader(JOINT_NAMES).positions(bytes(raw)), np.arange(7.0))
+
+
+# ------------------------------------------------------------------------------------------ PoseStamped read in place
+@pytest.mark.parametrize("frame_id", ["", "a", "ab", "abc", "abcd", "iiwa_link_0", "world_frame_12", "bâse_ø"])
+def test_pose_stamped_read_in_place_equals_the_deserialized_message(frame_id):
+    rng = np.random.default_rng(len(frame_id))
+    msg = PoseStamped()
+    msg.header.frame_id = frame_id
+    msg.header.stamp.sec, msg.header.stamp.nanosec = 1_765_000_000, 123_456_789
+    values = [*rng.standard_normal(6), np.nan]
+    p, o = msg.pose.position, msg.pose.orientation
+    p.x, p.y, p.z, o.x, o.y, o.z, o.w = (float(v) for v in values)
+    stamp_ns, read_frame, position, quaternion = ros_io.pose_stamped_of_cdr(serialize_message(msg))
+    assert stamp_ns == 1_765_000_000_123_456_789 and read_frame == frame_id
+    np.testing.assert_array_equal([*position, *quaternion], values)  # NaN stays NaN: validation is the caller's
+
+
+def test_pose_stamped_in_big_endian_cdr_is_deserialized():
+    msg = PoseStamped()
+    msg.header.frame_id = "iiwa_link_0"
+    msg.header.stamp.sec = 7
+    msg.pose.position.x, msg.pose.orientation.w = 0.25, 1.0
+    name = ros_type_name(msg)
+    decoded, _ = TYPESTORE.get_msgdef(name).deserialize_cdr_le(serialize_message(msg)[4:], 0,
+                                                               TYPESTORE.get_msgdef(name).cls, TYPESTORE)
+    big_endian = bytes(TYPESTORE.serialize_cdr(decoded, name, little_endian=False))
+    assert big_endian[:4] != ros_io.CDR_HEADER
+    assert ros_io.pose_stamped_of_cdr(big_endian) == (7_000_000_000, "iiwa_link_0", (0.25, 0.0, 0.0),
+                                                      (0.0, 0.0, 0.0, 1.0))
+
+
+@pytest.mark.parametrize("raw", [b"", b"\x00\x01\x00\x00", b"\x00\x01\x00\x00" + bytes(20), b"garbage" * 3])
+def test_bytes_that_are_no_pose_stamped_are_refused(raw):
+    with pytest.raises(ValueError):
+        ros_io.pose_stamped_of_cdr(raw)

@@ -316,6 +316,90 @@ def test_unreachable_target_moves_toward_the_best_pose_without_a_jump():
     assert core.diagnostics()[0] == "WARN"
 
 
+class CountingSolve:
+    """The default solve, recording the elbow argument of every call."""
+
+    def __init__(self):
+        self.elbows = []
+
+    def __call__(self, config, T, q_seed, elbow):
+        self.elbows.append(elbow)
+        return ik_core.solve_with_config(config, T, q_seed, elbow)
+
+
+def test_targets_solved_ahead_give_the_same_commands_and_their_steps_do_not_solve():
+    """prepare_target + solve_ahead between steps, use_target at the step (the joint_state trigger)
+    commands exactly what on_target + solving in the step does, seeds and rate limits included."""
+    model = IKConfig().model
+    path = [forward_kinematics(Q_HOME + np.array([0.02, -0.01, 0.015, 0.02, -0.01, 0.02, 0.01]) * k, model)
+            for k in range(40)]  # 20 mrad per joint per target: the rate limit binds
+    solve_lazily, solve_ahead = CountingSolve(), CountingSolve()
+    lazy, t = start_core(solve=solve_lazily)
+    ahead, _ = start_core(solve=solve_ahead)
+    prepared = None
+    for k, T in enumerate(path):
+        t += PERIOD_NS
+        send_target(lazy, T, t, stamp_ns=k)
+        if prepared is None:  # the first target: nothing to start from until the first step
+            prepared = ahead.prepare_target(*pose_arrays(T), "iiwa_link_0", k, t)
+        ahead.use_target(prepared)
+        calls_before_step = len(solve_ahead.elbows)
+        lazy_command, ahead_command = lazy.step(t), ahead.step(t)
+        assert len(solve_ahead.elbows) == calls_before_step + (k == 0)  # only the first step solved
+        assert ahead_command.stamp_ns == lazy_command.stamp_ns == k
+        np.testing.assert_array_equal(ahead_command.q, lazy_command.q)
+        assert (ahead_command.solved, ahead_command.rate_limited) == (lazy_command.solved, lazy_command.rate_limited)
+        for core in (lazy, ahead):
+            core.on_measurement(core.q_command, t)
+        if k + 1 < len(path):  # the next target arrives between two steps and is solved there
+            prepared = ahead.prepare_target(*pose_arrays(path[k + 1]), "iiwa_link_0", k + 1, t)
+            ahead.solve_ahead(prepared, t)
+            assert prepared.goal is not None
+    assert lazy.counters["rate_limited_steps"] > 0
+    assert len(solve_ahead.elbows) == len(solve_lazily.elbows) == len(path)
+
+
+def test_an_elbow_target_after_solving_ahead_is_solved_again_at_the_step():
+    solve = CountingSolve()
+    core, t = start_core(solve=solve)
+    model = core.config.model
+    send_target(core, forward_kinematics(Q_HOME, model), t)
+    core.step(t)
+    prepared = core.prepare_target(*pose_arrays(forward_kinematics(Q_HOME + 0.001, model)), "iiwa_link_0", t, t)
+    core.solve_ahead(prepared, t)
+    assert solve.elbows[-1] is None
+    elbow = kinematics.elbow_position(Q_HOME, model) + np.array([0.0, 0.05, 0.0])
+    assert core.on_elbow_target(elbow, "iiwa_link_0", t, t) is None
+    core.use_target(prepared)
+    calls = len(solve.elbows)
+    command = core.step(t + PERIOD_NS)
+    assert len(solve.elbows) == calls + 1 and np.array_equal(solve.elbows[-1], elbow)
+    assert command is not None and command.solved
+
+
+def test_solving_ahead_without_a_seed_leaves_the_solve_to_the_step():
+    solve = CountingSolve()
+    core = IKCore(IKConfig(), solve=solve)  # no joint state, no command yet
+    prepared = core.prepare_target(*pose_arrays(forward_kinematics(Q_HOME, core.config.model)), "iiwa_link_0",
+                                   T0_NS, T0_NS)
+    core.solve_ahead(prepared, T0_NS)
+    assert prepared.goal is None and not solve.elbows
+    core.use_target(prepared)
+    core.on_measurement(Q_HOME, T0_NS)
+    command = core.step(T0_NS)
+    assert command is not None and command.solved and len(solve.elbows) == 1
+
+
+def test_prepare_target_validates_and_counts_like_on_target():
+    core, t = start_core()
+    position, quaternion = pose_arrays(forward_kinematics(Q_HOME, core.config.model))
+    assert core.prepare_target(position, quaternion, "world", t, t) is Rejection.WRONG_FRAME
+    assert core.prepare_target(position * np.nan, quaternion, "iiwa_link_0", t, t) is Rejection.NON_FINITE
+    assert isinstance(core.prepare_target(position, quaternion, "iiwa_link_0", t, t), ik_core.PreparedTarget)
+    assert core.counters["targets_received"] == 3 and core.counters["inputs_rejected"] == 2
+    assert core.step(t) is None  # prepared, not used: no target yet
+
+
 def test_solver_exceptions_are_contained_and_the_next_target_served():
     calls = []
 
@@ -377,13 +461,23 @@ def test_no_input_stream_produces_an_unsafe_command(seed):
     core, t = start_core(config)
     q_measured, q_previous = Q_HOME.copy(), None
     n_commands = 0
+    pending = []
     for _ in range(1500):
         t += int(rng.choice([0, 1, 1, 1, 3, 50]) * PERIOD_NS * rng.uniform(0.1, 1.5)) - (
             PERIOD_NS if rng.random() < 0.01 else 0)  # zero, normal, late, stalled and backwards steps
         kind = rng.random()
         q_random = rng.uniform(model.q_min - 0.5, model.q_max + 0.5)
         if kind < 0.4:
-            send_target(core, forward_kinematics(np.clip(q_random, model.q_min, model.q_max), model), t)
+            T = forward_kinematics(np.clip(q_random, model.q_min, model.q_max), model)
+            if rng.random() < 0.5:
+                send_target(core, T, t)
+            else:  # the joint_state trigger's path: validated now, maybe solved ahead, used later
+                prepared = core.prepare_target(*pose_arrays(T), "iiwa_link_0", t, t)
+                if rng.random() < 0.8:
+                    core.solve_ahead(prepared, t)
+                pending.append(prepared)
+            if pending and rng.random() < 0.5:
+                core.use_target(pending.pop(int(rng.integers(len(pending)))))
         elif kind < 0.5:  # unreachable
             position = rng.uniform(-3, 3, 3)
             core.on_target(position, rng.standard_normal(4), "iiwa_link_0", t, t)

@@ -54,6 +54,7 @@ class Graph:
         self.forward: list[np.ndarray] = []
         self.diagnostics: list[DiagnosticArray] = []
         self.q_robot = Q_HOME.copy()
+        self.after_joint_state = None  # called with the stamp of each joint state published
         self.robot.create_subscription(JointState, ik_node.COMMAND_TOPIC, self._on_command, qos)
         self.robot.create_subscription(Float64MultiArray, ik_node.FORWARD_COMMAND_TOPIC,
                                        lambda m: self.forward.append(np.array(m.data)), ros_io.RELIABLE_REALTIME_QOS)
@@ -75,7 +76,12 @@ class Graph:
 
     def _publish_joint_state(self) -> None:
         q_kuka = kuka_from_dh(self.q_robot)
-        self.joint_pub.publish(JointState(name=[JOINT_NAMES[i] for i in SHUFFLE], position=list(q_kuka[SHUFFLE])))
+        msg = JointState(name=[JOINT_NAMES[i] for i in SHUFFLE], position=list(q_kuka[SHUFFLE]))
+        stamp_ns = self.now_ns()
+        msg.header.stamp = ros_io.ns_to_stamp(stamp_ns)
+        self.joint_pub.publish(msg)
+        if self.after_joint_state is not None:
+            self.after_joint_state(stamp_ns)
 
     def now_ns(self) -> int:
         return self.robot.get_clock().now().nanoseconds
@@ -179,6 +185,29 @@ def test_joint_state_trigger_answers_each_robot_state_once(make_graph):
     assert commands < 0.7 * len(sent)  # targets were superseded, not answered one by one
     last_stamp, q = graph.commands[-1]
     assert pose_error(forward_kinematics(q, model), sent[last_stamp])[0] < 1e-4
+
+
+def test_joint_state_trigger_solves_the_next_states_target_before_that_state(make_graph):
+    """A robot-clocked target source (one target per joint state, for the next state, as the
+    perturbation sends them): each state is answered with the target due at it, solved ahead, so
+    answering costs no solve."""
+    graph = make_graph(**RELIABLE, command_trigger="joint_state")
+    model = graph.ik.config.model
+    sent = {}
+
+    def send_next_target(state_stamp_ns):  # half a robot period (10 ms) ahead: due at the next state
+        T = home_pose(model, (0.0001 * len(sent), 0.0, 0.0))
+        sent[graph.send(T, stamp_ns=state_stamp_ns + 5_000_000)] = T
+
+    graph.after_joint_state = send_next_target
+    graph.spin_for(1.5)
+    graph.after_joint_state = None
+    answered = [(stamp, q) for stamp, q in graph.commands if stamp in sent]
+    assert len(answered) >= 0.8 * len(graph.commands) and len(answered) > 40
+    counters = graph.ik.core.counters
+    assert counters["steps_solved_ahead"] >= 0.8 * len(answered), counters
+    stamp, q = answered[-1]
+    assert pose_error(forward_kinematics(q, model), sent[stamp])[0] < 1e-4
 
 
 def test_elbow_target_is_honoured(make_graph):

@@ -16,9 +16,10 @@ def test_quick_loop_benchmark_prints_its_table():
     result = subprocess.run([sys.executable, str(BENCH), "--quick", "--one-process"], capture_output=True,
                             text=True, timeout=180, env=env)
     assert result.returncode == 0, result.stdout + result.stderr
-    rows = re.findall(r"^ +500 +joint_state +(separate|one) +(\d+) +([0-9.]+) +([0-9.]+) +(-?\d+) +(-?\d+)", result.stdout,
-                      re.M)
+    rows = re.findall(r"^ +500 +joint_state +(separate|one) +(\d+) +([0-9.]+) +([0-9.]+) +([0-9.]+) +(-?\d+) +(-?\d+)",
+                      result.stdout, re.M)
     assert {row[0] for row in rows} == {"separate", "one"}, result.stdout
-    for processes, commands, late, unanswered, median, p99 in rows:
+    for processes, commands, late, held, unanswered, median, p99 in rows:
         assert int(commands) > 0.8 * 3 * 500  # 3 s at 500 Hz: the loop kept running
+        assert 0 <= float(held) <= 100 and 0 <= float(late) <= 100
         assert 0 < float(median) <= float(p99)  # latencies were measured

@@ -66,3 +66,54 @@ def test_realtime_priority_applies_to_the_thread_or_says_why_not(monkeypatch):
 
     monkeypatch.setattr(os, "sched_setscheduler", refuse)
     assert realtime.set_thread_realtime_priority(1).startswith("Operation not permitted (needs CAP_SYS_NICE")
+
+
+PROCESS_PRIORITY_PROBE = """
+import json, os, sys, threading, time
+from iiwa_ik_node import realtime
+stop = threading.Event()
+before = threading.Thread(target=stop.wait); before.start()  # a thread that exists already (as DDS's do)
+class Logger:
+    def warning(self, text): print(text, file=sys.stderr)
+scheduling = realtime.prepare_process(1, Logger())
+policies = {}
+after = threading.Thread(target=lambda: policies.update(after=os.sched_getscheduler(0))); after.start(); after.join()
+policies.update({tid: os.sched_getscheduler(int(tid)) for tid in os.listdir("/proc/self/task")})
+stop.set(); before.join()
+print(json.dumps({"scheduling": scheduling, "policies": policies, "switch_interval": sys.getswitchinterval()}))
+"""
+
+
+def test_process_priority_applies_to_every_thread_and_to_threads_started_later():
+    """In a child process (this one must keep normal scheduling)."""
+    import json
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", PROCESS_PRIORITY_PROBE], capture_output=True, text=True, timeout=60,
+                         check=True).stdout
+    result = json.loads(out)
+    assert abs(result["switch_interval"] - realtime.GIL_SWITCH_INTERVAL_S) < 1e-9
+    assert len(result["policies"]) >= 3  # main, the earlier thread, the later thread
+    if result["scheduling"] == "SCHED_FIFO 1":
+        assert set(result["policies"].values()) == {os.SCHED_FIFO}
+    else:  # refused here (no CAP_SYS_NICE): said so, nothing changed
+        assert "refused" in result["scheduling"] and os.SCHED_FIFO not in result["policies"].values()
+
+
+def test_normal_process_scheduling_only_shortens_the_gil_switch_interval(monkeypatch):
+    import sys
+
+    monkeypatch.setattr(sys, "setswitchinterval", lambda value: calls.append(value))
+    calls = []
+    assert realtime.prepare_process(0, Logger()) == "SCHED_OTHER"
+    assert calls == [realtime.GIL_SWITCH_INTERVAL_S]
+    assert os.sched_getscheduler(0) != os.SCHED_FIFO
+
+
+def test_a_refused_process_priority_is_reported(monkeypatch):
+    monkeypatch.setattr(realtime, "set_process_realtime_priority", lambda priority: "not permitted here")
+    monkeypatch.setattr("sys.setswitchinterval", lambda value: None)
+    logger = Logger()
+    assert realtime.prepare_process(5, logger) == "SCHED_OTHER (SCHED_FIFO 5 refused: not permitted here)"
+    assert logger.warnings and "realtime_priority 5" in logger.warnings[0]

@@ -144,3 +144,22 @@ def test_stamp_of_serialized_messages_with_a_header():
         assert ros_io.stamp_ns_of_cdr(serialize_message(msg)) == ros_io.stamp_to_ns(msg.header.stamp)
     with pytest.raises(ValueError, match="CDR"):
         ros_io.stamp_ns_of_cdr(b"\x00\x00\x00\x00" + bytes(8))
+
+
+def test_subscription_waiter_on_two_subscriptions_wakes_on_either(node):
+    node, _ = node
+    qos = ros_io.realtime_qos("reliable", 10)
+    subs = [node.create_subscription(PoseStamped, topic, lambda m: None, qos,
+                                     callback_group=ros_io.DirectTakeCallbackGroup()) for topic in ("/io_a", "/io_b")]
+    pubs = [node.create_publisher(PoseStamped, topic, qos) for topic in ("/io_a", "/io_b")]
+    waiter = ros_io.SubscriptionWaiter(subs[0], node.context, subs[1])
+    started = time.monotonic()
+    waiter.wait(0.05)
+    assert time.monotonic() - started >= 0.04
+    for k, (pub, sub) in enumerate(zip(pubs, subs)):
+        publish_and_wait(node, pub, sub, [stamped(10 + k)])
+        started = time.monotonic()
+        waiter.wait(5.0)
+        assert time.monotonic() - started < 4.0  # woken by this subscription's message
+        msg, _ = ros_io.take_newest(sub)
+        assert ros_io.stamp_to_ns(msg.header.stamp) == 10 + k

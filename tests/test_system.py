@@ -86,7 +86,8 @@ def test_robot_samples_are_exactly_periodic_and_share_stamps(recorded):
     # within the window all three cover, they carry the same stamps.
     first, last = max(s[0] for s in stamps.values()), min(s[-1] for s in stamps.values())
     window = {topic: s[(s >= first) & (s <= last)] for topic, s in stamps.items()}
-    assert all(np.array_equal(window["/joint_states"], s) for s in window.values())
+    assert all(np.array_equal(window["/joint_states"], s) for s in window.values()), {
+        topic: (s.size, np.setxor1d(s, window["/joint_states"])[:5]) for topic, s in window.items()}
     assert (last - first) * 1e-9 > DURATION_S
     periods = np.diff(stamps["/joint_states"])
     assert np.all(periods % int(1e9 / RATE_HZ) == 0)  # simulated sample times (a skipped one is a multiple)

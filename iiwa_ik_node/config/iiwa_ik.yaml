@@ -47,5 +47,5 @@ iiwa_ik:
     publish_forward_commands: false
     # Rate of /iiwa_ik/diagnostics [Hz], 1 to 10. (read-only)
     diagnostics_rate_hz: 2.0
-    # SCHED_FIFO priority (1-99) of the command loop thread; 0: normal scheduling (needs CAP_SYS_NICE or an rtprio limit). (read-only)
+    # SCHED_FIFO priority (1-99) of the command loop thread and, when the node runs as its own process, of all its threads (DDS's too); 0: normal scheduling (needs CAP_SYS_NICE or an rtprio limit). (read-only)
     realtime_priority: 0

@@ -96,7 +96,8 @@ class IKConfig:
         False, "Also publish std_msgs/Float64MultiArray for a ros2_control forward command controller.",
         read_only=True)
     diagnostics_rate_hz: float = _param(2.0, "Rate of /iiwa_ik/diagnostics [Hz], 1 to 10.", read_only=True)
-    realtime_priority: int = _param(0, "SCHED_FIFO priority (1-99) of the command loop thread; 0: normal "
+    realtime_priority: int = _param(0, "SCHED_FIFO priority (1-99) of the command loop thread and, when the node "
+                                       "runs as its own process, of all its threads (DDS's too); 0: normal "
                                        "scheduling (needs CAP_SYS_NICE or an rtprio limit).", read_only=True)
 
     model: RobotModel = field(init=False, repr=False, compare=False)
@@ -241,6 +242,20 @@ class Sample:
     received_ns: int
 
 
+@dataclass
+class PreparedTarget:
+    """A validated target (:meth:`IKCore.prepare_target`), solved ahead of its use or not yet.
+
+    ``goal`` is the clamped solution once :meth:`IKCore.solve_ahead` has run (None before, or if the
+    solve failed); ``elbow_version`` counts the elbow targets the core had received when it was solved.
+    """
+
+    sample: Sample
+    goal: NDArray[np.float64] | None = None
+    reachable: bool = True
+    elbow_version: int = -1
+
+
 @dataclass(frozen=True)
 class Command:
     """One joint command to publish.
@@ -337,7 +352,10 @@ class IKCore:
         self._new_target = False
         self._q_command: NDArray[np.float64] | None = None
         self._command_ns = 0
-        self._q_goal: NDArray[np.float64] | None = None  # the last solution, clamped: seed and goal
+        self._q_goal: NDArray[np.float64] | None = None  # the goal of the current target (clamped solution)
+        self._last_solution: NDArray[np.float64] | None = None  # the newest solution (clamped): the next seed
+        self._solved_ahead: PreparedTarget | None = None  # the current target's solution, made before its use
+        self._elbow_version = 0
         self._reachable = True
         self._divergent_samples = 0
         self._resume_from_measurement = False  # after a hold, start again from where the robot is
@@ -348,16 +366,55 @@ class IKCore:
         """Validate and keep a desired end-effector pose as the newest target; returns a rejection or None.
 
         ``now_ns`` is the arrival time on the core's monotonic clock (staleness, rate limit);
-        ``clock_ns`` the node clock the stamps are compared with (default ``now_ns``).
+        ``clock_ns`` the node clock the stamps are compared with (default ``now_ns``). The same as
+        :meth:`prepare_target` then :meth:`use_target`.
+        """
+        prepared = self.prepare_target(position_m, quaternion_xyzw, frame_id, stamp_ns, now_ns, clock_ns)
+        if isinstance(prepared, Rejection):
+            return prepared
+        self.use_target(prepared)
+        return None
+
+    def prepare_target(self, position_m: NDArray[np.float64], quaternion_xyzw: NDArray[np.float64],
+                       frame_id: str, stamp_ns: int, now_ns: int,
+                       clock_ns: int | None = None) -> PreparedTarget | Rejection:
+        """Validate a desired end-effector pose (arguments as :meth:`on_target`) without using it yet.
+
+        For a node that answers robot cycles: a target for a later cycle is validated (and may be
+        solved ahead, :meth:`solve_ahead`) when it arrives and used (:meth:`use_target`) when that
+        cycle comes.
         """
         self.counters["targets_received"] += 1
         T, rejection = validate_pose(position_m, quaternion_xyzw, frame_id, stamp_ns,
                                      now_ns if clock_ns is None else clock_ns, self.config)
         if rejection is not None:
             return self._reject("target", rejection)
-        self._target = Sample(T, int(stamp_ns), int(now_ns))
-        self._new_target = True
-        return None
+        return PreparedTarget(Sample(T, int(stamp_ns), int(now_ns)))
+
+    def solve_ahead(self, prepared: PreparedTarget, now_ns: int) -> None:
+        """Solve a prepared target now, warm-started from the newest solution, so that the step that
+        uses it does not solve. Nothing to start from yet (no solution, no command): the step solves.
+        A failed solve leaves it to the step too."""
+        if prepared.goal is not None:
+            return
+        seed = self._last_solution if self._last_solution is not None else self._q_command
+        if seed is None:
+            return
+        config = self.config
+        elbow = self._fresh_elbow(config, now_ns)
+        solution = self._solve_pose(prepared.sample.value, seed, elbow, config)
+        if solution is not None:
+            prepared.goal, prepared.reachable = solution
+            prepared.elbow_version = self._elbow_version
+
+    def use_target(self, prepared: PreparedTarget) -> None:
+        """Make a prepared target the newest target; the next :meth:`step` moves toward it (with its
+        solution made ahead, unless the elbow target changed since)."""
+        self._target = prepared.sample
+        if prepared.goal is not None and prepared.elbow_version == self._elbow_version:
+            self._solved_ahead, self._new_target = prepared, False
+        else:
+            self._solved_ahead, self._new_target = None, True
 
     def on_elbow_target(self, point_m: NDArray[np.float64], frame_id: str, stamp_ns: int,
                         now_ns: int, clock_ns: int | None = None) -> Rejection | None:
@@ -372,7 +429,9 @@ class IKCore:
         if math.hypot(*point.tolist()) > MAX_TARGET_DISTANCE_M:
             return self._reject("elbow_target", Rejection.OUT_OF_WORKSPACE)
         self._elbow = Sample(point, int(stamp_ns), int(now_ns))
+        self._elbow_version += 1  # targets solved ahead with the previous elbow are solved again
         self._new_target = self._target is not None  # re-solve the current target for the new elbow
+        self._solved_ahead = None
         return None
 
     def on_measurement(self, q_measured: NDArray[np.float64] | None, now_ns: int) -> Rejection | None:
@@ -422,6 +481,7 @@ class IKCore:
                 self.counters["stale_holds"] += 1
             self.status = Status.HOLDING_STALE
             self._new_target = False
+            self._solved_ahead = None
             self._resume_from_measurement = True
             return None
 
@@ -458,6 +518,11 @@ class IKCore:
         if self._new_target:
             self._new_target = False
             solved = self._solve_target(target, config, now_ns)
+        elif self._solved_ahead is not None:
+            self._q_goal, self._reachable = self._solved_ahead.goal, self._solved_ahead.reachable
+            self._solved_ahead = None
+            solved = True
+            self.counters["steps_solved_ahead"] += 1
         if self._q_goal is None:
             return None  # no usable solution yet (first solve failed)
         if not solved and not reseeded and np.array_equal(self._q_goal, self._q_command):
@@ -491,30 +556,41 @@ class IKCore:
 
     def _solve_target(self, target: Sample, config: IKConfig, now_ns: int) -> bool:
         """Solve ``target`` warm-started; sets the goal. False if the solver failed outright."""
-        seed = self._q_goal if self._q_goal is not None else self._q_command
+        seed = self._last_solution if self._last_solution is not None else self._q_command
+        solution = self._solve_pose(target.value, seed, self._fresh_elbow(config, now_ns), config)
+        if solution is None:
+            return False
+        self._q_goal, self._reachable = solution
+        return True
+
+    def _fresh_elbow(self, config: IKConfig, now_ns: int) -> Sample | None:
         elbow = self._elbow
-        use_elbow = elbow is not None and now_ns - elbow.received_ns <= config.stale_timeout_s * 1e9
+        return elbow if elbow is not None and now_ns - elbow.received_ns <= config.stale_timeout_s * 1e9 else None
+
+    def _solve_pose(self, T_target: NDArray[np.float64], seed: NDArray[np.float64], elbow: Sample | None,
+                    config: IKConfig) -> tuple[NDArray[np.float64], bool] | None:
+        """``(clamped solution, converged)`` of one warm-started solve (it becomes the next seed), or None
+        if the solver failed outright (counted, the error kept)."""
         started = time.perf_counter()
         try:
-            result = self._solve(config, target.value, seed, elbow.value if use_elbow else None)
+            result = self._solve(config, T_target, seed, None if elbow is None else elbow.value)
             q = np.asarray(result.q, dtype=np.float64)
             if q.shape != (N_JOINTS,) or not np.all(np.isfinite(q)):
                 raise ValueError(f"solver returned a non-finite or misshaped q: {q!r}")
         except Exception as err:  # noqa: BLE001 - any solver failure must not stop the command loop
             self.counters["solver_errors"] += 1
             self.last_error = f"{type(err).__name__}: {err}"
-            return False
+            return None
         self.solve_stats.add(time.perf_counter() - started, int(result.iterations))
         self.counters["solves"] += 1
-        self._reachable = bool(result.success)
         if not result.success:
             self.counters["solve_failures"] += 1  # best reachable pose: rate limiting prevents a jump
             self.last_error = f"not converged: {result.reason}"
         goal = np.clip(q, config.model.q_min, config.model.q_max)
         if not np.array_equal(goal, q):
             self.counters["goals_clamped"] += 1
-        self._q_goal = goal
-        return True
+        self._last_solution = goal
+        return goal, bool(result.success)
 
     def repeat_last_command(self) -> Command | None:
         """The last command again (same position and stamp) while tracking, else None: the answer of a

@@ -15,6 +15,7 @@ core works in the DH convention: :func:`kuka_from_dh` / :func:`dh_from_kuka` con
 """
 from __future__ import annotations
 
+import math
 import sys
 import threading
 import time
@@ -30,9 +31,10 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from . import ros_io, solvers
-from .ik_core import IKConfig, IKCore, coerce_parameter_values, config_from_parameters
+from .ik_core import (IKConfig, IKCore, PreparedTarget, Rejection, coerce_parameter_values,
+                      config_from_parameters)
 from .kinematics import JOINT_NAMES, dh_from_kuka, kuka_from_dh
-from .realtime import prepare_loop_thread
+from .realtime import prepare_loop_thread, prepare_process
 
 TARGET_TOPIC = "/teleop/ee_target"
 ELBOW_TARGET_TOPIC = "/teleop/elbow_target"
@@ -109,8 +111,9 @@ class IKNode(Node):
 
         qos = ros_io.realtime_qos(config.qos_reliability, config.qos_depth)
         direct = ros_io.DirectTakeCallbackGroup()  # taken by the command loop, never by the executor
+        # targets taken as bytes and read in place (ros_io.pose_stamped_of_cdr): a third of the cost
         self._target_sub = self.create_subscription(PoseStamped, TARGET_TOPIC, _unused, qos,
-                                                    callback_group=direct)
+                                                    callback_group=direct, raw=True)
         self._elbow_sub = self.create_subscription(PointStamped, ELBOW_TARGET_TOPIC, _unused, qos,
                                                    callback_group=direct)
         # joint states taken raw and commands published from a CDR template: the per-cycle message
@@ -130,7 +133,7 @@ class IKNode(Node):
 
         solvers.warm_up(config.model)  # compile the kernels before the first target, not at it
         self._warnings = ThrottledWarnings(self.get_logger())
-        self._early_targets: list = []  # command_trigger joint_state: targets for later robot samples
+        self._pending_targets: list[PreparedTarget] = []  # command_trigger joint_state: not yet answered
         self.loop_scheduling = "starting"  # set by the loop thread (diagnostics)
         self._stop = threading.Event()
         self._loop_thread = threading.Thread(target=self._command_loop, name=f"{node_name}_command_loop",
@@ -176,12 +179,14 @@ class IKNode(Node):
             try:
                 if answers_joint_states:
                     if waiter is None:
-                        waiter = ros_io.SubscriptionWaiter(self._joint_state_sub, self.context)
+                        waiter = ros_io.SubscriptionWaiter(self._joint_state_sub, self.context, self._target_sub)
                     self._answer_joint_state(waiter)
                     continue
                 if waiter is None:
                     waiter = ros_io.SubscriptionWaiter(self._target_sub, self.context)
-                self._cycle(self._wait_for_targets(waiter, self._core.config.command_period_s))
+                for prepared in self._prepare_targets(self._wait_for_targets(waiter, self._core.config.command_period_s)):
+                    self._core.use_target(prepared)  # the newest valid one counts
+                self._command()
             except Exception as err:  # noqa: BLE001 - the loop must keep serving whatever happens
                 if self._stop.is_set() or not self.context.ok():
                     return  # the node is being destroyed or the context shut down
@@ -190,8 +195,8 @@ class IKNode(Node):
                                         throttle_duration_sec=WARN_THROTTLE_S)
                 self._stop.wait(self._core.config.command_period_s)  # no hot loop on a persistent error
 
-    def _wait_for_targets(self, waiter: ros_io.SubscriptionWaiter, timeout_s: float):
-        """Every queued target ``[(msg, info), ...]`` (oldest first, at most ``MAX_TARGETS_PER_CYCLE``)
+    def _wait_for_targets(self, waiter: ros_io.SubscriptionWaiter, timeout_s: float) -> list:
+        """Every queued target ``[(raw, info), ...]`` (oldest first, at most ``MAX_TARGETS_PER_CYCLE``)
         as soon as one is queued, or ``[]`` after ``timeout_s``.
 
         All of them, not only the newest: under a stream of invalid targets the newest is mostly
@@ -209,30 +214,53 @@ class IKNode(Node):
         waiter.wait(timeout_s)
         return ros_io.take_all(self._target_sub, MAX_TARGETS_PER_CYCLE)
 
+    def _prepare_targets(self, taken) -> list[PreparedTarget]:
+        """Validate serialized targets (oldest first): the valid ones, each rejection counted and warned."""
+        core = self._core
+        # arrival times, staleness and the rate limit run on the monotonic clock (a jump of the node
+        # clock, or a paused sim time, must not change them); stamps are checked against the node clock
+        now_ns = time.monotonic_ns()
+        clock_ns = self.get_clock().now().nanoseconds
+        prepared = []
+        for raw, _ in taken:
+            try:
+                stamp_ns, frame_id, position, quaternion = ros_io.pose_stamped_of_cdr(raw)
+            except ValueError:
+                stamp_ns, frame_id, position, quaternion = 0, "", (math.nan,) * 3, (math.nan,) * 4
+            result = core.prepare_target(position, quaternion, frame_id, stamp_ns, now_ns, clock_ns)
+            if isinstance(result, Rejection):
+                self._warnings.warning("target", f"rejected a target: {result.value}")
+            else:
+                prepared.append(result)
+        return prepared
+
     def _answer_joint_state(self, waiter: ros_io.SubscriptionWaiter) -> None:
-        """command_trigger joint_state: wait for the robot's next joint state, then answer it with one
-        command for the newest valid target (FRI style).
+        """command_trigger joint_state: answer the robot's newest joint state with one command for the
+        newest valid target not later than it (FRI style); solve targets as they arrive.
 
         Only the newest joint state is answered: after a stall the node sends one command, not one
         per missed cycle, so the robot never receives a burst of steps within one of its periods.
+        A target stamped for a later robot sample (a perturbation that runs a period ahead) is
+        validated and solved when it arrives, between two robot cycles, and used in that sample's
+        answer: the answer itself costs no solve.
         """
         taken = ros_io.take_newest(self._joint_state_sub)
         if taken is None:
             waiter.wait(self._core.config.stale_timeout_s)
             taken = ros_io.take_newest(self._joint_state_sub)
-            if taken is None:
-                return
-        self._on_joint_state(taken[0])
-        # Answer the state with the newest target not later than it: a target stamped for a later
-        # robot sample (a perturbation that runs a period ahead) waits for that sample's answer.
-        state_ns = ros_io.stamp_ns_of_cdr(taken[0])
-        targets = self._early_targets + ros_io.take_all(self._target_sub, MAX_TARGETS_PER_CYCLE)
-        due, self._early_targets = [], []
-        for target in targets:
-            ahead_ns = ros_io.stamp_to_ns(target[0].header.stamp) - state_ns
-            (self._early_targets if 0 < ahead_ns <= EARLY_TARGET_HOLD_NS else due).append(target)
-        del self._early_targets[:-MAX_TARGETS_PER_CYCLE]  # bounded, whatever arrives
-        self._cycle(due, take_joint_state=False, answer_every_cycle=True)
+        pending = self._pending_targets
+        pending += self._prepare_targets(ros_io.take_all(self._target_sub, MAX_TARGETS_PER_CYCLE))
+        if taken is not None:
+            self._on_joint_state(taken[0])
+            state_ns = ros_io.stamp_ns_of_cdr(taken[0])
+            due = [p for p in pending if not 0 < p.sample.stamp_ns - state_ns <= EARLY_TARGET_HOLD_NS]
+            if due:
+                self._core.use_target(due[-1])  # the newest due one; older ones are superseded
+                pending[:] = [p for p in pending if 0 < p.sample.stamp_ns - state_ns <= EARLY_TARGET_HOLD_NS]
+            self._command(answer_every_cycle=True)
+        del pending[:-MAX_TARGETS_PER_CYCLE]  # bounded, whatever arrives
+        if pending:
+            self._core.solve_ahead(pending[-1], time.monotonic_ns())
 
     def _on_joint_state(self, raw: bytes) -> None:
         try:
@@ -242,25 +270,14 @@ class IKNode(Node):
         if self._core.on_measurement(q_measured, time.monotonic_ns()) is not None:
             self._warnings.warning("joint_state", "rejected a joint state (missing joints or non-finite)")
 
-    def _cycle(self, targets, take_joint_state: bool = True, answer_every_cycle: bool = False) -> None:
-        """Validate the queued targets, step the core on the newest valid one (if any) and publish;
-        then take the other inputs.
+    def _command(self, answer_every_cycle: bool = False) -> None:
+        """Step the core and publish its command (if any); then take the other inputs.
 
-        The target goes first so that the joint state and elbow takes stay off the latency path;
-        they are used from the next step on (one period old at most).
+        The step goes first so that the elbow take (and, answering targets, the joint state take)
+        stays off the latency path; they are used from the next step on (one period old at most).
         """
         core = self._core
-        # arrival times, staleness and the rate limit run on the monotonic clock (a jump of the node
-        # clock, or a paused sim time, must not change them); stamps are checked against the node clock
-        now_ns = time.monotonic_ns()
-        clock_ns = self.get_clock().now().nanoseconds
-        for msg, _ in targets:
-            position, quaternion = ros_io.pose_to_arrays(msg.pose)
-            rejection = core.on_target(position, quaternion, msg.header.frame_id,
-                                       ros_io.stamp_to_ns(msg.header.stamp), now_ns, clock_ns)
-            if rejection is not None:
-                self._warnings.warning("target", f"rejected a target: {rejection.value}")
-        command = core.step(now_ns, clock=time.monotonic_ns)
+        command = core.step(time.monotonic_ns(), clock=time.monotonic_ns)
         if command is None and answer_every_cycle:
             command = core.repeat_last_command()  # nothing new (the target of this cycle is not in yet)
         if command is not None:
@@ -272,7 +289,7 @@ class IKNode(Node):
                 self._forward_pub.publish(ros_io.float64_multi_array(q_kuka))
             if not command.reachable and command.solved:
                 self._warnings.warning("unreachable", f"target not reached, moving to the best pose: {core.last_error}")
-        if take_joint_state:
+        if not answer_every_cycle:
             taken = ros_io.take_newest(self._joint_state_sub)
             if taken is not None:
                 self._on_joint_state(taken[0])
@@ -280,7 +297,8 @@ class IKNode(Node):
         if taken is not None:
             msg = taken[0]
             rejection = core.on_elbow_target(ros_io.point_to_array(msg.point), msg.header.frame_id,
-                                             ros_io.stamp_to_ns(msg.header.stamp), time.monotonic_ns(), clock_ns)
+                                             ros_io.stamp_to_ns(msg.header.stamp), time.monotonic_ns(),
+                                             self.get_clock().now().nanoseconds)
             if rejection is not None:
                 self._warnings.warning("elbow_target", f"rejected an elbow target: {rejection.value}")
 
@@ -314,6 +332,7 @@ def main(args=None) -> int:
     except KeyboardInterrupt:  # Ctrl-C while the node starts (the kernels compile or load)
         rclpy.try_shutdown()
         return 0
+    prepare_process(node.config.realtime_priority, node.get_logger())  # DDS's threads too, not only the loop
     try:
         if node.context.ok():  # Ctrl-C during start-up (the kernels compile) shuts the context down
             executor = SingleThreadedExecutor(context=node.context)

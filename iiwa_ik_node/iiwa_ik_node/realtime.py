@@ -1,12 +1,17 @@
-"""Scheduling of the cyclic loop threads (sim_bridge's FRI loop, the IK command loop, the perturbation).
+"""Scheduling of the cyclic loop threads (sim_bridge's FRI loop, the IK command loop, the perturbation)
+and of the processes that run them.
 
-Both settings are per thread on Linux: call them from the loop thread itself.
+Both settings are per thread on Linux: call the loop ones from the loop thread itself.
 
 * Timer slack: Linux may end a sleep up to the thread's slack late (50 us by default) to batch
   wake-ups; a loop with a 1 ms deadline wants 1 ns (measured here: p99 wake-up latency 362 us with
   the default, 192 us with 1 ns).
 * SCHED_FIFO (``realtime_priority`` 1-99, default off): what real FRI deployments run with; needs
   CAP_SYS_NICE or an rtprio limit, and is refused (with the reason) otherwise.
+* The whole process SCHED_FIFO (:func:`prepare_process`, what ``chrt -f -a`` does): a loop's
+  messages go through DDS's threads (the shared-memory listener that receives a sample, the
+  thread that wakes the wait set), so a real-time loop whose DDS threads wait behind normal work
+  still answers late (measured: benchmarks/README.md, closed loop).
 """
 from __future__ import annotations
 
@@ -15,12 +20,14 @@ import os
 import sys
 from typing import Any, NamedTuple
 
-__all__ = ["PR_SET_TIMERSLACK", "LOOP_TIMER_SLACK_NS", "set_thread_timer_slack", "set_thread_realtime_priority",
-           "LoopScheduling", "prepare_loop_thread"]
+__all__ = ["PR_SET_TIMERSLACK", "LOOP_TIMER_SLACK_NS", "GIL_SWITCH_INTERVAL_S", "set_thread_timer_slack", "set_thread_realtime_priority",
+           "set_process_realtime_priority", "LoopScheduling", "prepare_loop_thread", "prepare_process"]
 
 #: prctl option of linux/prctl.h; the slack is per thread.
 PR_SET_TIMERSLACK = 29
 LOOP_TIMER_SLACK_NS = 1
+#: GIL switch interval of a process with a cyclic loop thread [s] (Python's default: 5 ms).
+GIL_SWITCH_INTERVAL_S = 2e-4
 
 
 def set_thread_timer_slack(slack_ns: int) -> bool:
@@ -51,6 +58,26 @@ def set_thread_realtime_priority(priority: int) -> str:
     return ""
 
 
+def set_process_realtime_priority(priority: int) -> str:
+    """Run every thread of this process SCHED_FIFO at ``priority`` (1-99); '' on success, else why not.
+
+    Threads created afterwards inherit it from their creator (Linux, default thread attributes)."""
+    try:
+        thread_ids = [int(name) for name in os.listdir("/proc/self/task")]
+    except (FileNotFoundError, AttributeError):
+        return "the threads of the process cannot be listed on this platform"
+    for thread_id in thread_ids:
+        try:
+            os.sched_setscheduler(thread_id, os.SCHED_FIFO, os.sched_param(priority))
+        except ProcessLookupError:
+            continue  # the thread ended meanwhile
+        except AttributeError:
+            return "SCHED_FIFO is not available on this platform"
+        except OSError as err:
+            return f"{err.strerror} (needs CAP_SYS_NICE or an rtprio limit)"
+    return ""
+
+
 class LoopScheduling(NamedTuple):
     """How a loop thread runs, for its diagnostics."""
 
@@ -73,3 +100,25 @@ def prepare_loop_thread(realtime_priority: int, logger: Any) -> LoopScheduling:
         logger.warning(f"realtime_priority {realtime_priority}: {refused}; the loop runs with normal scheduling")
         return LoopScheduling(f"SCHED_OTHER (SCHED_FIFO {realtime_priority} refused: {refused})", timer_slack)
     return LoopScheduling(f"SCHED_FIFO {realtime_priority}", timer_slack)
+
+
+def prepare_process(realtime_priority: int, logger: Any) -> str:
+    """Settings of a process whose loop thread shares the interpreter with an executor (a node's
+    ``main`` calls it once the node, and with it DDS, is up).
+
+    * The GIL is handed over within :data:`GIL_SWITCH_INTERVAL_S` instead of 5 ms: an executor
+      callback (parameters, a service, a diagnostics report) must not hold the loop off for a
+      whole default switch interval.
+    * If ``realtime_priority`` > 0, SCHED_FIFO for every thread of the process; a refusal is
+      logged as a warning (the node runs on).
+
+    Returns the scheduling, for the diagnostics.
+    """
+    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
+    if not realtime_priority:
+        return "SCHED_OTHER"
+    refused = set_process_realtime_priority(realtime_priority)
+    if refused:
+        logger.warning(f"realtime_priority {realtime_priority}: {refused}; the process runs with normal scheduling")
+        return f"SCHED_OTHER (SCHED_FIFO {realtime_priority} refused: {refused})"
+    return f"SCHED_FIFO {realtime_priority}"

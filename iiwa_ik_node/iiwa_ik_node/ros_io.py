@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import array
 import struct
+from contextlib import ExitStack
 from dataclasses import dataclass
 from typing import Any, Mapping, Sequence
 
@@ -58,7 +59,7 @@ __all__ = [
     "ns_to_stamp", "stamp_to_ns", "quaternion_to_matrix", "matrix_to_quaternion",
     "pose_to_arrays", "pose_to_matrix", "matrix_to_pose", "pose_stamped", "point_to_array",
     "joint_state", "joint_positions", "float64_multi_array", "diagnostic_array",
-    "DirectTakeCallbackGroup", "take_newest", "take_all", "SubscriptionWaiter", "stamp_ns_of_cdr",
+    "DirectTakeCallbackGroup", "take_newest", "take_all", "SubscriptionWaiter", "stamp_ns_of_cdr", "pose_stamped_of_cdr",
     "CdrField", "CdrTemplate", "cdr_layout", "joint_state_template", "JointStateCdrReader",
 ]
 
@@ -247,22 +248,24 @@ def take_newest(sub: Subscription) -> tuple[Any, dict[str, Any]] | None:
 
 
 class SubscriptionWaiter:
-    """Block the calling thread until a subscription has a message (an rcl wait set, no executor).
+    """Block the calling thread until one of the subscriptions has a message (an rcl wait set, no executor).
 
     The wait releases the GIL and returns as soon as DDS delivers, or after the timeout. Use it
-    from one thread only, and stop that thread before the subscription is destroyed.
+    from one thread only, and stop that thread before the subscriptions are destroyed.
     """
 
-    def __init__(self, sub: Subscription, context: Any) -> None:
-        self._sub = sub
-        self._wait_set = _rclpy.WaitSet(1, 0, 0, 0, 0, 0, context.handle)
+    def __init__(self, sub: Subscription, context: Any, *more: Subscription) -> None:
+        self._subs = (sub, *more)
+        self._wait_set = _rclpy.WaitSet(len(self._subs), 0, 0, 0, 0, 0, context.handle)
 
     def wait(self, timeout_s: float) -> None:
-        """Return when the subscription has data or after ``timeout_s`` [s]."""
+        """Return when a subscription has data or after ``timeout_s`` [s]."""
         wait_set = self._wait_set
         wait_set.clear_entities()
-        with self._sub.handle:  # held across the wait: the subscription cannot be destroyed under it
-            wait_set.add_subscription(self._sub.handle)
+        with ExitStack() as held:  # held across the wait: no subscription can be destroyed under it
+            for sub in self._subs:
+                held.enter_context(sub.handle)
+                wait_set.add_subscription(sub.handle)
             wait_set.wait(max(0, int(timeout_s * 1e9)))
 
 
@@ -475,6 +478,38 @@ def stamp_ns_of_cdr(raw: bytes) -> int:
         raise ValueError("not a little-endian CDR message with a header")
     sec, nanosec = struct.unpack_from("<iI", raw, _CDR_ORIGIN)
     return sec * 1_000_000_000 + nanosec
+
+
+def pose_stamped_of_cdr(raw: bytes) -> tuple[int, str, tuple[float, float, float], tuple[float, float, float, float]]:
+    """``(stamp_ns, frame_id, position xyz, quaternion xyzw)`` of a serialized geometry_msgs/PoseStamped.
+
+    Read in place from little-endian CDR (what Fast DDS sends); anything else is deserialized.
+    The values are not checked (NaN stays NaN): validation is the caller's.
+
+    Raises
+    ------
+    ValueError
+        If the bytes are no PoseStamped.
+    """
+    if raw[:_CDR_ORIGIN] == CDR_HEADER and len(raw) >= 16:
+        sec, nanosec, frame_id_length = struct.unpack_from("<iII", raw, _CDR_ORIGIN)
+        frame_id_end = 16 + frame_id_length  # the length counts the NUL
+        values_at = frame_id_end + (-(frame_id_end - _CDR_ORIGIN) % 8)
+        if frame_id_length >= 1 and values_at + 56 <= len(raw) and raw[frame_id_end - 1] == 0:
+            try:
+                frame_id = raw[16:frame_id_end - 1].decode("utf-8")
+            except UnicodeDecodeError:
+                frame_id = None
+            if frame_id is not None:
+                values = struct.unpack_from("<7d", raw, values_at)
+                return sec * 1_000_000_000 + nanosec, frame_id, values[:3], values[3:]
+    try:
+        msg = deserialize_message(raw, PoseStamped)
+    except Exception as err:  # noqa: BLE001 - rclpy raises various types for bad bytes
+        raise ValueError(f"not a serialized PoseStamped: {err}") from err
+    position, orientation = msg.pose.position, msg.pose.orientation
+    return (stamp_to_ns(msg.header.stamp), msg.header.frame_id, (position.x, position.y, position.z),
+            (orientation.x, orientation.y, orientation.z, orientation.w))
 
 
 class JointStateCdrReader:

@@ -44,5 +44,5 @@ sim_bridge:
     qos_depth: 100
     # Busy-wait this long before each deadline instead of sleeping [s] (less jitter, more CPU: at 1 kHz 0.05 ms costs about 4 % of a core, 0.1 ms about 8 %).
     spin_wait_s: 5.0e-05
-    # SCHED_FIFO priority (1-99) of the cyclic loop thread; 0 = normal scheduling. Needs CAP_SYS_NICE or an rtprio limit; if refused, the node warns and runs with normal scheduling.
+    # SCHED_FIFO priority (1-99) of the cyclic loop thread and, when the node runs as its own process, of all its threads (DDS's too); 0 = normal scheduling. Needs CAP_SYS_NICE or an rtprio limit; if refused, the node warns and runs with normal scheduling.
     realtime_priority: 0

@@ -11,7 +11,7 @@ JSON, transient local: at start and when the rest position is set) and ``/sim_br
 (loop timing, 1 Hz). Service ``/iiwa/start_commanding`` (std_srvs/Trigger) restarts commanding.
 
 Threads: the cyclic loop runs in its own thread, paced on the monotonic clock like FRI itself
-(receive the newest command, step, publish); sleeping until ``spin_wait_s`` before each deadline
+(publish the state of this sample, receive the newest command, step to the next sample); sleeping until ``spin_wait_s`` before each deadline
 and busy-waiting the rest. The loop thread sets its Linux timer slack to 1 ns (the default 50 us
 lets every sleep end up to that late) and, if ``realtime_priority`` > 0, runs SCHED_FIFO. A late
 loop runs the missed periods back to back, so every
@@ -19,7 +19,8 @@ stamp of the grid is published; more than ``MAX_CATCH_UP_PERIODS`` behind, it sk
 counted). The loop also sends the 10 Hz / 1 Hz reports (an executor timer's wake-up would hold
 the GIL for about 0.5 ms: jitter of the loop). The executor serves only the service: a 1 kHz
 executor timer alone would cost 43 % of a core here (FEASIBILITY.md, section 8). ``main`` sets
-the GIL switch interval to 0.2 ms so that a service call delays the loop by at most that.
+the GIL switch interval to 0.2 ms (``realtime.prepare_process``) so that a service call delays the
+loop by at most that.
 
 Commands are taken as bytes and their positions read in place (``ros_io.JointStateCdrReader``).
 Publishing: the three per-period messages are serialized once (``ros_io.CdrTemplate``); each
@@ -50,7 +51,7 @@ from std_srvs.srv import Trigger
 from iiwa_ik_node import ros_io
 from iiwa_ik_node.kinematics import BASE_FRAME, JOINT_NAMES, dh_from_kuka
 from iiwa_ik_node.parameters import declare_config
-from iiwa_ik_node.realtime import prepare_loop_thread
+from iiwa_ik_node.realtime import prepare_loop_thread, prepare_process
 
 from .sim_core import SimConfig, SimCore, SimSample, compile_kernels, write_topic_values
 
@@ -220,6 +221,10 @@ class SimBridgeNode(Node):
         t0_stamp_ns = self.get_clock().now().nanoseconds
         last_applied_ns = t0_mono_ns
         applied = 0
+        # The state of sample k is computed in period k - 1 and published first thing at its time:
+        # the client's answer then starts at the deadline instead of after a step. A command taken
+        # in period k drives the servos from t_k on (FRI: a command acts from the cycle it arrives in).
+        self._write_sample(self._core.step(None, True, 0.0))
         k = 0
         while not self._stop.is_set():
             k += 1
@@ -235,6 +240,8 @@ class SimBridgeNode(Node):
                 k += behind
                 deadline_ns += behind * period_ns
                 timing.skipped_periods += behind
+            stamp_ns = t0_stamp_ns + k * period_ns
+            self._publish_sample(stamp_ns)
             on_time = wake_ns - deadline_ns < period_ns
             if not on_time:
                 timing.late_periods += 1
@@ -242,8 +249,7 @@ class SimBridgeNode(Node):
             if self._core.fri.counters["commands_applied"] != applied:
                 applied = self._core.fri.counters["commands_applied"]
                 last_applied_ns = wake_ns
-            stamp_ns = t0_stamp_ns + k * period_ns
-            self._publish_sample(sample, stamp_ns)
+            self._write_sample(sample)
             timing.add(deadline_ns, wake_ns, time.monotonic_ns() - wake_ns)
             # reports after the timing record: they cost a cycle once in a while, not every period
             if self._core.fri.version != self._published_fri_version or k % self._fri_state_every == 0:
@@ -264,9 +270,12 @@ class SimBridgeNode(Node):
             self.get_logger().warning(f"malformed joint command: {err}", throttle_duration_sec=WARN_THROTTLE_S)
             return np.full(len(JOINT_NAMES), np.nan)
 
-    def _publish_sample(self, sample: SimSample, stamp_ns: int) -> None:
-        """/joint_states, /iiwa/ee_pose and /iiwa/ee_wrench of ``sample``, all stamped ``stamp_ns``."""
+    def _write_sample(self, sample: SimSample) -> None:
+        """Write ``sample`` into the serialized /joint_states, /iiwa/ee_pose and /iiwa/ee_wrench."""
         write_topic_values(sample, *self._sample_views)
+
+    def _publish_sample(self, stamp_ns: int) -> None:
+        """Publish the written sample on the three topics, all stamped ``stamp_ns``."""
         for template, publisher in self._sample_streams:
             template.set_stamp(stamp_ns)
             publisher.publish(template.to_bytes())
@@ -302,9 +311,6 @@ def _unused(msg) -> None:
 
 def main(args=None) -> int:
     """Run the node on a SingleThreadedExecutor until Ctrl-C or an external shutdown."""
-    # hand the GIL over within 0.2 ms instead of 5 ms: the executor thread (service) must not
-    # delay the cyclic loop by a whole switch interval
-    sys.setswitchinterval(2e-4)
     rclpy.init(args=args)
     try:
         node = SimBridgeNode()
@@ -315,6 +321,7 @@ def main(args=None) -> int:
     except KeyboardInterrupt:
         rclpy.try_shutdown()
         return 0
+    prepare_process(node.config.realtime_priority, node.get_logger())  # DDS's threads too, not only the loop
     try:
         if node.context.ok():
             executor = SingleThreadedExecutor(context=node.context)

@@ -92,8 +92,9 @@ class SimConfig:
         5e-5, "Busy-wait this long before each deadline instead of sleeping [s] (less jitter, more CPU: at 1 kHz "
         "0.05 ms costs about 4 % of a core, 0.1 ms about 8 %).")
     realtime_priority: int = _param(
-        0, "SCHED_FIFO priority (1-99) of the cyclic loop thread; 0 = normal scheduling. Needs CAP_SYS_NICE or "
-        "an rtprio limit; if refused, the node warns and runs with normal scheduling.")
+        0, "SCHED_FIFO priority (1-99) of the cyclic loop thread and, when the node runs as its own process, of "
+        "all its threads (DDS's too); 0 = normal scheduling. Needs CAP_SYS_NICE or an rtprio limit; if refused, "
+        "the node warns and runs with normal scheduling.")
 
     model: RobotModel = field(init=False, repr=False, compare=False)
     impedance: LimbImpedance = field(init=False, repr=False, compare=False)

@@ -46,7 +46,7 @@ perturbation:
     end_action: "exit"
     # History depth of the reliable target and offset publishers (covers a burst of caught-up ticks, so that a reliable recorder loses none).
     qos_depth: 100
-    # SCHED_FIFO priority (1-99) of the loop thread; 0: normal scheduling (needs CAP_SYS_NICE or an rtprio limit).
+    # SCHED_FIFO priority (1-99) of the loop thread and, when the node runs as its own process, of all its threads (DDS's too); 0: normal scheduling (needs CAP_SYS_NICE or an rtprio limit).
     realtime_priority: 0
     # Rate of /perturbation/diagnostics (progress) [Hz], 0.1 to 10.
     diagnostics_rate_hz: 2.0

@@ -275,7 +275,8 @@ class PerturbationNodeConfig(PerturbationSpec):
                                                   "publishing the nominal pose until shut down).")
     qos_depth: int = param(100, "History depth of the reliable target and offset publishers (covers a burst of "
                                 "caught-up ticks, so that a reliable recorder loses none).")
-    realtime_priority: int = param(0, "SCHED_FIFO priority (1-99) of the loop thread; 0: normal scheduling "
+    realtime_priority: int = param(0, "SCHED_FIFO priority (1-99) of the loop thread and, when the node runs as "
+                                      "its own process, of all its threads (DDS's too); 0: normal scheduling "
                                       "(needs CAP_SYS_NICE or an rtprio limit).")
     diagnostics_rate_hz: float = param(2.0, "Rate of /perturbation/diagnostics (progress) [Hz], 0.1 to 10.")
 

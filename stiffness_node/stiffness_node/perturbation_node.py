@@ -33,7 +33,7 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 
 from iiwa_ik_node import ros_io
-from iiwa_ik_node.realtime import prepare_loop_thread
+from iiwa_ik_node.realtime import prepare_loop_thread, prepare_process
 
 from iiwa_ik_node.parameters import declare_config, parameters_yaml
 from .perturbation import ClockSource, EndAction, NominalSource, PerturbationNodeConfig, PerturbationSchedule, Phase
@@ -354,6 +354,7 @@ def main(args=None) -> int:
         print(f"{NODE_NAME}: invalid parameters: {err}", file=sys.stderr)
         rclpy.try_shutdown()
         return 1
+    prepare_process(node.config.realtime_priority, node.get_logger())  # DDS's threads too, not only the loop
     exit_code = 0
     try:
         executor = SingleThreadedExecutor(context=node.context)

@@ -98,6 +98,12 @@ def bench_node(rate_hz: float, duration_s: float, spin_wait_s: float | None = No
     fri_sub = client.create_subscription(DiagnosticArray, "/iiwa/fri_state", lambda m: None, ros_io.RECORDER_QOS,
                                          callback_group=direct)
     command_pub = client.create_publisher(JointState, "/iiwa/joint_command", ros_io.REALTIME_QOS)
+    if realtime_priority:  # the client's DDS threads stamp the arrivals: they must not wait behind other work
+        from iiwa_ik_node.realtime import set_process_realtime_priority
+
+        refused = set_process_realtime_priority(realtime_priority)
+        if refused:
+            raise RuntimeError(f"--realtime-priority {realtime_priority}: {refused}")
     stop = threading.Event()
     try:
         deadline = time.monotonic() + 30.0
@@ -162,12 +168,16 @@ def bench_node(rate_hz: float, duration_s: float, spin_wait_s: float | None = No
         return f"{p50 * 1e3:.3f} / {p99 * 1e3:.3f} / {peak * 1e3:.3f}"
 
     loop_cpu = [float(d["loop_cpu_share"]) for d in diagnostics if "loop_cpu_share" in d]
+    intervals = sum(int(d.get("intervals", 0)) for d in diagnostics)
+    over_budget = sum(int(d.get("period_error_over_budget", 0)) for d in diagnostics)
     last = fri_states[-1] if fri_states else {}
     return {
         "rate": f"{rate_hz:g} Hz", "received": f"{len(stamps)} / {expected:.0f}", "lost": lost,
         "arrival": percentiles_ms(arrival_error), "loop": node_stat("period_error"),
         "wake": node_stat("wake_latency"), "cycle": node_stat("cycle_time"), "cpu": f"{100 * cpu:.1f} %",
         "loop_cpu": f"{100 * np.median(loop_cpu):.1f} %" if loop_cpu else "-",
+        "over_budget_percent": 100.0 * over_budget / intervals if intervals else float("nan"),
+        "cpu_percent": 100 * cpu,
         "fri": f"{last.get('session_state', '?')}, stops {last.get('safety_stops', '?')}"
                + (f" ({last['last_stop_reason']})" if last.get("last_stop_reason") else ""),
     }
@@ -181,7 +191,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--spin-wait", type=float, default=None,
                         help="the node's spin_wait_s parameter [s] (default: the node's default)")
     parser.add_argument("--realtime-priority", type=int, default=0,
-                        help="the node's realtime_priority parameter (SCHED_FIFO of its loop; 0: off)")
+                        help="the node's realtime_priority parameter (SCHED_FIFO of its process, CPU wake-up "
+                             "latency request; the client process SCHED_FIFO too; 0: off)")
     parser.add_argument("--core-steps", type=int, default=None, help="steps of the core benchmark")
     args = parser.parse_args(argv)
     os.environ.update(bench_env())  # this process and the node: same domain, discovery on this machine
@@ -197,14 +208,26 @@ def main(argv: list[str] | None = None) -> int:
     spin_wait_s = SimConfig.spin_wait_s if args.spin_wait is None else args.spin_wait
     print(f"\n## sim_bridge node, {duration:g} s per rate, spin_wait_s = {spin_wait_s:g}, "
           f"realtime_priority = {args.realtime_priority}\n")
-    print("Period errors in ms as p50 / p99 / max; CPU in % of one core (loop thread, whole node process).\n")
-    print("| rate | received / expected | lost | arrival period error | loop period error | wake latency "
-          "| cycle time | loop thread CPU | node CPU | FRI at the end |\n|---|---|---|---|---|---|---|---|---|---|")
+    print("Period errors in ms as p50 / p99 / max (the node's: p50 the median of its 1 s windows, p99 the worst "
+          "window's); over 0.2 ms = share of all the node's loop periods whose error exceeds 0.2 ms (p99 < 0.2 ms "
+          "if < 1 %); CPU in % of one core (loop thread, whole node process).\n")
+    print("| rate | received / expected | lost | arrival period error | loop period error | loop periods over 0.2 ms "
+          "| wake latency | cycle time | loop thread CPU | node CPU | FRI at the end |\n"
+          "|---|---|---|---|---|---|---|---|---|---|---|")
+    rows = []
     for rate in args.rates:
         row = bench_node(rate, duration, spin_wait_s, args.realtime_priority,
                          QUICK_WARM_UP_S if args.quick else WARM_UP_S)
-        print(f"| {row['rate']} | {row['received']} | {row['lost']} | {row['arrival']} | {row['loop']} | {row['wake']} "
-              f"| {row['cycle']} | {row['loop_cpu']} | {row['cpu']} | {row['fri']} |", flush=True)
+        rows.append((rate, row))
+        print(f"| {row['rate']} | {row['received']} | {row['lost']} | {row['arrival']} | {row['loop']} "
+              f"| {row['over_budget_percent']:.2f} % | {row['wake']} | {row['cycle']} | {row['loop_cpu']} | {row['cpu']} "
+              f"| {row['fri']} |", flush=True)
+    for rate, row in rows:
+        if rate == 1000.0:
+            jitter_met = row["over_budget_percent"] < 1.0
+            print(f"\nTargets at 1 kHz: p99 loop period error < 0.2 ms: {'met' if jitter_met else 'NOT met'} "
+                  f"({row['over_budget_percent']:.2f} % of periods over 0.2 ms); node CPU < 30 %: "
+                  f"{'met' if row['cpu_percent'] < 30.0 else 'NOT met'} ({row['cpu_percent']:.1f} %)")
     return 0
 
 

@@ -95,25 +95,56 @@ def test_process_priority_applies_to_every_thread_and_to_threads_started_later()
     result = json.loads(out)
     assert abs(result["switch_interval"] - realtime.GIL_SWITCH_INTERVAL_S) < 1e-9
     assert len(result["policies"]) >= 3  # main, the earlier thread, the later thread
-    if result["scheduling"] == "SCHED_FIFO 1":
+    if result["scheduling"].startswith("SCHED_FIFO 1"):
         assert set(result["policies"].values()) == {os.SCHED_FIFO}
     else:  # refused here (no CAP_SYS_NICE): said so, nothing changed
         assert "refused" in result["scheduling"] and os.SCHED_FIFO not in result["policies"].values()
 
 
-def test_normal_process_scheduling_only_shortens_the_gil_switch_interval(monkeypatch):
+def test_normal_process_scheduling_only_shortens_the_gil_switch_interval_and_freezes(monkeypatch):
+    import gc
     import sys
 
-    monkeypatch.setattr(sys, "setswitchinterval", lambda value: calls.append(value))
     calls = []
+    monkeypatch.setattr(sys, "setswitchinterval", lambda value: calls.append(value))
+    monkeypatch.setattr(gc, "freeze", lambda: calls.append("freeze"))
+    monkeypatch.setattr(realtime, "request_cpu_wakeup_latency", lambda *a: calls.append("latency request"))
     assert realtime.prepare_process(0, Logger()) == "SCHED_OTHER"
-    assert calls == [realtime.GIL_SWITCH_INTERVAL_S]
+    assert calls == [realtime.GIL_SWITCH_INTERVAL_S, "freeze"]
     assert os.sched_getscheduler(0) != os.SCHED_FIFO
+
+
+def test_a_realtime_process_requests_zero_cpu_wakeup_latency(monkeypatch):
+    requests = []
+    monkeypatch.setattr("sys.setswitchinterval", lambda value: None)
+    monkeypatch.setattr("gc.freeze", lambda: None)
+    monkeypatch.setattr(realtime, "set_process_realtime_priority", lambda priority: "")
+    monkeypatch.setattr(realtime, "request_cpu_wakeup_latency", lambda latency_us=0: requests.append(latency_us) or "")
+    assert realtime.prepare_process(7, Logger()) == "SCHED_FIFO 7, CPU wake-up latency 0 us"
+    assert requests == [0]
+    monkeypatch.setattr(realtime, "request_cpu_wakeup_latency", lambda latency_us=0: "Permission denied")
+    logger = Logger()
+    assert "no CPU latency request: Permission denied" in realtime.prepare_process(7, logger)
+    assert logger.warnings
+
+
+def test_the_cpu_latency_request_writes_an_int32_and_keeps_the_file_open(tmp_path):
+    import struct
+
+    device = tmp_path / "cpu_dma_latency"
+    device.write_bytes(b"")
+    assert realtime.request_cpu_wakeup_latency(0, str(device)) == ""
+    assert struct.unpack("i", device.read_bytes()) == (0,)
+    descriptor = realtime._cpu_latency_requests.pop()
+    os.fstat(descriptor)  # still open: the request holds until the process exits
+    os.close(descriptor)
+    assert "No such file" in realtime.request_cpu_wakeup_latency(0, str(tmp_path / "missing"))
 
 
 def test_a_refused_process_priority_is_reported(monkeypatch):
     monkeypatch.setattr(realtime, "set_process_realtime_priority", lambda priority: "not permitted here")
     monkeypatch.setattr("sys.setswitchinterval", lambda value: None)
+    monkeypatch.setattr("gc.freeze", lambda: None)
     logger = Logger()
     assert realtime.prepare_process(5, logger) == "SCHED_OTHER (SCHED_FIFO 5 refused: not permitted here)"
     assert logger.warnings and "realtime_priority 5" in logger.warnings[0]

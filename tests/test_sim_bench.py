@@ -21,5 +21,7 @@ def test_quick_benchmark_prints_both_tables():
         received, expected = (int(v) for v in cells[1].split(" / "))
         assert received >= 0.8 * expected, row
         assert cells[-1] == "COMMANDING_ACTIVE, stops 0", row
+        assert 0.0 <= float(cells[5].rstrip(" %")) <= 100.0, row  # share of periods over 0.2 ms
         assert float(cells[-2].rstrip(" %")) > 0.0, row  # CPU was measured
         assert float(cells[-3].rstrip(" %")) > 0.0, row  # the loop thread's CPU was reported
+    assert "Targets at 1 kHz: p99 loop period error < 0.2 ms" in out

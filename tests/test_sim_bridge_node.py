@@ -287,3 +287,20 @@ def test_a_refused_realtime_priority_leaves_the_loop_running_and_says_so(make_gr
     assert graph.wait_until(lambda: len(graph.received[bridge_node.JOINT_STATE_TOPIC]) >= 20)
     assert graph.sim.loop_scheduling == "SCHED_OTHER (SCHED_FIFO 10 refused: refused for the test)"
     assert graph.sim.loop_timer_slack == "1 ns"
+
+
+def test_loop_timing_counts_the_periods_over_the_jitter_budget():
+    from sim_bridge.bridge_node import PERIOD_ERROR_BUDGET_NS, LoopTiming
+
+    period_ns = 1_000_000
+    timing = LoopTiming()
+    late = {10: 300_000, 50: 150_000, 70: 250_000}  # wake-up latencies [ns] of three periods
+    for k in range(1, 101):
+        deadline = k * period_ns
+        timing.add(deadline, deadline + late.get(k, 1_000), 50_000)
+    values = timing.summary_and_reset(period_ns)
+    errors = np.abs(np.diff([k * period_ns + late.get(k, 1_000) for k in range(1, 101)]) - period_ns)
+    assert values["intervals"] == 99
+    assert values["period_error_over_budget"] == np.count_nonzero(errors > PERIOD_ERROR_BUDGET_NS) == 4
+    assert values["period_error_max_s"] == pytest.approx(0.299e-3)
+    assert values["wake_latency_max_s"] == pytest.approx(0.3e-3)

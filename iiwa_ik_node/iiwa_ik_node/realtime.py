@@ -12,20 +12,34 @@ Both settings are per thread on Linux: call the loop ones from the loop thread i
   messages go through DDS's threads (the shared-memory listener that receives a sample, the
   thread that wakes the wait set), so a real-time loop whose DDS threads wait behind normal work
   still answers late (measured: benchmarks/README.md, closed loop).
+* A CPU wake-up latency request of 0 (Linux PM QoS, ``/dev/cpu_dma_latency``, held while the
+  process runs; what ``cyclictest`` and tuned's latency profiles do): idle CPUs then poll instead
+  of halting, and a timer or a message wakes a thread within microseconds instead of the 0.1-0.2
+  ms a halted (virtual) CPU takes (measured here: p99 wake-up of a 1 ms sleep loop 167 us -> 3 us).
+  It costs power (idle CPUs spin), not CPU time of the process; with ``realtime_priority`` only.
+* The objects that exist once a node is up (modules, compiled kernels, the node) are moved out of
+  the garbage collector's generations (``gc.freeze``): a full collection then does not walk them
+  (several ms in a loop thread otherwise).
 """
 from __future__ import annotations
 
 import ctypes
+import gc
 import os
+import struct
 import sys
 from typing import Any, NamedTuple
 
 __all__ = ["PR_SET_TIMERSLACK", "LOOP_TIMER_SLACK_NS", "GIL_SWITCH_INTERVAL_S", "set_thread_timer_slack", "set_thread_realtime_priority",
-           "set_process_realtime_priority", "LoopScheduling", "prepare_loop_thread", "prepare_process"]
+           "set_process_realtime_priority", "request_cpu_wakeup_latency", "LoopScheduling", "prepare_loop_thread",
+           "prepare_process"]
 
 #: prctl option of linux/prctl.h; the slack is per thread.
 PR_SET_TIMERSLACK = 29
 LOOP_TIMER_SLACK_NS = 1
+#: The PM QoS device of Linux: an int32 written to it is a CPU wake-up latency bound [us] while the file is open.
+CPU_DMA_LATENCY_DEVICE = "/dev/cpu_dma_latency"
+_cpu_latency_requests: list[int] = []  # open descriptors: a request lasts until its file is closed
 #: GIL switch interval of a process with a cyclic loop thread [s] (Python's default: 5 ms).
 GIL_SWITCH_INTERVAL_S = 2e-4
 
@@ -78,6 +92,22 @@ def set_process_realtime_priority(priority: int) -> str:
     return ""
 
 
+def request_cpu_wakeup_latency(latency_us: int = 0, device: str = CPU_DMA_LATENCY_DEVICE) -> str:
+    """Ask Linux to keep every CPU able to wake within ``latency_us`` for the rest of this process's
+    life (PM QoS); '' on success, else why not. The request is released when the process exits."""
+    try:
+        descriptor = os.open(device, os.O_WRONLY)
+    except OSError as err:
+        return f"{device}: {err.strerror}"
+    try:
+        os.write(descriptor, struct.pack("i", latency_us))
+    except OSError as err:
+        os.close(descriptor)
+        return f"{device}: {err.strerror}"
+    _cpu_latency_requests.append(descriptor)
+    return ""
+
+
 class LoopScheduling(NamedTuple):
     """How a loop thread runs, for its diagnostics."""
 
@@ -109,16 +139,24 @@ def prepare_process(realtime_priority: int, logger: Any) -> str:
     * The GIL is handed over within :data:`GIL_SWITCH_INTERVAL_S` instead of 5 ms: an executor
       callback (parameters, a service, a diagnostics report) must not hold the loop off for a
       whole default switch interval.
-    * If ``realtime_priority`` > 0, SCHED_FIFO for every thread of the process; a refusal is
-      logged as a warning (the node runs on).
+    * The objects alive now are frozen out of the garbage collector's generations.
+    * If ``realtime_priority`` > 0: SCHED_FIFO for every thread of the process and a CPU wake-up
+      latency request of 0. A refusal is logged as a warning (the node runs on).
 
     Returns the scheduling, for the diagnostics.
     """
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
+    gc.collect()
+    gc.freeze()
     if not realtime_priority:
         return "SCHED_OTHER"
     refused = set_process_realtime_priority(realtime_priority)
     if refused:
         logger.warning(f"realtime_priority {realtime_priority}: {refused}; the process runs with normal scheduling")
         return f"SCHED_OTHER (SCHED_FIFO {realtime_priority} refused: {refused})"
-    return f"SCHED_FIFO {realtime_priority}"
+    refused = request_cpu_wakeup_latency(0)
+    if refused:
+        logger.warning(f"realtime_priority {realtime_priority}: no CPU wake-up latency request ({refused}): "
+                       "wake-ups may take 0.1-0.2 ms")
+        return f"SCHED_FIFO {realtime_priority} (no CPU latency request: {refused})"
+    return f"SCHED_FIFO {realtime_priority}, CPU wake-up latency 0 us"

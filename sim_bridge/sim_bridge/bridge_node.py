@@ -70,6 +70,8 @@ WARN_THROTTLE_S = 1.0
 #: Ground truth: reliable, transient local, depth 1, so that a late recorder still gets it.
 GROUND_TRUTH_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
                               durability=DurabilityPolicy.TRANSIENT_LOCAL)
+#: Loop jitter budget [ns]: the diagnostics count the periods whose interval misses the period by more.
+PERIOD_ERROR_BUDGET_NS = 200_000
 _TIMING_WINDOW = 1 << 14  # samples of loop timing kept for the diagnostics (16 s at 1 kHz)
 
 
@@ -102,8 +104,9 @@ class LoopTiming:
 
     def summary_and_reset(self, period_ns: int) -> dict[str, float | int]:
         """Period error (|interval between wake-ups - period|), wake latency and cycle time [s]
-        (p50 / p99 / max) and the loop thread's CPU (share of one core, busy-wait included) since
-        the previous call, and cumulative late / skipped periods."""
+        (p50 / p99 / max), the number of intervals and of those over ``PERIOD_ERROR_BUDGET_NS``, and
+        the loop thread's CPU (share of one core, busy-wait included) since the previous call, and
+        cumulative late / skipped periods."""
         count = self.count
         n = min(count - self._reported, _TIMING_WINDOW - 1)
         self._reported = count
@@ -118,6 +121,9 @@ class LoopTiming:
         wake, deadline, cycle = self.wake_ns[index], self.deadline_ns[index], self.cycle_ns[index]
         # consecutive periods only: the interval across a skip is no period
         intervals = np.diff(wake)[np.diff(deadline) == period_ns]
+        # counts, so that a reader can pool windows: the share of periods over the budget is exact
+        values["intervals"] = int(intervals.size)
+        values["period_error_over_budget"] = int(np.count_nonzero(np.abs(intervals - period_ns) > PERIOD_ERROR_BUDGET_NS))
         for name, samples in (("period_error", np.abs(intervals - period_ns)), ("wake_latency", wake - deadline),
                               ("cycle_time", cycle)):
             if samples.size:
@@ -176,6 +182,7 @@ class SimBridgeNode(Node):
         self._sample_views = (joint_state_cdr.view("position"), joint_state_cdr.view("velocity"),
                               joint_state_cdr.view("effort"), pose_cdr.view("pose"), wrench_cdr.view("wrench.force"))
         self._published_fri_version = -1
+        self._fri_state_cdr: ros_io.CdrTemplate | None = None
         self._published_truth_version = -1
         self._publish_ground_truth()
 
@@ -282,11 +289,17 @@ class SimBridgeNode(Node):
 
     # ------------------------------------------------------------------ reports (loop thread, 10 Hz / 1 Hz / on change)
     def _publish_fri_state(self, stamp_ns: int) -> None:
-        version, state, values = self._core.fri_status()
-        self._published_fri_version = version
-        stopped = values["last_stop_reason"] and values["commanding"] == "false"
-        self._fri_pub.publish(ros_io.diagnostic_array(stamp_ns, "fri", "iiwa14_sim", "WARN" if stopped else "OK",
-                                                      state, values))
+        """The FRI state: serialized again when it changed, else the same bytes with a new stamp (a
+        DiagnosticArray built in Python costs about 0.5 ms of the loop, which at 10 Hz is 1 % of
+        the periods at 1 kHz: the p99 of the period error)."""
+        if self._core.fri.version != self._published_fri_version or self._fri_state_cdr is None:
+            version, state, values = self._core.fri_status()
+            self._published_fri_version = version
+            stopped = values["last_stop_reason"] and values["commanding"] == "false"
+            self._fri_state_cdr = ros_io.CdrTemplate(ros_io.diagnostic_array(
+                stamp_ns, "fri", "iiwa14_sim", "WARN" if stopped else "OK", state, values))
+        self._fri_state_cdr.set_stamp(stamp_ns)
+        self._fri_pub.publish(self._fri_state_cdr.to_bytes())
 
     def _publish_ground_truth(self) -> None:
         self._published_truth_version = self._core.ground_truth_version

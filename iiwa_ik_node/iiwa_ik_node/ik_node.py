@@ -9,7 +9,9 @@ optionally ``/forward_position_controller/commands`` (std_msgs/Float64MultiArray
 Threads: the command loop runs in its own thread. It waits on the target subscription (an rcl wait
 set, no executor) for at most one command period, takes every queued target directly (each is
 validated; the newest valid one counts), runs :meth:`IKCore.step` and publishes, then takes the
-newest elbow target and joint state. The executor (spun in :func:`main`)
+newest elbow target and joint state. With ``command_trigger: joint_state`` it waits on joint states
+and targets: it answers each joint state with one command and solves a target that arrives
+between two states right away (:meth:`IKCore.solve_ahead`). The executor (spun in :func:`main`)
 serves only parameters and the diagnostics timer. Joint topics use KUKA's joint convention; the
 core works in the DH convention: :func:`kuka_from_dh` / :func:`dh_from_kuka` convert here.
 """

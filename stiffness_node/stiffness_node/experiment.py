@@ -66,7 +66,7 @@ class TrialOptions:
     start_timeout_s: float = 60.0
     analysis: bool = True
     domain_id: int | None = None
-    realtime_priority: int = 0  # SCHED_FIFO of the robot, IK and perturbation loops; 0: normal scheduling
+    realtime_priority: int = 0  # real-time mode of the robot, IK and perturbation processes; 0: normal scheduling
     node_overrides: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -358,8 +358,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--no-analysis", action="store_true", help="record only")
     parser.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID of the graph (default: inherited)")
     parser.add_argument("--realtime-priority", type=int, default=0,
-                        help="SCHED_FIFO priority of the robot, IK and perturbation loops (needs CAP_SYS_NICE; "
-                             "default 0: normal scheduling)")
+                        help="real-time mode of the robot, IK and perturbation processes: SCHED_FIFO at this "
+                             "priority for all their threads and a CPU wake-up latency request (needs "
+                             "CAP_SYS_NICE; default 0: normal scheduling)")
     return parser.parse_args(argv)
 
 

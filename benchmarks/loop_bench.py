@@ -37,6 +37,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -87,6 +88,30 @@ def run_one_process(parameter_file: str) -> None:
     for node in nodes:
         node.destroy_node()
     rclpy.try_shutdown()
+
+
+class SleepLoopFloor(threading.Thread):
+    """A bare sleep loop at the graph's period in the observer, during the measurement.
+
+    Its wake-ups more than one period late are stalls that no loop on this machine escapes (the
+    VM's, the scheduler's): the floor of the late-command share, measured in the same window."""
+
+    def __init__(self, period_ns: int, duration_s: float) -> None:
+        super().__init__(name="sleep_loop_floor", daemon=True)
+        self.period_ns, self.duration_s = period_ns, duration_s
+        self.lateness_ns = np.zeros(0, dtype=np.int64)
+
+    def run(self) -> None:
+        from iiwa_ik_node.realtime import LOOP_TIMER_SLACK_NS, set_thread_timer_slack
+
+        set_thread_timer_slack(LOOP_TIMER_SLACK_NS)
+        lateness = []
+        start = time.monotonic_ns()
+        for k in range(1, int(self.duration_s * 1e9 / self.period_ns)):
+            deadline = start + k * self.period_ns
+            time.sleep(max(0, deadline - time.monotonic_ns()) * 1e-9)
+            lateness.append(time.monotonic_ns() - deadline)
+        self.lateness_ns = np.asarray(lateness, dtype=np.int64)
 
 
 def run_rate(rate_hz: float, duration_s: float, domain_id: int, trigger: str, one_process: bool = False,
@@ -140,6 +165,8 @@ def run_rate(rate_hz: float, duration_s: float, domain_id: int, trigger: str, on
         ros_io.take_all(states)
         pids = {"one process": one.pid} if one is not None else {name: p.pid for name, p in graph.processes.items()}
         pids["observer"] = os.getpid()
+        floor = SleepLoopFloor(int(round(period_s * 1e9)), duration_s)  # SCHED_FIFO too if this process is
+        floor.start()
         cpu0 = {name: cpu_seconds(pid) for name, pid in pids.items()}
         wall0 = time.monotonic()
         command_rows, state_rows = [], []  # (stamp, source timestamp, reception), (stamp, source timestamp)
@@ -150,6 +177,7 @@ def run_rate(rate_hz: float, duration_s: float, domain_id: int, trigger: str, on
             state_rows += [(ros_io.stamp_ns_of_cdr(raw), info["source_timestamp"]) for raw, info in ros_io.take_all(states)]
         wall = time.monotonic() - wall0
         cpu = {name: 100.0 * (cpu_seconds(pid) - cpu0[name]) / wall for name, pid in pids.items()}
+        floor.join()
         if graph.exited():
             raise RuntimeError(f"nodes exited during the run: {graph.exited()}")
     finally:
@@ -187,6 +215,8 @@ def run_rate(rate_hz: float, duration_s: float, domain_id: int, trigger: str, on
         "late_percent": float(100.0 * np.mean(latency_us > period_s * 1e6)),
         "held_target_percent": held_percent,
         "unanswered_percent": float(100.0 * (1.0 - answered_stamps.size / expected)),
+        "floor_late_percent": float(100.0 * np.mean(floor.lateness_ns > period_s * 1e9)),
+        "floor_wake_p99_us": float(np.percentile(floor.lateness_ns, 99) / 1e3),
         "latency_median_us": float(np.median(latency_us)),
         "latency_p99_us": float(np.percentile(latency_us, 99)),
         "latency_max_us": float(latency_us.max()),
@@ -195,6 +225,9 @@ def run_rate(rate_hz: float, duration_s: float, domain_id: int, trigger: str, on
 
 
 def main() -> None:
+    from iiwa_ik_node.realtime import GIL_SWITCH_INTERVAL_S
+
+    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)  # the floor thread shares this interpreter with the takes
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--duration", type=float, default=60.0, help="measured seconds per rate (default 60)")
     parser.add_argument("--rates", type=float, nargs="+", default=[500.0, 1000.0])
@@ -241,6 +274,10 @@ def main() -> None:
               f"{r['latency_median_us']:10.0f} {r['latency_p99_us']:8.0f} {r['latency_max_us']:8.0f}  "
               f"{', '.join(f'{name} {value:.1f}' for name, value in cpu.items())} "
               f"(total {sum(cpu.values()):.1f} of 200)  {'; '.join(verdict)}")
+    print("\nmachine floor, measured in the same windows (a bare sleep loop in the observer at the same period and "
+          "scheduling): " + "; ".join(f"{r['rate_hz']:.0f} Hz {r['processes']}: {r['floor_late_percent']:.2f} % of its "
+                                      f"wake-ups more than one period late, p99 {r['floor_wake_p99_us']:.0f} us"
+                                      for r in results))
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))
 

@@ -4,7 +4,8 @@
    compliant servo: simulated seconds per wall second.
 2. Node: ``python -m sim_bridge.bridge_node`` in a subprocess at each period. This process is the
    commanding client and the subscriber: a clock-paced thread publishes ``/iiwa/joint_command`` at
-   the node's rate (a 0.5 Hz, 0.05 rad sinusoid on joint 1 around the measured start), and the main
+   the node's rate (a 0.5 Hz, 0.05 rad sinusoid on joint 1 around the measured start; after a stall
+   it goes on from the current sample, no burst), and the main
    thread takes ``/joint_states`` directly from a deep reliable queue. Measured:
 
    * arrival period error: ``|interval between DDS reception timestamps - period|`` of consecutive
@@ -120,7 +121,9 @@ def bench_node(rate_hz: float, duration_s: float, spin_wait_s: float | None = No
             started = time.monotonic()
             k = 0
             while not stop.is_set():
-                k += 1
+                # after a stall of this process, go on from the current sample: a burst of the missed
+                # ones would reach the robot within one of its periods (a velocity-limit stop, rightly)
+                k = max(k + 1, int((time.monotonic() - started) / period_s))
                 t = k * period_s
                 time.sleep(max(0.0, started + t - time.monotonic()))
                 q = q0.copy()

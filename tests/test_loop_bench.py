@@ -19,6 +19,7 @@ def test_quick_loop_benchmark_prints_its_table():
     rows = re.findall(r"^ +500 +joint_state +(separate|one) +(\d+) +([0-9.]+) +([0-9.]+) +([0-9.]+) +(-?\d+) +(-?\d+)",
                       result.stdout, re.M)
     assert {row[0] for row in rows} == {"separate", "one"}, result.stdout
+    assert re.search(r"500 Hz separate: [0-9.]+ % of its wake-ups more than one period late", result.stdout)
     for processes, commands, late, held, unanswered, median, p99 in rows:
         assert int(commands) > 0.8 * 3 * 500  # 3 s at 500 Hz: the loop kept running
         assert 0 <= float(held) <= 100 and 0 <= float(late) <= 100

@@ -252,10 +252,14 @@ class SimBridgeNode(Node):
             on_time = wake_ns - deadline_ns < period_ns
             if not on_time:
                 timing.late_periods += 1
-            sample = self._core.step(self._take_command(), on_time, (wake_ns - last_applied_ns) * 1e-9)
+            command = self._take_command()
+            # the guard's time between applied commands runs from take to take: a stall between the
+            # wake-up and the take (in the publish, say) lets the client move on meanwhile
+            taken_ns = time.monotonic_ns()
+            sample = self._core.step(command, on_time, (taken_ns - last_applied_ns) * 1e-9)
             if self._core.fri.counters["commands_applied"] != applied:
                 applied = self._core.fri.counters["commands_applied"]
-                last_applied_ns = wake_ns
+                last_applied_ns = taken_ns
             self._write_sample(sample)
             timing.add(deadline_ns, wake_ns, time.monotonic_ns() - wake_ns)
             # reports after the timing record: they cost a cycle once in a while, not every period

@@ -9,7 +9,8 @@ injects one fault and checks what the robot, the IK node and the bag do:
    robot holds, the IK node does not run away; a restart through /iiwa/start_commanding follows
    again without a jump;
 2. the IK node SIGKILLed and started again: command timeout, re-seed from /joint_states, no jump;
-3. the recorder SIGKILLed: the truncated bag is still analysable; how much was lost;
+3. the recorder paused for 0.5 s (nothing lost), then SIGKILLed: the truncated bag is still
+   analysable; how much was lost;
 4. the target stream flooded with garbage at 5 kHz for 5 s: no unsafe command, valid targets still
    served with bounded latency, rejections counted, no memory growth of the IK process.
 
@@ -484,6 +485,7 @@ def test_ik_node_restart_reseeds_from_joint_states_without_a_jump(tmp_path):
 
 # ------------------------------------------------------------------------------------------ 3. recorder killed
 KILL_RECORDER_AT_S = 12.0  # perturbation elapsed time (0.5 s pre-roll, 0.5 s fade-in) at the kill
+PAUSE_RECORDER_AT_S, PAUSE_RECORDER_S = 5.0, 0.5  # a recorder held off the CPU for 250 samples at 500 Hz
 ANALYSIS_NPERSEG = 500  # 1 s segments (1 Hz bins, 9 in the perturbation's 10 Hz band); ~12 s give 23 averages
 
 
@@ -491,6 +493,14 @@ def test_killed_recorder_leaves_an_analysable_bag(tmp_path):
     recorder = RecorderConfig()
     with running_trial(tmp_path, offset=2) as system:
         obs = system.observer
+        # first the recorder is paused (SIGSTOP) for longer than 100 robot samples: the publishers'
+        # histories must keep what it has not taken yet
+        system.wait_for(lambda: float(obs.latest(PERTURBATION_DIAGNOSTICS_TOPIC)["elapsed_s"]) >= PAUSE_RECORDER_AT_S,
+                        f"{PAUSE_RECORDER_AT_S} s into the perturbation", PAUSE_RECORDER_AT_S + WAIT_TIMEOUT_S)
+        recorder_process = system.graph.processes["recorder"].process
+        recorder_process.send_signal(signal.SIGSTOP)
+        time.sleep(PAUSE_RECORDER_S)
+        recorder_process.send_signal(signal.SIGCONT)
         system.wait_for(lambda: float(obs.latest(PERTURBATION_DIAGNOSTICS_TOPIC)["elapsed_s"]) >= KILL_RECORDER_AT_S,
                         f"{KILL_RECORDER_AT_S} s into the perturbation", KILL_RECORDER_AT_S + WAIT_TIMEOUT_S)
         system.expected_exits.add("recorder")
@@ -522,6 +532,8 @@ def test_killed_recorder_leaves_an_analysable_bag(tmp_path):
           f"{lost_s * 1e3:.0f} ms before the kill (bound {bound_s * 1e3:.0f} ms); K diag "
           f"{np.round(np.diag(k)).tolist()} vs truth {np.diag(k_true).tolist()}, relative (Frobenius) error {k_error:.1%}")
     assert 0 <= lost_s < bound_s, f"the bag ends {lost_s:.3f} s before the kill (bound {bound_s:.3f} s)"
+    for role in ("displacement", "force"):  # nothing lost while the recorder was paused
+        assert quality.topics[role].n_gaps == 0, quality.topics[role]
     assert np.all(np.isfinite(k)) and np.all(np.linalg.eigvalsh(0.5 * (k + k.T)) > 0), k
     # an estimate from ~12 s, recovered from a killed recorder: the diagonal within 35 %
     diagonal_error = np.abs(np.diag(k) / np.diag(k_true) - 1)

@@ -255,10 +255,12 @@ class IKNode(Node):
         if taken is not None:
             self._on_joint_state(taken[0])
             state_ns = ros_io.stamp_ns_of_cdr(taken[0])
-            due = [p for p in pending if not 0 < p.sample.stamp_ns - state_ns <= EARLY_TARGET_HOLD_NS]
+            due, early = [], []
+            for prepared in pending:
+                (early if 0 < prepared.sample.stamp_ns - state_ns <= EARLY_TARGET_HOLD_NS else due).append(prepared)
             if due:
                 self._core.use_target(due[-1])  # the newest due one; older ones are superseded
-                pending[:] = [p for p in pending if 0 < p.sample.stamp_ns - state_ns <= EARLY_TARGET_HOLD_NS]
+            pending[:] = early
             self._command(answer_every_cycle=True)
         del pending[:-MAX_TARGETS_PER_CYCLE]  # bounded, whatever arrives
         if pending:

@@ -534,6 +534,12 @@ def test_killed_recorder_leaves_an_analysable_bag(tmp_path):
     assert 0 <= lost_s < bound_s, f"the bag ends {lost_s:.3f} s before the kill (bound {bound_s:.3f} s)"
     for role in ("displacement", "force"):  # nothing lost while the recorder was paused
         assert quality.topics[role].n_gaps == 0, quality.topics[role]
+    # nor of the commands (one per robot sample; a held target repeats a stamp, an unanswered sample
+    # skips one): no hole of the pause's size
+    messages, *_ = bag_io._read_messages(bag, [COMMANDS], recover=True, progress=None)
+    command_stamps = np.array([ros_io.stamp_ns_of_cdr(raw) for raw in messages[COMMANDS].raw])
+    assert command_stamps.size > 0.9 * KILL_RECORDER_AT_S / PERIOD_S
+    assert np.diff(np.sort(command_stamps)).max() < 0.2 * PAUSE_RECORDER_S * 1e9
     assert np.all(np.isfinite(k)) and np.all(np.linalg.eigvalsh(0.5 * (k + k.T)) > 0), k
     # an estimate from ~12 s, recovered from a killed recorder: the diagonal within 35 %
     diagonal_error = np.abs(np.diag(k) / np.diag(k_true) - 1)

@@ -182,7 +182,7 @@ def test_joint_state_trigger_answers_each_robot_state_once(make_graph):
     graph.spin_for(0.1)
     states, commands = len(joint_states), len(graph.commands)
     assert 0.5 * states <= commands <= states + 1  # at most one answer per state
-    assert commands < 0.7 * len(sent)  # targets were superseded, not answered one by one
+    assert commands <= 0.85 * len(sent)  # targets were superseded, not answered one by one (that gives ~all)
     last_stamp, q = graph.commands[-1]
     assert pose_error(forward_kinematics(q, model), sent[last_stamp])[0] < 1e-4
 

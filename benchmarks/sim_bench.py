@@ -182,7 +182,8 @@ def bench_node(rate_hz: float, duration_s: float, spin_wait_s: float | None = No
         "over_budget_percent": 100.0 * over_budget / intervals if intervals else float("nan"),
         "cpu_percent": 100 * cpu,
         "fri": f"{last.get('session_state', '?')}, stops {last.get('safety_stops', '?')}"
-               + (f" ({last['last_stop_reason']})" if last.get("last_stop_reason") else ""),
+               + (f" ({last['last_stop_reason']}" + (f": {last['last_stop_detail']}" if last.get("last_stop_detail") else "")
+                  + ")" if last.get("last_stop_reason") else ""),
     }
 
 
@@ -198,6 +199,9 @@ def main(argv: list[str] | None = None) -> int:
                              "latency request; the client process SCHED_FIFO too; 0: off)")
     parser.add_argument("--core-steps", type=int, default=None, help="steps of the core benchmark")
     args = parser.parse_args(argv)
+    from iiwa_ik_node.realtime import GIL_SWITCH_INTERVAL_S
+
+    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)  # the command thread must not wait 5 ms behind the takes
     os.environ.update(bench_env())  # this process and the node: same domain, discovery on this machine
     duration = args.duration if args.duration is not None else (2.0 if args.quick else 10.0)
     core_steps = args.core_steps if args.core_steps is not None else (2000 if args.quick else 20000)

@@ -156,6 +156,8 @@ def test_the_velocity_check_uses_the_longer_of_the_counted_and_the_clock_elapsed
     assert session.state is SessionState.COMMANDING_ACTIVE
     session.cycle(fast + 1.5 * IIWA14.v_max * PERIOD_S, fast, elapsed_s=0.5 * PERIOD_S)  # counted time wins
     assert session.last_stop_reason == StopReason.VELOCITY_LIMIT.value
+    # the report says which joint and how fast: 1.5 x v_max over the counted period, for every joint
+    assert session.status()["last_stop_detail"].startswith("joint ") and "(1.50 x v_max)" in session.last_stop_detail
 
 
 def test_no_command_for_the_timeout_stops_commanding():

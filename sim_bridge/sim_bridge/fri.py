@@ -177,6 +177,7 @@ class FriSession:
         self.quality = ConnectionQuality.POOR
         self.safety_stops = 0
         self.last_stop_reason = ""
+        self.last_stop_detail = ""  # e.g. the joint and step of a velocity_limit stop
         self.version = 0
         self.history: deque[Transition] = deque(maxlen=100)
         self.counters = {"commands_applied": 0, "commands_ignored": 0, "start_rejections": 0, "late_periods": 0}
@@ -226,6 +227,19 @@ class FriSession:
         self._go(SessionState.COMMANDING_WAIT)
         return True, (f"COMMANDING_WAIT: waiting for a command within {self.config.start_tolerance_rad:g} rad "
                       "of the measured joints")
+
+    def _stop_detail(self, reason: StopReason, command: NDArray[np.float64], q_measured: NDArray[np.float64],
+                     elapsed_s: float) -> str:
+        """What the stopping command did, for the report (a stop is rare: plain numpy)."""
+        if reason is StopReason.VELOCITY_LIMIT:
+            ratio = np.abs(command - self._reference) / (self.config.model.v_max * elapsed_s)
+            joint = int(np.argmax(ratio))
+            return (f"joint {joint + 1}: {abs(command[joint] - self._reference[joint]):.4f} rad in {elapsed_s * 1e3:.2f} ms "
+                    f"({ratio[joint]:.2f} x v_max)")
+        if reason is StopReason.JUMP:
+            deviation = np.abs(command - np.asarray(q_measured))
+            return f"joint {int(np.argmax(deviation)) + 1}: {float(deviation.max()):.4f} rad from the measured joints"
+        return ""
 
     def _stop(self, reason: StopReason, q_measured: NDArray[np.float64]) -> None:
         self._reference = np.array(q_measured, dtype=np.float64)
@@ -278,6 +292,7 @@ class FriSession:
                 if reason is None:
                     self._apply(command)
                 else:
+                    self.last_stop_detail = self._stop_detail(reason, command, q_measured, elapsed)
                     self._stop(reason, q_measured)
         elif state is SessionState.COMMANDING_WAIT and command is not None:
             if (command.shape == (N_JOINTS,) and np.all(np.isfinite(command))
@@ -323,5 +338,6 @@ class FriSession:
             "commanding": "true" if self.commanding else "false",
             "safety_stops": str(self.safety_stops),
             "last_stop_reason": self.last_stop_reason,
+            "last_stop_detail": self.last_stop_detail,
             "period_s": f"{self.config.period_s:g}",
         }

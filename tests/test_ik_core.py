@@ -63,7 +63,7 @@ def test_defaults_are_valid_and_match_the_yaml():
     ("tool_length_m", -0.01), ("joint_limit_margin_rad", -0.1), ("joint_limit_margin_rad", 3.0),
     ("velocity_limit_scale", 0.0), ("velocity_limit_scale", 1.5), ("command_period_s", 0.0),
     ("command_period_s", 1.0), ("stale_timeout_s", float("inf")), ("frame_id", ""),
-    ("max_future_stamp_s", -1.0), ("reseed_threshold_rad", 0.0), ("qos_depth", 0), ("command_history_depth", 0),
+    ("max_future_stamp_s", -1.0), ("reseed_threshold_rad", 0.0), ("qos_depth", 0),
     ("qos_reliability", "sometimes"), ("diagnostics_rate_hz", 100.0),
 ])
 def test_invalid_values_are_refused_with_the_parameter_name(name, value):

@@ -41,8 +41,6 @@ iiwa_ik:
     reseed_threshold_rad: 0.05
     # History depth of the real-time topics. (read-only)
     qos_depth: 1
-    # History depth of the command publisher: with reliable QoS, what a subscriber that fell behind (a recorder) can still get (1 s at 1 kHz); the robot takes the newest either way. (read-only)
-    command_history_depth: 1000
     # Reliability of the real-time topics: best_effort or reliable. (read-only)
     qos_reliability: best_effort
     # Also publish std_msgs/Float64MultiArray for a ros2_control forward command controller. (read-only)

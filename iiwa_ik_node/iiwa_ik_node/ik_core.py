@@ -90,9 +90,6 @@ class IKConfig:
         0.05, "Re-seed from the measured joints when any differs from the command by more [rad]: the robot "
         "did not follow (stopped, or moved by something else).")
     qos_depth: int = _param(1, "History depth of the real-time topics.", read_only=True)
-    command_history_depth: int = _param(
-        1000, "History depth of the command publisher: with reliable QoS, what a subscriber that fell behind "
-        "(a recorder) can still get (1 s at 1 kHz); the robot takes the newest either way.", read_only=True)
     qos_reliability: str = _param("best_effort", "Reliability of the real-time topics: best_effort or reliable.",
                                   read_only=True)
     publish_forward_commands: bool = _param(
@@ -133,10 +130,8 @@ class IKConfig:
             raise ValueError(f"reseed_confirmations={self.reseed_confirmations!r} must be an integer in [1, 1000]")
         if not (isinstance(self.max_iterations, int) and self.max_iterations >= 1):
             raise ValueError(f"max_iterations={self.max_iterations!r} must be an integer >= 1")
-        for name in ("qos_depth", "command_history_depth"):
-            value = getattr(self, name)
-            if not (isinstance(value, int) and 1 <= value <= 10_000):
-                raise ValueError(f"{name}={value!r} must be an integer in [1, 10000]")
+        if not (isinstance(self.qos_depth, int) and 1 <= self.qos_depth <= 10_000):
+            raise ValueError(f"qos_depth={self.qos_depth!r} must be an integer in [1, 10000]")
         if not (0.0 < self.velocity_limit_scale <= 1.0):
             raise ValueError(f"velocity_limit_scale={self.velocity_limit_scale!r} must be in (0, 1]")
         if not (1e-4 <= self.command_period_s <= 0.1):

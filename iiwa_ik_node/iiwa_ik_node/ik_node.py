@@ -123,8 +123,7 @@ class IKNode(Node):
         self._joint_state_sub = self.create_subscription(JointState, JOINT_STATE_TOPIC, _unused, qos,
                                                          callback_group=direct, raw=True)
         self._joint_state_reader = ros_io.JointStateCdrReader(JOINT_NAMES)
-        self._command_pub = self.create_publisher(
-            JointState, COMMAND_TOPIC, ros_io.realtime_qos(config.qos_reliability, config.command_history_depth))
+        self._command_pub = self.create_publisher(JointState, COMMAND_TOPIC, qos)
         self._command_cdr = ros_io.joint_state_template(JOINT_NAMES, ("position",))
         self._command_positions = self._command_cdr.view("position")
         # ros2_control's forward command controller subscribes reliably: a best-effort publisher would not match.

@@ -40,8 +40,8 @@ sim_bridge:
     max_command_deviation_rad: 0.2
     # Go to COMMANDING_WAIT by itself when the session is first MONITORING_READY (no service call).
     auto_start_commanding: true
-    # History depth of the published topics (reliable, keep-last; 1 s at 1 kHz: covers the periods a late loop publishes back to back and a recorder that falls behind, so that a reliable recorder loses none).
-    qos_depth: 1000
+    # History depth of the published topics (reliable, keep-last; covers the periods a late loop publishes back to back, so that a reliable recorder loses none).
+    qos_depth: 100
     # Busy-wait this long before each deadline instead of sleeping [s] (less jitter, more CPU: at 1 kHz 0.05 ms costs about 4 % of a core, 0.1 ms about 8 %).
     spin_wait_s: 5.0e-05
     # SCHED_FIFO priority (1-99) of the cyclic loop thread and, when the node runs as its own process, of all its threads (DDS's too); 0 = normal scheduling. Needs CAP_SYS_NICE or an rtprio limit; if refused, the node warns and runs with normal scheduling.

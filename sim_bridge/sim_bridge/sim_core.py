@@ -86,9 +86,8 @@ class SimConfig:
         0.2, "A command further than this from the measured joints is a jump: safety stop [rad].")
     auto_start_commanding: bool = _param(
         True, "Go to COMMANDING_WAIT by itself when the session is first MONITORING_READY (no service call).")
-    qos_depth: int = _param(1000, "History depth of the published topics (reliable, keep-last; 1 s at 1 kHz: covers "
-                                  "the periods a late loop publishes back to back and a recorder that falls behind, "
-                                  "so that a reliable recorder loses none).")
+    qos_depth: int = _param(100, "History depth of the published topics (reliable, keep-last; covers the periods a "
+                                 "late loop publishes back to back, so that a reliable recorder loses none).")
     spin_wait_s: float = _param(
         5e-5, "Busy-wait this long before each deadline instead of sleeping [s] (less jitter, more CPU: at 1 kHz "
         "0.05 ms costs about 4 % of a core, 0.1 ms about 8 %).")

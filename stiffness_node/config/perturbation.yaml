@@ -44,8 +44,8 @@ perturbation:
     hold_s: 1.0
     # After the hold: exit (stop, exit code 0) or hold (keep publishing the nominal pose until shut down).
     end_action: "exit"
-    # History depth of the reliable target and offset publishers (1 s at 1 kHz: covers a burst of caught-up ticks and a recorder that falls behind, so that a reliable recorder loses none).
-    qos_depth: 1000
+    # History depth of the reliable target and offset publishers (covers a burst of caught-up ticks, so that a reliable recorder loses none).
+    qos_depth: 100
     # SCHED_FIFO priority (1-99) of the loop thread and, when the node runs as its own process, of all its threads (DDS's too); 0: normal scheduling (needs CAP_SYS_NICE or an rtprio limit).
     realtime_priority: 0
     # Rate of /perturbation/diagnostics (progress) [Hz], 0.1 to 10.

@@ -273,9 +273,8 @@ class PerturbationNodeConfig(PerturbationSpec):
     hold_s: float = param(1.0, "Publish the nominal pose this long after the perturbation ends [s].")
     end_action: str = param(EndAction.EXIT.value, "After the hold: exit (stop, exit code 0) or hold (keep "
                                                   "publishing the nominal pose until shut down).")
-    qos_depth: int = param(1000, "History depth of the reliable target and offset publishers (1 s at 1 kHz: covers "
-                                 "a burst of caught-up ticks and a recorder that falls behind, so that a reliable "
-                                 "recorder loses none).")
+    qos_depth: int = param(100, "History depth of the reliable target and offset publishers (covers a burst of "
+                                "caught-up ticks, so that a reliable recorder loses none).")
     realtime_priority: int = param(0, "SCHED_FIFO priority (1-99) of the loop thread and, when the node runs as "
                                       "its own process, of all its threads (DDS's too); 0: normal scheduling "
                                       "(needs CAP_SYS_NICE or an rtprio limit).")

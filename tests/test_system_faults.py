@@ -536,7 +536,7 @@ def test_killed_recorder_leaves_an_analysable_bag(tmp_path):
     # queue overflows while it is stopped and the reliable repair does not get all of it back).
     messages, *_ = bag_io._read_messages(bag, [COMMANDS], recover=True, progress=None)
     command_stamps = np.array([ros_io.stamp_ns_of_cdr(raw) for raw in messages[COMMANDS].raw])
-    assert command_stamps.size > 0.8 * KILL_RECORDER_AT_S / PERIOD_S
+    assert command_stamps.size > 0.5 * KILL_RECORDER_AT_S / PERIOD_S  # recorded (the pause takes 250 or more)
     holes_s = {"commands": float(np.diff(np.sort(command_stamps)).max()) * 1e-9,
                **{role: quality.topics[role].longest_gap_s for role in ("displacement", "force")}}
     print(f"recorder paused {PAUSE_RECORDER_S} s: longest holes {holes_s}")

@@ -136,6 +136,7 @@ class IKNode(Node):
         solvers.warm_up(config.model)  # compile the kernels before the first target, not at it
         self._warnings = ThrottledWarnings(self.get_logger())
         self._pending_targets: list[PreparedTarget] = []  # command_trigger joint_state: not yet answered
+        self._woken_by_targets = False  # command_trigger joint_state: since the last robot state
         self.loop_scheduling = "starting"  # set by the loop thread (diagnostics)
         self._stop = threading.Event()
         self._loop_thread = threading.Thread(target=self._command_loop, name=f"{node_name}_command_loop",
@@ -181,8 +182,11 @@ class IKNode(Node):
             try:
                 if answers_joint_states:
                     if waiter is None:
-                        waiter = ros_io.SubscriptionWaiter(self._joint_state_sub, self.context, self._target_sub)
-                    self._answer_joint_state(waiter)
+                        waiter = (ros_io.SubscriptionWaiter(self._joint_state_sub, self.context, self._target_sub),
+                                  ros_io.SubscriptionWaiter(self._joint_state_sub, self.context))
+                    # wake for targets once per robot cycle: a flood of targets then costs one batch
+                    # per robot state, not a wake-up each
+                    self._answer_joint_state(waiter[1] if self._woken_by_targets else waiter[0])
                     continue
                 if waiter is None:
                     waiter = ros_io.SubscriptionWaiter(self._target_sub, self.context)
@@ -252,6 +256,7 @@ class IKNode(Node):
             taken = ros_io.take_newest(self._joint_state_sub)
         pending = self._pending_targets
         pending += self._prepare_targets(ros_io.take_all(self._target_sub, MAX_TARGETS_PER_CYCLE))
+        self._woken_by_targets = taken is None
         if taken is not None:
             self._on_joint_state(taken[0])
             state_ns = ros_io.stamp_ns_of_cdr(taken[0])

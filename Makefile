@@ -15,7 +15,7 @@ export ROS_LOG_DIR := $(CURDIR)/.ros_log
 export OMP_NUM_THREADS := 1
 export OPENBLAS_NUM_THREADS := 1
 
-PACKAGES := iiwa_ik_node sim_bridge stiffness_node
+PACKAGES := iiwa_common iiwa_ik_node sim_bridge stiffness_node
 
 .PHONY: demo test bench bench-all bench-peers venv clean
 

@@ -56,7 +56,7 @@ except ImportError:  # not installed into the interpreter: use the source tree
     sys.path.insert(0, str(REPO / "iiwa_ik_node"))
 
 import ik_cases as cases_mod  # noqa: E402
-from iiwa_ik_node.kinematics import (IIWA14, forward_kinematics, geometric_jacobian,  # noqa: E402
+from iiwa_common.kinematics import (IIWA14, forward_kinematics, geometric_jacobian,  # noqa: E402
                                      pose_error)
 from iiwa_ik_node.solvers import IKOptions, IKSolver  # noqa: E402
 
@@ -540,15 +540,15 @@ def kernel_costs(seed, n=2000):
     res12 = Residual12(kin, forward_kinematics(np.zeros(7)))
     # the compiled kernels themselves, on preallocated buffers (no Python wrapper around them)
     from iiwa_ik_node import _ik_kernels as kernels
-    from iiwa_ik_node.kinematics import _frames_kernel, _geometric_jacobian_kernel
+    from iiwa_common.kinematics import frames_kernel, geometric_jacobian_kernel
     m = IIWA14
     frames, jac6 = np.empty((8, 4, 4)), np.empty((6, 7))
     residual, jac15, errors = np.empty(kernels.N_ROWS), np.empty((kernels.N_ROWS, 7)), np.empty(3)
     T_t, elbow_t = forward_kinematics(np.zeros(7)), np.zeros(3)
 
     def raw_fk_jac(q):
-        _frames_kernel(q, m.a, m.cos_alpha, m.sin_alpha, m.d, frames)
-        _geometric_jacobian_kernel(frames, jac6)
+        frames_kernel(q, m.a, m.cos_alpha, m.sin_alpha, m.d, frames)
+        geometric_jacobian_kernel(frames, jac6)
 
     def raw_evaluate(q):
         kernels.evaluate(q, m.a, m.cos_alpha, m.sin_alpha, m.d, T_t, elbow_t, 1.0, 1.0, 0.0, frames,

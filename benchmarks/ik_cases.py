@@ -17,7 +17,7 @@ cases are the same as the harness's:
            (rng stream ``[seed, 4]``).
 
 The reference model here is plain numpy (:class:`NumpyKinematics`), independent of the compiled
-FK in :mod:`iiwa_ik_node.kinematics`: the targets are made with it and the benchmark checks that
+FK in :mod:`iiwa_common.kinematics`: the targets are made with it and the benchmark checks that
 both FKs agree. It is also the "pure numpy" baseline of the *Why numba* measurement.
 """
 from __future__ import annotations

@@ -45,7 +45,7 @@ def run_echo(mode: str) -> None:
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
     from sensor_msgs.msg import JointState
 
-    from iiwa_ik_node import ros_io
+    from iiwa_common import ros_io
 
     rclpy.init()
     node = rclpy.create_node("bench_echo")
@@ -98,8 +98,8 @@ class Driver:
         from geometry_msgs.msg import PoseStamped
         from sensor_msgs.msg import JointState
 
-        from iiwa_ik_node import ros_io
-        from iiwa_ik_node.kinematics import JOINT_NAMES, forward_kinematics, kuka_from_dh
+        from iiwa_common import ros_io
+        from iiwa_common.kinematics import JOINT_NAMES, forward_kinematics, kuka_from_dh
 
         self.ros_io = ros_io
         self.JointState = JointState

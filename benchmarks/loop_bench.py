@@ -68,7 +68,7 @@ def run_one_process(parameter_file: str) -> None:
     from rclpy.parameter import Parameter
 
     parameters = yaml.safe_load(Path(parameter_file).read_text())
-    from iiwa_ik_node.realtime import GIL_SWITCH_INTERVAL_S
+    from iiwa_common.realtime import GIL_SWITCH_INTERVAL_S
 
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)  # as the nodes' mains
     rclpy.init()
@@ -102,7 +102,7 @@ class SleepLoopFloor(threading.Thread):
         self.lateness_ns = np.zeros(0, dtype=np.int64)
 
     def run(self) -> None:
-        from iiwa_ik_node.realtime import LOOP_TIMER_SLACK_NS, set_thread_timer_slack
+        from iiwa_common.realtime import LOOP_TIMER_SLACK_NS, set_thread_timer_slack
 
         set_thread_timer_slack(LOOP_TIMER_SLACK_NS)
         lateness = []
@@ -120,8 +120,8 @@ def run_rate(rate_hz: float, duration_s: float, domain_id: int, trigger: str, on
     from rclpy.context import Context
     from sensor_msgs.msg import JointState
 
-    from iiwa_ik_node import ros_io
-    from iiwa_ik_node.realtime import set_process_realtime_priority
+    from iiwa_common import ros_io
+    from iiwa_common.realtime import set_process_realtime_priority
     from stiffness_node.experiment import TrialOptions, trial_node_specs
     from stiffness_node.graph import ProcessGraph, graph_environment
 
@@ -225,7 +225,7 @@ def run_rate(rate_hz: float, duration_s: float, domain_id: int, trigger: str, on
 
 
 def main() -> None:
-    from iiwa_ik_node.realtime import GIL_SWITCH_INTERVAL_S
+    from iiwa_common.realtime import GIL_SWITCH_INTERVAL_S
 
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)  # the floor thread shares this interpreter with the takes
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])

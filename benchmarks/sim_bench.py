@@ -78,8 +78,8 @@ def bench_node(rate_hz: float, duration_s: float, spin_wait_s: float | None = No
     from diagnostic_msgs.msg import DiagnosticArray
     from sensor_msgs.msg import JointState
 
-    from iiwa_ik_node import ros_io
-    from iiwa_ik_node.kinematics import JOINT_NAMES
+    from iiwa_common import ros_io
+    from iiwa_common.kinematics import JOINT_NAMES
 
     period_s = 1.0 / rate_hz
     period_ns = int(round(period_s * 1e9))
@@ -100,7 +100,7 @@ def bench_node(rate_hz: float, duration_s: float, spin_wait_s: float | None = No
                                          callback_group=direct)
     command_pub = client.create_publisher(JointState, "/iiwa/joint_command", ros_io.REALTIME_QOS)
     if realtime_priority:  # the client's DDS threads stamp the arrivals: they must not wait behind other work
-        from iiwa_ik_node.realtime import set_process_realtime_priority
+        from iiwa_common.realtime import set_process_realtime_priority
 
         refused = set_process_realtime_priority(realtime_priority)
         if refused:
@@ -199,7 +199,7 @@ def main(argv: list[str] | None = None) -> int:
                              "latency request; the client process SCHED_FIFO too; 0: off)")
     parser.add_argument("--core-steps", type=int, default=None, help="steps of the core benchmark")
     args = parser.parse_args(argv)
-    from iiwa_ik_node.realtime import GIL_SWITCH_INTERVAL_S
+    from iiwa_common.realtime import GIL_SWITCH_INTERVAL_S
 
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)  # the command thread must not wait 5 ms behind the takes
     os.environ.update(bench_env())  # this process and the node: same domain, discovery on this machine

@@ -12,6 +12,8 @@
   <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
+  <exec_depend>iiwa_common</exec_depend>
+  <!-- stiffness_experiment starts the iiwa_ik and sim_bridge executables (no import of either) -->
   <exec_depend>iiwa_ik_node</exec_depend>
   <exec_depend>sim_bridge</exec_depend>
   <exec_depend>python3-numpy</exec_depend>

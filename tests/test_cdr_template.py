@@ -23,8 +23,8 @@ from rosbags.typesys import Stores, get_typestore
 from sensor_msgs.msg import BatteryState, ChannelFloat32, Imu, JointState, PointCloud
 from std_msgs.msg import Empty, String
 
-from iiwa_ik_node import ros_io
-from iiwa_ik_node.kinematics import JOINT_NAMES
+from iiwa_common import ros_io
+from iiwa_common.kinematics import JOINT_NAMES
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 
@@ -186,7 +186,7 @@ import json, sys, time
 import rclpy
 from rclpy.context import Context
 from sensor_msgs.msg import JointState
-from iiwa_ik_node import ros_io
+from iiwa_common import ros_io
 topic, count = sys.argv[1], int(sys.argv[2])
 ctx = Context(); rclpy.init(context=ctx)
 node = rclpy.create_node("cdr_subscriber", context=ctx)

@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-CORE_MODULES = ["iiwa_ik_node.kinematics", "iiwa_ik_node.solvers", "iiwa_ik_node._ik_kernels"]
+CORE_MODULES = ["iiwa_common.kinematics", "iiwa_ik_node.solvers", "iiwa_ik_node._ik_kernels"]
 
 
 @pytest.mark.parametrize("module", CORE_MODULES)
@@ -16,8 +16,7 @@ def test_core_imports_no_rclpy(module):
 
 
 def test_cores_type_check():
-    paths = [str(ROOT / (module.replace(".", "/").replace("iiwa_ik_node/", "iiwa_ik_node/iiwa_ik_node/", 1) + ".py"))
-             for module in CORE_MODULES]
+    paths = [str(ROOT / module.split(".")[0] / (module.replace(".", "/") + ".py")) for module in CORE_MODULES]
     completed = subprocess.run([sys.executable, "-m", "mypy", "--ignore-missing-imports", "--no-error-summary", *paths],
                                capture_output=True, text=True, timeout=240)
     assert completed.returncode == 0, completed.stdout + completed.stderr

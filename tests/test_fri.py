@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from iiwa_ik_node.kinematics import IIWA14
+from iiwa_common.kinematics import IIWA14
 from sim_bridge import fri
 from sim_bridge.fri import ConnectionQuality, FriConfig, FriSession, SessionState, StopReason
 from sim_bridge.sim_core import SimConfig, SimCore

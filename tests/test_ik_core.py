@@ -8,9 +8,10 @@ import pytest
 import yaml
 from scipy.spatial.transform import Rotation
 
-from iiwa_ik_node import ik_core, kinematics
+from iiwa_common import kinematics
+from iiwa_ik_node import ik_core
 from iiwa_ik_node.ik_core import Command, IKConfig, IKCore, Rejection, Status
-from iiwa_ik_node.kinematics import forward_kinematics, pose_error
+from iiwa_common.kinematics import forward_kinematics, pose_error
 
 CONFIG_YAML = Path(__file__).resolve().parents[1] / "iiwa_ik_node" / "config" / "iiwa_ik.yaml"
 Q_HOME = np.array([0.1, 0.5, -0.1, -1.2, 0.1, 0.8, 0.2])  # DH, well inside the limits
@@ -422,7 +423,7 @@ def test_solver_exceptions_are_contained_and_the_next_target_served():
 
 
 def test_elbow_target_moves_the_elbow_and_keeps_the_pose():
-    from iiwa_ik_node.kinematics import elbow_position
+    from iiwa_common.kinematics import elbow_position
     config = IKConfig(weight_elbow=1.0)
     core, t = start_core(config)
     T = forward_kinematics(Q_HOME, config.model)

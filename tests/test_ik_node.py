@@ -18,9 +18,10 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from iiwa_ik_node import ik_node, ros_io
+from iiwa_common import ros_io
+from iiwa_ik_node import ik_node
 from iiwa_ik_node.ik_node import IKNode
-from iiwa_ik_node.kinematics import (JOINT_NAMES, T_FLANGE_DH_TO_URDF, dh_from_kuka, elbow_position, forward_kinematics,
+from iiwa_common.kinematics import (JOINT_NAMES, T_FLANGE_DH_TO_URDF, dh_from_kuka, elbow_position, forward_kinematics,
                                      kuka_from_dh, pose_error)
 from test_kuka_convention import URDF  # the URDF oracle (tests/data/iiwa14.urdf)
 

@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 
-from iiwa_ik_node import kinematics as K
+from iiwa_common import kinematics as K
 
 RNG_SEED = 7
 D1, D3, D5, D7 = 0.36, 0.42, 0.40, 0.1199

@@ -6,7 +6,7 @@ URDF joint angles are in KUKA's convention (the controller's, FRI's and ROS's): 
 straight up, positive A2 / A6 tilt the arm towards +x of the base, positive A4 towards -x.
 
 The oracle below parses the URDF with ``xml.etree`` and chains joint origins (xyz, rpy) and axis
-rotations itself; it shares no code with ``iiwa_ik_node.kinematics``. Found (and pinned here):
+rotations itself; it shares no code with ``iiwa_common.kinematics``. Found (and pinned here):
 
 * ``q_dh = KUKA_JOINT_SIGN * q_kuka`` with ``KUKA_JOINT_SIGN = [1, -1, 1, -1, 1, -1, 1]``, no offsets;
 * base ``iiwa_link_0`` = DH frame 0 (identity);
@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-kin = importlib.import_module("iiwa_ik_node.kinematics")
+kin = importlib.import_module("iiwa_common.kinematics")
 
 URDF_PATH = Path(__file__).parent / "data" / "iiwa14.urdf"
 BASE_LINK = "iiwa_link_0"

@@ -17,7 +17,7 @@ import yaml
 from scipy import signal
 
 from stiffness_node import perturbation_node
-from iiwa_ik_node.parameters import parameter_fields
+from iiwa_common.parameters import parameter_fields
 from stiffness_node.parameters import CONFIG_DIR
 from stiffness_node.perturbation import (PerturbationNodeConfig, PerturbationSchedule, PerturbationSpec, Phase,
                                          full_amplitude_mask, perturbation_signal)
@@ -158,7 +158,7 @@ def test_node_config_yaml_matches_the_dataclass():
         == PerturbationNodeConfig()
 
 
-@pytest.mark.parametrize("module", ["stiffness_node.perturbation", "stiffness_node.recorder", "iiwa_ik_node.parameters"])
+@pytest.mark.parametrize("module", ["stiffness_node.perturbation", "stiffness_node.recorder", "iiwa_common.parameters"])
 def test_cores_import_no_rclpy(module):
     code = f"import sys, {module}; assert 'rclpy' not in sys.modules, sorted(m for m in sys.modules if 'rcl' in m)"
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)

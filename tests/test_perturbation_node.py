@@ -19,7 +19,7 @@ from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 
-from iiwa_ik_node import ros_io
+from iiwa_common import ros_io
 from stiffness_node import perturbation_node
 from stiffness_node.perturbation import Phase
 from stiffness_node.perturbation_node import PerturbationNode

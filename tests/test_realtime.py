@@ -1,11 +1,11 @@
-"""Loop-thread scheduling (iiwa_ik_node.realtime): the timer slack is set per thread, SCHED_FIFO is
+"""Loop-thread scheduling (iiwa_common.realtime): the timer slack is set per thread, SCHED_FIFO is
 applied or refused with the reason, and the loop is told what it runs with."""
 import ctypes
 import os
 import threading
 
 
-from iiwa_ik_node import realtime
+from iiwa_common import realtime
 
 PR_GET_TIMERSLACK = 30
 
@@ -70,7 +70,7 @@ def test_realtime_priority_applies_to_the_thread_or_says_why_not(monkeypatch):
 
 PROCESS_PRIORITY_PROBE = """
 import json, os, sys, threading, time
-from iiwa_ik_node import realtime
+from iiwa_common import realtime
 stop = threading.Event()
 before = threading.Thread(target=stop.wait); before.start()  # a thread that exists already (as DDS's do)
 class Logger:

@@ -34,9 +34,9 @@ from rosbags.interfaces import QosDurability, QosReliability
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 
-from iiwa_ik_node import ros_io
+from iiwa_common import ros_io
 from stiffness_node import recorder_node
-from iiwa_ik_node.parameters import parameter_fields
+from iiwa_common.parameters import parameter_fields
 from stiffness_node.parameters import CONFIG_DIR
 from stiffness_node.recorder import (EXPERIMENT_TOPICS, TYPESTORE, BagWriter, Compression, Durability, RecorderConfig,
                                      RecorderError, Reliability, RequestedQos, TopicSpec, adapt_to_offers,

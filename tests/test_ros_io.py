@@ -13,8 +13,8 @@ from rclpy.qos import ReliabilityPolicy
 from scipy.spatial.transform import Rotation
 from sensor_msgs.msg import JointState
 
-from iiwa_ik_node import ros_io
-from iiwa_ik_node.kinematics import JOINT_NAMES
+from iiwa_common import ros_io
+from iiwa_common.kinematics import JOINT_NAMES
 
 
 def test_pose_matrix_round_trip():

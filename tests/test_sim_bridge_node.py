@@ -24,8 +24,8 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
-from iiwa_ik_node import realtime, ros_io
-from iiwa_ik_node.kinematics import JOINT_NAMES, KUKA_JOINT_SIGN, dh_from_kuka, forward_kinematics, geometric_jacobian
+from iiwa_common import realtime, ros_io
+from iiwa_common.kinematics import JOINT_NAMES, KUKA_JOINT_SIGN, dh_from_kuka, forward_kinematics, geometric_jacobian
 from sim_bridge import bridge_node
 from sim_bridge.bridge_node import SimBridgeNode
 from sim_bridge.sim_core import SimConfig, config_yaml

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import scipy.signal
 
-from iiwa_ik_node.kinematics import IIWA14, forward_kinematics, geometric_jacobian
+from iiwa_common.kinematics import IIWA14, forward_kinematics, geometric_jacobian
 from sim_bridge.limb import DEFAULT_LIMB
 from sim_bridge.robot import SUPPORTED_PERIODS_S, EndEffectorKinematics, HandCoupling, SimulatedRobot
 

@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 
-from iiwa_ik_node import kinematics as K
+from iiwa_common import kinematics as K
 from iiwa_ik_node import solvers as S
 
 METHODS = ["nr", "lm", "bfgs"]

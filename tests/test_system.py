@@ -16,7 +16,7 @@ from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
 from iiwa_ik_node.ik_core import IKConfig
-from iiwa_ik_node.kinematics import IIWA14, JOINT_NAMES, dh_from_kuka
+from iiwa_common.kinematics import IIWA14, JOINT_NAMES, dh_from_kuka
 from stiffness_node import bag_io, fit, spectral
 from stiffness_node.experiment import TrialOptions, run_trial
 from stiffness_node.perturbation import DEFAULT_CUTOFF_HZ

@@ -40,9 +40,9 @@ from rclpy.executors import SingleThreadedExecutor
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
-from iiwa_ik_node import ros_io
+from iiwa_common import ros_io
 from iiwa_ik_node.ik_core import IKConfig
-from iiwa_ik_node.kinematics import IIWA14, JOINT_NAMES
+from iiwa_common.kinematics import IIWA14, JOINT_NAMES
 from sim_bridge.sim_core import SimConfig
 from stiffness_node import analysis_cli, bag_io
 from stiffness_node.experiment import (FRI_STATE_TOPIC, IK_DIAGNOSTICS_TOPIC, PERTURBATION_DIAGNOSTICS_TOPIC,

@@ -1,4 +1,4 @@
-"""The colcon workspace builds the three ament_python packages as a ROS 2 machine would."""
+"""The colcon workspace builds the four ament_python packages as a ROS 2 machine would."""
 import configparser
 import os
 import re
@@ -10,9 +10,10 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ["iiwa_ik_node", "sim_bridge", "stiffness_node"]
+PACKAGES = ["iiwa_common", "iiwa_ik_node", "sim_bridge", "stiffness_node"]
 #: what `ros2 run <package> <executable>` must find after `colcon build`
 EXECUTABLES = {
+    "iiwa_common": [],
     "iiwa_ik_node": ["iiwa_ik"],
     "sim_bridge": ["sim_bridge"],
     "stiffness_node": ["perturbation", "recorder", "stiffness", "stiffness_experiment"],
@@ -54,15 +55,16 @@ def test_colcon_build(tmp_path):
     for package in PACKAGES:
         assert (install / package / "share" / "ament_index" / "resource_index" / "packages" / package).exists()
         assert (install / package / "share" / package / "package.xml").exists()
-        assert list((install / package / "share" / package / "config").glob("*.yaml"))
+        if EXECUTABLES[package]:  # every package with a node ships its parameter files
+            assert list((install / package / "share" / package / "config").glob("*.yaml"))
         for executable in EXECUTABLES[package]:
             path = install / package / "lib" / package / executable
             assert path.is_file() and os.access(path, os.X_OK), path
-    site = next((install / "iiwa_ik_node" / "lib").glob("python3*/site-packages"))
-    assert (site / "iiwa_ik_node" / "kinematics.py").exists()
+    sites = [next((install / package / "lib").glob("python3*/site-packages")) for package in PACKAGES]
+    assert (sites[0] / "iiwa_common" / "kinematics.py").exists()
     # what `ros2 run iiwa_ik_node iiwa_ik` runs; an invalid parameter makes it exit at once, with the reason
     executable = install / "iiwa_ik_node" / "lib" / "iiwa_ik_node" / "iiwa_ik"
-    assert_refuses_bad_parameter([str(executable)], dict(env, PYTHONPATH=str(site)))
+    assert_refuses_bad_parameter([str(executable)], dict(env, PYTHONPATH=os.pathsep.join(map(str, sites))))
 
 
 def assert_refuses_bad_parameter(command, env):
@@ -74,3 +76,12 @@ def assert_refuses_bad_parameter(command, env):
 
 def test_console_script_in_the_venv():
     assert_refuses_bad_parameter([str(Path(sys.executable).parent / "iiwa_ik")], dict(os.environ))
+
+
+@pytest.mark.parametrize("package", ["sim_bridge", "stiffness_node"])
+def test_the_simulator_and_the_analysis_import_nothing_of_the_ik_package(package):
+    """The shared layer is iiwa_common: the simulated robot and the analysis install without the solvers."""
+    pattern = re.compile(r"^\s*(from|import)\s+iiwa_ik_node\b", re.MULTILINE)
+    offenders = [str(path.relative_to(ROOT)) for path in (ROOT / package).rglob("*.py")
+                 if pattern.search(path.read_text())]
+    assert offenders == []

@@ -13,7 +13,7 @@ import math
 import numba
 import numpy as np
 
-from .kinematics import ELBOW_FRAME_INDEX, ELBOW_MOVING_JOINTS, N_JOINTS, _frames_kernel
+from iiwa_common.kinematics import ELBOW_FRAME_INDEX, ELBOW_MOVING_JOINTS, N_JOINTS, frames_kernel
 
 N_POSE_ROWS = 12
 N_ROWS = N_POSE_ROWS + 3
@@ -26,7 +26,7 @@ def evaluate(q, a, cos_alpha, sin_alpha, d, T_target, elbow_target, sqrt_w_posit
 
     ``errors`` receives (position error [m], rotation error [rad], elbow error [m]).
     """
-    _frames_kernel(q, a, cos_alpha, sin_alpha, d, frames)
+    frames_kernel(q, a, cos_alpha, sin_alpha, d, frames)
     ee = N_JOINTS
     # pose residual rows and their Jacobian: d R / d q_i = [z_i]x R, d p / d q_i = z_i x (p - o_i)
     for r in range(3):

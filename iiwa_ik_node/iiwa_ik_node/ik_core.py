@@ -6,7 +6,7 @@ publishes what :meth:`IKCore.step` returns.
 
 Conventions
 -----------
-* Joint angles here are in the DH convention of :mod:`iiwa_ik_node.kinematics`; the node converts
+* Joint angles here are in the DH convention of :mod:`iiwa_common.kinematics`; the node converts
   from / to KUKA's convention at the topic boundary.
 * Poses are ``T_base_ee`` (4x4) in the base frame ``iiwa_link_0``; quaternions are ``(x, y, z, w)``
   as in geometry_msgs.
@@ -34,7 +34,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from . import solvers
-from .kinematics import BASE_FRAME, N_JOINTS, RobotModel, iiwa14_model, quaternion_to_matrix
+from iiwa_common.kinematics import BASE_FRAME, N_JOINTS, RobotModel, iiwa14_model, quaternion_to_matrix
 
 METHODS = ("lm", "nr", "bfgs")
 # Targets further than this from the base are no poses of this robot's world (its reach is 1.3 m).

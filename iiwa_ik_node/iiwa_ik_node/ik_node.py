@@ -32,11 +32,13 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from . import ros_io, solvers
+from iiwa_common import ros_io
+
+from . import solvers
 from .ik_core import (IKConfig, IKCore, PreparedTarget, Rejection, coerce_parameter_values,
                       config_from_parameters)
-from .kinematics import JOINT_NAMES, dh_from_kuka, kuka_from_dh
-from .realtime import prepare_loop_thread, prepare_process
+from iiwa_common.kinematics import JOINT_NAMES, dh_from_kuka, kuka_from_dh
+from iiwa_common.realtime import prepare_loop_thread, prepare_process
 
 TARGET_TOPIC = "/teleop/ee_target"
 ELBOW_TARGET_TOPIC = "/teleop/elbow_target"

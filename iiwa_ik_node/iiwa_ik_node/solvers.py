@@ -50,7 +50,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from . import _ik_kernels as kernels
-from .kinematics import IIWA14, N_JOINTS, RobotModel, elbow_position, forward_kinematics
+from iiwa_common.kinematics import IIWA14, N_JOINTS, RobotModel, elbow_position, forward_kinematics
 
 
 ROTATION_DEFECT_TOLERANCE = 1e-6  # max |R^T R - I| accepted in a target

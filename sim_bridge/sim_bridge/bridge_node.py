@@ -48,10 +48,10 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
-from iiwa_ik_node import ros_io
-from iiwa_ik_node.kinematics import BASE_FRAME, JOINT_NAMES, dh_from_kuka
-from iiwa_ik_node.parameters import declare_config
-from iiwa_ik_node.realtime import prepare_loop_thread, prepare_process
+from iiwa_common import ros_io
+from iiwa_common.kinematics import BASE_FRAME, JOINT_NAMES, dh_from_kuka
+from iiwa_common.parameters import declare_config
+from iiwa_common.realtime import prepare_loop_thread, prepare_process
 
 from .sim_core import SimConfig, SimCore, SimSample, compile_kernels, write_topic_values
 

@@ -60,7 +60,7 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from iiwa_ik_node.kinematics import IIWA14, N_JOINTS, RobotModel
+from iiwa_common.kinematics import IIWA14, N_JOINTS, RobotModel
 
 MONITORING_WAIT_PERIODS = 10
 QUALITY_WINDOW_PERIODS = 100

@@ -42,13 +42,13 @@ velocity ``v = J qdot``; acceleration ``a = J qddot + Jdot qdot``, where ``qddot
 acceleration at the end of the period (from the dynamics above, not a finite difference) and
 ``Jdot qdot = d^2/ds^2 p(q + s qdot)`` at s = 0, a central second difference of the FK along
 ``qdot`` (accurate to about 1e-6 relative). The FK and Jacobian are the project's compiled
-kernels (``iiwa_ik_node.kinematics``). A period of the stiff servo is two compiled calls (servo
+kernels (``iiwa_common.kinematics``). A period of the stiff servo is two compiled calls (servo
 step with limits and acceleration; end-effector motion): at 1 kHz every numpy call costs about
 1 us of the loop's budget, so the per-period path avoids them (the compliant servo keeps numpy).
 
 Every step makes new state arrays (``q``, ``qdot``, ``T_base_ee``, ...): a caller may keep them.
 
-Joint angles here are in the DH convention of ``iiwa_ik_node.kinematics``; the node converts
+Joint angles here are in the DH convention of ``iiwa_common.kinematics``; the node converts
 to KUKA's at the topic boundary.
 """
 from __future__ import annotations
@@ -61,8 +61,8 @@ import numpy as np
 import scipy.linalg
 from numpy.typing import NDArray
 
-from iiwa_ik_node.kinematics import (IIWA14, N_JOINTS, RobotModel, _frames_kernel,
-                                     _geometric_jacobian_kernel)
+from iiwa_common.kinematics import (IIWA14, N_JOINTS, RobotModel, frames_kernel,
+                                     geometric_jacobian_kernel)
 
 #: FRI send periods the simulator supports [s].
 SUPPORTED_PERIODS_S = (0.001, 0.002, 0.005, 0.01)
@@ -99,8 +99,8 @@ def _ee_motion_kernel(q, qdot, qddot, a, cos_alpha, sin_alpha, d, frames, jacobi
     ``motion`` rows: position, velocity ``J qdot``, acceleration ``J qddot + Jdot qdot``,
     ``Jdot qdot`` (the second difference of the FK along ``qdot``). ``frames`` (8, 4, 4) and
     ``jacobian6`` (6, 7) are scratch."""
-    _frames_kernel(q, a, cos_alpha, sin_alpha, d, frames)
-    _geometric_jacobian_kernel(frames, jacobian6)
+    frames_kernel(q, a, cos_alpha, sin_alpha, d, frames)
+    geometric_jacobian_kernel(frames, jacobian6)
     T[:, :] = frames[N_JOINTS]
     jacobian[:, :] = jacobian6[:3]
     speed_squared = 0.0
@@ -112,10 +112,10 @@ def _ee_motion_kernel(q, qdot, qddot, a, cos_alpha, sin_alpha, d, frames, jacobi
         motion[EE_JDOT_QDOT, r] = 0.0
     if speed >= 1e-12:
         q_step = qdot * (_JDOT_STEP_RAD / speed)
-        _frames_kernel(q + q_step, a, cos_alpha, sin_alpha, d, frames)
+        frames_kernel(q + q_step, a, cos_alpha, sin_alpha, d, frames)
         for r in range(3):
             motion[EE_JDOT_QDOT, r] = frames[N_JOINTS, r, 3] - 2.0 * T[r, 3]
-        _frames_kernel(q - q_step, a, cos_alpha, sin_alpha, d, frames)
+        frames_kernel(q - q_step, a, cos_alpha, sin_alpha, d, frames)
         for r in range(3):
             curvature = (motion[EE_JDOT_QDOT, r] + frames[N_JOINTS, r, 3]) / _JDOT_STEP_RAD ** 2
             motion[EE_JDOT_QDOT, r] = curvature * speed ** 2
@@ -142,7 +142,7 @@ class EndEffectorKinematics:
         """4x4 ``T_base_ee`` for DH joints ``q``."""
         m = self._model
         self._q[:] = q
-        _frames_kernel(self._q, m.a, m.cos_alpha, m.sin_alpha, m.d, self._frames)
+        frames_kernel(self._q, m.a, m.cos_alpha, m.sin_alpha, m.d, self._frames)
         return self._frames[N_JOINTS].copy()
 
     def motion(self, q: NDArray[np.float64], qdot: NDArray[np.float64], qddot: NDArray[np.float64]
@@ -239,7 +239,7 @@ class SimulatedRobot:
         servo stiffness of every joint [Nm/rad] (see the module notes).
     position_noise_std_rad : standard deviation of the white noise on :meth:`measured_positions`.
     seed : seed of the measurement noise.
-    model : limits, velocity limits and kinematics (``iiwa_ik_node.kinematics.IIWA14``).
+    model : limits, velocity limits and kinematics (``iiwa_common.kinematics.IIWA14``).
     """
 
     def __init__(self, q_initial: NDArray[np.float64], period_s: float = 0.002, bandwidth_hz: float = 20.0,

@@ -30,7 +30,7 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from iiwa_ik_node.kinematics import KUKA_JOINT_SIGN, N_JOINTS, RobotModel, dh_from_kuka, iiwa14_model
+from iiwa_common.kinematics import KUKA_JOINT_SIGN, N_JOINTS, RobotModel, dh_from_kuka, iiwa14_model
 
 from .fri import FriConfig, FriSession, SessionState
 from .limb import DEFAULT_LIMB, HumanLimb, LimbForces, LimbImpedance, ground_truth

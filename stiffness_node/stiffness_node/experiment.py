@@ -134,7 +134,7 @@ class TrialMonitor:
         from rclpy.context import Context
         from rclpy.executors import SingleThreadedExecutor
 
-        from iiwa_ik_node import ros_io
+        from iiwa_common import ros_io
 
         self._rclpy = rclpy
         self.context = Context()

@@ -2,7 +2,7 @@
 
     .venv/bin/python -m stiffness_node.parameters
 
-The declaration and YAML machinery is :mod:`iiwa_ik_node.parameters`.
+The declaration and YAML machinery is :mod:`iiwa_common.parameters`.
 """
 from __future__ import annotations
 

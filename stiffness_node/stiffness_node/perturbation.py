@@ -41,9 +41,9 @@ from dataclasses import dataclass, field, fields
 import numpy as np
 from numpy.typing import NDArray
 
-from iiwa_ik_node.kinematics import BASE_FRAME, quaternion_to_matrix
+from iiwa_common.kinematics import BASE_FRAME, quaternion_to_matrix
 
-from iiwa_ik_node.parameters import check_finite, param
+from iiwa_common.parameters import check_finite, param
 
 __all__ = ["AXES", "PerturbationSpec", "perturbation_signal", "fade_envelope", "full_amplitude_mask", "Phase",
            "PerturbationSchedule", "DEFAULT_CUTOFF_HZ", "NominalSource", "EndAction", "PerturbationNodeConfig"]

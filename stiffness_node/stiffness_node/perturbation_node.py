@@ -32,10 +32,10 @@ from geometry_msgs.msg import PoseStamped, Vector3Stamped
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 
-from iiwa_ik_node import ros_io
-from iiwa_ik_node.realtime import prepare_loop_thread, prepare_process
+from iiwa_common import ros_io
+from iiwa_common.realtime import prepare_loop_thread, prepare_process
 
-from iiwa_ik_node.parameters import declare_config, parameters_yaml
+from iiwa_common.parameters import declare_config, parameters_yaml
 from .perturbation import ClockSource, EndAction, NominalSource, PerturbationNodeConfig, PerturbationSchedule, Phase
 
 NODE_NAME = "perturbation"

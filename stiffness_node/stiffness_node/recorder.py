@@ -36,7 +36,7 @@ from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, W
 from rosbags.rosbag2.storage_mcap import McapWriter
 from rosbags.typesys import Stores, get_typestore
 
-from iiwa_ik_node.parameters import check_finite, param
+from iiwa_common.parameters import check_finite, param
 
 __all__ = ["TopicSpec", "EXPERIMENT_TOPICS", "parse_topic_spec", "Reliability", "Durability", "RequestedQos",
            "adapt_to_offers", "qos_from_profile", "RecorderConfig", "RecorderError", "BagWriter", "TYPESTORE",

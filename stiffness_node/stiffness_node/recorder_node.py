@@ -45,9 +45,9 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rclpy.signals import SignalHandlerOptions
 from rclpy.subscription import Subscription
 
-from iiwa_ik_node import ros_io
+from iiwa_common import ros_io
 
-from iiwa_ik_node.parameters import declare_config, parameters_yaml
+from iiwa_common.parameters import declare_config, parameters_yaml
 from .recorder import (BagWriter, Compression, Durability, RecorderConfig, RecorderError, Reliability, RequestedQos,
                        TopicSpec, adapt_to_offers, qos_from_profile)
 

@@ -166,7 +166,7 @@ def dh_from_kuka(q_kuka: NDArray[np.float64]) -> NDArray[np.float64]:
 # Compiled kernels. They take the model's arrays, not the model, so numba sees plain arrays.
 # ----------------------------------------------------------------------------------------------
 @numba.njit(cache=True, fastmath=False)
-def _frames_kernel(q, a, cos_alpha, sin_alpha, d, frames):
+def frames_kernel(q, a, cos_alpha, sin_alpha, d, frames):
     """Fill ``frames`` (8, 4, 4) with the base-to-frame-i transforms, i = 0..7."""
     for r in range(4):
         for c in range(4):
@@ -213,7 +213,7 @@ def _point_jacobian_kernel(frames, point, n_moving, out):
 
 
 @numba.njit(cache=True)
-def _geometric_jacobian_kernel(frames, out):
+def geometric_jacobian_kernel(frames, out):
     """6x7 geometric Jacobian of frame 7 in the base frame, rows (linear, angular)."""
     p = frames[N_JOINTS, :3, 3]
     _point_jacobian_kernel(frames, p, N_JOINTS, out[:3])
@@ -232,7 +232,7 @@ def _as_joint_vector(q) -> NDArray[np.float64]:
 def frame_transforms(q: NDArray[np.float64], model: RobotModel = IIWA14) -> NDArray[np.float64]:
     """(8, 4, 4) poses of DH frames 0..7 in the base frame for DH joint angles ``q`` [rad]."""
     frames = np.empty((N_JOINTS + 1, 4, 4))
-    _frames_kernel(_as_joint_vector(q), model.a, model.cos_alpha, model.sin_alpha, model.d, frames)
+    frames_kernel(_as_joint_vector(q), model.a, model.cos_alpha, model.sin_alpha, model.d, frames)
     return frames
 
 
@@ -244,7 +244,7 @@ def forward_kinematics(q: NDArray[np.float64], model: RobotModel = IIWA14) -> ND
 def geometric_jacobian(q: NDArray[np.float64], model: RobotModel = IIWA14) -> NDArray[np.float64]:
     """6x7 geometric Jacobian of the end effector in the base frame: rows (v [m/rad], w [rad/rad])."""
     jacobian = np.empty((6, N_JOINTS))
-    _geometric_jacobian_kernel(frame_transforms(q, model), jacobian)
+    geometric_jacobian_kernel(frame_transforms(q, model), jacobian)
     return jacobian
 
 

@@ -17,7 +17,7 @@ export OPENBLAS_NUM_THREADS := 1
 
 PACKAGES := iiwa_common iiwa_ik_node sim_bridge stiffness_node
 
-.PHONY: demo test bench bench-all bench-peers venv clean
+.PHONY: demo test test-fast lint bench bench-all bench-peers venv clean
 
 venv: $(STAMP)
 
@@ -28,8 +28,16 @@ $(STAMP): requirements.txt $(foreach p,$(PACKAGES),$(p)/setup.py)
 	$(PY) -m pip install --quiet --no-deps --no-build-isolation $(foreach p,$(PACKAGES),-e ./$(p))
 	touch $@
 
-test: $(STAMP)
+test: lint
 	$(PY) -m pytest
+
+# the unit layer alone (tests/unit: no rclpy, no processes of the graph), in about a minute
+test-fast: $(STAMP)
+	$(PY) -m pytest -m unit
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
 
 demo: $(STAMP)
 	$(VENV)/bin/stiffness_experiment $(DEMO_ARGS)

@@ -1,4 +1,5 @@
 """What the ROS benchmarks share: the environment of their processes and a process's CPU time."""
+
 from __future__ import annotations
 
 import os

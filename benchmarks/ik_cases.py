@@ -20,6 +20,7 @@ The reference model here is plain numpy (:class:`NumpyKinematics`), independent 
 FK in :mod:`iiwa_common.kinematics`: the targets are made with it and the benchmark checks that
 both FKs agree. It is also the "pure numpy" baseline of the *Why numba* measurement.
 """
+
 from __future__ import annotations
 
 import math
@@ -35,10 +36,10 @@ Q_HI = np.deg2rad([170.0, 120.0, 170.0, 120.0, 170.0, 120.0, 175.0])  # thesis T
 Q_LO = -Q_HI
 
 # shared success criterion
-POS_TOL = 1e-6      # m
-ROT_TOL = 1e-6      # rad (geodesic angle)
+POS_TOL = 1e-6  # m
+ROT_TOL = 1e-6  # rad (geodesic angle)
 LIMIT_SLACK = 1e-9  # rad of round-off slack when checking the joint limits
-JUMP_RAD = 0.1      # a warm step moving any joint by more than this is a branch jump
+JUMP_RAD = 0.1  # a warm step moving any joint by more than this is a branch jump
 
 
 class NumpyKinematics:
@@ -55,8 +56,18 @@ class NumpyKinematics:
     def links(self, q) -> np.ndarray:
         ct, st = np.cos(q), np.sin(q)
         L = np.zeros((N_JOINTS, 4, 4))
-        L[:, 0, 0], L[:, 0, 1], L[:, 0, 2], L[:, 0, 3] = ct, -st * self.ca, st * self.sa, self.a * ct
-        L[:, 1, 0], L[:, 1, 1], L[:, 1, 2], L[:, 1, 3] = st, ct * self.ca, -ct * self.sa, self.a * st
+        L[:, 0, 0], L[:, 0, 1], L[:, 0, 2], L[:, 0, 3] = (
+            ct,
+            -st * self.ca,
+            st * self.sa,
+            self.a * ct,
+        )
+        L[:, 1, 0], L[:, 1, 1], L[:, 1, 2], L[:, 1, 3] = (
+            st,
+            ct * self.ca,
+            -ct * self.sa,
+            self.a * st,
+        )
         L[:, 2, 1], L[:, 2, 2], L[:, 2, 3] = self.sa, self.ca, self.d
         L[:, 3, 3] = 1.0
         return L
@@ -100,13 +111,17 @@ class NumpyKinematics:
 # Pose helpers
 # ----------------------------------------------------------------------------------------------
 def rot_angle(R: np.ndarray) -> float:
-    s = 0.5 * math.sqrt((R[2, 1] - R[1, 2]) ** 2 + (R[0, 2] - R[2, 0]) ** 2 + (R[1, 0] - R[0, 1]) ** 2)
+    s = 0.5 * math.sqrt(
+        (R[2, 1] - R[1, 2]) ** 2 + (R[0, 2] - R[2, 0]) ** 2 + (R[1, 0] - R[0, 1]) ** 2
+    )
     c = 0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0)
     return math.atan2(s, c)
 
 
 def pose_error(T: np.ndarray, T_target: np.ndarray):
-    return float(np.linalg.norm(T[:3, 3] - T_target[:3, 3])), rot_angle(T_target[:3, :3].T @ T[:3, :3])
+    return float(np.linalg.norm(T[:3, 3] - T_target[:3, 3])), rot_angle(
+        T_target[:3, :3].T @ T[:3, :3]
+    )
 
 
 def so3_exp(w) -> np.ndarray:
@@ -115,7 +130,7 @@ def so3_exp(w) -> np.ndarray:
     K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
     if th < 1e-12:
         return np.eye(3) + K
-    return np.eye(3) + math.sin(th) / th * K + (1.0 - math.cos(th)) / th ** 2 * (K @ K)
+    return np.eye(3) + math.sin(th) / th * K + (1.0 - math.cos(th)) / th**2 * (K @ K)
 
 
 def so3_log(R) -> np.ndarray:
@@ -146,18 +161,22 @@ class ColdCase:
 @dataclass
 class WarmPath:
     q_start: np.ndarray
-    targets: np.ndarray   # (n, 4, 4)
-    q_ref: np.ndarray     # (n, 7) the certifying tracker's solution
+    targets: np.ndarray  # (n, 4, 4)
+    q_ref: np.ndarray  # (n, 7) the certifying tracker's solution
     params: dict = field(default_factory=dict)
 
 
-def make_cold_cases(seed: int, n: int, kin: NumpyKinematics | None = None, perturb_deg: float = 45.0):
+def make_cold_cases(
+    seed: int, n: int, kin: NumpyKinematics | None = None, perturb_deg: float = 45.0
+):
     kin = kin or NumpyKinematics()
     rng = np.random.default_rng([int(seed), 1])
     cases = []
     for _ in range(n):
         q_true = rng.uniform(kin.lo, kin.hi)
-        q0 = np.clip(q_true + np.deg2rad(rng.uniform(-perturb_deg, perturb_deg, N_JOINTS)), kin.lo, kin.hi)
+        q0 = np.clip(
+            q_true + np.deg2rad(rng.uniform(-perturb_deg, perturb_deg, N_JOINTS)), kin.lo, kin.hi
+        )
         cases.append(ColdCase(q_true=q_true, q0=q0, T=kin.fk(q_true)))
     return cases
 
@@ -182,14 +201,14 @@ def band_limited_noise(rng, n: int, dim: int, rate_hz: float, band_hz, pad: int 
     f = np.fft.rfftfreq(m, d=1.0 / rate_hz)
     X[(f < band_hz[0]) | (f > band_hz[1])] = 0.0
     y = np.fft.irfft(X, n=m, axis=0)[:n]
-    rms = np.sqrt(np.mean(y ** 2, axis=0, keepdims=True))
+    rms = np.sqrt(np.mean(y**2, axis=0, keepdims=True))
     if not np.all(rms > 0):
         raise ValueError(f"pass band {band_hz} Hz is empty at {rate_hz} Hz")
     return y / rms
 
 
 def _scale_rms_norm(v: np.ndarray, amp: float) -> np.ndarray:
-    rms = math.sqrt(float(np.mean(np.sum(v ** 2, axis=1))))
+    rms = math.sqrt(float(np.mean(np.sum(v**2, axis=1))))
     return v * (amp / rms) if rms > 0 else v
 
 
@@ -207,9 +226,17 @@ def reference_dls(kin: NumpyKinematics, T_target, q0, tol=1e-12, iters=50, lam=1
     return q, bool(dp < tol * 10 and dr < tol * 10)
 
 
-def make_warm_path(seed: int, n: int = 1000, kin: NumpyKinematics | None = None, amp_mm: float = 1.5,
-                   rot_mrad: float = 1.5, band_hz=(0.5, 10.0), rate_hz: float = 1000.0,
-                   margin_deg: float = 10.0, max_tries: int = 100) -> WarmPath:
+def make_warm_path(
+    seed: int,
+    n: int = 1000,
+    kin: NumpyKinematics | None = None,
+    amp_mm: float = 1.5,
+    rot_mrad: float = 1.5,
+    band_hz=(0.5, 10.0),
+    rate_hz: float = 1000.0,
+    margin_deg: float = 10.0,
+    max_tries: int = 100,
+) -> WarmPath:
     """The teleoperation path (offset mode of the peer harness); deterministic in ``seed``."""
     kin = kin or NumpyKinematics()
     rng = np.random.default_rng([int(seed), 2])
@@ -237,12 +264,24 @@ def make_warm_path(seed: int, n: int = 1000, kin: NumpyKinematics | None = None,
                 break
             q_ref[k] = q
         if ok:
-            steps = np.linalg.norm(np.diff(np.concatenate([T0[None, :3, 3], targets[:, :3, 3]]), axis=0), axis=1)
-            params = dict(mode="offset", amp_mm=amp_mm, rot_mrad=rot_mrad, band_hz=list(band_hz),
-                          rate_hz=rate_hz, attempts=attempt + 1,
-                          step_mm_rms=float(np.sqrt(np.mean(steps ** 2)) * 1e3),
-                          step_mm_max=float(steps.max() * 1e3),
-                          excursion_mm_max=float(np.linalg.norm(targets[:, :3, 3] - T0[:3, 3], axis=1).max() * 1e3),
-                          ref_joint_step_max_rad=float(np.abs(np.diff(np.vstack([q_start, q_ref]), axis=0)).max()))
+            steps = np.linalg.norm(
+                np.diff(np.concatenate([T0[None, :3, 3], targets[:, :3, 3]]), axis=0), axis=1
+            )
+            params = dict(
+                mode="offset",
+                amp_mm=amp_mm,
+                rot_mrad=rot_mrad,
+                band_hz=list(band_hz),
+                rate_hz=rate_hz,
+                attempts=attempt + 1,
+                step_mm_rms=float(np.sqrt(np.mean(steps**2)) * 1e3),
+                step_mm_max=float(steps.max() * 1e3),
+                excursion_mm_max=float(
+                    np.linalg.norm(targets[:, :3, 3] - T0[:3, 3], axis=1).max() * 1e3
+                ),
+                ref_joint_step_max_rad=float(
+                    np.abs(np.diff(np.vstack([q_start, q_ref]), axis=0)).max()
+                ),
+            )
             return WarmPath(q_start=q_start, targets=targets, q_ref=q_ref, params=params)
     raise RuntimeError("could not draw a reachable teleoperation path; try another seed")

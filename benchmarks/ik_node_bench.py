@@ -18,6 +18,7 @@ system time of each process over the window, in % of one core.
 
 Run: ``.venv/bin/python benchmarks/ik_node_bench.py [--duration 10] [--rates 500 1000] [--echo loop]``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -30,12 +31,9 @@ import time
 from pathlib import Path
 
 import numpy as np
-
 from bench_common import bench_env, cpu_seconds
 
 ECHO_TOPIC = "/bench/echo"
-
-
 
 
 # ------------------------------------------------------------------------------------------ echo role
@@ -62,8 +60,13 @@ def run_echo(mode: str) -> None:
     if mode == "callback":
         node.create_subscription(PoseStamped, "/teleop/ee_target", echo, ros_io.REALTIME_QOS)
     else:
-        sub = node.create_subscription(PoseStamped, "/teleop/ee_target", echo, ros_io.REALTIME_QOS,
-                                       callback_group=ros_io.DirectTakeCallbackGroup())
+        sub = node.create_subscription(
+            PoseStamped,
+            "/teleop/ee_target",
+            echo,
+            ros_io.REALTIME_QOS,
+            callback_group=ros_io.DirectTakeCallbackGroup(),
+        )
 
         def loop() -> None:  # the IK node's mechanism: block in a wait set, take directly
             waiter = ros_io.SubscriptionWaiter(sub, node.context)
@@ -111,16 +114,27 @@ class Driver:
         self.q_home = np.array([0.1, 0.5, -0.1, -1.2, 0.1, 0.8, 0.2])
         self.T_home = forward_kinematics(self.q_home)
         self.q_robot_kuka = kuka_from_dh(self.q_home)
-        self.target_pub = self.node.create_publisher(PoseStamped, "/teleop/ee_target", ros_io.REALTIME_QOS)
-        self.joint_pub = self.node.create_publisher(JointState, "/joint_states", ros_io.REALTIME_QOS)
+        self.target_pub = self.node.create_publisher(
+            PoseStamped, "/teleop/ee_target", ros_io.REALTIME_QOS
+        )
+        self.joint_pub = self.node.create_publisher(
+            JointState, "/joint_states", ros_io.REALTIME_QOS
+        )
         deep = ros_io.realtime_qos("best_effort", 1000)
         direct = ros_io.DirectTakeCallbackGroup()
-        self.command_sub = self.node.create_subscription(JointState, "/iiwa/joint_command", lambda m: None, deep,
-                                                         callback_group=direct)
-        self.echo_sub = self.node.create_subscription(JointState, ECHO_TOPIC, lambda m: None, deep,
-                                                      callback_group=direct)
-        self.diag_sub = self.node.create_subscription(DiagnosticArray, "/iiwa_ik/diagnostics", lambda m: None,
-                                                      ros_io.DIAGNOSTICS_QOS, callback_group=direct)
+        self.command_sub = self.node.create_subscription(
+            JointState, "/iiwa/joint_command", lambda m: None, deep, callback_group=direct
+        )
+        self.echo_sub = self.node.create_subscription(
+            JointState, ECHO_TOPIC, lambda m: None, deep, callback_group=direct
+        )
+        self.diag_sub = self.node.create_subscription(
+            DiagnosticArray,
+            "/iiwa_ik/diagnostics",
+            lambda m: None,
+            ros_io.DIAGNOSTICS_QOS,
+            callback_group=direct,
+        )
         self.received = {"ik": {}, "echo": {}}  # stamp -> first reception time [ns]
         self.solve_medians: list[float] = []
         self._stop = threading.Event()
@@ -147,8 +161,11 @@ class Driver:
     def wait_for_matching(self, timeout_s: float) -> bool:
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            if (self.target_pub.get_subscription_count() >= 2 and self.node.count_publishers("/iiwa/joint_command") >= 1
-                    and self.node.count_publishers(ECHO_TOPIC) >= 1):
+            if (
+                self.target_pub.get_subscription_count() >= 2
+                and self.node.count_publishers("/iiwa/joint_command") >= 1
+                and self.node.count_publishers(ECHO_TOPIC) >= 1
+            ):
                 return True
             time.sleep(0.05)
         return False
@@ -200,8 +217,13 @@ def main() -> int:
     parser.add_argument("--duration", type=float, default=10.0, help="seconds per rate")
     parser.add_argument("--rates", type=float, nargs="+", default=[500.0, 1000.0])
     parser.add_argument("--json", type=Path, help="also write the results here")
-    parser.add_argument("--ik-param", action="append", default=[], metavar="NAME:=VALUE",
-                        help="parameter override of the IK node, e.g. method:=nr (repeatable)")
+    parser.add_argument(
+        "--ik-param",
+        action="append",
+        default=[],
+        metavar="NAME:=VALUE",
+        help="parameter override of the IK node, e.g. method:=nr (repeatable)",
+    )
     args = parser.parse_args()
     if args.role == "echo":
         run_echo(args.echo)
@@ -210,9 +232,19 @@ def main() -> int:
     env = bench_env()
     os.environ.update(env)  # this process imports rclpy too
     children = {
-        "ik": subprocess.Popen([sys.executable, "-m", "iiwa_ik_node.ik_node", "--ros-args",
-                                *[arg for p in args.ik_param for arg in ("-p", p)]], env=env),
-        "echo": subprocess.Popen([sys.executable, __file__, "--role", "echo", "--echo", args.echo], env=env),
+        "ik": subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "iiwa_ik_node.ik_node",
+                "--ros-args",
+                *[arg for p in args.ik_param for arg in ("-p", p)],
+            ],
+            env=env,
+        ),
+        "echo": subprocess.Popen(
+            [sys.executable, __file__, "--role", "echo", "--echo", args.echo], env=env
+        ),
     }
     driver = Driver()
     results = []
@@ -226,17 +258,39 @@ def main() -> int:
             for seen in driver.received.values():
                 seen.clear()
             driver.solve_medians.clear()
-            cpu0 = {name: cpu_seconds(p.pid) for name, p in children.items()} | {"driver": cpu_seconds(os.getpid())}
+            cpu0 = {name: cpu_seconds(p.pid) for name, p in children.items()} | {
+                "driver": cpu_seconds(os.getpid())
+            }
             t0 = time.monotonic()
             stamps = driver.publish(rate, args.duration)
             time.sleep(0.1)  # let the last commands arrive
             elapsed = time.monotonic() - t0
-            cpu1 = {name: cpu_seconds(p.pid) for name, p in children.items()} | {"driver": cpu_seconds(os.getpid())}
-            row = {"rate_hz": rate, "targets": len(stamps), "achieved_hz": len(stamps) / args.duration}
+            cpu1 = {name: cpu_seconds(p.pid) for name, p in children.items()} | {
+                "driver": cpu_seconds(os.getpid())
+            }
+            row = {
+                "rate_hz": rate,
+                "targets": len(stamps),
+                "achieved_hz": len(stamps) / args.duration,
+            }
             for key in ("ik", "echo"):
-                row.update({f"{key}_{name}": value for name, value in summarize(stamps, driver.received[key]).items()})
-            row.update({f"cpu_{name}_percent": 100.0 * (cpu1[name] - cpu0[name]) / elapsed for name in cpu0})
-            row["ik_solve_median_us"] = float(np.median(driver.solve_medians)) * 1e6 if driver.solve_medians else float("nan")
+                row.update(
+                    {
+                        f"{key}_{name}": value
+                        for name, value in summarize(stamps, driver.received[key]).items()
+                    }
+                )
+            row.update(
+                {
+                    f"cpu_{name}_percent": 100.0 * (cpu1[name] - cpu0[name]) / elapsed
+                    for name in cpu0
+                }
+            )
+            row["ik_solve_median_us"] = (
+                float(np.median(driver.solve_medians)) * 1e6
+                if driver.solve_medians
+                else float("nan")
+            )
             results.append(row)
     finally:
         driver.close()
@@ -248,20 +302,30 @@ def main() -> int:
             except subprocess.TimeoutExpired:
                 process.kill()
 
-    print(f"\necho node: {args.echo}; IK parameters {args.ik_param or 'default'}; {args.duration:.0f} s per rate; "
-          "latency = target stamp -> command received\n")
-    print("| rate Hz | targets | node | latency median us | p99 us | dropped % | CPU % of a core |")
+    print(
+        f"\necho node: {args.echo}; IK parameters {args.ik_param or 'default'}; {args.duration:.0f} s per rate; "
+        "latency = target stamp -> command received\n"
+    )
+    print(
+        "| rate Hz | targets | node | latency median us | p99 us | dropped % | CPU % of a core |"
+    )
     print("|---|---|---|---|---|---|---|")
     for row in results:
         for key, name in (("ik", "iiwa_ik"), ("echo", f"echo ({args.echo})")):
-            print(f"| {row['rate_hz']:.0f} | {row['targets']} | {name} | {row[f'{key}_latency_median_us']:.0f} | "
-                  f"{row[f'{key}_latency_p99_us']:.0f} | {row[f'{key}_drop_percent']:.2f} | "
-                  f"{row[f'cpu_{key}_percent']:.0f} |")
-        print(f"| {row['rate_hz']:.0f} | | driver (publisher + receiver) | | | | {row['cpu_driver_percent']:.0f} |")
+            print(
+                f"| {row['rate_hz']:.0f} | {row['targets']} | {name} | {row[f'{key}_latency_median_us']:.0f} | "
+                f"{row[f'{key}_latency_p99_us']:.0f} | {row[f'{key}_drop_percent']:.2f} | "
+                f"{row[f'cpu_{key}_percent']:.0f} |"
+            )
+        print(
+            f"| {row['rate_hz']:.0f} | | driver (publisher + receiver) | | | | {row['cpu_driver_percent']:.0f} |"
+        )
     for row in results:
         added = row["ik_latency_median_us"] - row["echo_latency_median_us"]
-        print(f"\n{row['rate_hz']:.0f} Hz: added median latency of iiwa_ik over echo {added:.0f} us; "
-              f"iiwa_ik median solve time {row['ik_solve_median_us']:.0f} us")
+        print(
+            f"\n{row['rate_hz']:.0f} Hz: added median latency of iiwa_ik over echo {added:.0f} us; "
+            f"iiwa_ik median solve time {row['ik_solve_median_us']:.0f} us"
+        )
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))
     return 0

@@ -8,6 +8,7 @@ its own numpy FK, an independent cross-check of ``ik_bench.py``::
 
 Interface: ``f(T_target 4x4, q0 (7,) rad) -> (q, success, iterations)``.
 """
+
 from iiwa_ik_node.solvers import IKOptions, IKSolver
 
 _LM = IKSolver("lm")
@@ -19,6 +20,7 @@ def _plug(solver: IKSolver):
     def solve(T_target, q0):
         result = solver.solve(T_target, q0)
         return result.q, result.success, result.iterations
+
     return solve
 
 

@@ -28,6 +28,7 @@ CPU = user + system time of each process over the measurement window, in % of on
 
 Run: ``.venv/bin/python benchmarks/loop_bench.py [--duration 60] [--rates 500 1000] [--one-process] [--quick]``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -42,12 +43,10 @@ import time
 from pathlib import Path
 
 import numpy as np
-
 from bench_common import cpu_seconds
 
 ROOT = Path(__file__).resolve().parents[1]
 WARM_UP_S = 3.0
-
 
 
 ONE_PROCESS_NODES = {  # node name -> (module, class) of the nodes that one process hosts
@@ -76,7 +75,9 @@ def run_one_process(parameter_file: str) -> None:
     for name, (module, cls) in ONE_PROCESS_NODES.items():
         values = parameters.get(name, {}).get("ros__parameters", {})
         node_class = getattr(importlib.import_module(module), cls)
-        nodes.append(node_class(parameter_overrides=[Parameter(k, value=v) for k, v in values.items()]))
+        nodes.append(
+            node_class(parameter_overrides=[Parameter(k, value=v) for k, v in values.items()])
+        )
     executor = SingleThreadedExecutor()
     for node in nodes:
         executor.add_node(node)
@@ -114,8 +115,14 @@ class SleepLoopFloor(threading.Thread):
         self.lateness_ns = np.asarray(lateness, dtype=np.int64)
 
 
-def run_rate(rate_hz: float, duration_s: float, domain_id: int, trigger: str, one_process: bool = False,
-             realtime_priority: int = 0) -> dict:
+def run_rate(
+    rate_hz: float,
+    duration_s: float,
+    domain_id: int,
+    trigger: str,
+    one_process: bool = False,
+    realtime_priority: int = 0,
+) -> dict:
     import rclpy
     from rclpy.context import Context
     from sensor_msgs.msg import JointState
@@ -128,53 +135,96 @@ def run_rate(rate_hz: float, duration_s: float, domain_id: int, trigger: str, on
     period_s = 1.0 / rate_hz
     work = Path(tempfile.mkdtemp(prefix=f"loop_bench_{int(rate_hz)}_"))
     # no recorder here: the perturbation starts without waiting for a subscription to its offsets
-    options = TrialOptions(trial_dir=work / "unused", duration_s=duration_s + WARM_UP_S + 5.0, rate_hz=rate_hz,
-                           analysis=False, realtime_priority=realtime_priority, node_overrides={"perturbation": {"wait_for_subscribers": 0},
-                                                           "iiwa_ik": {"command_trigger": trigger}})
+    options = TrialOptions(
+        trial_dir=work / "unused",
+        duration_s=duration_s + WARM_UP_S + 5.0,
+        rate_hz=rate_hz,
+        analysis=False,
+        realtime_priority=realtime_priority,
+        node_overrides={
+            "perturbation": {"wait_for_subscribers": 0},
+            "iiwa_ik": {"command_trigger": trigger},
+        },
+    )
     specs = [spec for spec in trial_node_specs(options) if spec.node_name != "recorder"]
     env = graph_environment(domain_id=domain_id)
     context = Context()
-    rclpy.init(context=context, domain_id=domain_id, args=["--ros-args", "--disable-external-lib-logs"])
+    rclpy.init(
+        context=context, domain_id=domain_id, args=["--ros-args", "--disable-external-lib-logs"]
+    )
     node = rclpy.create_node("loop_bench", context=context)
-    commands, states = (node.create_subscription(JointState, topic, lambda m: None,
-                                                 ros_io.realtime_qos("best_effort", 10000), raw=True,
-                                                 callback_group=ros_io.DirectTakeCallbackGroup())
-                        for topic in ("/iiwa/joint_command", "/joint_states"))
+    commands, states = (
+        node.create_subscription(
+            JointState,
+            topic,
+            lambda m: None,
+            ros_io.realtime_qos("best_effort", 10000),
+            raw=True,
+            callback_group=ros_io.DirectTakeCallbackGroup(),
+        )
+        for topic in ("/iiwa/joint_command", "/joint_states")
+    )
     graph = ProcessGraph(specs, work, env)
     one = None
     try:
         if one_process:
-            one = subprocess.Popen([sys.executable, __file__, "--role", "one-process", str(graph.parameter_file)],
-                                   env=env, stdout=(work / "one_process.log").open("wb"), stderr=subprocess.STDOUT)
+            one = subprocess.Popen(
+                [sys.executable, __file__, "--role", "one-process", str(graph.parameter_file)],
+                env=env,
+                stdout=(work / "one_process.log").open("wb"),
+                stderr=subprocess.STDOUT,
+            )
         else:
             for name in ("sim_bridge", "iiwa_ik", "perturbation"):
                 graph.start(name)
         # wait until commands flow (the perturbation waits for the robot's pose, the IK node compiles)
         deadline = time.monotonic() + 60.0
         while not ros_io.take_all(commands):
-            if time.monotonic() > deadline or graph.exited() or (one is not None and one.poll() is not None):
-                raise RuntimeError(f"no commands; exited: {graph.exited()}\n"
-                                   + "\n".join(p.log_tail(5) for p in graph.processes.values()))
+            if (
+                time.monotonic() > deadline
+                or graph.exited()
+                or (one is not None and one.poll() is not None)
+            ):
+                raise RuntimeError(
+                    f"no commands; exited: {graph.exited()}\n"
+                    + "\n".join(p.log_tail(5) for p in graph.processes.values())
+                )
             time.sleep(0.05)
-        if realtime_priority:  # the observer's DDS threads stamp the arrivals: they must not wait behind the graph
+        if (
+            realtime_priority
+        ):  # the observer's DDS threads stamp the arrivals: they must not wait behind the graph
             refused = set_process_realtime_priority(realtime_priority)
             if refused:
                 raise RuntimeError(f"--realtime-priority {realtime_priority}: {refused}")
         time.sleep(WARM_UP_S)
         ros_io.take_all(commands)
         ros_io.take_all(states)
-        pids = {"one process": one.pid} if one is not None else {name: p.pid for name, p in graph.processes.items()}
+        pids = (
+            {"one process": one.pid}
+            if one is not None
+            else {name: p.pid for name, p in graph.processes.items()}
+        )
         pids["observer"] = os.getpid()
-        floor = SleepLoopFloor(int(round(period_s * 1e9)), duration_s)  # SCHED_FIFO too if this process is
+        floor = SleepLoopFloor(
+            int(round(period_s * 1e9)), duration_s
+        )  # SCHED_FIFO too if this process is
         floor.start()
         cpu0 = {name: cpu_seconds(pid) for name, pid in pids.items()}
         wall0 = time.monotonic()
-        command_rows, state_rows = [], []  # (stamp, source timestamp, reception), (stamp, source timestamp)
+        command_rows, state_rows = (
+            [],
+            [],
+        )  # (stamp, source timestamp, reception), (stamp, source timestamp)
         while time.monotonic() - wall0 < duration_s:
             time.sleep(0.02)
-            command_rows += [(ros_io.stamp_ns_of_cdr(raw), info["source_timestamp"], info["received_timestamp"])
-                             for raw, info in ros_io.take_all(commands)]
-            state_rows += [(ros_io.stamp_ns_of_cdr(raw), info["source_timestamp"]) for raw, info in ros_io.take_all(states)]
+            command_rows += [
+                (ros_io.stamp_ns_of_cdr(raw), info["source_timestamp"], info["received_timestamp"])
+                for raw, info in ros_io.take_all(commands)
+            ]
+            state_rows += [
+                (ros_io.stamp_ns_of_cdr(raw), info["source_timestamp"])
+                for raw, info in ros_io.take_all(states)
+            ]
         wall = time.monotonic() - wall0
         cpu = {name: 100.0 * (cpu_seconds(pid) - cpu0[name]) / wall for name, pid in pids.items()}
         floor.join()
@@ -227,22 +277,42 @@ def run_rate(rate_hz: float, duration_s: float, domain_id: int, trigger: str, on
 def main() -> None:
     from iiwa_common.realtime import GIL_SWITCH_INTERVAL_S
 
-    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)  # the floor thread shares this interpreter with the takes
+    sys.setswitchinterval(
+        GIL_SWITCH_INTERVAL_S
+    )  # the floor thread shares this interpreter with the takes
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--duration", type=float, default=60.0, help="measured seconds per rate (default 60)")
+    parser.add_argument(
+        "--duration", type=float, default=60.0, help="measured seconds per rate (default 60)"
+    )
     parser.add_argument("--rates", type=float, nargs="+", default=[500.0, 1000.0])
-    parser.add_argument("--triggers", nargs="+", default=["joint_state"], choices=["joint_state", "target"],
-                        help="IK command_trigger (default joint_state, as the experiment; with target the latency "
-                             "is relative to the target's stamp, which the robot-clocked perturbation sets one "
-                             "period ahead)")
-    parser.add_argument("--quick", action="store_true", help="3 s at 500 Hz, joint_state only (smoke test)")
+    parser.add_argument(
+        "--triggers",
+        nargs="+",
+        default=["joint_state"],
+        choices=["joint_state", "target"],
+        help="IK command_trigger (default joint_state, as the experiment; with target the latency "
+        "is relative to the target's stamp, which the robot-clocked perturbation sets one "
+        "period ahead)",
+    )
+    parser.add_argument(
+        "--quick", action="store_true", help="3 s at 500 Hz, joint_state only (smoke test)"
+    )
     parser.add_argument("--json", type=Path, default=None, help="also write the results here")
-    parser.add_argument("--realtime-priority", type=int, default=0,
-                        help="SCHED_FIFO priority of the three node processes and the observer (needs "
-                             "CAP_SYS_NICE; default 0: normal)")
-    parser.add_argument("--one-process", action="store_true",
-                        help="also run the three nodes in one process (one executor, one GIL) for comparison")
-    parser.add_argument("--role", choices=["bench", "one-process"], default="bench", help=argparse.SUPPRESS)
+    parser.add_argument(
+        "--realtime-priority",
+        type=int,
+        default=0,
+        help="SCHED_FIFO priority of the three node processes and the observer (needs "
+        "CAP_SYS_NICE; default 0: normal)",
+    )
+    parser.add_argument(
+        "--one-process",
+        action="store_true",
+        help="also run the three nodes in one process (one executor, one GIL) for comparison",
+    )
+    parser.add_argument(
+        "--role", choices=["bench", "one-process"], default="bench", help=argparse.SUPPRESS
+    )
     parser.add_argument("parameter_file", nargs="?", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.role == "one-process":
@@ -251,33 +321,54 @@ def main() -> None:
     if args.quick:
         args.duration, args.rates, args.triggers = 3.0, [500.0], ["joint_state"]
     domain_id = int(os.environ.get("ROS_DOMAIN_ID", str(150 + os.getpid() % 80)))
-    results = [run_rate(rate, args.duration, domain_id, trigger, realtime_priority=args.realtime_priority)
-               for rate in args.rates for trigger in args.triggers]
+    results = [
+        run_rate(rate, args.duration, domain_id, trigger, realtime_priority=args.realtime_priority)
+        for rate in args.rates
+        for trigger in args.triggers
+    ]
     if args.one_process:
-        results += [run_rate(rate, args.duration, domain_id, args.triggers[0], one_process=True) for rate in args.rates]
+        results += [
+            run_rate(rate, args.duration, domain_id, args.triggers[0], one_process=True)
+            for rate in args.rates
+        ]
     targets = {500.0: (0.1, None), 1000.0: (1.0, 1000.0)}  # late % limit, p99 latency limit [us]
-    print(f"\nclosed loop sim_bridge <-> iiwa_ik + perturbation, {args.duration:g} s per configuration, "
-          f"scheduling {results[0]['scheduling']}")
-    print(f"{'rate':>6} {'trigger':>11} {'processes':>9} {'commands':>9} {'late %':>7} {'held target %':>14} "
-          f"{'unanswered %':>13} "
-          f"{'median us':>10} {'p99 us':>8} {'max us':>8}  CPU % of a core  target")
+    print(
+        f"\nclosed loop sim_bridge <-> iiwa_ik + perturbation, {args.duration:g} s per configuration, "
+        f"scheduling {results[0]['scheduling']}"
+    )
+    print(
+        f"{'rate':>6} {'trigger':>11} {'processes':>9} {'commands':>9} {'late %':>7} {'held target %':>14} "
+        f"{'unanswered %':>13} "
+        f"{'median us':>10} {'p99 us':>8} {'max us':>8}  CPU % of a core  target"
+    )
     for r in results:
         cpu = r["cpu_percent"]
         late_limit, p99_limit = targets.get(r["rate_hz"], (None, None))
         verdict = []
         if late_limit is not None:
-            verdict.append(f"late < {late_limit:g} %: {'pass' if r['late_percent'] < late_limit else 'FAIL'}")
+            verdict.append(
+                f"late < {late_limit:g} %: {'pass' if r['late_percent'] < late_limit else 'FAIL'}"
+            )
         if p99_limit is not None:
-            verdict.append(f"p99 < {p99_limit:g} us: {'pass' if r['latency_p99_us'] < p99_limit else 'FAIL'}")
-        print(f"{r['rate_hz']:6.0f} {r['trigger']:>11} {r['processes']:>9} {r['commands']:9d} {r['late_percent']:7.2f} "
-              f"{r['held_target_percent']:14.2f} {r['unanswered_percent']:13.2f} "
-              f"{r['latency_median_us']:10.0f} {r['latency_p99_us']:8.0f} {r['latency_max_us']:8.0f}  "
-              f"{', '.join(f'{name} {value:.1f}' for name, value in cpu.items())} "
-              f"(total {sum(cpu.values()):.1f} of 200)  {'; '.join(verdict)}")
-    print("\nmachine floor, measured in the same windows (a bare sleep loop in the observer at the same period and "
-          "scheduling): " + "; ".join(f"{r['rate_hz']:.0f} Hz {r['processes']}: {r['floor_late_percent']:.2f} % of its "
-                                      f"wake-ups more than one period late, p99 {r['floor_wake_p99_us']:.0f} us"
-                                      for r in results))
+            verdict.append(
+                f"p99 < {p99_limit:g} us: {'pass' if r['latency_p99_us'] < p99_limit else 'FAIL'}"
+            )
+        print(
+            f"{r['rate_hz']:6.0f} {r['trigger']:>11} {r['processes']:>9} {r['commands']:9d} {r['late_percent']:7.2f} "
+            f"{r['held_target_percent']:14.2f} {r['unanswered_percent']:13.2f} "
+            f"{r['latency_median_us']:10.0f} {r['latency_p99_us']:8.0f} {r['latency_max_us']:8.0f}  "
+            f"{', '.join(f'{name} {value:.1f}' for name, value in cpu.items())} "
+            f"(total {sum(cpu.values()):.1f} of 200)  {'; '.join(verdict)}"
+        )
+    print(
+        "\nmachine floor, measured in the same windows (a bare sleep loop in the observer at the same period and "
+        "scheduling): "
+        + "; ".join(
+            f"{r['rate_hz']:.0f} Hz {r['processes']}: {r['floor_late_percent']:.2f} % of its "
+            f"wake-ups more than one period late, p99 {r['floor_wake_p99_us']:.0f} us"
+            for r in results
+        )
+    )
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))
 

@@ -20,6 +20,7 @@
 
 Run: ``.venv/bin/python benchmarks/sim_bench.py [--quick] [--duration 10] [--rates 500 1000]``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -30,13 +31,10 @@ import threading
 import time
 
 import numpy as np
-
 from bench_common import bench_env, cpu_seconds
 
 WARM_UP_S = 3.0  # after the first sample: commanding starts, the first windows settle
 QUICK_WARM_UP_S = 1.0
-
-
 
 
 def percentiles_ms(samples_ns: np.ndarray) -> str:
@@ -52,7 +50,10 @@ def bench_core(n_steps: int) -> list[tuple[str, float, float]]:
     from sim_bridge.sim_core import SimConfig, SimCore
 
     rows = []
-    for name, overrides in (("stiff servo", {}), ("compliant servo (500 Nm/rad)", {"joint_stiffness_nm_per_rad": 500.0})):
+    for name, overrides in (
+        ("stiff servo", {}),
+        ("compliant servo (500 Nm/rad)", {"joint_stiffness_nm_per_rad": 500.0}),
+    ):
         for period_s in (0.002, 0.001):
             core = SimCore(SimConfig(period_s=period_s, **overrides))
             sample = None
@@ -66,13 +67,20 @@ def bench_core(n_steps: int) -> list[tuple[str, float, float]]:
                 core.step(command)
             wall = time.perf_counter() - started
             assert core.fri.commanding, core.fri.last_stop_reason
-            rows.append((f"{name}, {period_s * 1e3:g} ms", wall / n_steps * 1e6, n_steps * period_s / wall))
+            rows.append(
+                (f"{name}, {period_s * 1e3:g} ms", wall / n_steps * 1e6, n_steps * period_s / wall)
+            )
     return rows
 
 
 # ------------------------------------------------------------------------------------------ node
-def bench_node(rate_hz: float, duration_s: float, spin_wait_s: float | None = None, realtime_priority: int = 0,
-               warm_up_s: float = WARM_UP_S) -> dict[str, str | float]:
+def bench_node(
+    rate_hz: float,
+    duration_s: float,
+    spin_wait_s: float | None = None,
+    realtime_priority: int = 0,
+    warm_up_s: float = WARM_UP_S,
+) -> dict[str, str | float]:
     """One run of the node at ``rate_hz``; ``spin_wait_s`` None: the node's default."""
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
@@ -86,20 +94,37 @@ def bench_node(rate_hz: float, duration_s: float, spin_wait_s: float | None = No
     parameters = {"period_s": period_s, "realtime_priority": realtime_priority}
     if spin_wait_s is not None:
         parameters["spin_wait_s"] = spin_wait_s
-    arguments = [argument for name, value in parameters.items() for argument in ("-p", f"{name}:={value}")]
-    node = subprocess.Popen([sys.executable, "-m", "sim_bridge.bridge_node", "--ros-args", *arguments], env=bench_env())
+    arguments = [
+        argument for name, value in parameters.items() for argument in ("-p", f"{name}:={value}")
+    ]
+    node = subprocess.Popen(
+        [sys.executable, "-m", "sim_bridge.bridge_node", "--ros-args", *arguments], env=bench_env()
+    )
     context = rclpy.Context()
     rclpy.init(context=context)
     client = rclpy.create_node("sim_bench_client", context=context)
     direct = ros_io.DirectTakeCallbackGroup()
-    joint_sub = client.create_subscription(JointState, "/joint_states", lambda m: None, ros_io.RECORDER_QOS,
-                                           callback_group=direct)
-    diagnostics_sub = client.create_subscription(DiagnosticArray, "/sim_bridge/diagnostics", lambda m: None,
-                                                 ros_io.RECORDER_QOS, callback_group=direct)
-    fri_sub = client.create_subscription(DiagnosticArray, "/iiwa/fri_state", lambda m: None, ros_io.RECORDER_QOS,
-                                         callback_group=direct)
+    joint_sub = client.create_subscription(
+        JointState, "/joint_states", lambda m: None, ros_io.RECORDER_QOS, callback_group=direct
+    )
+    diagnostics_sub = client.create_subscription(
+        DiagnosticArray,
+        "/sim_bridge/diagnostics",
+        lambda m: None,
+        ros_io.RECORDER_QOS,
+        callback_group=direct,
+    )
+    fri_sub = client.create_subscription(
+        DiagnosticArray,
+        "/iiwa/fri_state",
+        lambda m: None,
+        ros_io.RECORDER_QOS,
+        callback_group=direct,
+    )
     command_pub = client.create_publisher(JointState, "/iiwa/joint_command", ros_io.REALTIME_QOS)
-    if realtime_priority:  # the client's DDS threads stamp the arrivals: they must not wait behind other work
+    if (
+        realtime_priority
+    ):  # the client's DDS threads stamp the arrivals: they must not wait behind other work
         from iiwa_common.realtime import set_process_realtime_priority
 
         refused = set_process_realtime_priority(realtime_priority)
@@ -142,10 +167,15 @@ def bench_node(rate_hz: float, duration_s: float, spin_wait_s: float | None = No
             for msg, info in ros_io.take_all(joint_sub):
                 stamps.append(ros_io.stamp_to_ns(msg.header.stamp))
                 arrivals.append(info["received_timestamp"])
-            diagnostics.extend({kv.key: kv.value for kv in msg.status[0].values}
-                               for msg, _ in ros_io.take_all(diagnostics_sub))
+            diagnostics.extend(
+                {kv.key: kv.value for kv in msg.status[0].values}
+                for msg, _ in ros_io.take_all(diagnostics_sub)
+            )
         cpu = (cpu_seconds(node.pid) - cpu_start) / (time.monotonic() - wall_start)
-        fri_states = [{kv.key: kv.value for kv in msg.status[0].values} for msg, _ in ros_io.take_all(fri_sub)]
+        fri_states = [
+            {kv.key: kv.value for kv in msg.status[0].values}
+            for msg, _ in ros_io.take_all(fri_sub)
+        ]
     finally:
         stop.set()
         node.terminate()
@@ -175,36 +205,64 @@ def bench_node(rate_hz: float, duration_s: float, spin_wait_s: float | None = No
     over_budget = sum(int(d.get("period_error_over_budget", 0)) for d in diagnostics)
     last = fri_states[-1] if fri_states else {}
     return {
-        "rate": f"{rate_hz:g} Hz", "received": f"{len(stamps)} / {expected:.0f}", "lost": lost,
-        "arrival": percentiles_ms(arrival_error), "loop": node_stat("period_error"),
-        "wake": node_stat("wake_latency"), "cycle": node_stat("cycle_time"), "cpu": f"{100 * cpu:.1f} %",
+        "rate": f"{rate_hz:g} Hz",
+        "received": f"{len(stamps)} / {expected:.0f}",
+        "lost": lost,
+        "arrival": percentiles_ms(arrival_error),
+        "loop": node_stat("period_error"),
+        "wake": node_stat("wake_latency"),
+        "cycle": node_stat("cycle_time"),
+        "cpu": f"{100 * cpu:.1f} %",
         "loop_cpu": f"{100 * np.median(loop_cpu):.1f} %" if loop_cpu else "-",
         "over_budget_percent": 100.0 * over_budget / intervals if intervals else float("nan"),
         "cpu_percent": 100 * cpu,
         "fri": f"{last.get('session_state', '?')}, stops {last.get('safety_stops', '?')}"
-               + (f" ({last['last_stop_reason']}" + (f": {last['last_stop_detail']}" if last.get("last_stop_detail") else "")
-                  + ")" if last.get("last_stop_reason") else ""),
+        + (
+            f" ({last['last_stop_reason']}"
+            + (f": {last['last_stop_detail']}" if last.get("last_stop_detail") else "")
+            + ")"
+            if last.get("last_stop_reason")
+            else ""
+        ),
     }
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="short smoke run (about 15 s)")
-    parser.add_argument("--duration", type=float, default=None, help="node measurement window per rate [s]")
-    parser.add_argument("--rates", type=float, nargs="+", default=[500.0, 1000.0], help="node rates [Hz]")
-    parser.add_argument("--spin-wait", type=float, default=None,
-                        help="the node's spin_wait_s parameter [s] (default: the node's default)")
-    parser.add_argument("--realtime-priority", type=int, default=0,
-                        help="the node's realtime_priority parameter (SCHED_FIFO of its process, CPU wake-up "
-                             "latency request; the client process SCHED_FIFO too; 0: off)")
+    parser.add_argument(
+        "--duration", type=float, default=None, help="node measurement window per rate [s]"
+    )
+    parser.add_argument(
+        "--rates", type=float, nargs="+", default=[500.0, 1000.0], help="node rates [Hz]"
+    )
+    parser.add_argument(
+        "--spin-wait",
+        type=float,
+        default=None,
+        help="the node's spin_wait_s parameter [s] (default: the node's default)",
+    )
+    parser.add_argument(
+        "--realtime-priority",
+        type=int,
+        default=0,
+        help="the node's realtime_priority parameter (SCHED_FIFO of its process, CPU wake-up "
+        "latency request; the client process SCHED_FIFO too; 0: off)",
+    )
     parser.add_argument("--core-steps", type=int, default=None, help="steps of the core benchmark")
     args = parser.parse_args(argv)
     from iiwa_common.realtime import GIL_SWITCH_INTERVAL_S
 
-    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)  # the command thread must not wait 5 ms behind the takes
-    os.environ.update(bench_env())  # this process and the node: same domain, discovery on this machine
+    sys.setswitchinterval(
+        GIL_SWITCH_INTERVAL_S
+    )  # the command thread must not wait 5 ms behind the takes
+    os.environ.update(
+        bench_env()
+    )  # this process and the node: same domain, discovery on this machine
     duration = args.duration if args.duration is not None else (2.0 if args.quick else 10.0)
-    core_steps = args.core_steps if args.core_steps is not None else (2000 if args.quick else 20000)
+    core_steps = (
+        args.core_steps if args.core_steps is not None else (2000 if args.quick else 20000)
+    )
 
     print(f"## Simulator core (robot + FRI + hand, no ROS), {core_steps} steps\n")
     print("| case | us / step | simulated s / wall s |\n|---|---|---|")
@@ -213,28 +271,44 @@ def main(argv: list[str] | None = None) -> int:
     from sim_bridge.sim_core import SimConfig
 
     spin_wait_s = SimConfig.spin_wait_s if args.spin_wait is None else args.spin_wait
-    print(f"\n## sim_bridge node, {duration:g} s per rate, spin_wait_s = {spin_wait_s:g}, "
-          f"realtime_priority = {args.realtime_priority}\n")
-    print("Period errors in ms as p50 / p99 / max (the node's: p50 the median of its 1 s windows, p99 the worst "
-          "window's); over 0.2 ms = share of all the node's loop periods whose error exceeds 0.2 ms (p99 < 0.2 ms "
-          "if < 1 %); CPU in % of one core (loop thread, whole node process).\n")
-    print("| rate | received / expected | lost | arrival period error | loop period error | loop periods over 0.2 ms "
-          "| wake latency | cycle time | loop thread CPU | node CPU | FRI at the end |\n"
-          "|---|---|---|---|---|---|---|---|---|---|---|")
+    print(
+        f"\n## sim_bridge node, {duration:g} s per rate, spin_wait_s = {spin_wait_s:g}, "
+        f"realtime_priority = {args.realtime_priority}\n"
+    )
+    print(
+        "Period errors in ms as p50 / p99 / max (the node's: p50 the median of its 1 s windows, p99 the worst "
+        "window's); over 0.2 ms = share of all the node's loop periods whose error exceeds 0.2 ms (p99 < 0.2 ms "
+        "if < 1 %); CPU in % of one core (loop thread, whole node process).\n"
+    )
+    print(
+        "| rate | received / expected | lost | arrival period error | loop period error | loop periods over 0.2 ms "
+        "| wake latency | cycle time | loop thread CPU | node CPU | FRI at the end |\n"
+        "|---|---|---|---|---|---|---|---|---|---|---|"
+    )
     rows = []
     for rate in args.rates:
-        row = bench_node(rate, duration, spin_wait_s, args.realtime_priority,
-                         QUICK_WARM_UP_S if args.quick else WARM_UP_S)
+        row = bench_node(
+            rate,
+            duration,
+            spin_wait_s,
+            args.realtime_priority,
+            QUICK_WARM_UP_S if args.quick else WARM_UP_S,
+        )
         rows.append((rate, row))
-        print(f"| {row['rate']} | {row['received']} | {row['lost']} | {row['arrival']} | {row['loop']} "
-              f"| {row['over_budget_percent']:.2f} % | {row['wake']} | {row['cycle']} | {row['loop_cpu']} | {row['cpu']} "
-              f"| {row['fri']} |", flush=True)
+        print(
+            f"| {row['rate']} | {row['received']} | {row['lost']} | {row['arrival']} | {row['loop']} "
+            f"| {row['over_budget_percent']:.2f} % | {row['wake']} | {row['cycle']} | {row['loop_cpu']} | {row['cpu']} "
+            f"| {row['fri']} |",
+            flush=True,
+        )
     for rate, row in rows:
         if rate == 1000.0:
             jitter_met = row["over_budget_percent"] < 1.0
-            print(f"\nTargets at 1 kHz: p99 loop period error < 0.2 ms: {'met' if jitter_met else 'NOT met'} "
-                  f"({row['over_budget_percent']:.2f} % of periods over 0.2 ms); node CPU < 30 %: "
-                  f"{'met' if row['cpu_percent'] < 30.0 else 'NOT met'} ({row['cpu_percent']:.1f} %)")
+            print(
+                f"\nTargets at 1 kHz: p99 loop period error < 0.2 ms: {'met' if jitter_met else 'NOT met'} "
+                f"({row['over_budget_percent']:.2f} % of periods over 0.2 ms); node CPU < 30 %: "
+                f"{'met' if row['cpu_percent'] < 30.0 else 'NOT met'} ({row['cpu_percent']:.1f} %)"
+            )
     return 0
 
 

@@ -24,6 +24,7 @@ The hot functions are compiled with numba (``cache=True``): a pure-numpy FK + Ja
 35 us here, the compiled one about 1 us, which is what lets a Python node solve IK every FRI cycle
 (see ``benchmarks/README.md``).
 """
+
 from __future__ import annotations
 
 import math
@@ -38,7 +39,9 @@ JOINT_NAMES: tuple[str, ...] = tuple(f"iiwa_joint_{i + 1}" for i in range(N_JOIN
 BASE_FRAME = "iiwa_link_0"
 EE_FRAME = "iiwa_link_ee"
 ELBOW_FRAME_INDEX = 3  # the elbow point is the origin of DH frame 3 (on the axis of joint 4)
-ELBOW_MOVING_JOINTS = 2  # only q1, q2 move it: joint 3 turns about the upper arm, through the elbow
+ELBOW_MOVING_JOINTS = (
+    2  # only q1, q2 move it: joint 3 turns about the upper arm, through the elbow
+)
 
 # One row per joint: a [m], alpha [deg], d [m], joint limit +- [deg] (Table 5.1),
 # velocity limit [deg/s] (KUKA LBR iiwa 14 R820 data sheet).
@@ -62,8 +65,9 @@ MIN_QUATERNION_NORM = 1e-6
 KUKA_JOINT_SIGN = np.array([1.0, -1.0, 1.0, -1.0, 1.0, -1.0, 1.0])
 KUKA_JOINT_SIGN.flags.writeable = False
 # Pose of KUKA's flange link iiwa_link_ee in DH frame 7 (tool length 0): 0.126 m - 0.1199 m along z.
-T_FLANGE_DH_TO_URDF = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0061],
-                                [0.0, 0.0, 0.0, 1.0]])
+T_FLANGE_DH_TO_URDF = np.array(
+    [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0061], [0.0, 0.0, 0.0, 1.0]]
+)
 T_FLANGE_DH_TO_URDF.flags.writeable = False
 
 
@@ -111,7 +115,9 @@ class RobotModel:
             # the elbow point and its Jacobian (q1, q2 only) rely on it, like the iiwa
             raise ValueError(f"this kinematics is for zero-offset arms (a = 0), got {self.a=}")
         if not np.all(self.q_min < self.q_max):
-            raise ValueError(f"joint limits must satisfy q_min < q_max, got {self.q_min=} {self.q_max=}")
+            raise ValueError(
+                f"joint limits must satisfy q_min < q_max, got {self.q_min=} {self.q_max=}"
+            )
         if not np.all(self.v_max > 0):
             raise ValueError(f"velocity limits must be positive, got {self.v_max=}")
         # exact zeros for the +-90 deg twists keep q = 0 poses exact
@@ -223,7 +229,9 @@ def geometric_jacobian_kernel(frames, out):
 
 
 def _as_joint_vector(q) -> NDArray[np.float64]:
-    q = np.array(q, dtype=np.float64, order="C")  # a writable C copy: numba compiles per array layout
+    q = np.array(
+        q, dtype=np.float64, order="C"
+    )  # a writable C copy: numba compiles per array layout
     if q.shape != (N_JOINTS,):
         raise ValueError(f"q must have shape ({N_JOINTS},), got {q.shape}")
     return q
@@ -251,22 +259,28 @@ def geometric_jacobian(q: NDArray[np.float64], model: RobotModel = IIWA14) -> ND
 def elbow_position(q: NDArray[np.float64], model: RobotModel = IIWA14) -> NDArray[np.float64]:
     """Elbow point [m] in the base frame: the origin of frame 3, on the axis of joint 4.
 
-    For this zero-offset arm it depends on q1 and q2 only (thesis eq. 3.21)."""
+    For this zero-offset arm it depends on q1 and q2 only (thesis eq. 3.21).
+    """
     return frame_transforms(q, model)[ELBOW_FRAME_INDEX, :3, 3].copy()
 
 
 def elbow_jacobian(q: NDArray[np.float64], model: RobotModel = IIWA14) -> NDArray[np.float64]:
     """3x7 Jacobian of :func:`elbow_position`; only the columns of joints 1-2 are non-zero
-    (joint 3 turns about the upper-arm axis, which passes through the elbow)."""
+    (joint 3 turns about the upper-arm axis, which passes through the elbow).
+    """
     frames = frame_transforms(q, model)
     jacobian = np.empty((3, N_JOINTS))
-    _point_jacobian_kernel(frames, frames[ELBOW_FRAME_INDEX, :3, 3].copy(), ELBOW_MOVING_JOINTS, jacobian)
+    _point_jacobian_kernel(
+        frames, frames[ELBOW_FRAME_INDEX, :3, 3].copy(), ELBOW_MOVING_JOINTS, jacobian
+    )
     return jacobian
 
 
 def rotation_angle(R: NDArray[np.float64]) -> float:
     """Angle [rad] of a rotation matrix, accurate near 0 and pi (atan2 of sin and cos)."""
-    sin_2 = math.sqrt((R[2, 1] - R[1, 2]) ** 2 + (R[0, 2] - R[2, 0]) ** 2 + (R[1, 0] - R[0, 1]) ** 2)
+    sin_2 = math.sqrt(
+        (R[2, 1] - R[1, 2]) ** 2 + (R[0, 2] - R[2, 0]) ** 2 + (R[1, 0] - R[0, 1]) ** 2
+    )
     cos_2 = R[0, 0] + R[1, 1] + R[2, 2] - 1.0
     return math.atan2(sin_2, cos_2)
 
@@ -285,11 +299,13 @@ def quaternion_to_matrix(quaternion_xyzw: NDArray[np.float64]) -> NDArray[np.flo
     if not (math.isfinite(norm) and norm >= MIN_QUATERNION_NORM):
         raise ValueError(f"quaternion {q!r} cannot be normalised ({norm=})")
     x, y, z, w = (float(v) / norm for v in q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def matrix_to_quaternion(R: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -317,6 +333,7 @@ def matrix_to_quaternion(R: NDArray[np.float64]) -> NDArray[np.float64]:
 def pose_error(T: NDArray[np.float64], T_target: NDArray[np.float64]) -> tuple[float, float]:
     """(position error [m], rotation error [rad]) between two 4x4 poses.
 
-    The rotation error is the geodesic angle of ``R_target^T R``."""
+    The rotation error is the geodesic angle of ``R_target^T R``.
+    """
     position_error = float(np.linalg.norm(T[:3, 3] - T_target[:3, 3]))
     return position_error, rotation_angle(T_target[:3, :3].T @ T[:3, :3])

@@ -7,6 +7,7 @@ generated from the same fields (:func:`parameters_yaml`; a test checks that file
 
 This module imports no rclpy at module level (the cores import :func:`param` from it).
 """
+
 from __future__ import annotations
 
 import json
@@ -16,11 +17,17 @@ from typing import Any, Mapping, Sequence, TypeVar
 
 import yaml
 
-__all__ = ["param", "parameter_fields", "coerce_parameter_values", "config_from_parameters", "parameters_yaml",
-           "declare_config", "check_finite"]
+__all__ = [
+    "param",
+    "parameter_fields",
+    "coerce_parameter_values",
+    "config_from_parameters",
+    "parameters_yaml",
+    "declare_config",
+    "check_finite",
+]
 
 C = TypeVar("C")
-
 
 
 def param(default: Any, description: str) -> Any:
@@ -33,14 +40,27 @@ def parameter_fields(cls: type) -> tuple[Field, ...]:
     return tuple(f for f in fields(cls) if f.init and "description" in f.metadata)
 
 
-def check_finite(name: str, value: Any, *, low: float = -math.inf, high: float = math.inf,
-                 low_open: bool = False) -> None:
+def check_finite(
+    name: str,
+    value: Any,
+    *,
+    low: float = -math.inf,
+    high: float = math.inf,
+    low_open: bool = False,
+) -> None:
     """``ValueError`` naming ``name`` unless ``value`` is a finite real in ``[low, high]`` (``(low, high]``)."""
-    ok = (isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-          and (value > low if low_open else value >= low) and value <= high)
+    ok = (
+        isinstance(value, (int, float))
+        and not isinstance(value, bool)
+        and math.isfinite(value)
+        and (value > low if low_open else value >= low)
+        and value <= high
+    )
     if not ok:
         bracket = "(" if low_open else "["
-        raise ValueError(f"{name}={value!r} must be a finite number in {bracket}{low:g}, {high:g}]")
+        raise ValueError(
+            f"{name}={value!r} must be a finite number in {bracket}{low:g}, {high:g}]"
+        )
 
 
 def coerce_parameter_values(cls: type, values: Mapping[str, Any]) -> dict[str, Any]:
@@ -62,7 +82,9 @@ def _coerce(default: Any, value: Any) -> Any:
     if isinstance(default, tuple) and value is not None and not isinstance(value, str):
         items = tuple(value)
         if default and isinstance(default[0], float):
-            return tuple(float(v) if isinstance(v, int) and not isinstance(v, bool) else v for v in items)
+            return tuple(
+                float(v) if isinstance(v, int) and not isinstance(v, bool) else v for v in items
+            )
         return items
     return value
 
@@ -110,13 +132,18 @@ def declare_config(node: Any, cls: type[C]) -> C:
         raise ValueError(f"unknown parameters {unknown}; known: {sorted(names)}")
     for f in parameter_fields(cls):
         # floats take integers too (duration_s:=10); the config validates every value
-        floats = isinstance(f.default, float) or (isinstance(f.default, tuple) and f.default
-                                                  and isinstance(f.default[0], float))
-        descriptor = ParameterDescriptor(description=f.metadata["description"], read_only=True,
-                                         dynamic_typing=bool(floats))
+        floats = isinstance(f.default, float) or (
+            isinstance(f.default, tuple) and f.default and isinstance(f.default[0], float)
+        )
+        descriptor = ParameterDescriptor(
+            description=f.metadata["description"], read_only=True, dynamic_typing=bool(floats)
+        )
         # an empty array has no type rclpy can infer: declare string arrays by type
-        default = Parameter.Type.STRING_ARRAY if f.default == () else (
-            list(f.default) if isinstance(f.default, tuple) else f.default)
+        default = (
+            Parameter.Type.STRING_ARRAY
+            if f.default == ()
+            else (list(f.default) if isinstance(f.default, tuple) else f.default)
+        )
         try:
             node.declare_parameter(f.name, default, descriptor)
         except InvalidParameterTypeException as err:
@@ -125,6 +152,8 @@ def declare_config(node: Any, cls: type[C]) -> C:
     for f in parameter_fields(cls):
         try:
             values[f.name] = node.get_parameter(f.name).value
-        except ParameterUninitializedException:  # an empty array: rcl drops `name: []` of a params file
+        except (
+            ParameterUninitializedException
+        ):  # an empty array: rcl drops `name: []` of a params file
             values[f.name] = ()
     return config_from_parameters(cls, values)

@@ -21,6 +21,7 @@ Both settings are per thread on Linux: call the loop ones from the loop thread i
   the garbage collector's generations (``gc.freeze``): a full collection then does not walk them
   (several ms in a loop thread otherwise).
 """
+
 from __future__ import annotations
 
 import ctypes
@@ -30,9 +31,18 @@ import struct
 import sys
 from typing import Any, NamedTuple
 
-__all__ = ["PR_SET_TIMERSLACK", "LOOP_TIMER_SLACK_NS", "GIL_SWITCH_INTERVAL_S", "set_thread_timer_slack", "set_thread_realtime_priority",
-           "set_process_realtime_priority", "request_cpu_wakeup_latency", "LoopScheduling", "prepare_loop_thread",
-           "prepare_process"]
+__all__ = [
+    "PR_SET_TIMERSLACK",
+    "LOOP_TIMER_SLACK_NS",
+    "GIL_SWITCH_INTERVAL_S",
+    "set_thread_timer_slack",
+    "set_thread_realtime_priority",
+    "set_process_realtime_priority",
+    "request_cpu_wakeup_latency",
+    "LoopScheduling",
+    "prepare_loop_thread",
+    "prepare_process",
+]
 
 #: prctl option of linux/prctl.h; the slack is per thread.
 PR_SET_TIMERSLACK = 29
@@ -48,21 +58,31 @@ def set_thread_timer_slack(slack_ns: int) -> bool:
     """Set the calling thread's timer slack [ns] (Linux); False where that is not possible.
 
     Linux may end a sleep up to the slack late (50 us by default) to batch wake-ups; a cyclic
-    loop wants its deadline."""
+    loop wants its deadline.
+    """
     if not sys.platform.startswith("linux"):
         return False
     try:
         prctl = ctypes.CDLL(None, use_errno=True).prctl
     except (OSError, AttributeError):
         return False
-    return prctl(ctypes.c_int(PR_SET_TIMERSLACK), ctypes.c_ulong(slack_ns), ctypes.c_ulong(0), ctypes.c_ulong(0),
-                 ctypes.c_ulong(0)) == 0
+    return (
+        prctl(
+            ctypes.c_int(PR_SET_TIMERSLACK),
+            ctypes.c_ulong(slack_ns),
+            ctypes.c_ulong(0),
+            ctypes.c_ulong(0),
+            ctypes.c_ulong(0),
+        )
+        == 0
+    )
 
 
 def set_thread_realtime_priority(priority: int) -> str:
     """Run the calling thread SCHED_FIFO at ``priority`` (1-99); '' on success, else why not.
 
-    On Linux ``sched_setscheduler(0, ...)`` applies to the calling thread only."""
+    On Linux ``sched_setscheduler(0, ...)`` applies to the calling thread only.
+    """
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
     except AttributeError:
@@ -75,7 +95,8 @@ def set_thread_realtime_priority(priority: int) -> str:
 def set_process_realtime_priority(priority: int) -> str:
     """Run every thread of this process SCHED_FIFO at ``priority`` (1-99); '' on success, else why not.
 
-    Threads created afterwards inherit it from their creator (Linux, default thread attributes)."""
+    Threads created afterwards inherit it from their creator (Linux, default thread attributes).
+    """
     try:
         thread_ids = [int(name) for name in os.listdir("/proc/self/task")]
     except (FileNotFoundError, AttributeError):
@@ -94,7 +115,8 @@ def set_process_realtime_priority(priority: int) -> str:
 
 def request_cpu_wakeup_latency(latency_us: int = 0, device: str = CPU_DMA_LATENCY_DEVICE) -> str:
     """Ask Linux to keep every CPU able to wake within ``latency_us`` for the rest of this process's
-    life (PM QoS); '' on success, else why not. The request is released when the process exits."""
+    life (PM QoS); '' on success, else why not. The request is released when the process exits.
+    """
     try:
         descriptor = os.open(device, os.O_WRONLY)
     except OSError as err:
@@ -111,24 +133,33 @@ def request_cpu_wakeup_latency(latency_us: int = 0, device: str = CPU_DMA_LATENC
 class LoopScheduling(NamedTuple):
     """How a loop thread runs, for its diagnostics."""
 
-    scheduling: str  # "SCHED_OTHER", "SCHED_FIFO <p>" or "SCHED_OTHER (SCHED_FIFO <p> refused: <why>)"
+    scheduling: (
+        str  # "SCHED_OTHER", "SCHED_FIFO <p>" or "SCHED_OTHER (SCHED_FIFO <p> refused: <why>)"
+    )
     timer_slack: str  # "1 ns", or "default" where it could not be set
 
 
 def prepare_loop_thread(realtime_priority: int, logger: Any) -> LoopScheduling:
     """Timer slack 1 ns and, if ``realtime_priority`` > 0, SCHED_FIFO for the calling thread; a
-    refusal is logged as a warning (the loop runs on)."""
+    refusal is logged as a warning (the loop runs on).
+    """
     if set_thread_timer_slack(LOOP_TIMER_SLACK_NS):
         timer_slack = f"{LOOP_TIMER_SLACK_NS} ns"
     else:
         timer_slack = "default"
-        logger.info("cannot set the timer slack of the loop thread: sleeps may end up to 50 us late")
+        logger.info(
+            "cannot set the timer slack of the loop thread: sleeps may end up to 50 us late"
+        )
     if not realtime_priority:
         return LoopScheduling("SCHED_OTHER", timer_slack)
     refused = set_thread_realtime_priority(realtime_priority)
     if refused:
-        logger.warning(f"realtime_priority {realtime_priority}: {refused}; the loop runs with normal scheduling")
-        return LoopScheduling(f"SCHED_OTHER (SCHED_FIFO {realtime_priority} refused: {refused})", timer_slack)
+        logger.warning(
+            f"realtime_priority {realtime_priority}: {refused}; the loop runs with normal scheduling"
+        )
+        return LoopScheduling(
+            f"SCHED_OTHER (SCHED_FIFO {realtime_priority} refused: {refused})", timer_slack
+        )
     return LoopScheduling(f"SCHED_FIFO {realtime_priority}", timer_slack)
 
 
@@ -152,11 +183,15 @@ def prepare_process(realtime_priority: int, logger: Any) -> str:
         return "SCHED_OTHER"
     refused = set_process_realtime_priority(realtime_priority)
     if refused:
-        logger.warning(f"realtime_priority {realtime_priority}: {refused}; the process runs with normal scheduling")
+        logger.warning(
+            f"realtime_priority {realtime_priority}: {refused}; the process runs with normal scheduling"
+        )
         return f"SCHED_OTHER (SCHED_FIFO {realtime_priority} refused: {refused})"
     refused = request_cpu_wakeup_latency(0)
     if refused:
-        logger.warning(f"realtime_priority {realtime_priority}: no CPU wake-up latency request ({refused}): "
-                       "wake-ups may take 0.1-0.2 ms")
+        logger.warning(
+            f"realtime_priority {realtime_priority}: no CPU wake-up latency request ({refused}): "
+            "wake-ups may take 0.1-0.2 ms"
+        )
         return f"SCHED_FIFO {realtime_priority} (no CPU latency request: {refused})"
     return f"SCHED_FIFO {realtime_priority}, CPU wake-up latency 0 us"

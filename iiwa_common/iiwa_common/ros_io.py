@@ -29,6 +29,7 @@ the bytes; a cyclic loop writes the new values and the stamp and publishes ``to_
 The other way, :class:`JointStateCdrReader` reads joint positions straight from the bytes a
 ``raw=True`` subscription takes (a third of the cost of taking a JointState message).
 """
+
 from __future__ import annotations
 
 import array
@@ -47,36 +48,82 @@ from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message, serialize_message
 from rclpy.subscription import Subscription
-from rosidl_parser.definition import (AbstractNestedType, AbstractString, AbstractWString, Array, BasicType,
-                                      NamespacedType)
+from rosidl_parser.definition import (
+    AbstractNestedType,
+    AbstractString,
+    AbstractWString,
+    Array,
+    BasicType,
+    NamespacedType,
+)
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from .kinematics import matrix_to_quaternion, quaternion_to_matrix
 
 __all__ = [
-    "REALTIME_QOS", "RELIABLE_REALTIME_QOS", "RECORDER_QOS", "DIAGNOSTICS_QOS", "realtime_qos",
-    "ns_to_stamp", "stamp_to_ns", "quaternion_to_matrix", "matrix_to_quaternion",
-    "pose_to_arrays", "pose_to_matrix", "matrix_to_pose", "pose_stamped", "point_to_array",
-    "joint_state", "joint_positions", "float64_multi_array", "diagnostic_array",
-    "DirectTakeCallbackGroup", "take_newest", "take_all", "SubscriptionWaiter", "stamp_ns_of_cdr", "pose_stamped_of_cdr",
-    "CdrField", "CdrTemplate", "cdr_layout", "joint_state_template", "JointStateCdrReader",
+    "REALTIME_QOS",
+    "RELIABLE_REALTIME_QOS",
+    "RECORDER_QOS",
+    "DIAGNOSTICS_QOS",
+    "realtime_qos",
+    "ns_to_stamp",
+    "stamp_to_ns",
+    "quaternion_to_matrix",
+    "matrix_to_quaternion",
+    "pose_to_arrays",
+    "pose_to_matrix",
+    "matrix_to_pose",
+    "pose_stamped",
+    "point_to_array",
+    "joint_state",
+    "joint_positions",
+    "float64_multi_array",
+    "diagnostic_array",
+    "DirectTakeCallbackGroup",
+    "take_newest",
+    "take_all",
+    "SubscriptionWaiter",
+    "stamp_ns_of_cdr",
+    "pose_stamped_of_cdr",
+    "CdrField",
+    "CdrTemplate",
+    "cdr_layout",
+    "joint_state_template",
+    "JointStateCdrReader",
 ]
 
 # ------------------------------------------------------------------------------------------ QoS
 #: Real-time streams (targets, commands, joint states): a stale sample is worthless.
-REALTIME_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.BEST_EFFORT,
-                          durability=DurabilityPolicy.VOLATILE)
+REALTIME_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1,
+    reliability=ReliabilityPolicy.BEST_EFFORT,
+    durability=DurabilityPolicy.VOLATILE,
+)
 #: The same stream where every sample counts (e.g. a reliable driver link).
-RELIABLE_REALTIME_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
-                                   reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+RELIABLE_REALTIME_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
 #: Recorder: reliable with a deep queue, taken in batches; nothing may be dropped.
-RECORDER_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE,
-                          durability=DurabilityPolicy.VOLATILE)
+RECORDER_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1000,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
 #: Diagnostics at 1-10 Hz.
-DIAGNOSTICS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE)
+DIAGNOSTICS_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE
+)
 
-_RELIABILITY = {"best_effort": ReliabilityPolicy.BEST_EFFORT, "reliable": ReliabilityPolicy.RELIABLE}
+_RELIABILITY = {
+    "best_effort": ReliabilityPolicy.BEST_EFFORT,
+    "reliable": ReliabilityPolicy.RELIABLE,
+}
 
 
 def realtime_qos(reliability: str = "best_effort", depth: int = 1) -> QoSProfile:
@@ -85,8 +132,12 @@ def realtime_qos(reliability: str = "best_effort", depth: int = 1) -> QoSProfile
         raise ValueError(f"{reliability=} must be one of {sorted(_RELIABILITY)}")
     if depth < 1:
         raise ValueError(f"{depth=} must be >= 1")
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=_RELIABILITY[reliability],
-                      durability=DurabilityPolicy.VOLATILE)
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=depth,
+        reliability=_RELIABILITY[reliability],
+        durability=DurabilityPolicy.VOLATILE,
+    )
 
 
 # ------------------------------------------------------------------------------------------ time
@@ -125,7 +176,11 @@ def matrix_to_pose(T: NDArray[np.float64]) -> Pose:
     pose = Pose()
     pose.position.x, pose.position.y, pose.position.z = (float(v) for v in T[:3, 3])
     pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w = (
-        float(x), float(y), float(z), float(w))
+        float(x),
+        float(y),
+        float(z),
+        float(w),
+    )
     return pose
 
 
@@ -144,8 +199,9 @@ def point_to_array(point: Point) -> NDArray[np.float64]:
 
 
 # ------------------------------------------------------------------------------------------ joints
-def joint_state(names: Sequence[str], positions: NDArray[np.float64], stamp_ns: int,
-                frame_id: str = "") -> JointState:
+def joint_state(
+    names: Sequence[str], positions: NDArray[np.float64], stamp_ns: int, frame_id: str = ""
+) -> JointState:
     """JointState with ``names`` and ``positions`` [rad] (no velocities or efforts)."""
     msg = JointState()
     msg.header.stamp = ns_to_stamp(stamp_ns)
@@ -186,16 +242,25 @@ def float64_multi_array(values: NDArray[np.float64]) -> Float64MultiArray:
 
 
 # ------------------------------------------------------------------------------------------ diagnostics
-_LEVELS = {"OK": DiagnosticStatus.OK, "WARN": DiagnosticStatus.WARN, "ERROR": DiagnosticStatus.ERROR,
-           "STALE": DiagnosticStatus.STALE}
+_LEVELS = {
+    "OK": DiagnosticStatus.OK,
+    "WARN": DiagnosticStatus.WARN,
+    "ERROR": DiagnosticStatus.ERROR,
+    "STALE": DiagnosticStatus.STALE,
+}
 
 
-def diagnostic_array(stamp_ns: int, name: str, hardware_id: str, level: str, message: str,
-                     values: Mapping[str, Any]) -> DiagnosticArray:
+def diagnostic_array(
+    stamp_ns: int, name: str, hardware_id: str, level: str, message: str, values: Mapping[str, Any]
+) -> DiagnosticArray:
     """DiagnosticArray with one status; ``level`` 'OK', 'WARN', 'ERROR' or 'STALE'; values as strings."""
-    status = DiagnosticStatus(level=_LEVELS[level], name=name, message=message, hardware_id=hardware_id)
-    status.values = [KeyValue(key=str(key), value=f"{value:.6g}" if isinstance(value, float) else str(value))
-                     for key, value in values.items()]
+    status = DiagnosticStatus(
+        level=_LEVELS[level], name=name, message=message, hardware_id=hardware_id
+    )
+    status.values = [
+        KeyValue(key=str(key), value=f"{value:.6g}" if isinstance(value, float) else str(value))
+        for key, value in values.items()
+    ]
     msg = DiagnosticArray(status=[status])
     msg.header.stamp = ns_to_stamp(stamp_ns)
     return msg
@@ -220,7 +285,9 @@ class DirectTakeCallbackGroup(CallbackGroup):
         pass
 
 
-def take_all(sub: Subscription, max_messages: int | None = None) -> list[tuple[Any, dict[str, Any]]]:
+def take_all(
+    sub: Subscription, max_messages: int | None = None
+) -> list[tuple[Any, dict[str, Any]]]:
     """Take every queued message of ``sub`` without an executor: ``[(msg, info), ...]``, oldest first.
 
     ``max_messages`` bounds one call under a flood. Raises ``rclpy.exceptions.InvalidHandle`` if the
@@ -262,7 +329,9 @@ class SubscriptionWaiter:
         """Return when a subscription has data or after ``timeout_s`` [s]."""
         wait_set = self._wait_set
         wait_set.clear_entities()
-        with ExitStack() as held:  # held across the wait: no subscription can be destroyed under it
+        with (
+            ExitStack() as held
+        ):  # held across the wait: no subscription can be destroyed under it
             for sub in self._subs:
                 held.enter_context(sub.handle)
                 wait_set.add_subscription(sub.handle)
@@ -275,12 +344,23 @@ class SubscriptionWaiter:
 CDR_HEADER = b"\x00\x01\x00\x00"
 _CDR_ORIGIN = len(CDR_HEADER)
 #: numpy dtypes (little endian) of the IDL basic types; plain CDR aligns each to its size.
-_CDR_DTYPES = {name: np.dtype(code) for names, code in (
-    (("boolean",), "?"), (("octet", "char", "uint8"), "u1"), (("int8",), "i1"),
-    (("int16", "short"), "<i2"), (("uint16", "unsigned short"), "<u2"),
-    (("int32", "long"), "<i4"), (("uint32", "unsigned long"), "<u4"),
-    (("int64", "long long"), "<i8"), (("uint64", "unsigned long long"), "<u8"),
-    (("float",), "<f4"), (("double",), "<f8")) for name in names}
+_CDR_DTYPES = {
+    name: np.dtype(code)
+    for names, code in (
+        (("boolean",), "?"),
+        (("octet", "char", "uint8"), "u1"),
+        (("int8",), "i1"),
+        (("int16", "short"), "<i2"),
+        (("uint16", "unsigned short"), "<u2"),
+        (("int32", "long"), "<i4"),
+        (("uint32", "unsigned long"), "<u4"),
+        (("int64", "long long"), "<i8"),
+        (("uint64", "unsigned long long"), "<u8"),
+        (("float",), "<f4"),
+        (("double",), "<f8"),
+    )
+    for name in names
+}
 _CDR_LENGTH = np.dtype("<u4")  # sequence and string lengths
 #: rosidl gives a message without fields this uint8 member (it is serialized).
 _EMPTY_STRUCTURE_MEMBER = "structure_needs_at_least_one_member"
@@ -344,7 +424,9 @@ class _CdrLayoutBuilder:
             self.string(path, value)
         elif isinstance(slot_type, NamespacedType):
             self.message(value, path + ".")
-        elif isinstance(slot_type, AbstractNestedType):  # fixed array, bounded or unbounded sequence
+        elif isinstance(
+            slot_type, AbstractNestedType
+        ):  # fixed array, bounded or unbounded sequence
             if not isinstance(slot_type, Array):
                 self.length(path, len(value))
             element = slot_type.value_type
@@ -393,13 +475,17 @@ class CdrTemplate:
         size, self._fields, padding = cdr_layout(msg)
         serialized = serialize_message(msg)
         if serialized[:_CDR_ORIGIN] != CDR_HEADER or len(serialized) < size:
-            raise ValueError(f"{type(msg).__name__}: serialized as {len(serialized)} bytes with header "
-                             f"{serialized[:_CDR_ORIGIN]!r}, expected at least {size} bytes of little-endian CDR")
+            raise ValueError(
+                f"{type(msg).__name__}: serialized as {len(serialized)} bytes with header "
+                f"{serialized[:_CDR_ORIGIN]!r}, expected at least {size} bytes of little-endian CDR"
+            )
         self._buffer = bytearray(serialized[:size])
         for start, stop in padding:
             self._buffer[start:stop] = bytes(stop - start)
         if deserialize_message(bytes(self._buffer), type(msg)) != msg:
-            raise ValueError(f"{type(msg).__name__}: the computed CDR layout does not reproduce the message")
+            raise ValueError(
+                f"{type(msg).__name__}: the computed CDR layout does not reproduce the message"
+            )
         self.msg_type = type(msg)
         stamp = self._fields.get("header.stamp.sec")
         self._stamp_offset = None if stamp is None else stamp.offset
@@ -429,17 +515,25 @@ class CdrTemplate:
         if path in self._fields:
             parts = [self._fields[path]]
         else:
-            parts = [f for name, f in self._fields.items() if name.startswith((path + ".", path + "["))]
+            parts = [
+                f for name, f in self._fields.items() if name.startswith((path + ".", path + "["))
+            ]
             if not parts:
-                raise KeyError(f"{self.msg_type.__name__} has no numeric field {path!r}; fields: {sorted(self._fields)}")
+                raise KeyError(
+                    f"{self.msg_type.__name__} has no numeric field {path!r}; fields: {sorted(self._fields)}"
+                )
         first, dtype = parts[0], parts[0].dtype
         expected = first.offset
         for part in parts:
             if part.dtype != dtype or part.offset != expected:
                 raise ValueError(f"{path!r}: its fields are not one contiguous run of {dtype}")
             expected += part.count * dtype.itemsize
-        return np.frombuffer(self._buffer, dtype=dtype, count=(expected - first.offset) // dtype.itemsize,
-                             offset=first.offset)
+        return np.frombuffer(
+            self._buffer,
+            dtype=dtype,
+            count=(expected - first.offset) // dtype.itemsize,
+            offset=first.offset,
+        )
 
     def set_stamp(self, t_ns: int) -> None:
         """Write ``header.stamp`` (integer ns >= 0)."""
@@ -456,8 +550,11 @@ class CdrTemplate:
         return deserialize_message(bytes(self._buffer), self.msg_type)
 
 
-def joint_state_template(names: Sequence[str], arrays: Sequence[str] = ("position", "velocity", "effort"),
-                         frame_id: str = "") -> CdrTemplate:
+def joint_state_template(
+    names: Sequence[str],
+    arrays: Sequence[str] = ("position", "velocity", "effort"),
+    frame_id: str = "",
+) -> CdrTemplate:
     """CdrTemplate of a JointState with ``names`` and, of ``arrays``, one zero per joint.
 
     Write the values through ``template.view('position')`` etc.; the arrays not named stay empty.
@@ -480,7 +577,9 @@ def stamp_ns_of_cdr(raw: bytes) -> int:
     return sec * 1_000_000_000 + nanosec
 
 
-def pose_stamped_of_cdr(raw: bytes) -> tuple[int, str, tuple[float, float, float], tuple[float, float, float, float]]:
+def pose_stamped_of_cdr(
+    raw: bytes,
+) -> tuple[int, str, tuple[float, float, float], tuple[float, float, float, float]]:
     """``(stamp_ns, frame_id, position xyz, quaternion xyzw)`` of a serialized geometry_msgs/PoseStamped.
 
     Read in place from little-endian CDR (what Fast DDS sends); anything else is deserialized.
@@ -497,7 +596,7 @@ def pose_stamped_of_cdr(raw: bytes) -> tuple[int, str, tuple[float, float, float
         values_at = frame_id_end + (-(frame_id_end - _CDR_ORIGIN) % 8)
         if frame_id_length >= 1 and values_at + 56 <= len(raw) and raw[frame_id_end - 1] == 0:
             try:
-                frame_id = raw[16:frame_id_end - 1].decode("utf-8")
+                frame_id = raw[16 : frame_id_end - 1].decode("utf-8")
             except UnicodeDecodeError:
                 frame_id = None
             if frame_id is not None:
@@ -508,8 +607,12 @@ def pose_stamped_of_cdr(raw: bytes) -> tuple[int, str, tuple[float, float, float
     except Exception as err:  # noqa: BLE001 - rclpy raises various types for bad bytes
         raise ValueError(f"not a serialized PoseStamped: {err}") from err
     position, orientation = msg.pose.position, msg.pose.orientation
-    return (stamp_to_ns(msg.header.stamp), msg.header.frame_id, (position.x, position.y, position.z),
-            (orientation.x, orientation.y, orientation.z, orientation.w))
+    return (
+        stamp_to_ns(msg.header.stamp),
+        msg.header.frame_id,
+        (position.x, position.y, position.z),
+        (orientation.x, orientation.y, orientation.z, orientation.w),
+    )
 
 
 class JointStateCdrReader:
@@ -554,11 +657,18 @@ class JointStateCdrReader:
             names_start = 16 + frame_id_length
             names_start += -(names_start - _CDR_ORIGIN) % 4
             names_end = names_start + self._names_size
-            if all(raw[names_start + offset:names_start + offset + len(run)] == run for offset, run in self._name_runs):
+            if all(
+                raw[names_start + offset : names_start + offset + len(run)] == run
+                for offset, run in self._name_runs
+            ):
                 count_at = names_end + (-(names_end - _CDR_ORIGIN) % 4)
                 values_at = count_at + 4 + (-(count_at + 4 - _CDR_ORIGIN) % 8)
                 n = len(self.names)
-                if (values_at + 8 * n <= len(raw)
-                        and struct.unpack_from("<I", raw, count_at)[0] == n):
-                    return np.frombuffer(raw, dtype="<f8", count=n, offset=values_at).astype(np.float64)
+                if (
+                    values_at + 8 * n <= len(raw)
+                    and struct.unpack_from("<I", raw, count_at)[0] == n
+                ):
+                    return np.frombuffer(raw, dtype="<f8", count=n, offset=values_at).astype(
+                        np.float64
+                    )
         return joint_positions(deserialize_message(raw, JointState), self.names)

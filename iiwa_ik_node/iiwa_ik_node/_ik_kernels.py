@@ -6,6 +6,7 @@ the 3 entries of ``elbow_target - elbow(q)``. Every row is multiplied by the squ
 weight, so that ``phi = 1/2 r^T r = 1/2 e^T W e`` and the Gauss-Newton system is
 ``(J^T J) delta = J^T r`` with ``J = sqrt(W) dT/dq`` (the derivative of the model, not of e).
 """
+
 from __future__ import annotations
 
 import math
@@ -20,8 +21,22 @@ N_ROWS = N_POSE_ROWS + 3
 
 
 @numba.njit(cache=True)
-def evaluate(q, a, cos_alpha, sin_alpha, d, T_target, elbow_target, sqrt_w_position,
-             sqrt_w_orientation, sqrt_w_elbow, frames, residual, jacobian, errors):
+def evaluate(
+    q,
+    a,
+    cos_alpha,
+    sin_alpha,
+    d,
+    T_target,
+    elbow_target,
+    sqrt_w_position,
+    sqrt_w_orientation,
+    sqrt_w_elbow,
+    frames,
+    residual,
+    jacobian,
+    errors,
+):
     """Weighted residual (15,) and model Jacobian (15, 7) at ``q``; returns phi.
 
     ``errors`` receives (position error [m], rotation error [rad], elbow error [m]).
@@ -125,7 +140,7 @@ def _cholesky_solve(A, b, n, out):
 
 @numba.njit(cache=True)
 def damped_step(jacobian, residual, damping, free, delta):
-    """delta = (J^T J + damping I)^-1 J^T r over the free joints (the others get 0); False if not PD."""
+    """Delta = (J^T J + damping I)^-1 J^T r over the free joints (the others get 0); False if not PD."""
     n = N_JOINTS
     A = np.empty((n, n))
     g = np.empty(n)
@@ -163,7 +178,9 @@ def bounded_damped_step(jacobian, residual, damping, q, q_min, q_max, q_new):
             return False
         changed = False
         for i in range(n):
-            if free[i] and ((q[i] >= q_max[i] and delta[i] > 0.0) or (q[i] <= q_min[i] and delta[i] < 0.0)):
+            if free[i] and (
+                (q[i] >= q_max[i] and delta[i] > 0.0) or (q[i] <= q_min[i] and delta[i] < 0.0)
+            ):
                 free[i] = False
                 changed = True
         if not changed:
@@ -189,8 +206,9 @@ MAX_POSITION_M = 1e6  # a target position beyond this is not a pose of this robo
 
 @numba.njit(cache=True)
 def pose_defect(T):
-    """max |R^T R - I| of a 4x4 pose; +inf if an entry is not finite, det(R) < 0, the bottom row
-    is not [0, 0, 0, 1] or a coordinate exceeds MAX_POSITION_M."""
+    """Max |R^T R - I| of a 4x4 pose; +inf if an entry is not finite, det(R) < 0, the bottom row
+    is not [0, 0, 0, 1] or a coordinate exceeds MAX_POSITION_M.
+    """
     for r in range(4):
         for c in range(4):
             if not math.isfinite(T[r, c]):
@@ -206,9 +224,11 @@ def pose_defect(T):
         for j in range(3):
             s = T[0, i] * T[0, j] + T[1, i] * T[1, j] + T[2, i] * T[2, j]
             defect = max(defect, abs(s - (1.0 if i == j else 0.0)))
-    det = (T[0, 0] * (T[1, 1] * T[2, 2] - T[1, 2] * T[2, 1])
-           - T[0, 1] * (T[1, 0] * T[2, 2] - T[1, 2] * T[2, 0])
-           + T[0, 2] * (T[1, 0] * T[2, 1] - T[1, 1] * T[2, 0]))
+    det = (
+        T[0, 0] * (T[1, 1] * T[2, 2] - T[1, 2] * T[2, 1])
+        - T[0, 1] * (T[1, 0] * T[2, 2] - T[1, 2] * T[2, 0])
+        + T[0, 2] * (T[1, 0] * T[2, 1] - T[1, 1] * T[2, 0])
+    )
     return defect if det > 0.0 else math.inf
 
 
@@ -217,24 +237,67 @@ def pose_defect(T):
 # the Python layer (solvers.py) owns restarts, time budgets, the elbow polish and the results.
 # ----------------------------------------------------------------------------------------------
 # settings vector (float64), built once per solver by solvers.IKSolver
-(S_MAX_ITERATIONS, S_POSITION_TOLERANCE, S_ROTATION_TOLERANCE, S_STOP_AT_TOLERANCE, S_HAS_ELBOW,
- S_ELBOW_FTOL, S_STALL_WINDOW, S_STALL_RATIO, S_NR_EPSILON, S_LM_PHI_MAX, S_LM_NU, S_LM_LAMBDA0,
- S_LM_LAMBDA_MAX, S_BFGS_EPSILON, S_BFGS_ALPHA0, S_BFGS_BETA, S_BFGS_C1, S_BFGS_C2, S_BFGS_WOLFE,
- S_BFGS_SCALE_H0, S_BFGS_GAUSS_NEWTON_H0, N_SETTINGS) = range(22)
+(
+    S_MAX_ITERATIONS,
+    S_POSITION_TOLERANCE,
+    S_ROTATION_TOLERANCE,
+    S_STOP_AT_TOLERANCE,
+    S_HAS_ELBOW,
+    S_ELBOW_FTOL,
+    S_STALL_WINDOW,
+    S_STALL_RATIO,
+    S_NR_EPSILON,
+    S_LM_PHI_MAX,
+    S_LM_NU,
+    S_LM_LAMBDA0,
+    S_LM_LAMBDA_MAX,
+    S_BFGS_EPSILON,
+    S_BFGS_ALPHA0,
+    S_BFGS_BETA,
+    S_BFGS_C1,
+    S_BFGS_C2,
+    S_BFGS_WOLFE,
+    S_BFGS_SCALE_H0,
+    S_BFGS_GAUSS_NEWTON_H0,
+    N_SETTINGS,
+) = range(22)
 
 # stop reasons (solvers.Reason lists them in this order)
-R_CONVERGED, R_METHOD_CRITERION, R_MAX_ITERATIONS, R_STALLED, R_LINE_SEARCH_FAILED, R_NON_FINITE = range(6)
+(
+    R_CONVERGED,
+    R_METHOD_CRITERION,
+    R_MAX_ITERATIONS,
+    R_STALLED,
+    R_LINE_SEARCH_FAILED,
+    R_NON_FINITE,
+) = range(6)
 
 GAUSS_NEWTON_REGULARISATION = 1e-6  # mu / trace(J^T W J) for BFGS's H_0: J^T W J has rank 6 of 7
 LM_LAMBDA_MIN = 1e-100  # floor of the LM damping: lambda^2 must not underflow to 0
-ACTIVE_TOLERANCE = 1e-12  # rad: a joint this close to a limit counts as on it (BFGS steps land 1 ulp short)
+ACTIVE_TOLERANCE = (
+    1e-12  # rad: a joint this close to a limit counts as on it (BFGS steps land 1 ulp short)
+)
 NR_BACKTRACKS = 30  # halvings of an NR step that increases phi while an elbow target is traded
 
 
 @numba.njit(cache=True)
 def _evaluate_into(q, model, T_target, elbow_target, sqrt_w, frames, residual, jacobian, errors):
-    return evaluate(q, model[0], model[1], model[2], model[3], T_target, elbow_target, sqrt_w[0], sqrt_w[1],
-                    sqrt_w[2], frames, residual, jacobian, errors)
+    return evaluate(
+        q,
+        model[0],
+        model[1],
+        model[2],
+        model[3],
+        T_target,
+        elbow_target,
+        sqrt_w[0],
+        sqrt_w[1],
+        sqrt_w[2],
+        frames,
+        residual,
+        jacobian,
+        errors,
+    )
 
 
 @numba.njit(cache=True)
@@ -264,8 +327,12 @@ def _early_stop(iteration, phi, errors, phi_history, settings):
 @numba.njit(cache=True)
 def _within_tolerance(errors, settings):
     """Pose within tolerance and allowed to stop on it (not while an elbow trade-off runs)."""
-    return (settings[S_STOP_AT_TOLERANCE] != 0.0 and settings[S_HAS_ELBOW] == 0.0
-            and errors[0] < settings[S_POSITION_TOLERANCE] and errors[1] < settings[S_ROTATION_TOLERANCE])
+    return (
+        settings[S_STOP_AT_TOLERANCE] != 0.0
+        and settings[S_HAS_ELBOW] == 0.0
+        and errors[0] < settings[S_POSITION_TOLERANCE]
+        and errors[1] < settings[S_ROTATION_TOLERANCE]
+    )
 
 
 @numba.njit(cache=True)
@@ -317,7 +384,9 @@ def lm_search(q0, model, T_target, elbow_target, sqrt_w, settings, q_out, errors
         candidate = max(lam / nu, LM_LAMBDA_MIN)  # then lam, lam nu, lam nu^2, ...
         while candidate <= lam_max:
             if bounded_damped_step(J, r, candidate * candidate, q, q_min, q_max, q_trial):
-                phi_t = _evaluate_into(q_trial, model, T_target, elbow_target, sqrt_w, frames, r_t, J_t, err_t)
+                phi_t = _evaluate_into(
+                    q_trial, model, T_target, elbow_target, sqrt_w, frames, r_t, J_t, err_t
+                )
                 if phi_t <= phi:
                     accepted = True
                     lam = candidate
@@ -328,8 +397,20 @@ def lm_search(q0, model, T_target, elbow_target, sqrt_w, settings, q_out, errors
         if not accepted or (phi_t == phi and settings[S_HAS_ELBOW] == 0.0):
             iterations, reason = iteration, R_STALLED
             break
-        stop = _accept_step(phi, phi_t, phi_t <= settings[S_LM_PHI_MAX],  # eq. 3.10
-                            settings, q, r, J, err, q_trial, r_t, J_t, err_t)
+        stop = _accept_step(
+            phi,
+            phi_t,
+            phi_t <= settings[S_LM_PHI_MAX],  # eq. 3.10
+            settings,
+            q,
+            r,
+            J,
+            err,
+            q_trial,
+            r_t,
+            J_t,
+            err_t,
+        )
         phi = phi_t
         if stop >= 0:
             iterations, reason = iteration + 1, stop
@@ -374,7 +455,9 @@ def nr_search(q0, model, T_target, elbow_target, sqrt_w, settings, q_out, errors
             delta[:] = np.linalg.lstsq(J_free, r, rcond=1e-12)[0]  # zero columns get 0
             changed = False
             for i in range(N_JOINTS):
-                if free[i] and ((q[i] >= q_max[i] and delta[i] > 0.0) or (q[i] <= q_min[i] and delta[i] < 0.0)):
+                if free[i] and (
+                    (q[i] >= q_max[i] and delta[i] > 0.0) or (q[i] <= q_min[i] and delta[i] < 0.0)
+                ):
                     free[i] = False
                     changed = True
             if not changed:
@@ -384,7 +467,9 @@ def nr_search(q0, model, T_target, elbow_target, sqrt_w, settings, q_out, errors
             for i in range(N_JOINTS):
                 x[i] = q[i] + step * delta[i]
             _clip_into(x, q_min, q_max, q_trial)
-            phi_t = _evaluate_into(q_trial, model, T_target, elbow_target, sqrt_w, frames, r_t, J_t, err_t)
+            phi_t = _evaluate_into(
+                q_trial, model, T_target, elbow_target, sqrt_w, frames, r_t, J_t, err_t
+            )
             # the pose alone has a solution, so full steps; a traded elbow makes the system
             # inconsistent, where a full step can overshoot: halve it until phi decreases
             if settings[S_HAS_ELBOW] == 0.0 or phi_t <= phi:
@@ -397,8 +482,20 @@ def nr_search(q0, model, T_target, elbow_target, sqrt_w, settings, q_out, errors
             w = sqrt_w[0] if row % 4 == 3 else sqrt_w[1]
             change += ((r[row] - r_t[row]) / w) ** 2
             scale += (T_target[row // 4, row % 4] - r[row] / w) ** 2
-        stop = _accept_step(phi, phi_t, math.sqrt(change) <= settings[S_NR_EPSILON] * math.sqrt(scale),
-                            settings, q, r, J, err, q_trial, r_t, J_t, err_t)
+        stop = _accept_step(
+            phi,
+            phi_t,
+            math.sqrt(change) <= settings[S_NR_EPSILON] * math.sqrt(scale),
+            settings,
+            q,
+            r,
+            J,
+            err,
+            q_trial,
+            r_t,
+            J_t,
+            err_t,
+        )
         phi = phi_t
         if stop >= 0:
             iterations, reason = iteration + 1, stop
@@ -411,7 +508,9 @@ def nr_search(q0, model, T_target, elbow_target, sqrt_w, settings, q_out, errors
 
 
 @numba.njit(cache=True)
-def _bfgs_trial(q, p, alpha, model, T_target, elbow_target, sqrt_w, frames, q_t, r_t, J_t, err_t, g_t, last):
+def _bfgs_trial(
+    q, p, alpha, model, T_target, elbow_target, sqrt_w, frames, q_t, r_t, J_t, err_t, g_t, last
+):
     """Evaluate phi and its gradient at clip(q + alpha p) into the trial buffers."""
     for i in range(N_JOINTS):
         x = q[i] + alpha * p[i]
@@ -432,12 +531,44 @@ def _dot(x, y):
 
 
 @numba.njit(cache=True)
-def _armijo(q, p, phi0, slope, alpha_max, settings, model, T_target, elbow_target, sqrt_w, frames,
-            q_t, r_t, J_t, err_t, g_t, last):
+def _armijo(
+    q,
+    p,
+    phi0,
+    slope,
+    alpha_max,
+    settings,
+    model,
+    T_target,
+    elbow_target,
+    sqrt_w,
+    frames,
+    q_t,
+    r_t,
+    J_t,
+    err_t,
+    g_t,
+    last,
+):
     """Backtracking alpha <- beta alpha until eq. 3.19 holds; the accepted alpha, or -1."""
     alpha = min(settings[S_BFGS_ALPHA0], alpha_max)
     while alpha > 1e-16:
-        phi = _bfgs_trial(q, p, alpha, model, T_target, elbow_target, sqrt_w, frames, q_t, r_t, J_t, err_t, g_t, last)
+        phi = _bfgs_trial(
+            q,
+            p,
+            alpha,
+            model,
+            T_target,
+            elbow_target,
+            sqrt_w,
+            frames,
+            q_t,
+            r_t,
+            J_t,
+            err_t,
+            g_t,
+            last,
+        )
         if phi <= phi0 + settings[S_BFGS_C1] * alpha * slope:
             return alpha
         alpha *= settings[S_BFGS_BETA]
@@ -445,8 +576,25 @@ def _armijo(q, p, phi0, slope, alpha_max, settings, model, T_target, elbow_targe
 
 
 @numba.njit(cache=True)
-def _wolfe(q, p, phi0, slope, alpha_max, settings, model, T_target, elbow_target, sqrt_w, frames,
-           q_t, r_t, J_t, err_t, g_t, last):
+def _wolfe(
+    q,
+    p,
+    phi0,
+    slope,
+    alpha_max,
+    settings,
+    model,
+    T_target,
+    elbow_target,
+    sqrt_w,
+    frames,
+    q_t,
+    r_t,
+    J_t,
+    err_t,
+    g_t,
+    last,
+):
     """Strong Wolfe conditions, eq. 3.19-3.20 (Nocedal and Wright alg. 3.5 and 3.6), alpha <= alpha_max."""
     c1, c2 = settings[S_BFGS_C1], settings[S_BFGS_C2]
     a_prev, phi_prev, dphi_prev = 0.0, phi0, slope
@@ -454,7 +602,22 @@ def _wolfe(q, p, phi0, slope, alpha_max, settings, model, T_target, elbow_target
     a_lo = a_hi = phi_lo = phi_hi = dphi_lo = 0.0
     bracketed = False
     for i in range(20):
-        phi = _bfgs_trial(q, p, alpha, model, T_target, elbow_target, sqrt_w, frames, q_t, r_t, J_t, err_t, g_t, last)
+        phi = _bfgs_trial(
+            q,
+            p,
+            alpha,
+            model,
+            T_target,
+            elbow_target,
+            sqrt_w,
+            frames,
+            q_t,
+            r_t,
+            J_t,
+            err_t,
+            g_t,
+            last,
+        )
         dphi = _dot(g_t, p)
         if phi > phi0 + c1 * alpha * slope or (i > 0 and phi >= phi_prev):
             a_lo, phi_lo, dphi_lo, a_hi, phi_hi = a_prev, phi_prev, dphi_prev, alpha, phi
@@ -475,11 +638,28 @@ def _wolfe(q, p, phi0, slope, alpha_max, settings, model, T_target, elbow_target
     for _ in range(30):  # zoom
         width = a_hi - a_lo
         curvature = 2.0 * (phi_hi - phi_lo - dphi_lo * width)
-        alpha = a_lo - dphi_lo * width * width / curvature if curvature > 0.0 else a_lo + 0.5 * width
+        alpha = (
+            a_lo - dphi_lo * width * width / curvature if curvature > 0.0 else a_lo + 0.5 * width
+        )
         lo, hi = min(a_lo, a_hi), max(a_lo, a_hi)
         if not (lo + 0.1 * (hi - lo) <= alpha <= hi - 0.1 * (hi - lo)):
             alpha = 0.5 * (a_lo + a_hi)
-        phi = _bfgs_trial(q, p, alpha, model, T_target, elbow_target, sqrt_w, frames, q_t, r_t, J_t, err_t, g_t, last)
+        phi = _bfgs_trial(
+            q,
+            p,
+            alpha,
+            model,
+            T_target,
+            elbow_target,
+            sqrt_w,
+            frames,
+            q_t,
+            r_t,
+            J_t,
+            err_t,
+            g_t,
+            last,
+        )
         dphi = _dot(g_t, p)
         if phi > phi0 + c1 * alpha * slope or phi >= phi_lo:
             a_hi, phi_hi = alpha, phi
@@ -497,7 +677,8 @@ def _wolfe(q, p, phi0, slope, alpha_max, settings, model, T_target, elbow_target
 @numba.njit(cache=True)
 def _reset_inverse_hessian(H, J, held, gauss_newton, scale):
     """H_0: the scaled identity (thesis) or (J_f^T J_f + mu I)^-1 on the free joints; held joints
-    get an identity block, decoupled from the free ones."""
+    get an identity block, decoupled from the free ones.
+    """
     for i in range(N_JOINTS):
         for j in range(N_JOINTS):
             H[i, j] = (scale if not gauss_newton else 1.0) if i == j else 0.0
@@ -543,7 +724,12 @@ def bfgs_search(q0, model, T_target, elbow_target, sqrt_w, settings, q_out, erro
     q, q_t = np.empty(N_JOINTS), np.empty(N_JOINTS)
     _clip_into(q0, q_min, q_max, q)  # the seed, clamped into the limits
     r, J, err, g = np.empty(N_ROWS), np.empty((N_ROWS, N_JOINTS)), np.empty(3), np.empty(N_JOINTS)
-    r_t, J_t, err_t, g_t = np.empty(N_ROWS), np.empty((N_ROWS, N_JOINTS)), np.empty(3), np.empty(N_JOINTS)
+    r_t, J_t, err_t, g_t = (
+        np.empty(N_ROWS),
+        np.empty((N_ROWS, N_JOINTS)),
+        np.empty(3),
+        np.empty(N_JOINTS),
+    )
     H, p, y = np.empty((N_JOINTS, N_JOINTS)), np.empty(N_JOINTS), np.empty(N_JOINTS)
     held, held_new = np.zeros(N_JOINTS, dtype=np.bool_), np.zeros(N_JOINTS, dtype=np.bool_)
     at_upper, at_lower = np.zeros(N_JOINTS, dtype=np.bool_), np.zeros(N_JOINTS, dtype=np.bool_)
@@ -594,13 +780,18 @@ def bfgs_search(q0, model, T_target, elbow_target, sqrt_w, settings, q_out, erro
             slope = _dot(g, p)
             if slope < 0.0:
                 break
-        if not slope < 0.0:  # no descent direction: a KKT point (eq. 3.12 on the free joints) or a failure
+        if (
+            not slope < 0.0
+        ):  # no descent direction: a KKT point (eq. 3.12 on the free joints) or a failure
             projected_gradient_sq = 0.0
             for i in range(N_JOINTS):
                 if not held[i]:
                     projected_gradient_sq += g[i] * g[i]
             reached = math.sqrt(projected_gradient_sq) <= settings[S_BFGS_EPSILON]
-            iterations, reason = iteration, (R_METHOD_CRITERION if reached else R_LINE_SEARCH_FAILED)
+            iterations, reason = (
+                iteration,
+                (R_METHOD_CRITERION if reached else R_LINE_SEARCH_FAILED),
+            )
             break
         alpha_max = math.inf
         for i in range(N_JOINTS):
@@ -609,16 +800,65 @@ def bfgs_search(q0, model, T_target, elbow_target, sqrt_w, settings, q_out, erro
             elif p[i] < 0.0:
                 alpha_max = min(alpha_max, (q_min[i] - q[i]) / p[i])
         if wolfe:
-            alpha = _wolfe(q, p, phi, slope, alpha_max, settings, model, T_target, elbow_target, sqrt_w, frames,
-                           q_t, r_t, J_t, err_t, g_t, last)
+            alpha = _wolfe(
+                q,
+                p,
+                phi,
+                slope,
+                alpha_max,
+                settings,
+                model,
+                T_target,
+                elbow_target,
+                sqrt_w,
+                frames,
+                q_t,
+                r_t,
+                J_t,
+                err_t,
+                g_t,
+                last,
+            )
         else:
-            alpha = _armijo(q, p, phi, slope, alpha_max, settings, model, T_target, elbow_target, sqrt_w, frames,
-                            q_t, r_t, J_t, err_t, g_t, last)
+            alpha = _armijo(
+                q,
+                p,
+                phi,
+                slope,
+                alpha_max,
+                settings,
+                model,
+                T_target,
+                elbow_target,
+                sqrt_w,
+                frames,
+                q_t,
+                r_t,
+                J_t,
+                err_t,
+                g_t,
+                last,
+            )
         if alpha <= 0.0:
             iterations, reason = iteration, R_LINE_SEARCH_FAILED
             break
         if last[0] != alpha:
-            _bfgs_trial(q, p, alpha, model, T_target, elbow_target, sqrt_w, frames, q_t, r_t, J_t, err_t, g_t, last)
+            _bfgs_trial(
+                q,
+                p,
+                alpha,
+                model,
+                T_target,
+                elbow_target,
+                sqrt_w,
+                frames,
+                q_t,
+                r_t,
+                J_t,
+                err_t,
+                g_t,
+                last,
+            )
         phi_t = last[1]
         # inverse-Hessian update, eq. 3.15-3.18, on the free joints
         ys = 0.0
@@ -646,8 +886,20 @@ def bfgs_search(q0, model, T_target, elbow_target, sqrt_w, settings, q_out, erro
             g[i] = g_t[i]
             if not held[i]:
                 free_gradient_sq += g[i] * g[i]
-        stop = _accept_step(phi, phi_t, math.sqrt(free_gradient_sq) <= settings[S_BFGS_EPSILON],  # eq. 3.12
-                            settings, q, r, J, err, q_t, r_t, J_t, err_t)
+        stop = _accept_step(
+            phi,
+            phi_t,
+            math.sqrt(free_gradient_sq) <= settings[S_BFGS_EPSILON],  # eq. 3.12
+            settings,
+            q,
+            r,
+            J,
+            err,
+            q_t,
+            r_t,
+            J_t,
+            err_t,
+        )
         phi = phi_t
         if stop >= 0:
             iterations, reason = iteration + 1, stop

@@ -20,6 +20,7 @@ Safety invariants of every :class:`Command` (tested as properties over random in
   (``Command.reseeded``) or for the first command. A limited step is the full step scaled down
   by its most limited joint, so the arm keeps its direction in joint space.
 """
+
 from __future__ import annotations
 
 import enum
@@ -33,8 +34,15 @@ from typing import Any, Callable, Mapping
 import numpy as np
 from numpy.typing import NDArray
 
+from iiwa_common.kinematics import (
+    BASE_FRAME,
+    N_JOINTS,
+    RobotModel,
+    iiwa14_model,
+    quaternion_to_matrix,
+)
+
 from . import solvers
-from iiwa_common.kinematics import BASE_FRAME, N_JOINTS, RobotModel, iiwa14_model, quaternion_to_matrix
 
 METHODS = ("lm", "nr", "bfgs")
 # Targets further than this from the base are no poses of this robot's world (its reach is 1.3 m).
@@ -59,46 +67,79 @@ class IKConfig:
 
     method: str = _param("lm", "IK solver: lm (Levenberg-Marquardt), nr (Newton-Raphson) or bfgs.")
     position_tolerance_m: float = _param(1e-6, "Solver convergence tolerance on position [m].")
-    rotation_tolerance_rad: float = _param(1e-6, "Solver convergence tolerance on orientation [rad].")
+    rotation_tolerance_rad: float = _param(
+        1e-6, "Solver convergence tolerance on orientation [rad]."
+    )
     max_iterations: int = _param(50, "Solver iteration budget per target.")
     weight_position: float = _param(1.0, "Cost weight of the position error.")
     weight_orientation: float = _param(1.0, "Cost weight of the orientation error.")
-    weight_elbow: float = _param(0.1, "Cost weight of the elbow error (used only with a fresh elbow target).")
+    weight_elbow: float = _param(
+        0.1, "Cost weight of the elbow error (used only with a fresh elbow target)."
+    )
     tool_length_m: float = _param(0.0, "Tool length L_EE along the flange z axis [m].")
     joint_limit_margin_rad: float = _param(
-        0.05, "Commands stay this far inside every joint limit [rad] (read-only: a change could not be met "
+        0.05,
+        "Commands stay this far inside every joint limit [rad] (read-only: a change could not be met "
         "without a jump).",
-        read_only=True)
+        read_only=True,
+    )
     velocity_limit_scale: float = _param(
-        0.5, "Fraction (0, 1] of the joint velocity limits that commands may use.")
+        0.5, "Fraction (0, 1] of the joint velocity limits that commands may use."
+    )
     command_period_s: float = _param(
-        0.001, "Command loop period [s]: longest wait for a target, and the dt cap of the rate limit.")
+        0.001,
+        "Command loop period [s]: longest wait for a target, and the dt cap of the rate limit.",
+    )
     command_trigger: str = _param(
-        "target", "What a command answers: target (each new target, and every command_period_s while the arm "
+        "target",
+        "What a command answers: target (each new target, and every command_period_s while the arm "
         "is on its way) or joint_state (each measured joint state, once, as an FRI client answers each robot "
-        "cycle: at most one command per robot period, never a burst after a stall).", read_only=True)
+        "cycle: at most one command per robot period, never a burst after a stall).",
+        read_only=True,
+    )
     stale_timeout_s: float = _param(
-        0.2, "A target (or elbow target, joint state) older than this is stale: hold the last command [s].")
+        0.2,
+        "A target (or elbow target, joint state) older than this is stale: hold the last command [s].",
+    )
     frame_id: str = _param(BASE_FRAME, "Expected frame_id of targets; others are rejected.")
-    max_future_stamp_s: float = _param(0.1, "Targets stamped further than this in the future are rejected [s].")
+    max_future_stamp_s: float = _param(
+        0.1, "Targets stamped further than this in the future are rejected [s]."
+    )
     measurement_timeout_s: float = _param(
-        0.05, "A joint state older than this (by arrival) is not used to seed or to check divergence [s].")
+        0.05,
+        "A joint state older than this (by arrival) is not used to seed or to check divergence [s].",
+    )
     reseed_confirmations: int = _param(
-        3, "Consecutive fresh joint states that must diverge from the command before a re-seed; until then "
-        "the node holds (publishes nothing).")
+        3,
+        "Consecutive fresh joint states that must diverge from the command before a re-seed; until then "
+        "the node holds (publishes nothing).",
+    )
     reseed_threshold_rad: float = _param(
-        0.05, "Re-seed from the measured joints when any differs from the command by more [rad]: the robot "
-        "did not follow (stopped, or moved by something else).")
+        0.05,
+        "Re-seed from the measured joints when any differs from the command by more [rad]: the robot "
+        "did not follow (stopped, or moved by something else).",
+    )
     qos_depth: int = _param(1, "History depth of the real-time topics.", read_only=True)
-    qos_reliability: str = _param("best_effort", "Reliability of the real-time topics: best_effort or reliable.",
-                                  read_only=True)
+    qos_reliability: str = _param(
+        "best_effort",
+        "Reliability of the real-time topics: best_effort or reliable.",
+        read_only=True,
+    )
     publish_forward_commands: bool = _param(
-        False, "Also publish std_msgs/Float64MultiArray for a ros2_control forward command controller.",
-        read_only=True)
-    diagnostics_rate_hz: float = _param(2.0, "Rate of /iiwa_ik/diagnostics [Hz], 1 to 10.", read_only=True)
-    realtime_priority: int = _param(0, "SCHED_FIFO priority (1-99) of the command loop thread and, when the node "
-                                       "runs as its own process, of all its threads (DDS's too); 0: normal "
-                                       "scheduling (needs CAP_SYS_NICE or an rtprio limit).", read_only=True)
+        False,
+        "Also publish std_msgs/Float64MultiArray for a ros2_control forward command controller.",
+        read_only=True,
+    )
+    diagnostics_rate_hz: float = _param(
+        2.0, "Rate of /iiwa_ik/diagnostics [Hz], 1 to 10.", read_only=True
+    )
+    realtime_priority: int = _param(
+        0,
+        "SCHED_FIFO priority (1-99) of the command loop thread and, when the node "
+        "runs as its own process, of all its threads (DDS's too); 0: normal "
+        "scheduling (needs CAP_SYS_NICE or an rtprio limit).",
+        read_only=True,
+    )
 
     model: RobotModel = field(init=False, repr=False, compare=False)
     weights: solvers.IKWeights = field(init=False, repr=False, compare=False)
@@ -118,44 +159,82 @@ class IKConfig:
         if self.method not in METHODS:
             raise ValueError(f"method={self.method!r} must be one of {METHODS}")
         if self.command_trigger not in COMMAND_TRIGGERS:
-            raise ValueError(f"command_trigger={self.command_trigger!r} must be one of {COMMAND_TRIGGERS}")
+            raise ValueError(
+                f"command_trigger={self.command_trigger!r} must be one of {COMMAND_TRIGGERS}"
+            )
         if self.qos_reliability not in RELIABILITIES:
-            raise ValueError(f"qos_reliability={self.qos_reliability!r} must be one of {RELIABILITIES}")
-        for name in ("position_tolerance_m", "rotation_tolerance_rad", "weight_position", "weight_orientation",
-                     "command_period_s", "stale_timeout_s", "reseed_threshold_rad", "measurement_timeout_s"):
+            raise ValueError(
+                f"qos_reliability={self.qos_reliability!r} must be one of {RELIABILITIES}"
+            )
+        for name in (
+            "position_tolerance_m",
+            "rotation_tolerance_rad",
+            "weight_position",
+            "weight_orientation",
+            "command_period_s",
+            "stale_timeout_s",
+            "reseed_threshold_rad",
+            "measurement_timeout_s",
+        ):
             positive(name)
         for name in ("weight_elbow", "tool_length_m", "max_future_stamp_s"):
             non_negative(name)
-        if not (isinstance(self.reseed_confirmations, int) and 1 <= self.reseed_confirmations <= 1000):
-            raise ValueError(f"reseed_confirmations={self.reseed_confirmations!r} must be an integer in [1, 1000]")
+        if not (
+            isinstance(self.reseed_confirmations, int) and 1 <= self.reseed_confirmations <= 1000
+        ):
+            raise ValueError(
+                f"reseed_confirmations={self.reseed_confirmations!r} must be an integer in [1, 1000]"
+            )
         if not (isinstance(self.max_iterations, int) and self.max_iterations >= 1):
             raise ValueError(f"max_iterations={self.max_iterations!r} must be an integer >= 1")
         if not (isinstance(self.qos_depth, int) and 1 <= self.qos_depth <= 10_000):
             raise ValueError(f"qos_depth={self.qos_depth!r} must be an integer in [1, 10000]")
         if not (0.0 < self.velocity_limit_scale <= 1.0):
-            raise ValueError(f"velocity_limit_scale={self.velocity_limit_scale!r} must be in (0, 1]")
+            raise ValueError(
+                f"velocity_limit_scale={self.velocity_limit_scale!r} must be in (0, 1]"
+            )
         if not (1e-4 <= self.command_period_s <= 0.1):
-            raise ValueError(f"command_period_s={self.command_period_s!r} must be in [0.0001, 0.1] s")
+            raise ValueError(
+                f"command_period_s={self.command_period_s!r} must be in [0.0001, 0.1] s"
+            )
         if not (isinstance(self.realtime_priority, int) and 0 <= self.realtime_priority <= 99):
-            raise ValueError(f"realtime_priority={self.realtime_priority!r} must be an integer in [0, 99]")
+            raise ValueError(
+                f"realtime_priority={self.realtime_priority!r} must be an integer in [0, 99]"
+            )
         if not (1.0 <= self.diagnostics_rate_hz <= 10.0):
-            raise ValueError(f"diagnostics_rate_hz={self.diagnostics_rate_hz!r} must be in [1, 10] Hz")
+            raise ValueError(
+                f"diagnostics_rate_hz={self.diagnostics_rate_hz!r} must be in [1, 10] Hz"
+            )
         if not self.frame_id:
             raise ValueError("frame_id must not be empty")
         try:
             model = iiwa14_model(self.tool_length_m, self.joint_limit_margin_rad)
         except ValueError as err:
-            raise ValueError(f"joint_limit_margin_rad={self.joint_limit_margin_rad!r}: {err}") from err
+            raise ValueError(
+                f"joint_limit_margin_rad={self.joint_limit_margin_rad!r}: {err}"
+            ) from err
         object.__setattr__(self, "model", model)
-        object.__setattr__(self, "weights", solvers.IKWeights(
-            position=self.weight_position, orientation=self.weight_orientation, elbow=self.weight_elbow))
+        object.__setattr__(
+            self,
+            "weights",
+            solvers.IKWeights(
+                position=self.weight_position,
+                orientation=self.weight_orientation,
+                elbow=self.weight_elbow,
+            ),
+        )
         # warm-started samples either converge in a few iterations or chase an unreachable target:
         # end stalled searches early, so that the loop keeps its period (NR: 1.4 ms -> 0.3 ms)
-        options = solvers.IKOptions(max_iterations=self.max_iterations, position_tolerance=self.position_tolerance_m,
-                                    rotation_tolerance=self.rotation_tolerance_rad,
-                                    stall_window=solvers.DEFAULT_STALL_WINDOW)
+        options = solvers.IKOptions(
+            max_iterations=self.max_iterations,
+            position_tolerance=self.position_tolerance_m,
+            rotation_tolerance=self.rotation_tolerance_rad,
+            stall_window=solvers.DEFAULT_STALL_WINDOW,
+        )
         # A reusable solver validates its options once (about 10 us cheaper per call than solve()).
-        object.__setattr__(self, "solver", solvers.IKSolver(self.method, options, self.weights, self.model))
+        object.__setattr__(
+            self, "solver", solvers.IKSolver(self.method, options, self.weights, self.model)
+        )
 
     @classmethod
     def parameter_fields(cls) -> tuple[Any, ...]:
@@ -194,7 +273,9 @@ class Status(enum.Enum):
     DIVERGED = "robot not at the command: holding until joint states confirm (then re-seeding)"
 
 
-def validate_header(frame_id: str, stamp_ns: int, now_ns: int, config: IKConfig) -> Rejection | None:
+def validate_header(
+    frame_id: str, stamp_ns: int, now_ns: int, config: IKConfig
+) -> Rejection | None:
     """Rejection for a wrong ``frame_id`` or a stamp more than ``max_future_stamp_s`` ahead, else None."""
     if frame_id != config.frame_id:
         return Rejection.WRONG_FRAME
@@ -203,9 +284,14 @@ def validate_header(frame_id: str, stamp_ns: int, now_ns: int, config: IKConfig)
     return None
 
 
-def validate_pose(position_m: NDArray[np.float64], quaternion_xyzw: NDArray[np.float64], frame_id: str,
-                  stamp_ns: int, now_ns: int, config: IKConfig
-                  ) -> tuple[NDArray[np.float64] | None, Rejection | None]:
+def validate_pose(
+    position_m: NDArray[np.float64],
+    quaternion_xyzw: NDArray[np.float64],
+    frame_id: str,
+    stamp_ns: int,
+    now_ns: int,
+    config: IKConfig,
+) -> tuple[NDArray[np.float64] | None, Rejection | None]:
     """Checked target pose: ``(T_base_ee, None)`` if acceptable, else ``(None, rejection)``.
 
     Parameters
@@ -216,7 +302,9 @@ def validate_pose(position_m: NDArray[np.float64], quaternion_xyzw: NDArray[np.f
     """
     position = np.asarray(position_m, dtype=np.float64)
     quaternion = np.asarray(quaternion_xyzw, dtype=np.float64)
-    if not all(map(math.isfinite, position.tolist() + quaternion.tolist())):  # cheaper than np.isfinite here
+    if not all(
+        map(math.isfinite, position.tolist() + quaternion.tolist())
+    ):  # cheaper than np.isfinite here
         return None, Rejection.NON_FINITE
     rejection = validate_header(frame_id, stamp_ns, now_ns, config)
     if rejection is not None:
@@ -314,12 +402,18 @@ class RunningStats:
         }
 
 
-SolveFunction = Callable[[IKConfig, NDArray[np.float64], NDArray[np.float64], "NDArray[np.float64] | None"],
-                         solvers.IKResult]
+SolveFunction = Callable[
+    [IKConfig, NDArray[np.float64], NDArray[np.float64], "NDArray[np.float64] | None"],
+    solvers.IKResult,
+]
 
 
-def solve_with_config(config: IKConfig, T_target: NDArray[np.float64], q_seed: NDArray[np.float64],
-                      elbow: NDArray[np.float64] | None) -> solvers.IKResult:
+def solve_with_config(
+    config: IKConfig,
+    T_target: NDArray[np.float64],
+    q_seed: NDArray[np.float64],
+    elbow: NDArray[np.float64] | None,
+) -> solvers.IKResult:
     """Default solve of :class:`IKCore`: ``config.solver`` (method, tolerances, weights, model)."""
     return config.solver.solve(T_target, q_seed, elbow)
 
@@ -352,32 +446,53 @@ class IKCore:
         self._new_target = False
         self._q_command: NDArray[np.float64] | None = None
         self._command_ns = 0
-        self._q_goal: NDArray[np.float64] | None = None  # the goal of the current target (clamped solution)
-        self._last_solution: NDArray[np.float64] | None = None  # the newest solution (clamped): the next seed
-        self._solved_ahead: PreparedTarget | None = None  # the current target's solution, made before its use
+        self._q_goal: NDArray[np.float64] | None = (
+            None  # the goal of the current target (clamped solution)
+        )
+        self._last_solution: NDArray[np.float64] | None = (
+            None  # the newest solution (clamped): the next seed
+        )
+        self._solved_ahead: PreparedTarget | None = (
+            None  # the current target's solution, made before its use
+        )
         self._elbow_version = 0
         self._reachable = True
         self._divergent_samples = 0
         self._resume_from_measurement = False  # after a hold, start again from where the robot is
 
     # ---------------------------------------------------------------- inputs
-    def on_target(self, position_m: NDArray[np.float64], quaternion_xyzw: NDArray[np.float64],
-                  frame_id: str, stamp_ns: int, now_ns: int, clock_ns: int | None = None) -> Rejection | None:
+    def on_target(
+        self,
+        position_m: NDArray[np.float64],
+        quaternion_xyzw: NDArray[np.float64],
+        frame_id: str,
+        stamp_ns: int,
+        now_ns: int,
+        clock_ns: int | None = None,
+    ) -> Rejection | None:
         """Validate and keep a desired end-effector pose as the newest target; returns a rejection or None.
 
         ``now_ns`` is the arrival time on the core's monotonic clock (staleness, rate limit);
         ``clock_ns`` the node clock the stamps are compared with (default ``now_ns``). The same as
         :meth:`prepare_target` then :meth:`use_target`.
         """
-        prepared = self.prepare_target(position_m, quaternion_xyzw, frame_id, stamp_ns, now_ns, clock_ns)
+        prepared = self.prepare_target(
+            position_m, quaternion_xyzw, frame_id, stamp_ns, now_ns, clock_ns
+        )
         if isinstance(prepared, Rejection):
             return prepared
         self.use_target(prepared)
         return None
 
-    def prepare_target(self, position_m: NDArray[np.float64], quaternion_xyzw: NDArray[np.float64],
-                       frame_id: str, stamp_ns: int, now_ns: int,
-                       clock_ns: int | None = None) -> PreparedTarget | Rejection:
+    def prepare_target(
+        self,
+        position_m: NDArray[np.float64],
+        quaternion_xyzw: NDArray[np.float64],
+        frame_id: str,
+        stamp_ns: int,
+        now_ns: int,
+        clock_ns: int | None = None,
+    ) -> PreparedTarget | Rejection:
         """Validate a desired end-effector pose (arguments as :meth:`on_target`) without using it yet.
 
         For a node that answers robot cycles: a target for a later cycle is validated (and may be
@@ -385,8 +500,14 @@ class IKCore:
         cycle comes.
         """
         self.counters["targets_received"] += 1
-        T, rejection = validate_pose(position_m, quaternion_xyzw, frame_id, stamp_ns,
-                                     now_ns if clock_ns is None else clock_ns, self.config)
+        T, rejection = validate_pose(
+            position_m,
+            quaternion_xyzw,
+            frame_id,
+            stamp_ns,
+            now_ns if clock_ns is None else clock_ns,
+            self.config,
+        )
         if rejection is not None:
             return self._reject("target", rejection)
         return PreparedTarget(Sample(T, int(stamp_ns), int(now_ns)))
@@ -394,7 +515,8 @@ class IKCore:
     def solve_ahead(self, prepared: PreparedTarget, now_ns: int) -> None:
         """Solve a prepared target now, warm-started from the newest solution, so that the step that
         uses it does not solve. Nothing to start from yet (no solution, no command): the step solves.
-        A failed solve leaves it to the step too."""
+        A failed solve leaves it to the step too.
+        """
         if prepared.goal is not None:
             return
         seed = self._last_solution if self._last_solution is not None else self._q_command
@@ -409,32 +531,45 @@ class IKCore:
 
     def use_target(self, prepared: PreparedTarget) -> None:
         """Make a prepared target the newest target; the next :meth:`step` moves toward it (with its
-        solution made ahead, unless the elbow target changed since)."""
+        solution made ahead, unless the elbow target changed since).
+        """
         self._target = prepared.sample
         if prepared.goal is not None and prepared.elbow_version == self._elbow_version:
             self._solved_ahead, self._new_target = prepared, False
         else:
             self._solved_ahead, self._new_target = None, True
 
-    def on_elbow_target(self, point_m: NDArray[np.float64], frame_id: str, stamp_ns: int,
-                        now_ns: int, clock_ns: int | None = None) -> Rejection | None:
+    def on_elbow_target(
+        self,
+        point_m: NDArray[np.float64],
+        frame_id: str,
+        stamp_ns: int,
+        now_ns: int,
+        clock_ns: int | None = None,
+    ) -> Rejection | None:
         """Validate and keep a desired elbow point [m, base frame]; returns a rejection or None."""
         self.counters["elbow_targets_received"] += 1
         point = np.asarray(point_m, dtype=np.float64)
         if point.shape != (3,) or not np.all(np.isfinite(point)):
             return self._reject("elbow_target", Rejection.NON_FINITE)
-        rejection = validate_header(frame_id, stamp_ns, now_ns if clock_ns is None else clock_ns, self.config)
+        rejection = validate_header(
+            frame_id, stamp_ns, now_ns if clock_ns is None else clock_ns, self.config
+        )
         if rejection is not None:
             return self._reject("elbow_target", rejection)
         if math.hypot(*point.tolist()) > MAX_TARGET_DISTANCE_M:
             return self._reject("elbow_target", Rejection.OUT_OF_WORKSPACE)
         self._elbow = Sample(point, int(stamp_ns), int(now_ns))
         self._elbow_version += 1  # targets solved ahead with the previous elbow are solved again
-        self._new_target = self._target is not None  # re-solve the current target for the new elbow
+        self._new_target = (
+            self._target is not None
+        )  # re-solve the current target for the new elbow
         self._solved_ahead = None
         return None
 
-    def on_measurement(self, q_measured: NDArray[np.float64] | None, now_ns: int) -> Rejection | None:
+    def on_measurement(
+        self, q_measured: NDArray[np.float64] | None, now_ns: int
+    ) -> Rejection | None:
         """Keep the measured DH joint positions [rad] (None: the message could not be parsed).
 
         Each sample also updates the divergence count: consecutive samples that differ from the
@@ -444,8 +579,10 @@ class IKCore:
         if q is None or q.shape != (N_JOINTS,) or not np.all(np.isfinite(q)):
             return self._reject("joint_state", Rejection.BAD_JOINT_STATE)
         self._measured = Sample(q, 0, int(now_ns))
-        diverged = (self._q_command is not None
-                    and float(np.max(np.abs(q - self._q_command))) > self.config.reseed_threshold_rad)
+        diverged = (
+            self._q_command is not None
+            and float(np.max(np.abs(q - self._q_command))) > self.config.reseed_threshold_rad
+        )
         self._divergent_samples = self._divergent_samples + 1 if diverged else 0
         return None
 
@@ -486,9 +623,16 @@ class IKCore:
             return None
 
         measured = self._measured
-        measured_fresh = measured is not None and now_ns - measured.received_ns <= config.measurement_timeout_s * 1e9
+        measured_fresh = (
+            measured is not None
+            and now_ns - measured.received_ns <= config.measurement_timeout_s * 1e9
+        )
         diverged = measured_fresh and self._divergent_samples > 0
-        if diverged and self._divergent_samples < config.reseed_confirmations and self._q_command is not None:
+        if (
+            diverged
+            and self._divergent_samples < config.reseed_confirmations
+            and self._q_command is not None
+        ):
             # one odd sample must not move the command: hold until the next ones confirm it
             if self.status is not Status.DIVERGED:
                 self.counters["divergence_holds"] += 1
@@ -565,12 +709,22 @@ class IKCore:
 
     def _fresh_elbow(self, config: IKConfig, now_ns: int) -> Sample | None:
         elbow = self._elbow
-        return elbow if elbow is not None and now_ns - elbow.received_ns <= config.stale_timeout_s * 1e9 else None
+        return (
+            elbow
+            if elbow is not None and now_ns - elbow.received_ns <= config.stale_timeout_s * 1e9
+            else None
+        )
 
-    def _solve_pose(self, T_target: NDArray[np.float64], seed: NDArray[np.float64], elbow: Sample | None,
-                    config: IKConfig) -> tuple[NDArray[np.float64], bool] | None:
+    def _solve_pose(
+        self,
+        T_target: NDArray[np.float64],
+        seed: NDArray[np.float64],
+        elbow: Sample | None,
+        config: IKConfig,
+    ) -> tuple[NDArray[np.float64], bool] | None:
         """``(clamped solution, converged)`` of one warm-started solve (it becomes the next seed), or None
-        if the solver failed outright (counted, the error kept)."""
+        if the solver failed outright (counted, the error kept).
+        """
         started = time.perf_counter()
         try:
             result = self._solve(config, T_target, seed, None if elbow is None else elbow.value)
@@ -584,7 +738,9 @@ class IKCore:
         self.solve_stats.add(time.perf_counter() - started, int(result.iterations))
         self.counters["solves"] += 1
         if not result.success:
-            self.counters["solve_failures"] += 1  # best reachable pose: rate limiting prevents a jump
+            self.counters["solve_failures"] += (
+                1  # best reachable pose: rate limiting prevents a jump
+            )
             self.last_error = f"not converged: {result.reason}"
         goal = np.clip(q, config.model.q_min, config.model.q_max)
         if not np.array_equal(goal, q):
@@ -594,11 +750,14 @@ class IKCore:
 
     def repeat_last_command(self) -> Command | None:
         """The last command again (same position and stamp) while tracking, else None: the answer of a
-        node that must answer every robot cycle (command_trigger joint_state) when nothing moved."""
+        node that must answer every robot cycle (command_trigger joint_state) when nothing moved.
+        """
         if self.status is not Status.TRACKING or self._q_command is None or self._target is None:
             return None
         self.counters["repeated_commands"] += 1
-        return Command(self._q_command.copy(), self._target.stamp_ns, False, False, self._reachable, False)
+        return Command(
+            self._q_command.copy(), self._target.stamp_ns, False, False, self._reachable, False
+        )
 
     # ---------------------------------------------------------------- diagnostics
     @property
@@ -620,8 +779,11 @@ class IKCore:
             values["last_error"] = self.last_error
         if self.status is Status.MEASURED_OUTSIDE_LIMITS:
             level = "ERROR"
-        elif (self.status in (Status.WAITING_FOR_JOINT_STATE, Status.HOLDING_STALE) or not self._reachable
-              or self.counters["solver_errors"]):
+        elif (
+            self.status in (Status.WAITING_FOR_JOINT_STATE, Status.HOLDING_STALE)
+            or not self._reachable
+            or self.counters["solver_errors"]
+        ):
             level = "WARN"
         else:
             level = "OK"
@@ -635,11 +797,17 @@ def config_from_parameters(values: Mapping[str, Any]) -> IKConfig:
 
 def coerce_parameter_values(values: Mapping[str, Any]) -> dict[str, Any]:
     """Parameter values by name, checked against IKConfig's names; a float parameter given as an
-    integer (``velocity_limit_scale:=1``) becomes that float."""
+    integer (``velocity_limit_scale:=1``) becomes that float.
+    """
     fields_by_name = {f.name: f for f in IKConfig.parameter_fields()}
     unknown = set(values) - set(fields_by_name)
     if unknown:
         raise ValueError(f"unknown parameters {sorted(unknown)}")
-    return {name: float(value) if isinstance(fields_by_name[name].default, float)
-            and isinstance(value, int) and not isinstance(value, bool) else value
-            for name, value in values.items()}
+    return {
+        name: float(value)
+        if isinstance(fields_by_name[name].default, float)
+        and isinstance(value, int)
+        and not isinstance(value, bool)
+        else value
+        for name, value in values.items()
+    }

@@ -15,6 +15,7 @@ between two states right away (:meth:`IKCore.solve_ahead`). The executor (spun i
 serves only parameters and the diagnostics timer. Joint topics use KUKA's joint convention; the
 core works in the DH convention: :func:`kuka_from_dh` / :func:`dh_from_kuka` convert here.
 """
+
 from __future__ import annotations
 
 import math
@@ -33,12 +34,18 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from iiwa_common import ros_io
-
-from . import solvers
-from .ik_core import (IKConfig, IKCore, PreparedTarget, Rejection, coerce_parameter_values,
-                      config_from_parameters)
 from iiwa_common.kinematics import JOINT_NAMES, dh_from_kuka, kuka_from_dh
 from iiwa_common.realtime import prepare_loop_thread, prepare_process
+
+from . import solvers
+from .ik_core import (
+    IKConfig,
+    IKCore,
+    PreparedTarget,
+    Rejection,
+    coerce_parameter_values,
+    config_from_parameters,
+)
 
 TARGET_TOPIC = "/teleop/ee_target"
 ELBOW_TARGET_TOPIC = "/teleop/elbow_target"
@@ -66,7 +73,9 @@ class ThrottledWarnings:
     def __init__(self, logger, period_s: float = WARN_THROTTLE_S) -> None:
         self._logger = logger
         self._period_ns = int(period_s * 1e9)
-        self._last: dict[str, list[int]] = {}  # kind -> [monotonic ns of the last warning, suppressed since]
+        self._last: dict[
+            str, list[int]
+        ] = {}  # kind -> [monotonic ns of the last warning, suppressed since]
 
     def warning(self, kind: str, text: str) -> None:
         now_ns = time.monotonic_ns()
@@ -102,47 +111,67 @@ class IKNode(Node):
             raise ValueError(f"unknown parameters {unknown}; known: {sorted(_PARAMETER_NAMES)}")
         for f in IKConfig.parameter_fields():
             # floats take integers too (velocity_limit_scale:=1); IKConfig validates every value
-            descriptor = ParameterDescriptor(description=f.metadata["description"], read_only=f.metadata["read_only"],
-                                             dynamic_typing=isinstance(f.default, float))
+            descriptor = ParameterDescriptor(
+                description=f.metadata["description"],
+                read_only=f.metadata["read_only"],
+                dynamic_typing=isinstance(f.default, float),
+            )
             try:
                 self.declare_parameter(f.name, f.default, descriptor)
             except InvalidParameterTypeException as err:
                 raise ValueError(f"{f.name}: {err}") from err
         config = config_from_parameters(
-            {f.name: self.get_parameter(f.name).value for f in IKConfig.parameter_fields()})
+            {f.name: self.get_parameter(f.name).value for f in IKConfig.parameter_fields()}
+        )
         self._core = IKCore(config)
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
         qos = ros_io.realtime_qos(config.qos_reliability, config.qos_depth)
-        direct = ros_io.DirectTakeCallbackGroup()  # taken by the command loop, never by the executor
+        direct = (
+            ros_io.DirectTakeCallbackGroup()
+        )  # taken by the command loop, never by the executor
         # targets taken as bytes and read in place (ros_io.pose_stamped_of_cdr): a third of the cost
-        self._target_sub = self.create_subscription(PoseStamped, TARGET_TOPIC, _unused, qos,
-                                                    callback_group=direct, raw=True)
-        self._elbow_sub = self.create_subscription(PointStamped, ELBOW_TARGET_TOPIC, _unused, qos,
-                                                   callback_group=direct)
+        self._target_sub = self.create_subscription(
+            PoseStamped, TARGET_TOPIC, _unused, qos, callback_group=direct, raw=True
+        )
+        self._elbow_sub = self.create_subscription(
+            PointStamped, ELBOW_TARGET_TOPIC, _unused, qos, callback_group=direct
+        )
         # joint states taken raw and commands published from a CDR template: the per-cycle message
         # conversions are the largest Python cost of the loop after the solve
-        self._joint_state_sub = self.create_subscription(JointState, JOINT_STATE_TOPIC, _unused, qos,
-                                                         callback_group=direct, raw=True)
+        self._joint_state_sub = self.create_subscription(
+            JointState, JOINT_STATE_TOPIC, _unused, qos, callback_group=direct, raw=True
+        )
         self._joint_state_reader = ros_io.JointStateCdrReader(JOINT_NAMES)
         self._command_pub = self.create_publisher(JointState, COMMAND_TOPIC, qos)
         self._command_cdr = ros_io.joint_state_template(JOINT_NAMES, ("position",))
         self._command_positions = self._command_cdr.view("position")
         # ros2_control's forward command controller subscribes reliably: a best-effort publisher would not match.
-        self._forward_pub = (self.create_publisher(Float64MultiArray, FORWARD_COMMAND_TOPIC,
-                                                   ros_io.RELIABLE_REALTIME_QOS)
-                             if config.publish_forward_commands else None)
-        self._diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, ros_io.DIAGNOSTICS_QOS)
-        self._diagnostics_timer = self.create_timer(1.0 / config.diagnostics_rate_hz, self._publish_diagnostics)
+        self._forward_pub = (
+            self.create_publisher(
+                Float64MultiArray, FORWARD_COMMAND_TOPIC, ros_io.RELIABLE_REALTIME_QOS
+            )
+            if config.publish_forward_commands
+            else None
+        )
+        self._diagnostics_pub = self.create_publisher(
+            DiagnosticArray, DIAGNOSTICS_TOPIC, ros_io.DIAGNOSTICS_QOS
+        )
+        self._diagnostics_timer = self.create_timer(
+            1.0 / config.diagnostics_rate_hz, self._publish_diagnostics
+        )
 
         solvers.warm_up(config.model)  # compile the kernels before the first target, not at it
         self._warnings = ThrottledWarnings(self.get_logger())
-        self._pending_targets: list[PreparedTarget] = []  # command_trigger joint_state: not yet answered
+        self._pending_targets: list[
+            PreparedTarget
+        ] = []  # command_trigger joint_state: not yet answered
         self._woken_by_targets = False  # command_trigger joint_state: since the last robot state
         self.loop_scheduling = "starting"  # set by the loop thread (diagnostics)
         self._stop = threading.Event()
-        self._loop_thread = threading.Thread(target=self._command_loop, name=f"{node_name}_command_loop",
-                                             daemon=True)
+        self._loop_thread = threading.Thread(
+            target=self._command_loop, name=f"{node_name}_command_loop", daemon=True
+        )
         self._loop_thread.start()
 
     @property
@@ -177,31 +206,45 @@ class IKNode(Node):
 
     # ------------------------------------------------------------------ command loop (own thread)
     def _command_loop(self) -> None:
-        self.loop_scheduling = prepare_loop_thread(self._core.config.realtime_priority, self.get_logger()).scheduling
+        self.loop_scheduling = prepare_loop_thread(
+            self._core.config.realtime_priority, self.get_logger()
+        ).scheduling
         waiter = None  # owned by this thread
-        answers_joint_states = self._core.config.command_trigger == "joint_state"  # read-only parameter
+        answers_joint_states = (
+            self._core.config.command_trigger == "joint_state"
+        )  # read-only parameter
         while not self._stop.is_set():
             try:
                 if answers_joint_states:
                     if waiter is None:
-                        waiter = (ros_io.SubscriptionWaiter(self._joint_state_sub, self.context, self._target_sub),
-                                  ros_io.SubscriptionWaiter(self._joint_state_sub, self.context))
+                        waiter = (
+                            ros_io.SubscriptionWaiter(
+                                self._joint_state_sub, self.context, self._target_sub
+                            ),
+                            ros_io.SubscriptionWaiter(self._joint_state_sub, self.context),
+                        )
                     # wake for targets once per robot cycle: a flood of targets then costs one batch
                     # per robot state, not a wake-up each
                     self._answer_joint_state(waiter[1] if self._woken_by_targets else waiter[0])
                     continue
                 if waiter is None:
                     waiter = ros_io.SubscriptionWaiter(self._target_sub, self.context)
-                for prepared in self._prepare_targets(self._wait_for_targets(waiter, self._core.config.command_period_s)):
+                for prepared in self._prepare_targets(
+                    self._wait_for_targets(waiter, self._core.config.command_period_s)
+                ):
                     self._core.use_target(prepared)  # the newest valid one counts
                 self._command()
             except Exception as err:  # noqa: BLE001 - the loop must keep serving whatever happens
                 if self._stop.is_set() or not self.context.ok():
                     return  # the node is being destroyed or the context shut down
                 self._core.counters["loop_errors"] += 1
-                self.get_logger().error(f"command loop: {type(err).__name__}: {err}",
-                                        throttle_duration_sec=WARN_THROTTLE_S)
-                self._stop.wait(self._core.config.command_period_s)  # no hot loop on a persistent error
+                self.get_logger().error(
+                    f"command loop: {type(err).__name__}: {err}",
+                    throttle_duration_sec=WARN_THROTTLE_S,
+                )
+                self._stop.wait(
+                    self._core.config.command_period_s
+                )  # no hot loop on a persistent error
 
     def _wait_for_targets(self, waiter: ros_io.SubscriptionWaiter, timeout_s: float) -> list:
         """Every queued target ``[(raw, info), ...]`` (oldest first, at most ``MAX_TARGETS_PER_CYCLE``)
@@ -235,7 +278,9 @@ class IKNode(Node):
                 stamp_ns, frame_id, position, quaternion = ros_io.pose_stamped_of_cdr(raw)
             except ValueError:
                 stamp_ns, frame_id, position, quaternion = 0, "", (math.nan,) * 3, (math.nan,) * 4
-            result = core.prepare_target(position, quaternion, frame_id, stamp_ns, now_ns, clock_ns)
+            result = core.prepare_target(
+                position, quaternion, frame_id, stamp_ns, now_ns, clock_ns
+            )
             if isinstance(result, Rejection):
                 self._warnings.warning("target", f"rejected a target: {result.value}")
             else:
@@ -264,7 +309,11 @@ class IKNode(Node):
             state_ns = ros_io.stamp_ns_of_cdr(taken[0])
             due, early = [], []
             for prepared in pending:
-                (early if 0 < prepared.sample.stamp_ns - state_ns <= EARLY_TARGET_HOLD_NS else due).append(prepared)
+                (
+                    early
+                    if 0 < prepared.sample.stamp_ns - state_ns <= EARLY_TARGET_HOLD_NS
+                    else due
+                ).append(prepared)
             if due:
                 self._core.use_target(due[-1])  # the newest due one; older ones are superseded
             pending[:] = early
@@ -279,7 +328,9 @@ class IKNode(Node):
         except ValueError:
             q_measured = None
         if self._core.on_measurement(q_measured, time.monotonic_ns()) is not None:
-            self._warnings.warning("joint_state", "rejected a joint state (missing joints or non-finite)")
+            self._warnings.warning(
+                "joint_state", "rejected a joint state (missing joints or non-finite)"
+            )
 
     def _command(self, answer_every_cycle: bool = False) -> None:
         """Step the core and publish its command (if any); then take the other inputs.
@@ -290,7 +341,9 @@ class IKNode(Node):
         core = self._core
         command = core.step(time.monotonic_ns(), clock=time.monotonic_ns)
         if command is None and answer_every_cycle:
-            command = core.repeat_last_command()  # nothing new (the target of this cycle is not in yet)
+            command = (
+                core.repeat_last_command()
+            )  # nothing new (the target of this cycle is not in yet)
         if command is not None:
             q_kuka = kuka_from_dh(command.q)
             self._command_positions[:] = q_kuka
@@ -299,7 +352,10 @@ class IKNode(Node):
             if self._forward_pub is not None:
                 self._forward_pub.publish(ros_io.float64_multi_array(q_kuka))
             if not command.reachable and command.solved:
-                self._warnings.warning("unreachable", f"target not reached, moving to the best pose: {core.last_error}")
+                self._warnings.warning(
+                    "unreachable",
+                    f"target not reached, moving to the best pose: {core.last_error}",
+                )
         if not answer_every_cycle:
             taken = ros_io.take_newest(self._joint_state_sub)
             if taken is not None:
@@ -307,11 +363,17 @@ class IKNode(Node):
         taken = ros_io.take_newest(self._elbow_sub)
         if taken is not None:
             msg = taken[0]
-            rejection = core.on_elbow_target(ros_io.point_to_array(msg.point), msg.header.frame_id,
-                                             ros_io.stamp_to_ns(msg.header.stamp), time.monotonic_ns(),
-                                             self.get_clock().now().nanoseconds)
+            rejection = core.on_elbow_target(
+                ros_io.point_to_array(msg.point),
+                msg.header.frame_id,
+                ros_io.stamp_to_ns(msg.header.stamp),
+                time.monotonic_ns(),
+                self.get_clock().now().nanoseconds,
+            )
             if rejection is not None:
-                self._warnings.warning("elbow_target", f"rejected an elbow target: {rejection.value}")
+                self._warnings.warning(
+                    "elbow_target", f"rejected an elbow target: {rejection.value}"
+                )
 
     # ------------------------------------------------------------------ diagnostics (executor)
     def _publish_diagnostics(self) -> None:
@@ -319,9 +381,16 @@ class IKNode(Node):
         values["loop_scheduling"] = self.loop_scheduling
         if not self._loop_thread.is_alive() and not self._stop.is_set():
             level, message = "ERROR", "command loop thread stopped: not commanding"
-        self._diagnostics_pub.publish(ros_io.diagnostic_array(
-            self.get_clock().now().nanoseconds, f"{self.get_name()}: command loop", "iiwa14", level, message,
-            values))
+        self._diagnostics_pub.publish(
+            ros_io.diagnostic_array(
+                self.get_clock().now().nanoseconds,
+                f"{self.get_name()}: command loop",
+                "iiwa14",
+                level,
+                message,
+                values,
+            )
+        )
 
 
 _PARAMETER_NAMES = frozenset(f.name for f in IKConfig.parameter_fields())
@@ -343,9 +412,13 @@ def main(args=None) -> int:
     except KeyboardInterrupt:  # Ctrl-C while the node starts (the kernels compile or load)
         rclpy.try_shutdown()
         return 0
-    prepare_process(node.config.realtime_priority, node.get_logger())  # DDS's threads too, not only the loop
+    prepare_process(
+        node.config.realtime_priority, node.get_logger()
+    )  # DDS's threads too, not only the loop
     try:
-        if node.context.ok():  # Ctrl-C during start-up (the kernels compile) shuts the context down
+        if (
+            node.context.ok()
+        ):  # Ctrl-C during start-up (the kernels compile) shuts the context down
             executor = SingleThreadedExecutor(context=node.context)
             executor.add_node(node)
             executor.spin()

@@ -37,6 +37,7 @@ Non-convergence is reported in the result (``success``, ``reason``), never raise
 Each local search is one compiled call (``_ik_kernels``, numba); this module owns the options,
 the random restarts and time budget, the elbow polish and the results.
 """
+
 from __future__ import annotations
 
 import math
@@ -49,9 +50,9 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from . import _ik_kernels as kernels
 from iiwa_common.kinematics import IIWA14, N_JOINTS, RobotModel, elbow_position, forward_kinematics
 
+from . import _ik_kernels as kernels
 
 ROTATION_DEFECT_TOLERANCE = 1e-6  # max |R^T R - I| accepted in a target
 MAX_ITERATIONS_LIMIT = 100_000  # per local search
@@ -63,7 +64,9 @@ def _is_integer(value: Any) -> bool:
 
 
 def _is_real(value: Any) -> bool:
-    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(
+        value, (bool, np.bool_)
+    )
 
 
 class Method(str, Enum):
@@ -80,7 +83,9 @@ class Reason(str, Enum):
     CONVERGED = "converged"  # pose within tolerance (and the elbow trade-off settled)
     METHOD_CRITERION = "method_criterion"  # the method's own rule (eq. 3.4, 3.10, 3.12) fired
     MAX_ITERATIONS = "max_iterations"
-    STALLED = "stalled"  # no decrease possible (LM damping ran away) or too slow (see stall_window)
+    STALLED = (
+        "stalled"  # no decrease possible (LM damping ran away) or too slow (see stall_window)
+    )
     LINE_SEARCH_FAILED = "line_search_failed"
     TIME_BUDGET = "time_budget"
     NON_FINITE = "non_finite"
@@ -105,7 +110,8 @@ class IKWeights:
     """Diagonal of W: position [1/m^2], orientation (rotation-matrix entries), elbow [1/m^2].
 
     Only the ratios matter: the solver divides all three by ``max(position, orientation)``, so
-    its thresholds (``lm_phi_max``, ``bfgs_epsilon``, the damping) keep their meaning."""
+    its thresholds (``lm_phi_max``, ``bfgs_epsilon``, the damping) keep their meaning.
+    """
 
     position: float = 1.0
     orientation: float = 1.0
@@ -181,17 +187,33 @@ class IKOptions:
     def __post_init__(self) -> None:
         object.__setattr__(self, "bfgs_line_search", LineSearch(self.bfgs_line_search))
         object.__setattr__(self, "bfgs_initial_hessian", InitialHessian(self.bfgs_initial_hessian))
-        for name, low, high in (("max_iterations", 1, MAX_ITERATIONS_LIMIT), ("stall_window", 0, MAX_ITERATIONS_LIMIT),
-                                ("restarts", 0, None), ("restart_seed", 0, None)):
+        for name, low, high in (
+            ("max_iterations", 1, MAX_ITERATIONS_LIMIT),
+            ("stall_window", 0, MAX_ITERATIONS_LIMIT),
+            ("restarts", 0, None),
+            ("restart_seed", 0, None),
+        ):
             value = getattr(self, name)
             if name == "stall_window" and value is None:
                 continue
             if not (_is_integer(value) and value >= low and (high is None or value <= high)):
-                raise ValueError(f"{name}={value!r} must be an integer in [{low}, {high or 'inf'}]")
+                raise ValueError(
+                    f"{name}={value!r} must be an integer in [{low}, {high or 'inf'}]"
+                )
         if not 0.0 < self.stall_ratio <= 1.0:
             raise ValueError(f"stall_ratio={self.stall_ratio!r} must be in (0, 1]")
-        positive = ("position_tolerance", "rotation_tolerance", "nr_epsilon", "lm_phi_max", "lm_lambda0",
-                    "lm_lambda_max", "bfgs_epsilon", "bfgs_alpha0", "elbow_ftol", "elbow_max_pull_m")
+        positive = (
+            "position_tolerance",
+            "rotation_tolerance",
+            "nr_epsilon",
+            "lm_phi_max",
+            "lm_lambda0",
+            "lm_lambda_max",
+            "bfgs_epsilon",
+            "bfgs_alpha0",
+            "elbow_ftol",
+            "elbow_max_pull_m",
+        )
         for name in positive:
             value = getattr(self, name)
             if not (_is_real(value) and math.isfinite(value) and value > 0.0):
@@ -199,23 +221,37 @@ class IKOptions:
         if not 1.0 < self.lm_nu <= 1e3:
             raise ValueError(f"lm_nu={self.lm_nu!r} must be in (1, 1000]")
         if not (self.lm_lambda0 < self.lm_lambda_max and self.lm_lambda_max >= 1.0):
-            raise ValueError(f"need lm_lambda0 < lm_lambda_max and lm_lambda_max >= 1, got "
-                             f"{self.lm_lambda0=} {self.lm_lambda_max=}")
+            raise ValueError(
+                f"need lm_lambda0 < lm_lambda_max and lm_lambda_max >= 1, got "
+                f"{self.lm_lambda0=} {self.lm_lambda_max=}"
+            )
         if not 0.0 < self.bfgs_beta < 1.0:
             raise ValueError(f"bfgs_beta={self.bfgs_beta!r} must be in (0, 1)")
         if not 0.0 < self.bfgs_c1 < self.bfgs_c2 < 1.0:
-            raise ValueError(f"need 0 < bfgs_c1 < bfgs_c2 < 1, got {self.bfgs_c1=} {self.bfgs_c2=}")
+            raise ValueError(
+                f"need 0 < bfgs_c1 < bfgs_c2 < 1, got {self.bfgs_c1=} {self.bfgs_c2=}"
+            )
         if self.time_budget_s is not None and not self.time_budget_s > 0.0:
             raise ValueError(f"time_budget_s={self.time_budget_s!r} must be > 0 or None")
 
     @classmethod
     def thesis(cls, **overrides: Any) -> "IKOptions":
         """Table 5.2: NR eps 1e-12; LM phi_max 1e-20, nu 1.1, lambda_0 5e-5; BFGS eps 1e-12,
-        alpha_0 1, beta 0.5, c1 1e-4 with Armijo backtracking and H_0 = I."""
-        values: dict[str, Any] = dict(nr_epsilon=1e-12, lm_phi_max=1e-20, lm_nu=1.1, lm_lambda0=5e-5, bfgs_epsilon=1e-12,
-                                      bfgs_alpha0=1.0, bfgs_beta=0.5, bfgs_c1=1e-4,
-                                      bfgs_line_search=LineSearch.ARMIJO, bfgs_scale_initial_hessian=False,
-                                      bfgs_initial_hessian=InitialHessian.IDENTITY)
+        alpha_0 1, beta 0.5, c1 1e-4 with Armijo backtracking and H_0 = I.
+        """
+        values: dict[str, Any] = dict(
+            nr_epsilon=1e-12,
+            lm_phi_max=1e-20,
+            lm_nu=1.1,
+            lm_lambda0=5e-5,
+            bfgs_epsilon=1e-12,
+            bfgs_alpha0=1.0,
+            bfgs_beta=0.5,
+            bfgs_c1=1e-4,
+            bfgs_line_search=LineSearch.ARMIJO,
+            bfgs_scale_initial_hessian=False,
+            bfgs_initial_hessian=InitialHessian.IDENTITY,
+        )
         values.update(overrides)
         return cls(**values)
 
@@ -242,9 +278,19 @@ class IKResult(NamedTuple):
     objective: float = math.nan
 
 
-_KERNELS = {Method.NR: kernels.nr_search, Method.LM: kernels.lm_search, Method.BFGS: kernels.bfgs_search}
-_REASONS = (Reason.CONVERGED, Reason.METHOD_CRITERION, Reason.MAX_ITERATIONS, Reason.STALLED,
-            Reason.LINE_SEARCH_FAILED, Reason.NON_FINITE)  # kernel codes R_*
+_KERNELS = {
+    Method.NR: kernels.nr_search,
+    Method.LM: kernels.lm_search,
+    Method.BFGS: kernels.bfgs_search,
+}
+_REASONS = (
+    Reason.CONVERGED,
+    Reason.METHOD_CRITERION,
+    Reason.MAX_ITERATIONS,
+    Reason.STALLED,
+    Reason.LINE_SEARCH_FAILED,
+    Reason.NON_FINITE,
+)  # kernel codes R_*
 _ZERO3 = np.zeros(3)
 _POLISH_ITERATIONS = 20
 _POLISH_LAMBDA0 = 1e-6
@@ -261,7 +307,9 @@ def _settings_vector(options: IKOptions, has_elbow: bool) -> NDArray[np.float64]
     settings[kernels.S_ELBOW_FTOL] = options.elbow_ftol
     # by default a stalled search is cut short only when a restart can use the time
     window = options.stall_window
-    settings[kernels.S_STALL_WINDOW] = (DEFAULT_STALL_WINDOW if options.restarts > 0 else 0) if window is None else window
+    settings[kernels.S_STALL_WINDOW] = (
+        (DEFAULT_STALL_WINDOW if options.restarts > 0 else 0) if window is None else window
+    )
     settings[kernels.S_STALL_RATIO] = options.stall_ratio
     settings[kernels.S_NR_EPSILON] = options.nr_epsilon
     settings[kernels.S_LM_PHI_MAX] = options.lm_phi_max
@@ -275,7 +323,9 @@ def _settings_vector(options: IKOptions, has_elbow: bool) -> NDArray[np.float64]
     settings[kernels.S_BFGS_C2] = options.bfgs_c2
     settings[kernels.S_BFGS_WOLFE] = options.bfgs_line_search is LineSearch.WOLFE
     settings[kernels.S_BFGS_SCALE_H0] = options.bfgs_scale_initial_hessian
-    settings[kernels.S_BFGS_GAUSS_NEWTON_H0] = options.bfgs_initial_hessian is InitialHessian.GAUSS_NEWTON
+    settings[kernels.S_BFGS_GAUSS_NEWTON_H0] = (
+        options.bfgs_initial_hessian is InitialHessian.GAUSS_NEWTON
+    )
     return settings
 
 
@@ -287,8 +337,9 @@ class _Search:
     def __init__(self, kernel, q0, model_stack, T_target, elbow_target, sqrt_w, settings):
         self.q = np.empty(N_JOINTS)
         self.errors = np.empty(3)
-        self.iterations, code, self.phi = kernel(q0, model_stack, T_target, elbow_target, sqrt_w, settings,
-                                                 self.q, self.errors)
+        self.iterations, code, self.phi = kernel(
+            q0, model_stack, T_target, elbow_target, sqrt_w, settings, self.q, self.errors
+        )
         self.reason = _REASONS[code]
 
 
@@ -298,37 +349,61 @@ class IKSolver:
     Use this in loops (the node, benchmarks): it validates and packs its configuration once.
     """
 
-    def __init__(self, method: Method | str = Method.LM, options: IKOptions | None = None,
-                 weights: IKWeights | None = None, model: RobotModel = IIWA14):
+    def __init__(
+        self,
+        method: Method | str = Method.LM,
+        options: IKOptions | None = None,
+        weights: IKWeights | None = None,
+        model: RobotModel = IIWA14,
+    ):
         try:
             self.method = Method(method)
         except ValueError as err:
-            raise ValueError(f"method={method!r} must be one of {[m.value for m in Method]}") from err
+            raise ValueError(
+                f"method={method!r} must be one of {[m.value for m in Method]}"
+            ) from err
         self.options = options if options is not None else IKOptions()
         self.weights = weights if weights is not None else IKWeights()
         self.model = model
         self._kernel = _KERNELS[self.method]
         self._model_stack = np.ascontiguousarray(
-            np.stack([model.a, model.cos_alpha, model.sin_alpha, model.d, model.q_min, model.q_max]))
+            np.stack(
+                [model.a, model.cos_alpha, model.sin_alpha, model.d, model.q_min, model.q_max]
+            )
+        )
         w = self.weights
-        scale = max(w.position, w.orientation)  # only the ratios matter; the thresholds keep their meaning
+        scale = max(
+            w.position, w.orientation
+        )  # only the ratios matter; the thresholds keep their meaning
         self._sqrt_w = np.sqrt(np.array([w.position, w.orientation, w.elbow]) / scale)
-        self._sqrt_w_pose = np.sqrt(np.array([w.position, w.orientation, 0.0]) / scale)  # no elbow rows
+        self._sqrt_w_pose = np.sqrt(
+            np.array([w.position, w.orientation, 0.0]) / scale
+        )  # no elbow rows
         self._settings = _settings_vector(self.options, has_elbow=False)
         self._settings_elbow = _settings_vector(self.options, has_elbow=True)
         # minimum-norm pose-only LM steps that restore the pose after an elbow trade-off
         self._settings_polish = _settings_vector(
-            replace(self.options, max_iterations=_POLISH_ITERATIONS, lm_lambda0=_POLISH_LAMBDA0), has_elbow=False)
+            replace(self.options, max_iterations=_POLISH_ITERATIONS, lm_lambda0=_POLISH_LAMBDA0),
+            has_elbow=False,
+        )
         self._settings_evaluate_only = self._settings_elbow.copy()  # a search of 0 iterations
         self._settings_evaluate_only[kernels.S_MAX_ITERATIONS] = 0
 
-    def solve(self, T_target: NDArray[np.float64], q_seed: NDArray[np.float64],
-              elbow: NDArray[np.float64] | None = None) -> IKResult:
+    def solve(
+        self,
+        T_target: NDArray[np.float64],
+        q_seed: NDArray[np.float64],
+        elbow: NDArray[np.float64] | None = None,
+    ) -> IKResult:
         """Solve for ``T_target`` (4x4, base frame) from ``q_seed`` (7, DH convention [rad])."""
         T_target, q_seed, elbow = _validate(T_target, q_seed, elbow)
         options, model = self.options, self.model
-        deadline = None if options.time_budget_s is None else time.perf_counter() + options.time_budget_s
-        best = self._local_search(T_target, elbow, q_seed)  # the kernels clamp the seed into the limits
+        deadline = (
+            None if options.time_budget_s is None else time.perf_counter() + options.time_budget_s
+        )
+        best = self._local_search(
+            T_target, elbow, q_seed
+        )  # the kernels clamp the seed into the limits
         iterations = best.iterations
         restarts = 0
         rng = None  # made on the first restart, from the seed: every solve restarts the same way
@@ -346,48 +421,92 @@ class IKSolver:
 
     def _local_search(self, T_target, elbow, q0) -> _Search:
         if elbow is None:
-            return _Search(self._kernel, q0, self._model_stack, T_target, _ZERO3, self._sqrt_w_pose, self._settings)
+            return _Search(
+                self._kernel,
+                q0,
+                self._model_stack,
+                T_target,
+                _ZERO3,
+                self._sqrt_w_pose,
+                self._settings,
+            )
         # a far elbow target pulls at most elbow_max_pull_m: the trade-off never gives the pose away
         elbow_seed = elbow_position(self.model.clip(q0), self.model)
         pull = elbow - elbow_seed
         distance = float(np.linalg.norm(pull))
         limit = self.options.elbow_max_pull_m
         pulled = elbow if distance <= limit else elbow_seed + pull * (limit / distance)
-        traded = _Search(self._kernel, q0, self._model_stack, T_target, pulled, self._sqrt_w, self._settings_elbow)
+        traded = _Search(
+            self._kernel,
+            q0,
+            self._model_stack,
+            T_target,
+            pulled,
+            self._sqrt_w,
+            self._settings_elbow,
+        )
         iterations = traded.iterations
         if math.isfinite(traded.phi):
-            polished = _Search(kernels.lm_search, traded.q, self._model_stack, T_target, _ZERO3, self._sqrt_w_pose,
-                               self._settings_polish)
+            polished = _Search(
+                kernels.lm_search,
+                traded.q,
+                self._model_stack,
+                T_target,
+                _ZERO3,
+                self._sqrt_w_pose,
+                self._settings_polish,
+            )
             iterations += polished.iterations
-            reason = traded.reason if polished.reason in (Reason.CONVERGED, Reason.METHOD_CRITERION) \
+            reason = (
+                traded.reason
+                if polished.reason in (Reason.CONVERGED, Reason.METHOD_CRITERION)
                 else polished.reason
+            )
         if not (math.isfinite(traded.phi) and self._successful(polished)):
             # the elbow must never cost the pose: solve the pose alone from the seed
             polished = self._local_search(T_target, None, q0)
             iterations += polished.iterations
             reason = polished.reason
         # the elbow error and objective of the solution, against the real elbow target
-        final = _Search(kernels.lm_search, polished.q, self._model_stack, T_target, elbow, self._sqrt_w,
-                        self._settings_evaluate_only)
+        final = _Search(
+            kernels.lm_search,
+            polished.q,
+            self._model_stack,
+            T_target,
+            elbow,
+            self._sqrt_w,
+            self._settings_evaluate_only,
+        )
         final.iterations = iterations
         final.reason = reason
         return final
 
     def _successful(self, search: _Search) -> bool:
-        return bool(search.errors[0] < self.options.position_tolerance
-                    and search.errors[1] < self.options.rotation_tolerance)
+        return bool(
+            search.errors[0] < self.options.position_tolerance
+            and search.errors[1] < self.options.rotation_tolerance
+        )
 
-    def _result(self, search: _Search, iterations: int, restarts: int, has_elbow: bool) -> IKResult:
+    def _result(
+        self, search: _Search, iterations: int, restarts: int, has_elbow: bool
+    ) -> IKResult:
         success = self._successful(search) and math.isfinite(search.phi)
         reason = search.reason
         if success and reason not in (Reason.CONVERGED, Reason.METHOD_CRITERION):
             reason = Reason.CONVERGED  # e.g. within tolerance at the budget's last iterate
         search.q.flags.writeable = False  # the result is frozen, its array too
-        return IKResult(q=search.q, success=success, iterations=iterations,
-                        position_error=float(search.errors[0]), rotation_error=float(search.errors[1]),
-                        reason=reason, method=self.method,
-                        elbow_error=float(search.errors[2]) if has_elbow else math.nan,
-                        restarts=restarts, objective=float(search.phi))
+        return IKResult(
+            q=search.q,
+            success=success,
+            iterations=iterations,
+            position_error=float(search.errors[0]),
+            rotation_error=float(search.errors[1]),
+            reason=reason,
+            method=self.method,
+            elbow_error=float(search.errors[2]) if has_elbow else math.nan,
+            restarts=restarts,
+            objective=float(search.phi),
+        )
 
 
 def _validate(T_target, q_seed, elbow):
@@ -396,10 +515,14 @@ def _validate(T_target, q_seed, elbow):
     if T_target.shape != (4, 4):
         raise ValueError(f"T_target must be 4x4, got shape {T_target.shape}")
     if not kernels.pose_defect(T_target) <= ROTATION_DEFECT_TOLERANCE:
-        raise ValueError("T_target is not a finite pose with a rotation matrix (orthonormal, det +1), "
-                         f"a bottom row [0, 0, 0, 1] and a position within {kernels.MAX_POSITION_M:g} m")
+        raise ValueError(
+            "T_target is not a finite pose with a rotation matrix (orthonormal, det +1), "
+            f"a bottom row [0, 0, 0, 1] and a position within {kernels.MAX_POSITION_M:g} m"
+        )
     q_seed = np.array(q_seed, dtype=np.float64, order="C")
-    if q_seed.shape != (N_JOINTS,) or not all(map(math.isfinite, q_seed.tolist())):  # cheaper than np.isfinite
+    if q_seed.shape != (N_JOINTS,) or not all(
+        map(math.isfinite, q_seed.tolist())
+    ):  # cheaper than np.isfinite
         raise ValueError(f"q_seed must be 7 finite joint angles, got {q_seed!r}")
     if elbow is not None:
         elbow = np.array(elbow, dtype=np.float64, order="C")
@@ -409,16 +532,25 @@ def _validate(T_target, q_seed, elbow):
 
 
 @lru_cache(maxsize=64)
-def _cached_solver(method: str, options: IKOptions, weights: IKWeights | None, model: RobotModel) -> IKSolver:
+def _cached_solver(
+    method: str, options: IKOptions, weights: IKWeights | None, model: RobotModel
+) -> IKSolver:
     return IKSolver(method, options, weights, model)
 
 
 _DEFAULT_OPTIONS = IKOptions()
 
 
-def solve(T_target: NDArray[np.float64], q_seed: NDArray[np.float64], method: Method | str = "lm", *,
-          elbow: NDArray[np.float64] | None = None, weights: IKWeights | None = None,
-          model: RobotModel = IIWA14, **options) -> IKResult:
+def solve(
+    T_target: NDArray[np.float64],
+    q_seed: NDArray[np.float64],
+    method: Method | str = "lm",
+    *,
+    elbow: NDArray[np.float64] | None = None,
+    weights: IKWeights | None = None,
+    model: RobotModel = IIWA14,
+    **options,
+) -> IKResult:
     """Solve the IK of ``T_target`` (4x4 pose of frame 7 in the base frame) from ``q_seed``.
 
     Parameters
@@ -454,5 +586,8 @@ def warm_up(model: RobotModel = IIWA14) -> list[IKResult]:
     q_true = np.array([0.3, 0.5, -0.2, -1.1, 0.4, 0.9, 0.1])
     T = forward_kinematics(q_true, model)
     q_seed = q_true + 0.05
-    return [IKSolver(method, model=model).solve(T, q_seed, elbow)
-            for method in Method for elbow in (None, elbow_position(q_true, model))]
+    return [
+        IKSolver(method, model=model).solve(T, q_seed, elbow)
+        for method in Method
+        for elbow in (None, elbow_position(q_true, model))
+    ]

@@ -30,6 +30,7 @@ Python message to C (the larger part of a publish's CPU here).
 
 No lock-step / simulated-time (``/clock``) mode: the simulator runs in real time only.
 """
+
 from __future__ import annotations
 
 import json
@@ -68,8 +69,12 @@ DIAGNOSTICS_RATE_HZ = 1.0
 MAX_CATCH_UP_PERIODS = 20
 WARN_THROTTLE_S = 1.0
 #: Ground truth: reliable, transient local, depth 1, so that a late recorder still gets it.
-GROUND_TRUTH_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
+GROUND_TRUTH_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+)
 #: Loop jitter budget [ns]: the diagnostics count the periods whose interval misses the period by more.
 PERIOD_ERROR_BUDGET_NS = 200_000
 _TIMING_WINDOW = 1 << 14  # samples of loop timing kept for the diagnostics (16 s at 1 kHz)
@@ -78,7 +83,8 @@ _TIMING_WINDOW = 1 << 14  # samples of loop timing kept for the diagnostics (16 
 class LoopTiming:
     """Ring buffers of the loop's wake-up times and cycle times [ns], and the loop thread's CPU.
 
-    Used by the loop thread only (the CPU clock is that of the calling thread)."""
+    Used by the loop thread only (the CPU clock is that of the calling thread).
+    """
 
     def __init__(self) -> None:
         self.wake_ns = np.zeros(_TIMING_WINDOW, dtype=np.int64)
@@ -106,15 +112,19 @@ class LoopTiming:
         """Period error (|interval between wake-ups - period|), wake latency and cycle time [s]
         (p50 / p99 / max), the number of intervals and of those over ``PERIOD_ERROR_BUDGET_NS``, and
         the loop thread's CPU (share of one core, busy-wait included) since the previous call, and
-        cumulative late / skipped periods."""
+        cumulative late / skipped periods.
+        """
         count = self.count
         n = min(count - self._reported, _TIMING_WINDOW - 1)
         self._reported = count
         (cpu_ns, wall_ns), previous = (time.thread_time_ns(), time.monotonic_ns()), self._cpu_mark
         self._cpu_mark = (cpu_ns, wall_ns)
-        values: dict[str, float | int] = {"periods": count, "late_periods": self.late_periods,
-                                          "skipped_periods": self.skipped_periods,
-                                          "loop_cpu_share": (cpu_ns - previous[0]) / max(1, wall_ns - previous[1])}
+        values: dict[str, float | int] = {
+            "periods": count,
+            "late_periods": self.late_periods,
+            "skipped_periods": self.skipped_periods,
+            "loop_cpu_share": (cpu_ns - previous[0]) / max(1, wall_ns - previous[1]),
+        }
         if n < 2:
             return values
         index = np.arange(count - n, count) % _TIMING_WINDOW
@@ -123,13 +133,23 @@ class LoopTiming:
         intervals = np.diff(wake)[np.diff(deadline) == period_ns]
         # counts, so that a reader can pool windows: the share of periods over the budget is exact
         values["intervals"] = int(intervals.size)
-        values["period_error_over_budget"] = int(np.count_nonzero(np.abs(intervals - period_ns) > PERIOD_ERROR_BUDGET_NS))
-        for name, samples in (("period_error", np.abs(intervals - period_ns)), ("wake_latency", wake - deadline),
-                              ("cycle_time", cycle)):
+        values["period_error_over_budget"] = int(
+            np.count_nonzero(np.abs(intervals - period_ns) > PERIOD_ERROR_BUDGET_NS)
+        )
+        for name, samples in (
+            ("period_error", np.abs(intervals - period_ns)),
+            ("wake_latency", wake - deadline),
+            ("cycle_time", cycle),
+        ):
             if samples.size:
                 p50, p99 = np.percentile(samples, [50, 99])
-                values.update({f"{name}_p50_s": p50 * 1e-9, f"{name}_p99_s": p99 * 1e-9,
-                               f"{name}_max_s": float(samples.max()) * 1e-9})
+                values.update(
+                    {
+                        f"{name}_p50_s": p50 * 1e-9,
+                        f"{name}_p99_s": p99 * 1e-9,
+                        f"{name}_max_s": float(samples.max()) * 1e-9,
+                    }
+                )
         return values
 
 
@@ -157,15 +177,23 @@ class SimBridgeNode(Node):
 
         qos = ros_io.realtime_qos("reliable", config.qos_depth)
         # taken as bytes, positions read in place: a third of the CPU of taking a JointState message
-        self._command_sub = self.create_subscription(JointState, COMMAND_TOPIC, _unused, ros_io.REALTIME_QOS,
-                                                     callback_group=ros_io.DirectTakeCallbackGroup(), raw=True)
+        self._command_sub = self.create_subscription(
+            JointState,
+            COMMAND_TOPIC,
+            _unused,
+            ros_io.REALTIME_QOS,
+            callback_group=ros_io.DirectTakeCallbackGroup(),
+            raw=True,
+        )
         self._command_reader = ros_io.JointStateCdrReader(JOINT_NAMES)
         self._joint_state_pub = self.create_publisher(JointState, JOINT_STATE_TOPIC, qos)
         self._pose_pub = self.create_publisher(PoseStamped, EE_POSE_TOPIC, qos)
         self._wrench_pub = self.create_publisher(WrenchStamped, EE_WRENCH_TOPIC, qos)
         self._fri_pub = self.create_publisher(DiagnosticArray, FRI_STATE_TOPIC, qos)
         self._truth_pub = self.create_publisher(String, GROUND_TRUTH_TOPIC, GROUND_TRUTH_QOS)
-        self._diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, ros_io.DIAGNOSTICS_QOS)
+        self._diagnostics_pub = self.create_publisher(
+            DiagnosticArray, DIAGNOSTICS_TOPIC, ros_io.DIAGNOSTICS_QOS
+        )
         self._service = self.create_service(Trigger, START_SERVICE, self._on_start_commanding)
         # the 10 Hz and 1 Hz reports are sent by the loop, not by executor timers: an executor
         # wake-up holds the GIL for about 0.5 ms, which the loop would see as jitter
@@ -177,10 +205,18 @@ class SimBridgeNode(Node):
         pose.header.frame_id = wrench.header.frame_id = BASE_FRAME
         joint_state_cdr = ros_io.joint_state_template(JOINT_NAMES)
         pose_cdr, wrench_cdr = ros_io.CdrTemplate(pose), ros_io.CdrTemplate(wrench)
-        self._sample_streams = ((joint_state_cdr, self._joint_state_pub), (pose_cdr, self._pose_pub),
-                                (wrench_cdr, self._wrench_pub))
-        self._sample_views = (joint_state_cdr.view("position"), joint_state_cdr.view("velocity"),
-                              joint_state_cdr.view("effort"), pose_cdr.view("pose"), wrench_cdr.view("wrench.force"))
+        self._sample_streams = (
+            (joint_state_cdr, self._joint_state_pub),
+            (pose_cdr, self._pose_pub),
+            (wrench_cdr, self._wrench_pub),
+        )
+        self._sample_views = (
+            joint_state_cdr.view("position"),
+            joint_state_cdr.view("velocity"),
+            joint_state_cdr.view("effort"),
+            pose_cdr.view("pose"),
+            wrench_cdr.view("wrench.force"),
+        )
         self._published_fri_version = -1
         self._fri_state_cdr: ros_io.CdrTemplate | None = None
         self._published_truth_version = -1
@@ -190,7 +226,9 @@ class SimBridgeNode(Node):
         self.loop_scheduling = "SCHED_OTHER"
         self.loop_timer_slack = "default"
         self._stop = threading.Event()
-        self._loop_thread = threading.Thread(target=self._run_loop, name=f"{node_name}_fri_loop", daemon=True)
+        self._loop_thread = threading.Thread(
+            target=self._run_loop, name=f"{node_name}_fri_loop", daemon=True
+        )
         self._loop_thread.start()
 
     @property
@@ -211,8 +249,9 @@ class SimBridgeNode(Node):
     # ------------------------------------------------------------------ cyclic loop (own thread)
     def _run_loop(self) -> None:
         # per thread: set in the loop thread itself
-        self.loop_scheduling, self.loop_timer_slack = prepare_loop_thread(self.config.realtime_priority,
-                                                                          self.get_logger())
+        self.loop_scheduling, self.loop_timer_slack = prepare_loop_thread(
+            self.config.realtime_priority, self.get_logger()
+        )
         try:
             self._loop()
         except Exception as err:  # noqa: BLE001 - report why the robot stopped, unless shutting down
@@ -243,7 +282,9 @@ class SimBridgeNode(Node):
                 pass  # busy-wait the last spin_wait_s: sleep wakes up 50-100 us late
             wake_ns = time.monotonic_ns()
             behind = (wake_ns - deadline_ns) // period_ns
-            if behind > MAX_CATCH_UP_PERIODS:  # far behind (a stall): skip ahead instead of a burst
+            if (
+                behind > MAX_CATCH_UP_PERIODS
+            ):  # far behind (a stall): skip ahead instead of a burst
                 k += behind
                 deadline_ns += behind * period_ns
                 timing.skipped_periods += behind
@@ -263,7 +304,10 @@ class SimBridgeNode(Node):
             self._write_sample(sample)
             timing.add(deadline_ns, wake_ns, time.monotonic_ns() - wake_ns)
             # reports after the timing record: they cost a cycle once in a while, not every period
-            if self._core.fri.version != self._published_fri_version or k % self._fri_state_every == 0:
+            if (
+                self._core.fri.version != self._published_fri_version
+                or k % self._fri_state_every == 0
+            ):
                 self._publish_fri_state(stamp_ns)
             if self._core.ground_truth_version != self._published_truth_version:
                 self._publish_ground_truth()
@@ -278,7 +322,9 @@ class SimBridgeNode(Node):
         try:
             return dh_from_kuka(self._command_reader.positions(taken[0]))
         except ValueError as err:
-            self.get_logger().warning(f"malformed joint command: {err}", throttle_duration_sec=WARN_THROTTLE_S)
+            self.get_logger().warning(
+                f"malformed joint command: {err}", throttle_duration_sec=WARN_THROTTLE_S
+            )
             return np.full(len(JOINT_NAMES), np.nan)
 
     def _write_sample(self, sample: SimSample) -> None:
@@ -295,13 +341,17 @@ class SimBridgeNode(Node):
     def _publish_fri_state(self, stamp_ns: int) -> None:
         """The FRI state: serialized again when it changed, else the same bytes with a new stamp (a
         DiagnosticArray built in Python costs about 0.5 ms of the loop, which at 10 Hz is 1 % of
-        the periods at 1 kHz: the p99 of the period error)."""
+        the periods at 1 kHz: the p99 of the period error).
+        """
         if self._core.fri.version != self._published_fri_version or self._fri_state_cdr is None:
             version, state, values = self._core.fri_status()
             self._published_fri_version = version
             stopped = values["last_stop_reason"] and values["commanding"] == "false"
-            self._fri_state_cdr = ros_io.CdrTemplate(ros_io.diagnostic_array(
-                stamp_ns, "fri", "iiwa14_sim", "WARN" if stopped else "OK", state, values))
+            self._fri_state_cdr = ros_io.CdrTemplate(
+                ros_io.diagnostic_array(
+                    stamp_ns, "fri", "iiwa14_sim", "WARN" if stopped else "OK", state, values
+                )
+            )
         self._fri_state_cdr.set_stamp(stamp_ns)
         self._fri_pub.publish(self._fri_state_cdr.to_bytes())
 
@@ -311,13 +361,26 @@ class SimBridgeNode(Node):
 
     def _publish_diagnostics(self) -> None:
         values = self.timing.summary_and_reset(self._period_ns)
-        values.update(self._core.fri.counters, loop_scheduling=self.loop_scheduling,
-                      loop_timer_slack=self.loop_timer_slack)
-        self._diagnostics_pub.publish(ros_io.diagnostic_array(
-            self.get_clock().now().nanoseconds, f"{self.get_name()}: FRI loop", "iiwa14_sim", "OK", "running", values))
+        values.update(
+            self._core.fri.counters,
+            loop_scheduling=self.loop_scheduling,
+            loop_timer_slack=self.loop_timer_slack,
+        )
+        self._diagnostics_pub.publish(
+            ros_io.diagnostic_array(
+                self.get_clock().now().nanoseconds,
+                f"{self.get_name()}: FRI loop",
+                "iiwa14_sim",
+                "OK",
+                "running",
+                values,
+            )
+        )
 
     # ------------------------------------------------------------------ executor side
-    def _on_start_commanding(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+    def _on_start_commanding(
+        self, request: Trigger.Request, response: Trigger.Response
+    ) -> Trigger.Response:
         response.success, response.message = self._core.request_commanding()
         return response
 
@@ -338,7 +401,9 @@ def main(args=None) -> int:
     except KeyboardInterrupt:
         rclpy.try_shutdown()
         return 0
-    prepare_process(node.config.realtime_priority, node.get_logger())  # DDS's threads too, not only the loop
+    prepare_process(
+        node.config.realtime_priority, node.get_logger()
+    )  # DDS's threads too, not only the loop
     try:
         if node.context.ok():
             executor = SingleThreadedExecutor(context=node.context)

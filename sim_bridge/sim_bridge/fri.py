@@ -48,6 +48,7 @@ stopped before the timeout.
 
 Joint angles in any one convention (the limits are symmetric); the simulator uses DH.
 """
+
 from __future__ import annotations
 
 import enum
@@ -106,8 +107,11 @@ class ConnectionQuality(enum.Enum):
     EXCELLENT = 3
 
 
-_QUALITY_THRESHOLDS = ((0.98, ConnectionQuality.EXCELLENT), (0.9, ConnectionQuality.GOOD),
-                       (0.7, ConnectionQuality.FAIR))
+_QUALITY_THRESHOLDS = (
+    (0.98, ConnectionQuality.EXCELLENT),
+    (0.9, ConnectionQuality.GOOD),
+    (0.7, ConnectionQuality.FAIR),
+)
 
 
 class StopReason(enum.Enum):
@@ -120,7 +124,12 @@ class StopReason(enum.Enum):
     COMMAND_TIMEOUT = "command_timeout"
 
 
-_GUARD_REASONS = (StopReason.NON_FINITE, StopReason.JOINT_LIMIT, StopReason.JUMP, StopReason.VELOCITY_LIMIT)
+_GUARD_REASONS = (
+    StopReason.NON_FINITE,
+    StopReason.JOINT_LIMIT,
+    StopReason.JUMP,
+    StopReason.VELOCITY_LIMIT,
+)
 
 
 @dataclass(frozen=True)
@@ -145,8 +154,12 @@ class FriConfig:
     def __post_init__(self) -> None:
         if not (math.isfinite(self.period_s) and self.period_s > 0.0):
             raise ValueError(f"period_s={self.period_s!r} must be > 0")
-        if not (isinstance(self.command_timeout_periods, int) and self.command_timeout_periods >= 1):
-            raise ValueError(f"command_timeout_periods={self.command_timeout_periods!r} must be an integer >= 1")
+        if not (
+            isinstance(self.command_timeout_periods, int) and self.command_timeout_periods >= 1
+        ):
+            raise ValueError(
+                f"command_timeout_periods={self.command_timeout_periods!r} must be an integer >= 1"
+            )
         for name in ("start_tolerance_rad", "max_command_deviation_rad"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
@@ -180,7 +193,12 @@ class FriSession:
         self.last_stop_detail = ""  # e.g. the joint and step of a velocity_limit stop
         self.version = 0
         self.history: deque[Transition] = deque(maxlen=100)
-        self.counters = {"commands_applied": 0, "commands_ignored": 0, "start_rejections": 0, "late_periods": 0}
+        self.counters = {
+            "commands_applied": 0,
+            "commands_ignored": 0,
+            "start_rejections": 0,
+            "late_periods": 0,
+        }
         self.period_index = 0
         self._reference = np.zeros(N_JOINTS)
         self._periods_in_state = 0
@@ -223,19 +241,31 @@ class FriSession:
         if self.state in (SessionState.COMMANDING_WAIT, SessionState.COMMANDING_ACTIVE):
             return True, f"already commanding ({self.state.name})"
         if self.state is not SessionState.MONITORING_READY:
-            return False, f"cannot start commanding in {self.state.name}: the session is not MONITORING_READY"
+            return (
+                False,
+                f"cannot start commanding in {self.state.name}: the session is not MONITORING_READY",
+            )
         self._go(SessionState.COMMANDING_WAIT)
-        return True, (f"COMMANDING_WAIT: waiting for a command within {self.config.start_tolerance_rad:g} rad "
-                      "of the measured joints")
+        return True, (
+            f"COMMANDING_WAIT: waiting for a command within {self.config.start_tolerance_rad:g} rad "
+            "of the measured joints"
+        )
 
-    def _stop_detail(self, reason: StopReason, command: NDArray[np.float64], q_measured: NDArray[np.float64],
-                     elapsed_s: float) -> str:
+    def _stop_detail(
+        self,
+        reason: StopReason,
+        command: NDArray[np.float64],
+        q_measured: NDArray[np.float64],
+        elapsed_s: float,
+    ) -> str:
         """What the stopping command did, for the report (a stop is rare: plain numpy)."""
         if reason is StopReason.VELOCITY_LIMIT:
             ratio = np.abs(command - self._reference) / (self.config.model.v_max * elapsed_s)
             joint = int(np.argmax(ratio))
-            return (f"joint {joint + 1}: {abs(command[joint] - self._reference[joint]):.4f} rad in {elapsed_s * 1e3:.2f} ms "
-                    f"({ratio[joint]:.2f} x v_max)")
+            return (
+                f"joint {joint + 1}: {abs(command[joint] - self._reference[joint]):.4f} rad in {elapsed_s * 1e3:.2f} ms "
+                f"({ratio[joint]:.2f} x v_max)"
+            )
         if reason is StopReason.JUMP:
             deviation = np.abs(command - np.asarray(q_measured))
             return f"joint {int(np.argmax(deviation)) + 1}: {float(deviation.max()):.4f} rad from the measured joints"
@@ -247,19 +277,32 @@ class FriSession:
         self.last_stop_reason = reason.value
         self._go(SessionState.MONITORING_READY, reason.value)
 
-    def check_command(self, q_command: NDArray[np.float64], q_measured: NDArray[np.float64],
-                      elapsed_s: float) -> StopReason | None:
+    def check_command(
+        self, q_command: NDArray[np.float64], q_measured: NDArray[np.float64], elapsed_s: float
+    ) -> StopReason | None:
         """The first guard check ``q_command`` fails in COMMANDING_ACTIVE (None: acceptable)."""
         if q_command.shape != (N_JOINTS,):
             return StopReason.NON_FINITE
         model = self.config.model
-        code = _guard_kernel(q_command, np.asarray(q_measured, dtype=np.float64), self._reference, model.q_min,
-                             model.q_max, model.v_max, elapsed_s * (1.0 + _VELOCITY_SLACK),
-                             self.config.max_command_deviation_rad)
+        code = _guard_kernel(
+            q_command,
+            np.asarray(q_measured, dtype=np.float64),
+            self._reference,
+            model.q_min,
+            model.q_max,
+            model.v_max,
+            elapsed_s * (1.0 + _VELOCITY_SLACK),
+            self.config.max_command_deviation_rad,
+        )
         return None if code < 0 else _GUARD_REASONS[code]
 
-    def cycle(self, q_command: NDArray[np.float64] | None, q_measured: NDArray[np.float64],
-              on_time: bool = True, elapsed_s: float | None = None) -> NDArray[np.float64]:
+    def cycle(
+        self,
+        q_command: NDArray[np.float64] | None,
+        q_measured: NDArray[np.float64],
+        on_time: bool = True,
+        elapsed_s: float | None = None,
+    ) -> NDArray[np.float64]:
         """One period: take the newest command (None if none arrived), return the servo reference.
 
         Parameters
@@ -281,13 +324,20 @@ class FriSession:
                 # Counted periods and, when the caller knows it, the time on its clock: a loop that
                 # runs late periods back to back (after a stall of its own) finds no new command in
                 # them, which is not the client's silence.
-                silent_s = self._idle_periods * self.config.period_s if elapsed_s is None else elapsed_s
-                if (self._idle_periods >= self.config.command_timeout_periods
-                        and silent_s >= self.config.command_timeout_periods * self.config.period_s):
+                silent_s = (
+                    self._idle_periods * self.config.period_s if elapsed_s is None else elapsed_s
+                )
+                if (
+                    self._idle_periods >= self.config.command_timeout_periods
+                    and silent_s >= self.config.command_timeout_periods * self.config.period_s
+                ):
                     self._stop(StopReason.COMMAND_TIMEOUT, q_measured)
             else:
-                elapsed = self._elapsed_since_applied_s if elapsed_s is None else max(
-                    elapsed_s, self._elapsed_since_applied_s)
+                elapsed = (
+                    self._elapsed_since_applied_s
+                    if elapsed_s is None
+                    else max(elapsed_s, self._elapsed_since_applied_s)
+                )
                 reason = self.check_command(command, q_measured, elapsed)
                 if reason is None:
                     self._apply(command)
@@ -295,9 +345,12 @@ class FriSession:
                     self.last_stop_detail = self._stop_detail(reason, command, q_measured, elapsed)
                     self._stop(reason, q_measured)
         elif state is SessionState.COMMANDING_WAIT and command is not None:
-            if (command.shape == (N_JOINTS,) and np.all(np.isfinite(command))
-                    and self.config.model.within_limits(command)
-                    and float(np.max(np.abs(command - q_measured))) <= self.config.start_tolerance_rad):
+            if (
+                command.shape == (N_JOINTS,)
+                and np.all(np.isfinite(command))
+                and self.config.model.within_limits(command)
+                and float(np.max(np.abs(command - q_measured))) <= self.config.start_tolerance_rad
+            ):
                 self._go(SessionState.COMMANDING_ACTIVE)
                 self._apply(command)
             else:
@@ -312,8 +365,11 @@ class FriSession:
         self._good.append(good)
         self._good_count += good
         self._update_quality()
-        if (self.state is SessionState.MONITORING_WAIT and self._periods_in_state >= MONITORING_WAIT_PERIODS
-                and self.quality.value >= ConnectionQuality.GOOD.value):
+        if (
+            self.state is SessionState.MONITORING_WAIT
+            and self._periods_in_state >= MONITORING_WAIT_PERIODS
+            and self.quality.value >= ConnectionQuality.GOOD.value
+        ):
             self._go(SessionState.MONITORING_READY)
         return self._reference
 
@@ -325,7 +381,10 @@ class FriSession:
 
     def _update_quality(self) -> None:
         share = self._good_count / len(self._good)
-        quality = next((q for threshold, q in _QUALITY_THRESHOLDS if share >= threshold), ConnectionQuality.POOR)
+        quality = next(
+            (q for threshold, q in _QUALITY_THRESHOLDS if share >= threshold),
+            ConnectionQuality.POOR,
+        )
         if quality is not self.quality:
             self.quality = quality
             self.version += 1

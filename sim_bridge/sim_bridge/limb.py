@@ -14,6 +14,7 @@ Conventions
   measured force. Drift and sensor noise come from separate seeded streams, so changing one level
   does not change the other's samples.
 """
+
 from __future__ import annotations
 
 import math
@@ -42,12 +43,25 @@ def _force_kernel(inertia, viscosity, stiffness, x, v, a, out):
 
 
 @numba.njit(cache=True)
-def _limb_forces_kernel(inertia, viscosity, stiffness, engaged, rest_position, position, velocity, acceleration,
-                        drift, noise, noise_std, forces):
+def _limb_forces_kernel(
+    inertia,
+    viscosity,
+    stiffness,
+    engaged,
+    rest_position,
+    position,
+    velocity,
+    acceleration,
+    drift,
+    noise,
+    noise_std,
+    forces,
+):
     """One sample of :class:`LimbForces` into ``forces`` (3, 3), rows impedance, true, measured.
 
     The impedance force is zero until the hand is ``engaged`` (a rest position is set);
-    ``noise`` (3,) standard normal samples are scaled by ``noise_std``."""
+    ``noise`` (3,) standard normal samples are scaled by ``noise_std``.
+    """
     x = np.empty(3)
     for r in range(3):
         x[r] = position[r] - rest_position[r]
@@ -65,7 +79,9 @@ def _matrix3(name: str, values: ArrayLike) -> NDArray[np.float64]:
     if matrix.size == 9 and matrix.ndim == 1:  # a flat row-major 9-list (ROS parameters)
         matrix = matrix.reshape(3, 3)
     if matrix.shape != (3, 3) or not np.all(np.isfinite(matrix)):
-        raise ValueError(f"{name} must be a finite 3x3 matrix (or 9 values, row-major), got {values!r}")
+        raise ValueError(
+            f"{name} must be a finite 3x3 matrix (or 9 values, row-major), got {values!r}"
+        )
     matrix.flags.writeable = False
     return matrix
 
@@ -99,11 +115,13 @@ class LimbImpedance:
     def dynamic_stiffness(self, frequency_hz: ArrayLike) -> NDArray[np.complex128]:
         """``Z(w) = K - w^2 I + j w B`` [N/m], shape (..., 3, 3) for frequencies of shape (...)."""
         w = 2.0 * np.pi * np.asarray(frequency_hz, dtype=np.float64)[..., None, None]
-        return self.stiffness - w ** 2 * self.inertia + 1j * w * self.viscosity
+        return self.stiffness - w**2 * self.inertia + 1j * w * self.viscosity
 
     def to_dict(self) -> dict[str, list[list[float]]]:
         """``{'inertia': I, 'viscosity': B, 'stiffness': K}`` as nested lists (JSON)."""
-        return {name: getattr(self, name).tolist() for name in ("inertia", "viscosity", "stiffness")}
+        return {
+            name: getattr(self, name).tolist() for name in ("inertia", "viscosity", "stiffness")
+        }
 
 
 _DEFAULT_STIFFNESS = np.array([[300.0, -60.0, 20.0], [-60.0, 150.0, 15.0], [20.0, 15.0, 200.0]])
@@ -155,11 +173,20 @@ class HumanLimb:
     the handle); drift and noise run from the first step.
     """
 
-    def __init__(self, impedance: LimbImpedance = DEFAULT_LIMB, period_s: float = 0.002,
-                 force_noise_std_n: float = 0.0, force_drift_rms_n: float = 0.0, drift_bandwidth_hz: float = 0.5,
-                 seed: int | np.random.SeedSequence = 0) -> None:
-        for name, value in (("period_s", period_s), ("force_noise_std_n", force_noise_std_n),
-                            ("force_drift_rms_n", force_drift_rms_n)):
+    def __init__(
+        self,
+        impedance: LimbImpedance = DEFAULT_LIMB,
+        period_s: float = 0.002,
+        force_noise_std_n: float = 0.0,
+        force_drift_rms_n: float = 0.0,
+        drift_bandwidth_hz: float = 0.5,
+        seed: int | np.random.SeedSequence = 0,
+    ) -> None:
+        for name, value in (
+            ("period_s", period_s),
+            ("force_noise_std_n", force_noise_std_n),
+            ("force_drift_rms_n", force_drift_rms_n),
+        ):
             if not (math.isfinite(value) and value >= 0.0):
                 raise ValueError(f"{name}={value!r} must be a finite number >= 0")
         if period_s <= 0.0:
@@ -172,13 +199,17 @@ class HumanLimb:
         self.force_drift_rms_n = float(force_drift_rms_n)
         self.drift_bandwidth_hz = float(drift_bandwidth_hz)
         self.rest_position: NDArray[np.float64] | None = None
-        sequence = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
+        sequence = (
+            seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
+        )
         drift_seed, noise_seed = sequence.spawn(2)
         self._noise = _BlockNoise(np.random.default_rng(noise_seed))
         self._drift_rng = np.random.default_rng(drift_seed)
         # drift = Butterworth-filtered white noise whose std makes the output RMS force_drift_rms_n
         self._sos = scipy.signal.butter(2, drift_bandwidth_hz, fs=1.0 / period_s, output="sos")
-        impulse = scipy.signal.sosfilt(self._sos, np.r_[1.0, np.zeros(int(20.0 / (drift_bandwidth_hz * period_s)))])
+        impulse = scipy.signal.sosfilt(
+            self._sos, np.r_[1.0, np.zeros(int(20.0 / (drift_bandwidth_hz * period_s)))]
+        )
         self._drift_input_std = self.force_drift_rms_n / math.sqrt(float(impulse @ impulse))
         # start stationary: the filter state after a run-in of ten time constants of the same process
         self._drift_state = np.zeros((self._sos.shape[0], 2, 3))
@@ -190,7 +221,9 @@ class HumanLimb:
     def _filtered_noise(self, n: int) -> NDArray[np.float64]:
         """The next ``n`` drift samples (n, 3), continuing the filter state."""
         white = self._drift_rng.standard_normal((n, 3)) * self._drift_input_std
-        drift, self._drift_state = scipy.signal.sosfilt(self._sos, white, axis=0, zi=self._drift_state)
+        drift, self._drift_state = scipy.signal.sosfilt(
+            self._sos, white, axis=0, zi=self._drift_state
+        )
         return drift
 
     def start(self, rest_position: ArrayLike) -> None:
@@ -211,7 +244,9 @@ class HumanLimb:
         self._drift_index += 1
         return self.drift
 
-    def step(self, position: ArrayLike, velocity: ArrayLike, acceleration: ArrayLike) -> LimbForces:
+    def step(
+        self, position: ArrayLike, velocity: ArrayLike, acceleration: ArrayLike
+    ) -> LimbForces:
         """Forces at one sample for the end-effector position [m], velocity [m/s], acceleration [m/s^2]."""
         drift = self._next_drift()
         # without sensor noise no sample is drawn (as before the kernel: the same streams)
@@ -219,25 +254,39 @@ class HumanLimb:
         rest = self.rest_position
         z = self.impedance
         forces = np.empty((3, 3))  # new arrays every sample: callers may keep them
-        _limb_forces_kernel(z.inertia, z.viscosity, z.stiffness, rest is not None, _ZERO3 if rest is None else rest,
-                            np.asarray(position, dtype=np.float64), np.asarray(velocity, dtype=np.float64),
-                            np.asarray(acceleration, dtype=np.float64), drift, noise, self.force_noise_std_n, forces)
+        _limb_forces_kernel(
+            z.inertia,
+            z.viscosity,
+            z.stiffness,
+            rest is not None,
+            _ZERO3 if rest is None else rest,
+            np.asarray(position, dtype=np.float64),
+            np.asarray(velocity, dtype=np.float64),
+            np.asarray(acceleration, dtype=np.float64),
+            drift,
+            noise,
+            self.force_noise_std_n,
+            forces,
+        )
         return LimbForces(*forces)
 
 
-def ground_truth(limb: HumanLimb, position_noise_std_rad: float, seed: int, period_s: float,
-                 **extra: Any) -> dict[str, Any]:
+def ground_truth(
+    limb: HumanLimb, position_noise_std_rad: float, seed: int, period_s: float, **extra: Any
+) -> dict[str, Any]:
     """The contract's ground-truth dict (JSON on ``/sim_bridge/ground_truth``); ``extra`` keys are added."""
     truth: dict[str, Any] = {"convention": CONVENTION}
     truth.update(limb.impedance.to_dict())
-    truth.update({
-        "rest_position": None if limb.rest_position is None else limb.rest_position.tolist(),
-        "force_noise_std": limb.force_noise_std_n,
-        "force_drift_std": limb.force_drift_rms_n,
-        "force_drift_bandwidth_hz": limb.drift_bandwidth_hz,
-        "position_noise_std": float(position_noise_std_rad),
-        "seed": int(seed),
-        "period_s": float(period_s),
-    })
+    truth.update(
+        {
+            "rest_position": None if limb.rest_position is None else limb.rest_position.tolist(),
+            "force_noise_std": limb.force_noise_std_n,
+            "force_drift_std": limb.force_drift_rms_n,
+            "force_drift_bandwidth_hz": limb.drift_bandwidth_hz,
+            "position_noise_std": float(position_noise_std_rad),
+            "seed": int(seed),
+            "period_s": float(period_s),
+        }
+    )
     truth.update(extra)
     return truth

@@ -51,6 +51,7 @@ Every step makes new state arrays (``q``, ``qdot``, ``T_base_ee``, ...): a calle
 Joint angles here are in the DH convention of ``iiwa_common.kinematics``; the node converts
 to KUKA's at the topic boundary.
 """
+
 from __future__ import annotations
 
 import math
@@ -61,8 +62,13 @@ import numpy as np
 import scipy.linalg
 from numpy.typing import NDArray
 
-from iiwa_common.kinematics import (IIWA14, N_JOINTS, RobotModel, frames_kernel,
-                                     geometric_jacobian_kernel)
+from iiwa_common.kinematics import (
+    IIWA14,
+    N_JOINTS,
+    RobotModel,
+    frames_kernel,
+    geometric_jacobian_kernel,
+)
 
 #: FRI send periods the simulator supports [s].
 SUPPORTED_PERIODS_S = (0.001, 0.002, 0.005, 0.01)
@@ -93,12 +99,15 @@ EE_POSITION, EE_VELOCITY, EE_ACCELERATION, EE_JDOT_QDOT = range(4)
 
 
 @numba.njit(cache=True)
-def _ee_motion_kernel(q, qdot, qddot, a, cos_alpha, sin_alpha, d, frames, jacobian6, T, jacobian, motion):
+def _ee_motion_kernel(
+    q, qdot, qddot, a, cos_alpha, sin_alpha, d, frames, jacobian6, T, jacobian, motion
+):
     """FK ``T`` (4, 4), linear Jacobian (3, 7) and ``motion`` (4, 3) of frame 7 at ``(q, qdot, qddot)``.
 
     ``motion`` rows: position, velocity ``J qdot``, acceleration ``J qddot + Jdot qdot``,
     ``Jdot qdot`` (the second difference of the FK along ``qdot``). ``frames`` (8, 4, 4) and
-    ``jacobian6`` (6, 7) are scratch."""
+    ``jacobian6`` (6, 7) are scratch.
+    """
     frames_kernel(q, a, cos_alpha, sin_alpha, d, frames)
     geometric_jacobian_kernel(frames, jacobian6)
     T[:, :] = frames[N_JOINTS]
@@ -117,8 +126,8 @@ def _ee_motion_kernel(q, qdot, qddot, a, cos_alpha, sin_alpha, d, frames, jacobi
             motion[EE_JDOT_QDOT, r] = frames[N_JOINTS, r, 3] - 2.0 * T[r, 3]
         frames_kernel(q - q_step, a, cos_alpha, sin_alpha, d, frames)
         for r in range(3):
-            curvature = (motion[EE_JDOT_QDOT, r] + frames[N_JOINTS, r, 3]) / _JDOT_STEP_RAD ** 2
-            motion[EE_JDOT_QDOT, r] = curvature * speed ** 2
+            curvature = (motion[EE_JDOT_QDOT, r] + frames[N_JOINTS, r, 3]) / _JDOT_STEP_RAD**2
+            motion[EE_JDOT_QDOT, r] = curvature * speed**2
     for r in range(3):
         velocity = 0.0
         acceleration = motion[EE_JDOT_QDOT, r]
@@ -145,8 +154,9 @@ class EndEffectorKinematics:
         frames_kernel(self._q, m.a, m.cos_alpha, m.sin_alpha, m.d, self._frames)
         return self._frames[N_JOINTS].copy()
 
-    def motion(self, q: NDArray[np.float64], qdot: NDArray[np.float64], qddot: NDArray[np.float64]
-               ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    def motion(
+        self, q: NDArray[np.float64], qdot: NDArray[np.float64], qddot: NDArray[np.float64]
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
         """New arrays ``(T_base_ee (4, 4), J_linear (3, 7), motion (4, 3))`` at ``(q, qdot, qddot)``.
 
         ``motion`` rows (:data:`EE_POSITION`, ...): position [m], velocity [m/s], acceleration
@@ -154,12 +164,25 @@ class EndEffectorKinematics:
         """
         m = self._model
         T, jacobian, motion = np.empty((4, 4)), np.empty((3, N_JOINTS)), np.empty((4, 3))
-        _ee_motion_kernel(q, qdot, qddot, m.a, m.cos_alpha, m.sin_alpha, m.d, self._frames, self._jacobian6,
-                          T, jacobian, motion)
+        _ee_motion_kernel(
+            q,
+            qdot,
+            qddot,
+            m.a,
+            m.cos_alpha,
+            m.sin_alpha,
+            m.d,
+            self._frames,
+            self._jacobian6,
+            T,
+            jacobian,
+            motion,
+        )
         return T, jacobian, motion
 
-    def evaluate(self, q: NDArray[np.float64], qdot: NDArray[np.float64]
-                 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    def evaluate(
+        self, q: NDArray[np.float64], qdot: NDArray[np.float64]
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
         """``(T_base_ee (4, 4), J_linear (3, 7), Jdot qdot (3,))`` at ``(q, qdot)``."""
         q, qdot = (np.ascontiguousarray(v, dtype=np.float64) for v in (q, qdot))
         T, jacobian, motion = self.motion(q, qdot, np.zeros(N_JOINTS))
@@ -170,7 +193,8 @@ class EndEffectorKinematics:
 def _limit_step_kernel(q, q_new, qdot_new, max_step, v_max, q_min, q_max, limited):
     """Velocity saturation and hard position stops, in place on ``q_new``, ``qdot_new``.
 
-    ``limited[i]`` is set where joint i saturated or stopped (its acceleration is then zero)."""
+    ``limited[i]`` is set where joint i saturated or stopped (its acceleration is then zero).
+    """
     for i in range(q.shape[0]):
         increment = q_new[i] - q[i]
         limited[i] = False
@@ -203,22 +227,42 @@ def _servo_step_kernel(q, qdot, r_start, r, phi, gamma, zeta_wn, period_s, q_new
 
 
 @numba.njit(cache=True)
-def _stiff_step_kernel(q, qdot, r_start, r, phi, gamma, period_s, wn, zeta, max_step, v_max, q_min, q_max,
-                       limited, state):
+def _stiff_step_kernel(
+    q,
+    qdot,
+    r_start,
+    r,
+    phi,
+    gamma,
+    period_s,
+    wn,
+    zeta,
+    max_step,
+    v_max,
+    q_min,
+    q_max,
+    limited,
+    state,
+):
     """One period of the stiff servo into ``state`` (3, 7) = new q, qdot, qddot: the exact step,
-    the limits, and the servo acceleration at the end of the period (zero where limited)."""
+    the limits, and the servo acceleration at the end of the period (zero where limited).
+    """
     q_new, qdot_new, qddot_new = state[0], state[1], state[2]
     _servo_step_kernel(q, qdot, r_start, r, phi, gamma, zeta * wn, period_s, q_new, qdot_new)
     _limit_step_kernel(q, q_new, qdot_new, max_step, v_max, q_min, q_max, limited)
     for i in range(q.shape[0]):
         # the same expression as SimulatedRobot._acceleration, in the same order (same rounding)
-        qddot_new[i] = 0.0 if limited[i] else wn * wn * (r[i] - q_new[i]) - 2.0 * zeta * wn * qdot_new[i]
+        qddot_new[i] = (
+            0.0 if limited[i] else wn * wn * (r[i] - q_new[i]) - 2.0 * zeta * wn * qdot_new[i]
+        )
 
 
-def servo_transition(bandwidth_hz: float, damping_ratio: float, period_s: float
-                     ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+def servo_transition(
+    bandwidth_hz: float, damping_ratio: float, period_s: float
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """``(Phi, gamma)``: ``Phi = expm(A dt)`` of ``[e, edot]' = [[0, 1], [-wn^2, -2 zeta wn]] [e, edot]``
-    and ``gamma = A^-1 (Phi - I) [0, 1]``, the response to a constant unit forcing of ``edot'``."""
+    and ``gamma = A^-1 (Phi - I) [0, 1]``, the response to a constant unit forcing of ``edot'``.
+    """
     wn = 2.0 * math.pi * bandwidth_hz
     A = np.array([[0.0, 1.0], [-wn * wn, -2.0 * damping_ratio * wn]])
     phi = scipy.linalg.expm(A * period_s)
@@ -242,14 +286,23 @@ class SimulatedRobot:
     model : limits, velocity limits and kinematics (``iiwa_common.kinematics.IIWA14``).
     """
 
-    def __init__(self, q_initial: NDArray[np.float64], period_s: float = 0.002, bandwidth_hz: float = 20.0,
-                 damping_ratio: float = 0.7, joint_stiffness_nm_per_rad: float = 0.0,
-                 position_noise_std_rad: float = 0.0, seed: int | np.random.SeedSequence = 0,
-                 model: RobotModel = IIWA14) -> None:
+    def __init__(
+        self,
+        q_initial: NDArray[np.float64],
+        period_s: float = 0.002,
+        bandwidth_hz: float = 20.0,
+        damping_ratio: float = 0.7,
+        joint_stiffness_nm_per_rad: float = 0.0,
+        position_noise_std_rad: float = 0.0,
+        seed: int | np.random.SeedSequence = 0,
+        model: RobotModel = IIWA14,
+    ) -> None:
         if period_s not in SUPPORTED_PERIODS_S:
             raise ValueError(f"{period_s=} must be one of {SUPPORTED_PERIODS_S}")
         if not (math.isfinite(bandwidth_hz) and 0.0 < bandwidth_hz < 0.5 / period_s):
-            raise ValueError(f"{bandwidth_hz=} must be in (0, {0.5 / period_s:g}) Hz (the Nyquist frequency)")
+            raise ValueError(
+                f"{bandwidth_hz=} must be in (0, {0.5 / period_s:g}) Hz (the Nyquist frequency)"
+            )
         if not (math.isfinite(damping_ratio) and damping_ratio > 0.0):
             raise ValueError(f"{damping_ratio=} must be > 0")
         if not (math.isfinite(joint_stiffness_nm_per_rad) and joint_stiffness_nm_per_rad >= 0.0):
@@ -258,7 +311,9 @@ class SimulatedRobot:
             raise ValueError(f"{position_noise_std_rad=} must be >= 0")
         q0 = np.array(q_initial, dtype=np.float64)
         if q0.shape != (N_JOINTS,) or not model.within_limits(q0):
-            raise ValueError(f"q_initial={q0!r} must be {N_JOINTS} joint positions within the limits")
+            raise ValueError(
+                f"q_initial={q0!r} must be {N_JOINTS} joint positions within the limits"
+            )
         self.model = model
         self.period_s = float(period_s)
         self.bandwidth_hz = float(bandwidth_hz)
@@ -284,7 +339,9 @@ class SimulatedRobot:
 
     def _update_kinematics(self) -> None:
         """End-effector pose, Jacobian and motion of the current ``q``, ``qdot``, ``qddot`` (new arrays)."""
-        self.T_base_ee, self.jacobian, motion = self._kinematics.motion(self.q, self.qdot, self.qddot)
+        self.T_base_ee, self.jacobian, motion = self._kinematics.motion(
+            self.q, self.qdot, self.qddot
+        )
         self.ee_position, self.ee_velocity, self.ee_acceleration, self._jdot_qdot = motion
 
     def step(self, q_reference: NDArray[np.float64], hand: HandCoupling | None = None) -> None:
@@ -298,20 +355,41 @@ class SimulatedRobot:
         m = self.model
         if not (self.compliant and hand is not None):
             state = np.empty((3, N_JOINTS))
-            _stiff_step_kernel(self.q, self.qdot, r_start, r, self._phi, self._gamma, self.period_s, self._wn,
-                               self.damping_ratio, self._max_step, m.v_max, m.q_min, m.q_max, limited, state)
+            _stiff_step_kernel(
+                self.q,
+                self.qdot,
+                r_start,
+                r,
+                self._phi,
+                self._gamma,
+                self.period_s,
+                self._wn,
+                self.damping_ratio,
+                self._max_step,
+                m.v_max,
+                m.q_min,
+                m.q_max,
+                limited,
+                state,
+            )
             self.q, self.qdot, self.qddot = state
             self._update_kinematics()
             return
-        q_new, qdot_new = self._trapezoidal_step(0.5 * (r_start + r), hand)  # the ramp's mean: trapezoidal FOH
-        _limit_step_kernel(self.q, q_new, qdot_new, self._max_step, m.v_max, m.q_min, m.q_max, limited)
+        q_new, qdot_new = self._trapezoidal_step(
+            0.5 * (r_start + r), hand
+        )  # the ramp's mean: trapezoidal FOH
+        _limit_step_kernel(
+            self.q, q_new, qdot_new, self._max_step, m.v_max, m.q_min, m.q_max, limited
+        )
         self.q, self.qdot = q_new, qdot_new
         self._update_kinematics()  # the hand's terms in the acceleration need the new Jacobian
         self.qddot = self._acceleration(r, hand)
         self.qddot[limited] = 0.0
         self.ee_acceleration = self.jacobian @ self.qddot + self._jdot_qdot
 
-    def _acceleration(self, r: NDArray[np.float64], hand: HandCoupling | None) -> NDArray[np.float64]:
+    def _acceleration(
+        self, r: NDArray[np.float64], hand: HandCoupling | None
+    ) -> NDArray[np.float64]:
         """Servo acceleration at the current state (end of the period) for the reference ``r``."""
         wn, zeta = self._wn, self.damping_ratio
         servo = wn * wn * (r - self.q) - 2.0 * zeta * wn * self.qdot
@@ -322,19 +400,29 @@ class SimulatedRobot:
         m_s = self.joint_stiffness_nm_per_rad / (wn * wn)
         force_without_inertia = self._hand_force_without_inertia(hand)
         mass = m_s * np.eye(N_JOINTS) + J.T @ hand.inertia @ J
-        qddot: NDArray[np.float64] = np.linalg.solve(mass, m_s * servo + J.T @ force_without_inertia)  # type: ignore[assignment]
+        qddot: NDArray[np.float64] = np.linalg.solve(
+            mass, m_s * servo + J.T @ force_without_inertia
+        )  # type: ignore[assignment]
         return qddot
 
     def _hand_force_without_inertia(self, hand: HandCoupling) -> NDArray[np.float64]:
         """``-(I Jdot qdot + B v + K x) + f_exo`` at the current state [N]."""
         x = self.ee_position - hand.rest_position
-        return -(hand.inertia @ self._jdot_qdot + hand.viscosity @ (self.jacobian @ self.qdot)
-                 + hand.stiffness @ x) + hand.exogenous_force
+        return (
+            -(
+                hand.inertia @ self._jdot_qdot
+                + hand.viscosity @ (self.jacobian @ self.qdot)
+                + hand.stiffness @ x
+            )
+            + hand.exogenous_force
+        )
 
-    def _trapezoidal_step(self, r: NDArray[np.float64], hand: HandCoupling
-                          ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    def _trapezoidal_step(
+        self, r: NDArray[np.float64], hand: HandCoupling
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Trapezoidal step of ``M qddot + C qdot + k (q - r) = J^T g`` with J, M, C, g frozen; ``r`` is
-        the mean of the reference at the period's two ends (the rule evaluates ``k (r - q)`` at both)."""
+        the mean of the reference at the period's two ends (the rule evaluates ``k (r - q)`` at both).
+        """
         dt = self.period_s
         k = self.joint_stiffness_nm_per_rad
         wn = self._wn
@@ -344,12 +432,18 @@ class SimulatedRobot:
         x = self.ee_position - hand.rest_position
         mass = m_s * np.eye(N_JOINTS) + J.T @ hand.inertia @ J
         damping = c_s * np.eye(N_JOINTS) + J.T @ hand.viscosity @ J
-        exogenous = J.T @ (hand.exogenous_force - hand.inertia @ self._jdot_qdot - hand.stiffness @ x)
+        exogenous = J.T @ (
+            hand.exogenous_force - hand.inertia @ self._jdot_qdot - hand.stiffness @ x
+        )
         qdot = self.qdot
         # qdot_{k+1}: M (qdot' - qdot) = dt/2 [f(q, qdot) + f(q', qdot')], q' = q + dt/2 (qdot + qdot')
         lhs = mass + 0.5 * dt * damping + 0.25 * dt * dt * k * np.eye(N_JOINTS)
-        rhs = (mass @ qdot + dt * (k * (r - self.q) + exogenous) - 0.5 * dt * (damping @ qdot)
-               - 0.25 * dt * dt * k * qdot)
+        rhs = (
+            mass @ qdot
+            + dt * (k * (r - self.q) + exogenous)
+            - 0.5 * dt * (damping @ qdot)
+            - 0.25 * dt * dt * k * qdot
+        )
         qdot_new: NDArray[np.float64] = np.linalg.solve(lhs, rhs)  # type: ignore[assignment]
         return self.q + 0.5 * dt * (qdot + qdot_new), qdot_new
 

@@ -19,6 +19,7 @@ Joint angles in the DH convention (the node converts to KUKA's at the topic boun
 position of the hand is set each time the session enters COMMANDING_ACTIVE (the hand relaxes where
 the experiment starts); :attr:`SimCore.ground_truth_version` counts its changes.
 """
+
 from __future__ import annotations
 
 import math
@@ -30,7 +31,13 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from iiwa_common.kinematics import KUKA_JOINT_SIGN, N_JOINTS, RobotModel, dh_from_kuka, iiwa14_model
+from iiwa_common.kinematics import (
+    KUKA_JOINT_SIGN,
+    N_JOINTS,
+    RobotModel,
+    dh_from_kuka,
+    iiwa14_model,
+)
 
 from .fri import FriConfig, FriSession, SessionState
 from .limb import DEFAULT_LIMB, HumanLimb, LimbForces, LimbImpedance, ground_truth
@@ -59,42 +66,72 @@ class SimConfig:
     """
 
     period_s: float = _param(0.002, "FRI period [s]: 0.001, 0.002, 0.005 or 0.01.")
-    servo_bandwidth_hz: float = _param(20.0, "Natural frequency of the joint position servos [Hz].")
+    servo_bandwidth_hz: float = _param(
+        20.0, "Natural frequency of the joint position servos [Hz]."
+    )
     servo_damping_ratio: float = _param(0.7, "Damping ratio of the joint position servos.")
     joint_stiffness_nm_per_rad: float = _param(
-        0.0, "Servo stiffness of every joint [Nm/rad]: 0 = infinitely stiff (the hand cannot move the robot); "
-        "> 0 lets the hand force act back through J^T F.")
+        0.0,
+        "Servo stiffness of every joint [Nm/rad]: 0 = infinitely stiff (the hand cannot move the robot); "
+        "> 0 lets the hand force act back through J^T F.",
+    )
     initial_joint_positions: tuple[float, ...] = _param(
-        DEFAULT_Q_INITIAL_KUKA, "Joint positions at start [rad], KUKA convention, iiwa_joint_1..7.")
-    tool_length_m: float = _param(0.0, "Tool length L_EE along the flange z axis [m] (as the IK node's).")
-    limb_inertia_kg: tuple[float, ...] = _param(_flat(DEFAULT_LIMB.inertia),
-                                                "Hand inertia I [kg], 3x3 row-major, base frame.")
-    limb_viscosity_n_s_per_m: tuple[float, ...] = _param(_flat(DEFAULT_LIMB.viscosity),
-                                                         "Hand viscosity B [N s/m], 3x3 row-major, base frame.")
-    limb_stiffness_n_per_m: tuple[float, ...] = _param(_flat(DEFAULT_LIMB.stiffness),
-                                                       "Hand stiffness K [N/m], 3x3 row-major, base frame.")
+        DEFAULT_Q_INITIAL_KUKA, "Joint positions at start [rad], KUKA convention, iiwa_joint_1..7."
+    )
+    tool_length_m: float = _param(
+        0.0, "Tool length L_EE along the flange z axis [m] (as the IK node's)."
+    )
+    limb_inertia_kg: tuple[float, ...] = _param(
+        _flat(DEFAULT_LIMB.inertia), "Hand inertia I [kg], 3x3 row-major, base frame."
+    )
+    limb_viscosity_n_s_per_m: tuple[float, ...] = _param(
+        _flat(DEFAULT_LIMB.viscosity), "Hand viscosity B [N s/m], 3x3 row-major, base frame."
+    )
+    limb_stiffness_n_per_m: tuple[float, ...] = _param(
+        _flat(DEFAULT_LIMB.stiffness), "Hand stiffness K [N/m], 3x3 row-major, base frame."
+    )
     force_noise_std_n: float = _param(0.5, "White noise on the measured force, std per axis [N].")
-    force_drift_rms_n: float = _param(0.3, "Slow voluntary force drift of the hand, RMS per axis [N].")
-    force_drift_bandwidth_hz: float = _param(0.5, "Cut-off of the voluntary drift (2nd-order low-pass) [Hz].")
-    position_noise_std_rad: float = _param(0.0, "White noise on the measured joint positions, std [rad].")
+    force_drift_rms_n: float = _param(
+        0.3, "Slow voluntary force drift of the hand, RMS per axis [N]."
+    )
+    force_drift_bandwidth_hz: float = _param(
+        0.5, "Cut-off of the voluntary drift (2nd-order low-pass) [Hz]."
+    )
+    position_noise_std_rad: float = _param(
+        0.0, "White noise on the measured joint positions, std [rad]."
+    )
     seed: int = _param(0, "Seed of every random stream (drift, force noise, position noise).")
     command_timeout_periods: int = _param(
-        100, "Periods without a command after which commanding stops (safety stop command_timeout).")
+        100,
+        "Periods without a command after which commanding stops (safety stop command_timeout).",
+    )
     start_tolerance_rad: float = _param(
-        0.05, "COMMANDING_WAIT accepts a first command only this close to the measured joints [rad].")
+        0.05,
+        "COMMANDING_WAIT accepts a first command only this close to the measured joints [rad].",
+    )
     max_command_deviation_rad: float = _param(
-        0.2, "A command further than this from the measured joints is a jump: safety stop [rad].")
+        0.2, "A command further than this from the measured joints is a jump: safety stop [rad]."
+    )
     auto_start_commanding: bool = _param(
-        True, "Go to COMMANDING_WAIT by itself when the session is first MONITORING_READY (no service call).")
-    qos_depth: int = _param(100, "History depth of the published topics (reliable, keep-last; covers the periods a "
-                                 "late loop publishes back to back, so that a reliable recorder loses none).")
+        True,
+        "Go to COMMANDING_WAIT by itself when the session is first MONITORING_READY (no service call).",
+    )
+    qos_depth: int = _param(
+        100,
+        "History depth of the published topics (reliable, keep-last; covers the periods a "
+        "late loop publishes back to back, so that a reliable recorder loses none).",
+    )
     spin_wait_s: float = _param(
-        5e-5, "Busy-wait this long before each deadline instead of sleeping [s] (less jitter, more CPU: at 1 kHz "
-        "0.05 ms costs about 4 % of a core, 0.1 ms about 8 %).")
+        5e-5,
+        "Busy-wait this long before each deadline instead of sleeping [s] (less jitter, more CPU: at 1 kHz "
+        "0.05 ms costs about 4 % of a core, 0.1 ms about 8 %).",
+    )
     realtime_priority: int = _param(
-        0, "SCHED_FIFO priority (1-99) of the cyclic loop thread and, when the node runs as its own process, of "
+        0,
+        "SCHED_FIFO priority (1-99) of the cyclic loop thread and, when the node runs as its own process, of "
         "all its threads (DDS's too); 0 = normal scheduling. Needs CAP_SYS_NICE or an rtprio limit; if refused, "
-        "the node warns and runs with normal scheduling.")
+        "the node warns and runs with normal scheduling.",
+    )
 
     model: RobotModel = field(init=False, repr=False, compare=False)
     impedance: LimbImpedance = field(init=False, repr=False, compare=False)
@@ -103,27 +140,50 @@ class SimConfig:
     def __post_init__(self) -> None:
         def finite(name: str, minimum: float = 0.0, strict: bool = False) -> None:
             value = getattr(self, name)
-            ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) and (
-                value > minimum if strict else value >= minimum)
+            ok = (
+                isinstance(value, (int, float))
+                and not isinstance(value, bool)
+                and math.isfinite(value)
+                and (value > minimum if strict else value >= minimum)
+            )
             if not ok:
-                raise ValueError(f"{name}={value!r} must be a finite number {'>' if strict else '>='} {minimum}")
+                raise ValueError(
+                    f"{name}={value!r} must be a finite number {'>' if strict else '>='} {minimum}"
+                )
 
         if self.period_s not in SUPPORTED_PERIODS_S:
             raise ValueError(f"period_s={self.period_s!r} must be one of {SUPPORTED_PERIODS_S}")
-        for name in ("servo_bandwidth_hz", "servo_damping_ratio", "force_drift_bandwidth_hz",
-                     "start_tolerance_rad", "max_command_deviation_rad"):
+        for name in (
+            "servo_bandwidth_hz",
+            "servo_damping_ratio",
+            "force_drift_bandwidth_hz",
+            "start_tolerance_rad",
+            "max_command_deviation_rad",
+        ):
             finite(name, strict=True)
-        for name in ("joint_stiffness_nm_per_rad", "tool_length_m", "force_noise_std_n", "force_drift_rms_n",
-                     "position_noise_std_rad", "spin_wait_s"):
+        for name in (
+            "joint_stiffness_nm_per_rad",
+            "tool_length_m",
+            "force_noise_std_n",
+            "force_drift_rms_n",
+            "position_noise_std_rad",
+            "spin_wait_s",
+        ):
             finite(name)
         if self.servo_bandwidth_hz >= 0.5 / self.period_s:
-            raise ValueError(f"servo_bandwidth_hz={self.servo_bandwidth_hz!r} must be below the Nyquist "
-                             f"frequency {0.5 / self.period_s:g} Hz")
+            raise ValueError(
+                f"servo_bandwidth_hz={self.servo_bandwidth_hz!r} must be below the Nyquist "
+                f"frequency {0.5 / self.period_s:g} Hz"
+            )
         if self.force_drift_bandwidth_hz >= 0.5 / self.period_s:
-            raise ValueError(f"force_drift_bandwidth_hz={self.force_drift_bandwidth_hz!r} must be below "
-                             f"{0.5 / self.period_s:g} Hz")
+            raise ValueError(
+                f"force_drift_bandwidth_hz={self.force_drift_bandwidth_hz!r} must be below "
+                f"{0.5 / self.period_s:g} Hz"
+            )
         if self.spin_wait_s >= self.period_s:
-            raise ValueError(f"spin_wait_s={self.spin_wait_s!r} must be below period_s={self.period_s!r}")
+            raise ValueError(
+                f"spin_wait_s={self.spin_wait_s!r} must be below period_s={self.period_s!r}"
+            )
         for name in ("seed", "command_timeout_periods", "qos_depth", "realtime_priority"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool):
@@ -131,21 +191,37 @@ class SimConfig:
         if self.seed < 0:
             raise ValueError(f"seed={self.seed!r} must be >= 0")
         if self.command_timeout_periods < 1:
-            raise ValueError(f"command_timeout_periods={self.command_timeout_periods!r} must be >= 1")
+            raise ValueError(
+                f"command_timeout_periods={self.command_timeout_periods!r} must be >= 1"
+            )
         if not 1 <= self.qos_depth <= 10_000:
             raise ValueError(f"qos_depth={self.qos_depth!r} must be in [1, 10000]")
         if not 0 <= self.realtime_priority <= 99:
-            raise ValueError(f"realtime_priority={self.realtime_priority!r} must be in [0, 99] (0: normal scheduling)")
+            raise ValueError(
+                f"realtime_priority={self.realtime_priority!r} must be in [0, 99] (0: normal scheduling)"
+            )
         if not isinstance(self.auto_start_commanding, bool):
-            raise ValueError(f"auto_start_commanding={self.auto_start_commanding!r} must be a bool")
+            raise ValueError(
+                f"auto_start_commanding={self.auto_start_commanding!r} must be a bool"
+            )
         model = iiwa14_model(self.tool_length_m)
         q_initial = np.array(self.initial_joint_positions, dtype=np.float64)
         if q_initial.shape != (N_JOINTS,) or not model.within_limits(dh_from_kuka(q_initial)):
-            raise ValueError(f"initial_joint_positions={self.initial_joint_positions!r} must be {N_JOINTS} "
-                             "values within the joint limits")
+            raise ValueError(
+                f"initial_joint_positions={self.initial_joint_positions!r} must be {N_JOINTS} "
+                "values within the joint limits"
+            )
         try:
-            impedance = LimbImpedance(*(np.array(values, dtype=np.float64) for values in (
-                self.limb_inertia_kg, self.limb_viscosity_n_s_per_m, self.limb_stiffness_n_per_m)))
+            impedance = LimbImpedance(
+                *(
+                    np.array(values, dtype=np.float64)
+                    for values in (
+                        self.limb_inertia_kg,
+                        self.limb_viscosity_n_s_per_m,
+                        self.limb_stiffness_n_per_m,
+                    )
+                )
+            )
         except ValueError as err:
             raise ValueError(f"limb_*: {err}") from err
         object.__setattr__(self, "model", model)
@@ -162,14 +238,19 @@ class SimConfig:
         return replace(self, **changes)
 
     def fri_config(self) -> FriConfig:
-        return FriConfig(period_s=self.period_s, command_timeout_periods=self.command_timeout_periods,
-                         start_tolerance_rad=self.start_tolerance_rad,
-                         max_command_deviation_rad=self.max_command_deviation_rad, model=self.model)
+        return FriConfig(
+            period_s=self.period_s,
+            command_timeout_periods=self.command_timeout_periods,
+            start_tolerance_rad=self.start_tolerance_rad,
+            max_command_deviation_rad=self.max_command_deviation_rad,
+            model=self.model,
+        )
 
 
 def config_from_parameters(values: Mapping[str, Any]) -> SimConfig:
     """SimConfig from ROS parameter values by name: integers become floats where floats are expected,
-    sequences tuples of floats; unknown names raise ``ValueError``."""
+    sequences tuples of floats; unknown names raise ``ValueError``.
+    """
     fields_by_name = {f.name: f for f in SimConfig.parameter_fields()}
     unknown = set(values) - set(fields_by_name)
     if unknown:
@@ -241,7 +322,9 @@ class SimSample(NamedTuple):
 
 
 @numba.njit(cache=True)
-def _topic_values_kernel(sign, q_measured, qdot, tau_external, T, force, position, velocity, effort, pose, wrench_force):
+def _topic_values_kernel(
+    sign, q_measured, qdot, tau_external, T, force, position, velocity, effort, pose, wrench_force
+):
     """The body of :func:`write_topic_values`; the quaternion as ``kinematics.matrix_to_quaternion``."""
     for i in range(q_measured.shape[0]):
         position[i] = q_measured[i] * sign[i]
@@ -254,25 +337,50 @@ def _topic_values_kernel(sign, q_measured, qdot, tau_external, T, force, positio
     trace = T[0, 0] + T[1, 1] + T[2, 2]
     if trace > max(T[0, 0], T[1, 1], T[2, 2]):
         s = 2.0 * math.sqrt(1.0 + trace)
-        x, y, z, w = (T[2, 1] - T[1, 2]) / s, (T[0, 2] - T[2, 0]) / s, (T[1, 0] - T[0, 1]) / s, 0.25 * s
+        x, y, z, w = (
+            (T[2, 1] - T[1, 2]) / s,
+            (T[0, 2] - T[2, 0]) / s,
+            (T[1, 0] - T[0, 1]) / s,
+            0.25 * s,
+        )
     elif T[0, 0] >= T[1, 1] and T[0, 0] >= T[2, 2]:
         s = 2.0 * math.sqrt(1.0 + T[0, 0] - T[1, 1] - T[2, 2])
-        x, y, z, w = 0.25 * s, (T[0, 1] + T[1, 0]) / s, (T[0, 2] + T[2, 0]) / s, (T[2, 1] - T[1, 2]) / s
+        x, y, z, w = (
+            0.25 * s,
+            (T[0, 1] + T[1, 0]) / s,
+            (T[0, 2] + T[2, 0]) / s,
+            (T[2, 1] - T[1, 2]) / s,
+        )
     elif T[1, 1] >= T[2, 2]:
         s = 2.0 * math.sqrt(1.0 + T[1, 1] - T[0, 0] - T[2, 2])
-        x, y, z, w = (T[0, 1] + T[1, 0]) / s, 0.25 * s, (T[1, 2] + T[2, 1]) / s, (T[0, 2] - T[2, 0]) / s
+        x, y, z, w = (
+            (T[0, 1] + T[1, 0]) / s,
+            0.25 * s,
+            (T[1, 2] + T[2, 1]) / s,
+            (T[0, 2] - T[2, 0]) / s,
+        )
     else:
         s = 2.0 * math.sqrt(1.0 + T[2, 2] - T[0, 0] - T[1, 1])
-        x, y, z, w = (T[0, 2] + T[2, 0]) / s, (T[1, 2] + T[2, 1]) / s, 0.25 * s, (T[1, 0] - T[0, 1]) / s
+        x, y, z, w = (
+            (T[0, 2] + T[2, 0]) / s,
+            (T[1, 2] + T[2, 1]) / s,
+            0.25 * s,
+            (T[1, 0] - T[0, 1]) / s,
+        )
     norm = math.sqrt(x * x + y * y + z * z + w * w)
     if w < 0.0:
         norm = -norm  # the hemisphere w >= 0
     pose[3], pose[4], pose[5], pose[6] = x / norm, y / norm, z / norm, w / norm
 
 
-def write_topic_values(sample: SimSample, joint_position: NDArray[np.float64], joint_velocity: NDArray[np.float64],
-                       joint_effort: NDArray[np.float64], pose: NDArray[np.float64],
-                       force: NDArray[np.float64]) -> None:
+def write_topic_values(
+    sample: SimSample,
+    joint_position: NDArray[np.float64],
+    joint_velocity: NDArray[np.float64],
+    joint_effort: NDArray[np.float64],
+    pose: NDArray[np.float64],
+    force: NDArray[np.float64],
+) -> None:
     """Write what the node publishes of ``sample`` into the given arrays (e.g. views of serialized messages).
 
     ``joint_position``, ``joint_velocity``, ``joint_effort`` (7,): measured positions, velocities and
@@ -280,8 +388,19 @@ def write_topic_values(sample: SimSample, joint_position: NDArray[np.float64], j
     quaternion (x, y, z, w; w >= 0) of ``T_base_ee``; ``force`` (3,): the measured hand force,
     base frame. One compiled call.
     """
-    _topic_values_kernel(KUKA_JOINT_SIGN, sample.q_measured, sample.qdot, sample.tau_external, sample.T_base_ee,
-                         sample.forces.measured, joint_position, joint_velocity, joint_effort, pose, force)
+    _topic_values_kernel(
+        KUKA_JOINT_SIGN,
+        sample.q_measured,
+        sample.qdot,
+        sample.tau_external,
+        sample.T_base_ee,
+        sample.forces.measured,
+        joint_position,
+        joint_velocity,
+        joint_effort,
+        pose,
+        force,
+    )
 
 
 class SimCore:
@@ -294,11 +413,24 @@ class SimCore:
     def __init__(self, config: SimConfig) -> None:
         self.config = config
         seeds = np.random.SeedSequence(config.seed).spawn(2)
-        self.robot = SimulatedRobot(config.q_initial_dh, config.period_s, config.servo_bandwidth_hz,
-                                    config.servo_damping_ratio, config.joint_stiffness_nm_per_rad,
-                                    config.position_noise_std_rad, seeds[0], config.model)
-        self.limb = HumanLimb(config.impedance, config.period_s, config.force_noise_std_n, config.force_drift_rms_n,
-                              config.force_drift_bandwidth_hz, seeds[1])
+        self.robot = SimulatedRobot(
+            config.q_initial_dh,
+            config.period_s,
+            config.servo_bandwidth_hz,
+            config.servo_damping_ratio,
+            config.joint_stiffness_nm_per_rad,
+            config.position_noise_std_rad,
+            seeds[0],
+            config.model,
+        )
+        self.limb = HumanLimb(
+            config.impedance,
+            config.period_s,
+            config.force_noise_std_n,
+            config.force_drift_rms_n,
+            config.force_drift_bandwidth_hz,
+            seeds[1],
+        )
         self.fri = FriSession(config.fri_config())
         self.index = 0
         self.ground_truth_version = 0
@@ -308,8 +440,12 @@ class SimCore:
         self._lock = threading.Lock()
         self.fri.open(self._q_measured)
 
-    def step(self, q_command: NDArray[np.float64] | None = None, on_time: bool = True,
-             elapsed_s: float | None = None) -> SimSample:
+    def step(
+        self,
+        q_command: NDArray[np.float64] | None = None,
+        on_time: bool = True,
+        elapsed_s: float | None = None,
+    ) -> SimSample:
         """One period with the newest command (DH, or None); see the module notes for the order."""
         with self._lock:
             fri = self.fri
@@ -323,20 +459,41 @@ class SimCore:
                 rest = robot.ee_position.copy()
                 limb.start(rest)
                 impedance = limb.impedance
-                self._hand = HandCoupling(impedance.inertia, impedance.viscosity, impedance.stiffness, rest,
-                                          limb.drift.copy())
+                self._hand = HandCoupling(
+                    impedance.inertia,
+                    impedance.viscosity,
+                    impedance.stiffness,
+                    rest,
+                    limb.drift.copy(),
+                )
                 self.ground_truth_version += 1
             hand = self._hand
             if hand is not None:
-                hand.exogenous_force[:] = limb.drift  # the drift of the previous sample: it is slow
+                hand.exogenous_force[:] = (
+                    limb.drift
+                )  # the drift of the previous sample: it is slow
             robot.step(reference, hand)
             forces = limb.step(robot.ee_position, robot.ee_velocity, robot.ee_acceleration)
             q_measured = robot.measured_positions()
             self._q_measured = q_measured
-            T = robot.T_base_ee if robot.position_noise_std_rad == 0.0 else robot.pose_of(q_measured)
+            T = (
+                robot.T_base_ee
+                if robot.position_noise_std_rad == 0.0
+                else robot.pose_of(q_measured)
+            )
             self.index += 1
-            return SimSample(self.index, robot.q, robot.qdot, q_measured, robot.external_torque(forces.measured),
-                             T, robot.ee_position, robot.ee_velocity, robot.ee_acceleration, forces)
+            return SimSample(
+                self.index,
+                robot.q,
+                robot.qdot,
+                q_measured,
+                robot.external_torque(forces.measured),
+                T,
+                robot.ee_position,
+                robot.ee_velocity,
+                robot.ee_acceleration,
+                forces,
+            )
 
     def request_commanding(self) -> tuple[bool, str]:
         """(Re)start commanding (the ``/iiwa/start_commanding`` service)."""
@@ -351,10 +508,15 @@ class SimCore:
     def ground_truth(self) -> dict[str, Any]:
         """The contract's ground-truth dict."""
         with self._lock:
-            return ground_truth(self.limb, self.config.position_noise_std_rad, self.config.seed, self.config.period_s,
-                                joint_stiffness_nm_per_rad=self.config.joint_stiffness_nm_per_rad,
-                                servo_bandwidth_hz=self.config.servo_bandwidth_hz,
-                                servo_damping_ratio=self.config.servo_damping_ratio)
+            return ground_truth(
+                self.limb,
+                self.config.position_noise_std_rad,
+                self.config.seed,
+                self.config.period_s,
+                joint_stiffness_nm_per_rad=self.config.joint_stiffness_nm_per_rad,
+                servo_bandwidth_hz=self.config.servo_bandwidth_hz,
+                servo_damping_ratio=self.config.servo_damping_ratio,
+            )
 
 
 def compile_kernels(config: SimConfig) -> None:

@@ -28,6 +28,7 @@ frame_id bytes, padding to 8 relative to the body, then 3 float64). Messages tha
 this layout exactly (big-endian, other sizes) are decoded with the rosbags typestore instead.
 ``tests/test_bag_io.py`` checks the fast path against the rosbags deserializer.
 """
+
 from __future__ import annotations
 
 import json
@@ -101,11 +102,11 @@ class TopicQuality:
     topic: str
     msgtype: str
     n_messages: int
-    rate_hz: float          # 1 / median stamp interval
+    rate_hz: float  # 1 / median stamp interval
     duration_s: float
-    jitter_rms_s: float     # RMS of (interval - median interval), gaps excluded
-    jitter_max_s: float     # max |interval - median interval|, gaps excluded
-    n_gaps: int             # intervals > GAP_FACTOR * median
+    jitter_rms_s: float  # RMS of (interval - median interval), gaps excluded
+    jitter_max_s: float  # max |interval - median interval|, gaps excluded
+    n_gaps: int  # intervals > GAP_FACTOR * median
     longest_gap_s: float
     missing_fraction: float  # time in gaps beyond one median interval / duration
 
@@ -116,9 +117,9 @@ class RecoveryInfo:
 
     files: tuple[str, ...]
     bytes_total: int
-    bytes_recovered: int     # up to the end of the last complete chunk (or record)
+    bytes_recovered: int  # up to the end of the last complete chunk (or record)
     complete_chunks: int
-    reason: str              # why reading stopped (e.g. end of file inside a chunk)
+    reason: str  # why reading stopped (e.g. end of file inside a chunk)
 
 
 @dataclass(frozen=True)
@@ -126,8 +127,8 @@ class DataQuality:
     """How the trial was read and how good its timing is."""
 
     path: str
-    source: str              # "rosbag2" | "mcap" | "recovered"
-    topics: dict[str, TopicQuality]   # by role: displacement, force, reference
+    source: str  # "rosbag2" | "mcap" | "recovered"
+    topics: dict[str, TopicQuality]  # by role: displacement, force, reference
     sample_rate_hz: float
     n_samples: int
     duration_s: float
@@ -150,11 +151,11 @@ class Trial:
     """
 
     path: str
-    t_s: NDArray[np.float64]            # (N,) from the first common stamp
-    t0_ns: int                          # stamp of t_s[0]
+    t_s: NDArray[np.float64]  # (N,) from the first common stamp
+    t0_ns: int  # stamp of t_s[0]
     sample_rate_hz: float
     displacement_m: NDArray[np.float64]  # (N, 3)
-    force_n: NDArray[np.float64]         # (N, 3)
+    force_n: NDArray[np.float64]  # (N, 3)
     reference_m: NDArray[np.float64] | None
     rest_position_m: NDArray[np.float64]
     ground_truth: dict[str, Any] | None
@@ -184,7 +185,9 @@ def decode_vector_stamped(
     typestore's ``deserialize_cdr``); without it a ``ValueError`` is raised.
     """
     if msgtype not in VECTOR_FIELDS:
-        raise ValueError(f"{msgtype=} has no known 3-vector field; use one of {sorted(VECTOR_FIELDS)}")
+        raise ValueError(
+            f"{msgtype=} has no known 3-vector field; use one of {sorted(VECTOR_FIELDS)}"
+        )
     n = len(raw)
     if n == 0:
         return np.zeros(0, np.int64), np.zeros((0, 3))
@@ -202,7 +205,11 @@ def decode_vector_stamped(
         string_len = gather(12, 4, "<u4")[:, 0].astype(np.int64)
         # body offsets are relative to the end of the 4-byte encapsulation header
         vector_offset = 4 + (12 + string_len + 7) // 8 * 8
-        if little_endian_cdr.all() and (string_len >= 1).all() and (vector_offset + tail_bytes == lengths).all():
+        if (
+            little_endian_cdr.all()
+            and (string_len >= 1).all()
+            and (vector_offset + tail_bytes == lengths).all()
+        ):
             sec = gather(4, 4, "<i4")[:, 0].astype(np.int64)
             nanosec = gather(8, 4, "<u4")[:, 0].astype(np.int64)
             values = gather(vector_offset, 24, "<f8").reshape(n, 3)
@@ -239,14 +246,20 @@ def _mcap_file_state(path: Path) -> str:
 
 
 def _wanted_topics(topics: TrialTopics) -> dict[str, str]:
-    """role -> topic name for the topics to read."""
-    roles = {"displacement": topics.displacement, "force": topics.force,
-             "reference": topics.reference, "ground_truth": topics.ground_truth}
+    """Role -> topic name for the topics to read."""
+    roles = {
+        "displacement": topics.displacement,
+        "force": topics.force,
+        "reference": topics.reference,
+        "ground_truth": topics.ground_truth,
+    }
     return {role: name for role, name in roles.items() if name is not None}
 
 
 def _read_with_anyreader(
-    path: Path, wanted: Iterable[str], progress: ProgressCallback | None,
+    path: Path,
+    wanted: Iterable[str],
+    progress: ProgressCallback | None,
 ) -> tuple[dict[str, _TopicData], set[str], Callable[[bytes, str], Any]]:
     """Raw messages of the wanted topics via rosbags AnyReader (complete bags)."""
     from rosbags.highlevel import AnyReader
@@ -272,7 +285,9 @@ def _read_with_anyreader(
 
 
 def _read_sequentially(
-    files: Sequence[Path], wanted: Iterable[str], progress: ProgressCallback | None,
+    files: Sequence[Path],
+    wanted: Iterable[str],
+    progress: ProgressCallback | None,
 ) -> tuple[dict[str, _TopicData], set[str], Callable[[bytes, str], Any], RecoveryInfo]:
     """Raw messages of the wanted topics by a sequential read up to the last complete chunk."""
     import struct
@@ -299,8 +314,11 @@ def _read_sequentially(
             def handle(record: Any) -> None:
                 if isinstance(record, Schema):
                     schemas[record.id] = record
-                    if (record.encoding == "ros2msg" and record.name not in typestore.fielddefs
-                            and record.data):
+                    if (
+                        record.encoding == "ros2msg"
+                        and record.name not in typestore.fielddefs
+                        and record.data
+                    ):
                         typestore.register(get_types_from_msg(record.data.decode(), record.name))
                 elif isinstance(record, Channel):
                     channels[record.id] = record
@@ -327,18 +345,31 @@ def _read_sequentially(
             except (McapError, struct.error, EOFError, ValueError, OSError) as err:
                 # mcap raises EndOfFile (a McapError) when the file ends inside a record; zstd /
                 # lz4 / CRC failures are ValueErrors or their own errors (caught below).
-                reasons.append(f"{file.name}: stopped at byte {last_good} of {file.stat().st_size} "
-                               f"({type(err).__name__}: {err or 'end of file inside a record'})")
+                reasons.append(
+                    f"{file.name}: stopped at byte {last_good} of {file.stat().st_size} "
+                    f"({type(err).__name__}: {err or 'end of file inside a record'})"
+                )
             except Exception as err:  # noqa: BLE001  decompressors raise their own error types
-                reasons.append(f"{file.name}: stopped at byte {last_good} ({type(err).__name__}: {err})")
+                reasons.append(
+                    f"{file.name}: stopped at byte {last_good} ({type(err).__name__}: {err})"
+                )
             bytes_recovered += last_good
-    recovery = RecoveryInfo(tuple(str(f) for f in files), bytes_total, bytes_recovered,
-                            complete_chunks, "; ".join(reasons))
+    recovery = RecoveryInfo(
+        tuple(str(f) for f in files),
+        bytes_total,
+        bytes_recovered,
+        complete_chunks,
+        "; ".join(reasons),
+    )
     return data, available, typestore.deserialize_cdr, recovery
 
 
 def _read_messages(
-    path: Path, wanted: Iterable[str], *, recover: bool, progress: ProgressCallback | None,
+    path: Path,
+    wanted: Iterable[str],
+    *,
+    recover: bool,
+    progress: ProgressCallback | None,
 ) -> tuple[dict[str, _TopicData], set[str], Callable[[bytes, str], Any], str, RecoveryInfo | None]:
     """Dispatch on the kind of input; translate reader errors into :class:`BagError`."""
     from rosbags.highlevel import AnyReaderError
@@ -349,7 +380,9 @@ def _read_messages(
         mcap_files = sorted(path.glob("*.mcap"))
         has_metadata = (path / "metadata.yaml").is_file()
         if not has_metadata and not mcap_files:
-            raise CorruptBagError(f"{path}: neither metadata.yaml nor any .mcap file: not a rosbag2 bag")
+            raise CorruptBagError(
+                f"{path}: neither metadata.yaml nor any .mcap file: not a rosbag2 bag"
+            )
     else:
         mcap_files = [path]
         has_metadata = False
@@ -359,8 +392,10 @@ def _read_messages(
     truncated = [f for f, s in states.items() if s == "truncated"]
     if truncated or (path.is_dir() and not has_metadata):
         if truncated and not recover:
-            raise TruncatedBagError(f"{truncated[0]}: file ends early (no MCAP footer); "
-                                    "pass recover=True to read it up to its last complete chunk")
+            raise TruncatedBagError(
+                f"{truncated[0]}: file ends early (no MCAP footer); "
+                "pass recover=True to read it up to its last complete chunk"
+            )
         data, available, deserialize, recovery = _read_sequentially(mcap_files, wanted, progress)
         if not available:
             raise TruncatedBagError(f"{path}: no complete chunk to recover ({recovery.reason})")
@@ -370,7 +405,9 @@ def _read_messages(
     except (AnyReaderError, OSError, ValueError, KeyError) as err:
         raise CorruptBagError(f"{path}: cannot read the bag: {err}") from err
     except Exception as err:  # noqa: BLE001  storage plugins raise their own error types
-        raise CorruptBagError(f"{path}: cannot read the bag ({type(err).__name__}: {err})") from err
+        raise CorruptBagError(
+            f"{path}: cannot read the bag ({type(err).__name__}: {err})"
+        ) from err
     return data, available, deserialize, ("rosbag2" if path.is_dir() else "mcap"), None
 
 
@@ -383,41 +420,54 @@ def stamp_quality(topic: str, msgtype: str, stamps_ns: NDArray[np.int64]) -> Top
     dt = np.diff(stamps_ns).astype(np.float64) * 1e-9
     median = float(np.median(dt))
     gaps = dt > GAP_FACTOR * median
-    deviation = dt[~gaps] - median if (~gaps).any() else np.zeros(1)   # jitter: gaps excluded
+    deviation = dt[~gaps] - median if (~gaps).any() else np.zeros(1)  # jitter: gaps excluded
     duration = float(stamps_ns[-1] - stamps_ns[0]) * 1e-9
     return TopicQuality(
-        topic=topic, msgtype=msgtype, n_messages=int(stamps_ns.size), rate_hz=1.0 / median,
-        duration_s=duration, jitter_rms_s=float(np.sqrt(np.mean(deviation**2))),
-        jitter_max_s=float(np.max(np.abs(deviation))), n_gaps=int(gaps.sum()),
+        topic=topic,
+        msgtype=msgtype,
+        n_messages=int(stamps_ns.size),
+        rate_hz=1.0 / median,
+        duration_s=duration,
+        jitter_rms_s=float(np.sqrt(np.mean(deviation**2))),
+        jitter_max_s=float(np.max(np.abs(deviation))),
+        n_gaps=int(gaps.sum()),
         longest_gap_s=float(dt.max()),
-        missing_fraction=float(np.sum(dt[gaps] - median) / duration) if duration > 0 else 0.0)
+        missing_fraction=float(np.sum(dt[gaps] - median) / duration) if duration > 0 else 0.0,
+    )
 
 
 def _check_stamps(path: Path, topic: str, stamps_ns: NDArray[np.int64]) -> None:
     if stamps_ns.size < 2:
-        raise InsufficientDataError(f"{path}: topic {topic} has {stamps_ns.size} message(s); need at least 2")
+        raise InsufficientDataError(
+            f"{path}: topic {topic} has {stamps_ns.size} message(s); need at least 2"
+        )
     bad = np.flatnonzero(np.diff(stamps_ns) <= 0)
     if bad.size:
         i = int(bad[0])
         raise NonMonotonicStampsError(
             f"{path}: topic {topic}: header stamps not strictly increasing at message {i + 1} "
-            f"({stamps_ns[i]} ns -> {stamps_ns[i + 1]} ns; {bad.size} such step(s))")
+            f"({stamps_ns[i]} ns -> {stamps_ns[i + 1]} ns; {bad.size} such step(s))"
+        )
 
 
-def _interpolate(t_grid_ns: NDArray[np.int64], stamps_ns: NDArray[np.int64],
-                 values: NDArray[np.float64]) -> NDArray[np.float64]:
+def _interpolate(
+    t_grid_ns: NDArray[np.int64], stamps_ns: NDArray[np.int64], values: NDArray[np.float64]
+) -> NDArray[np.float64]:
     t = (t_grid_ns - t_grid_ns[0]).astype(np.float64)
     ts = (stamps_ns - t_grid_ns[0]).astype(np.float64)
     return np.stack([np.interp(t, ts, column) for column in values.T], axis=1)
 
 
-def _parse_ground_truth(raw: list[bytes], deserialize: Callable[[bytes, str], Any],
-                        msgtype: str) -> tuple[dict[str, Any] | None, list[str]]:
+def _parse_ground_truth(
+    raw: list[bytes], deserialize: Callable[[bytes, str], Any], msgtype: str
+) -> tuple[dict[str, Any] | None, list[str]]:
     notes: list[str] = []
     if not raw:
         return None, notes
     if msgtype != GROUND_TRUTH_TYPE:
-        return None, [f"ground truth topic has type {msgtype}, expected {GROUND_TRUTH_TYPE}: ignored"]
+        return None, [
+            f"ground truth topic has type {msgtype}, expected {GROUND_TRUTH_TYPE}: ignored"
+        ]
     texts = [deserialize(bytes(m), msgtype).data for m in raw]
     try:
         truths = [json.loads(text) for text in texts]
@@ -426,8 +476,10 @@ def _parse_ground_truth(raw: list[bytes], deserialize: Callable[[bytes, str], An
     last = truths[-1]
     limb_keys = ("inertia", "viscosity", "stiffness")
     if any(t.get(k) != last.get(k) for t in truths for k in limb_keys):
-        notes.append(f"ground truth limb parameters changed during the trial ({len(truths)} messages); "
-                     "the last one is used")
+        notes.append(
+            f"ground truth limb parameters changed during the trial ({len(truths)} messages); "
+            "the last one is used"
+        )
     return last, notes
 
 
@@ -460,7 +512,8 @@ def read_trial(
     path = Path(path)
     wanted = _wanted_topics(topics)
     data, available, deserialize, source, recovery = _read_messages(
-        path, wanted.values(), recover=recover, progress=progress)
+        path, wanted.values(), recover=recover, progress=progress
+    )
 
     required = ["displacement", "force"] + (["reference"] if require_reference else [])
     for role in required:
@@ -472,8 +525,11 @@ def read_trial(
             what = "has no messages" if topic in available else "is not in the bag"
             raise MissingTopicError(f"{path}: {role} topic {topic} {what} (topics: {listing})")
 
-    signal_roles = [r for r in ("displacement", "force", "reference") if r in wanted
-                    and wanted[r] in data and data[wanted[r]].raw]
+    signal_roles = [
+        r
+        for r in ("displacement", "force", "reference")
+        if r in wanted and wanted[r] in data and data[wanted[r]].raw
+    ]
     stamps: dict[str, NDArray[np.int64]] = {}
     values: dict[str, NDArray[np.float64]] = {}
     quality: dict[str, TopicQuality] = {}
@@ -481,12 +537,16 @@ def read_trial(
         topic = wanted[role]
         topic_data = data[topic]
         try:
-            stamps[role], values[role] = decode_vector_stamped(topic_data.raw, topic_data.msgtype, deserialize)
+            stamps[role], values[role] = decode_vector_stamped(
+                topic_data.raw, topic_data.msgtype, deserialize
+            )
         except ValueError as err:
             raise CorruptBagError(f"{path}: topic {topic}: {err}") from err
         except Exception as err:  # noqa: BLE001  rosbags SerdeError and friends
-            raise CorruptBagError(f"{path}: topic {topic}: cannot decode {topic_data.msgtype} "
-                                  f"({type(err).__name__}: {err})") from err
+            raise CorruptBagError(
+                f"{path}: topic {topic}: cannot decode {topic_data.msgtype} "
+                f"({type(err).__name__}: {err})"
+            ) from err
         _check_stamps(path, topic, stamps[role])
         if not np.isfinite(values[role]).all():
             raise CorruptBagError(f"{path}: topic {topic}: non-finite values")
@@ -507,7 +567,8 @@ def read_trial(
             f"{path}: topics {', '.join(wanted[r] for r in signal_roles)} overlap for {n_samples} "
             f"samples ({max(t_end - t_start, 0) * 1e-9:.3g} s at {rate_hz:.4g} Hz); "
             f"the requested resolution needs at least {min_samples} samples "
-            f"({min_samples / rate_hz:.3g} s)")
+            f"({min_samples / rate_hz:.3g} s)"
+        )
     t_grid = t_start + dt_ns * np.arange(n_samples, dtype=np.int64)
     resampled = {role: _interpolate(t_grid, stamps[role], values[role]) for role in signal_roles}
 
@@ -521,21 +582,40 @@ def read_trial(
         rest = resampled["displacement"].mean(axis=0)
     for role, q in quality.items():
         if q.missing_fraction > 0.01:
-            notes.append(f"{q.topic}: {100 * q.missing_fraction:.1f} % of the time is in gaps "
-                         f"(longest {q.longest_gap_s * 1e3:.1f} ms), bridged by linear interpolation")
+            notes.append(
+                f"{q.topic}: {100 * q.missing_fraction:.1f} % of the time is in gaps "
+                f"(longest {q.longest_gap_s * 1e3:.1f} ms), bridged by linear interpolation"
+            )
     if recovery is not None:
-        notes.append(f"recovered {recovery.bytes_recovered} of {recovery.bytes_total} bytes "
-                     f"({recovery.complete_chunks} complete chunks): {recovery.reason}")
+        notes.append(
+            f"recovered {recovery.bytes_recovered} of {recovery.bytes_total} bytes "
+            f"({recovery.complete_chunks} complete chunks): {recovery.reason}"
+        )
 
     dq = DataQuality(
-        path=str(path), source=source, topics=quality, sample_rate_hz=rate_hz, n_samples=int(n_samples),
-        duration_s=(n_samples - 1) / rate_hz, recovered=recovery is not None, recovery=recovery,
-        notes=tuple(notes))
+        path=str(path),
+        source=source,
+        topics=quality,
+        sample_rate_hz=rate_hz,
+        n_samples=int(n_samples),
+        duration_s=(n_samples - 1) / rate_hz,
+        recovered=recovery is not None,
+        recovery=recovery,
+        notes=tuple(notes),
+    )
     return Trial(
-        path=str(path), t_s=(t_grid - t_start) * 1e-9, t0_ns=t_start, sample_rate_hz=rate_hz,
-        displacement_m=resampled["displacement"] - rest, force_n=resampled["force"],
-        reference_m=resampled.get("reference"), rest_position_m=rest, ground_truth=ground_truth,
-        quality=dq, topics=topics)
+        path=str(path),
+        t_s=(t_grid - t_start) * 1e-9,
+        t0_ns=t_start,
+        sample_rate_hz=rate_hz,
+        displacement_m=resampled["displacement"] - rest,
+        force_n=resampled["force"],
+        reference_m=resampled.get("reference"),
+        rest_position_m=rest,
+        ground_truth=ground_truth,
+        quality=dq,
+        topics=topics,
+    )
 
 
 def required_samples(nperseg: int, noverlap: int, min_averages: int) -> int:
@@ -546,7 +626,19 @@ def required_samples(nperseg: int, noverlap: int, min_averages: int) -> int:
 
 
 __all__ = [
-    "BagError", "CorruptBagError", "DataQuality", "InsufficientDataError", "MissingTopicError",
-    "NonMonotonicStampsError", "RecoveryInfo", "TopicQuality", "Trial", "TrialTopics",
-    "TruncatedBagError", "decode_vector_stamped", "read_trial", "required_samples", "stamp_quality",
+    "BagError",
+    "CorruptBagError",
+    "DataQuality",
+    "InsufficientDataError",
+    "MissingTopicError",
+    "NonMonotonicStampsError",
+    "RecoveryInfo",
+    "TopicQuality",
+    "Trial",
+    "TrialTopics",
+    "TruncatedBagError",
+    "decode_vector_stamped",
+    "read_trial",
+    "required_samples",
+    "stamp_quality",
 ]

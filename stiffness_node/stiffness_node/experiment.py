@@ -19,6 +19,7 @@ Layout of a trial directory ``<trial>/``: ``metadata.yaml`` + ``<trial>_0.mcap``
 ``parameters.yaml`` (every node's parameters), ``logs/`` (each node's output), ``analysis/``
 (plots and report).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -43,9 +44,16 @@ FRI_STATE_TOPIC = "/iiwa/fri_state"
 IK_DIAGNOSTICS_TOPIC = "/iiwa_ik/diagnostics"
 PERTURBATION_DIAGNOSTICS_TOPIC = "/perturbation/diagnostics"
 PERTURBATION_TOPICS = ("/teleop/ee_target", "/perturbation/offset")
-STATUS_TOPICS = (RECORDER_STATUS_TOPIC, FRI_STATE_TOPIC, IK_DIAGNOSTICS_TOPIC, PERTURBATION_DIAGNOSTICS_TOPIC)
+STATUS_TOPICS = (
+    RECORDER_STATUS_TOPIC,
+    FRI_STATE_TOPIC,
+    IK_DIAGNOSTICS_TOPIC,
+    PERTURBATION_DIAGNOSTICS_TOPIC,
+)
 READY_STATES = ("COMMANDING_WAIT", "COMMANDING_ACTIVE")
-SHORT_TRIAL_S = 24.0  # below this, 2 s Welch segments give fewer than the 11 averages the analysis needs
+SHORT_TRIAL_S = (
+    24.0  # below this, 2 s Welch segments give fewer than the 11 averages the analysis needs
+)
 
 
 class TrialError(RuntimeError):
@@ -66,14 +74,18 @@ class TrialOptions:
     start_timeout_s: float = 60.0
     analysis: bool = True
     domain_id: int | None = None
-    realtime_priority: int = 0  # real-time mode of the robot, IK and perturbation processes; 0: normal scheduling
+    realtime_priority: int = (
+        0  # real-time mode of the robot, IK and perturbation processes; 0: normal scheduling
+    )
     node_overrides: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.duration_s) and self.duration_s > 0):
             raise ValueError(f"duration_s={self.duration_s} must be > 0")
         if self.rate_hz not in (100.0, 200.0, 500.0, 1000.0):
-            raise ValueError(f"rate_hz={self.rate_hz} must be an FRI rate: 1000, 500, 200 or 100 Hz")
+            raise ValueError(
+                f"rate_hz={self.rate_hz} must be an FRI rate: 1000, 500, 200 or 100 Hz"
+            )
         if not 0 <= self.realtime_priority <= 99:
             raise ValueError(f"realtime_priority={self.realtime_priority} must be within 0..99")
         if not (math.isfinite(self.rms_m) and 0 < self.rms_m <= 0.01):
@@ -109,8 +121,12 @@ def trial_node_specs(options: TrialOptions) -> list[NodeSpec]:
         # factor 2 for two commands that a loaded machine delivers within one period; the
         # perturbation's fastest joint needs more than 0.5 v_max in 0.2 % of its samples only
         # (perturbation.py), which the rate limit then smooths (the analysis uses the measured motion).
-        "iiwa_ik": {"command_period_s": options.period_s, "qos_reliability": "reliable", "qos_depth": 10,
-                    "command_trigger": "joint_state"},
+        "iiwa_ik": {
+            "command_period_s": options.period_s,
+            "qos_reliability": "reliable",
+            "qos_depth": 10,
+            "command_trigger": "joint_state",
+        },
         "perturbation": perturbation,
     }
     if options.realtime_priority:
@@ -120,13 +136,17 @@ def trial_node_specs(options: TrialOptions) -> list[NodeSpec]:
         if name not in parameters:
             raise ValueError(f"override for unknown node {name!r}; nodes: {sorted(parameters)}")
         parameters[name].update(values)
-    return [NodeSpec(executable=name, node_name=name, parameters=values) for name, values in parameters.items()]
+    return [
+        NodeSpec(executable=name, node_name=name, parameters=values)
+        for name, values in parameters.items()
+    ]
 
 
 # ------------------------------------------------------------------------------------------ monitor
 class TrialMonitor:
     """Listens (in the runner's process) to what the nodes report at 1-10 Hz: FRI state, IK
-    diagnostics, recorder counts. Low-rate topics only, so an executor is cheap here."""
+    diagnostics, recorder counts. Low-rate topics only, so an executor is cheap here.
+    """
 
     def __init__(self, domain_id: int | None) -> None:
         import rclpy
@@ -139,7 +159,9 @@ class TrialMonitor:
         self._rclpy = rclpy
         self.context = Context()
         init_args = {} if domain_id is None else {"domain_id": domain_id}
-        rclpy.init(context=self.context, args=["--ros-args", "--disable-external-lib-logs"], **init_args)
+        rclpy.init(
+            context=self.context, args=["--ros-args", "--disable-external-lib-logs"], **init_args
+        )
         self.node = rclpy.create_node("stiffness_experiment", context=self.context)
         self.latest: dict[str, dict[str, str]] = {}
         self.fri_states_seen: set[str] = set()
@@ -150,9 +172,12 @@ class TrialMonitor:
         self._fri_stops_seen = 0
         self.lock = threading.Lock()
         for topic in STATUS_TOPICS:
-            self.node.create_subscription(DiagnosticArray, topic,
-                                          lambda msg, topic=topic: self._on_status(topic, msg),
-                                          ros_io.DIAGNOSTICS_QOS)
+            self.node.create_subscription(
+                DiagnosticArray,
+                topic,
+                lambda msg, topic=topic: self._on_status(topic, msg),
+                ros_io.DIAGNOSTICS_QOS,
+            )
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
         self._thread = threading.Thread(target=self._spin, name="trial-monitor", daemon=True)
@@ -171,8 +196,11 @@ class TrialMonitor:
         status = msg.status[0]
         values = {kv.key: kv.value for kv in status.values}
         values["_message"] = status.message
-        values["_level"] = str(int.from_bytes(status.level, "little") if isinstance(status.level, bytes)
-                               else status.level)
+        values["_level"] = str(
+            int.from_bytes(status.level, "little")
+            if isinstance(status.level, bytes)
+            else status.level
+        )
         with self.lock:
             self.latest[topic] = values
             if topic == FRI_STATE_TOPIC:
@@ -180,7 +208,10 @@ class TrialMonitor:
                 stops = int(values.get("safety_stops", "0"))
                 if stops > self._fri_stops_seen:
                     phase = self.latest.get(PERTURBATION_DIAGNOSTICS_TOPIC, {}).get("phase")
-                    if values.get("last_stop_reason") != "command_timeout" or phase == "perturbing":
+                    if (
+                        values.get("last_stop_reason") != "command_timeout"
+                        or phase == "perturbing"
+                    ):
                         self.safety_stops_in_trial += stops - self._fri_stops_seen
                     self._fri_stops_seen = stops
 
@@ -188,7 +219,9 @@ class TrialMonitor:
         with self.lock:
             return dict(self.latest.get(topic, {}))
 
-    def wait_for(self, condition: Callable[[], bool], timeout_s: float, check: Callable[[], None]) -> bool:
+    def wait_for(
+        self, condition: Callable[[], bool], timeout_s: float, check: Callable[[], None]
+    ) -> bool:
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             if condition():
@@ -211,15 +244,23 @@ def progress_line(monitor: TrialMonitor) -> str:
     recorder, fri, ik, perturbation = (monitor.get(t) for t in STATUS_TOPICS)
     phase = perturbation.get("phase", "starting")
     if "elapsed_s" in perturbation:
-        parts = [f"{phase} {float(perturbation['elapsed_s']):5.1f} s, remaining {float(perturbation['remaining_s']):5.1f} s"]
+        parts = [
+            f"{phase} {float(perturbation['elapsed_s']):5.1f} s, remaining {float(perturbation['remaining_s']):5.1f} s"
+        ]
     else:
         parts = [phase]
-    parts.append(f"recorded {recorder.get('messages', '?')} messages ({recorder.get('/iiwa/ee_wrench', '?')} force samples)")
+    parts.append(
+        f"recorded {recorder.get('messages', '?')} messages ({recorder.get('/iiwa/ee_wrench', '?')} force samples)"
+    )
     if "solve_time_median_s" in ik:
-        parts.append(f"IK median {float(ik['solve_time_median_s']) * 1e6:.0f} us p99 "
-                     f"{float(ik['solve_time_p99_s']) * 1e6:.0f} us, failures {ik.get('solve_failures', '0')}, "
-                     f"rejected {ik.get('inputs_rejected', '0')}")
-    parts.append(f"FRI {fri.get('session_state', '?')}, safety stops {fri.get('safety_stops', '?')}")
+        parts.append(
+            f"IK median {float(ik['solve_time_median_s']) * 1e6:.0f} us p99 "
+            f"{float(ik['solve_time_p99_s']) * 1e6:.0f} us, failures {ik.get('solve_failures', '0')}, "
+            f"rejected {ik.get('inputs_rejected', '0')}"
+        )
+    parts.append(
+        f"FRI {fri.get('session_state', '?')}, safety stops {fri.get('safety_stops', '?')}"
+    )
     if fri.get("last_stop_reason"):
         parts.append(f"last stop: {fri['last_stop_reason']}")
     return " | ".join(parts)
@@ -239,7 +280,9 @@ def run_trial(options: TrialOptions, log: Callable[[str], None] = print) -> Tria
     """Run one trial end to end; raises TrialError (with the failing node's log tail) if it cannot."""
     trial_dir = Path(options.trial_dir)
     if trial_dir.exists():
-        raise TrialError(f"{trial_dir} exists already; choose a new trial name (nothing was overwritten)")
+        raise TrialError(
+            f"{trial_dir} exists already; choose a new trial name (nothing was overwritten)"
+        )
     trial_dir.parent.mkdir(parents=True, exist_ok=True)
     # The recorder creates the bag directory itself; logs and parameters wait beside it until then.
     staging = Path(tempfile.mkdtemp(prefix=f".{trial_dir.name}.", dir=trial_dir.parent))
@@ -250,46 +293,69 @@ def run_trial(options: TrialOptions, log: Callable[[str], None] = print) -> Tria
     monitor = TrialMonitor(domain_id)
     codes: dict[str, int] = {}
     try:
+
         def check_alive(allowed: tuple[str, ...] = ()) -> None:
             for name, code in graph.exited().items():
                 if name not in allowed:
-                    raise TrialError(f"{name} exited with code {code} during the trial; its log:\n"
-                                     f"{graph.processes[name].log_tail()}")
+                    raise TrialError(
+                        f"{name} exited with code {code} during the trial; its log:\n"
+                        f"{graph.processes[name].log_tail()}"
+                    )
 
-        log(f"trial {trial_dir}: {options.duration_s:g} s at {options.rate_hz:g} Hz, seed {options.seed}")
+        log(
+            f"trial {trial_dir}: {options.duration_s:g} s at {options.rate_hz:g} Hz, seed {options.seed}"
+        )
         for name in ("recorder", "sim_bridge", "iiwa_ik"):
             graph.start(name)
         ready = {
-            "recorder records the robot": lambda: int(monitor.get(RECORDER_STATUS_TOPIC).get("/iiwa/ee_pose", "0")) > 0,
-            "robot ready for commands": lambda: monitor.get(FRI_STATE_TOPIC).get("session_state") in READY_STATES,
+            "recorder records the robot": lambda: (
+                int(monitor.get(RECORDER_STATUS_TOPIC).get("/iiwa/ee_pose", "0")) > 0
+            ),
+            "robot ready for commands": lambda: (
+                monitor.get(FRI_STATE_TOPIC).get("session_state") in READY_STATES
+            ),
             "IK node up": lambda: bool(monitor.get(IK_DIAGNOSTICS_TOPIC)),
         }
         for what, condition in ready.items():
             if not monitor.wait_for(condition, options.start_timeout_s, check_alive):
-                raise TrialError(f"timed out after {options.start_timeout_s:g} s waiting until: {what}")
+                raise TrialError(
+                    f"timed out after {options.start_timeout_s:g} s waiting until: {what}"
+                )
         log("graph up: " + ", ".join(f"{p.name} (pid {p.pid})" for p in graph.processes.values()))
 
         perturbation = graph.start("perturbation")
-        recorder_matched = lambda: all(int(monitor.get(RECORDER_STATUS_TOPIC).get(f"{topic} publishers", "0")) > 0
-                                       for topic in PERTURBATION_TOPICS)
+        recorder_matched = lambda: all(
+            int(monitor.get(RECORDER_STATUS_TOPIC).get(f"{topic} publishers", "0")) > 0
+            for topic in PERTURBATION_TOPICS
+        )
         if not monitor.wait_for(recorder_matched, options.start_timeout_s, check_alive):
             raise TrialError("the recorder did not connect to the perturbation's topics in time")
-        if monitor.get(PERTURBATION_DIAGNOSTICS_TOPIC).get("phase") not in (None, "starting", "pre_roll"):
-            log("warning: the recorder connected to the perturbation only after the perturbation had started; "
-                "the bag misses its first samples")
+        if monitor.get(PERTURBATION_DIAGNOSTICS_TOPIC).get("phase") not in (
+            None,
+            "starting",
+            "pre_roll",
+        ):
+            log(
+                "warning: the recorder connected to the perturbation only after the perturbation had started; "
+                "the bag misses its first samples"
+            )
         started = time.monotonic()
         next_report = started + 1.0
         deadline = started + options.duration_s + options.start_timeout_s
         while perturbation.returncode() is None:
             check_alive()
             if time.monotonic() > deadline:
-                raise TrialError("the perturbation did not end in time; its log:\n" + perturbation.log_tail())
+                raise TrialError(
+                    "the perturbation did not end in time; its log:\n" + perturbation.log_tail()
+                )
             if time.monotonic() >= next_report:
                 log(progress_line(monitor))
                 next_report += 1.0
             time.sleep(0.05)
         if perturbation.returncode() != 0:
-            raise TrialError(f"perturbation exited with code {perturbation.returncode()}:\n{perturbation.log_tail()}")
+            raise TrialError(
+                f"perturbation exited with code {perturbation.returncode()}:\n{perturbation.log_tail()}"
+            )
         time.sleep(0.3)  # the last samples reach the recorder
         safety_stops = monitor.safety_stops_in_trial
     finally:
@@ -297,7 +363,9 @@ def run_trial(options: TrialOptions, log: Callable[[str], None] = print) -> Tria
         monitor.close()
         _move_into_trial(staging, trial_dir)
     if codes.get("recorder") != 0:
-        raise TrialError(f"the recorder exited with code {codes.get('recorder')}; see {trial_dir / 'logs'}")
+        raise TrialError(
+            f"the recorder exited with code {codes.get('recorder')}; see {trial_dir / 'logs'}"
+        )
     log(f"bag written: {trial_dir} ({_size_mb(trial_dir):.1f} MB); safety stops: {safety_stops}")
     analysis_dir = report_path = None
     if options.analysis:
@@ -308,7 +376,8 @@ def run_trial(options: TrialOptions, log: Callable[[str], None] = print) -> Tria
 
 def analysis_arguments(options: TrialOptions) -> list[str]:
     """``stiffness`` options for a trial: the fit band is the perturbation's band; short trials
-    use 1 s segments (the analysis needs at least 11 averages)."""
+    use 1 s segments (the analysis needs at least 11 averages).
+    """
     cutoff_hz = options.cutoff_hz if options.cutoff_hz is not None else DEFAULT_CUTOFF_HZ
     arguments = ["--band", "1", f"{cutoff_hz:g}"]
     if options.duration_s < SHORT_TRIAL_S:
@@ -316,8 +385,9 @@ def analysis_arguments(options: TrialOptions) -> list[str]:
     return arguments
 
 
-def run_analysis(bag_dir: Path, out_dir: Path, arguments: list[str] = (),
-                 log: Callable[[str], None] = print) -> Path:
+def run_analysis(
+    bag_dir: Path, out_dir: Path, arguments: list[str] = (), log: Callable[[str], None] = print
+) -> Path:
     """The stiffness analysis of a recorded trial; returns the report's path."""
     from . import analysis_cli
 
@@ -344,34 +414,78 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
         prog="stiffness_experiment",
         description="Run a simulated arm-stiffness trial through the ROS graph (sim_bridge, iiwa_ik, "
-                    "perturbation, recorder) and analyse the recorded bag.")
-    parser.add_argument("--duration", type=float, default=45.0, help="perturbation length [s] (default 45, as in the thesis)")
-    parser.add_argument("--rate", type=float, default=500.0, choices=(100.0, 200.0, 500.0, 1000.0),
-                        help="FRI rate of the robot, the IK node and the perturbation [Hz] (default 500)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the perturbation, the arm's noise and drift")
-    parser.add_argument("--cutoff", type=float, default=None, help="perturbation cutoff [Hz] (default: the node's)")
-    parser.add_argument("--rms-mm", type=float, default=1.5, help="perturbation RMS per axis [mm] (default 1.5)")
-    parser.add_argument("--out", type=Path, default=None,
-                        help="trial directory (default bags/trial_<UTC time>); must not exist")
-    parser.add_argument("--compression", choices=("zstd", "none"), default="zstd",
-                        help="compression of the bag's chunks (default zstd: a 45 s trial is about 4 MB)")
+        "perturbation, recorder) and analyse the recorded bag.",
+    )
+    parser.add_argument(
+        "--duration",
+        type=float,
+        default=45.0,
+        help="perturbation length [s] (default 45, as in the thesis)",
+    )
+    parser.add_argument(
+        "--rate",
+        type=float,
+        default=500.0,
+        choices=(100.0, 200.0, 500.0, 1000.0),
+        help="FRI rate of the robot, the IK node and the perturbation [Hz] (default 500)",
+    )
+    parser.add_argument(
+        "--seed", type=int, default=0, help="seed of the perturbation, the arm's noise and drift"
+    )
+    parser.add_argument(
+        "--cutoff", type=float, default=None, help="perturbation cutoff [Hz] (default: the node's)"
+    )
+    parser.add_argument(
+        "--rms-mm", type=float, default=1.5, help="perturbation RMS per axis [mm] (default 1.5)"
+    )
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="trial directory (default bags/trial_<UTC time>); must not exist",
+    )
+    parser.add_argument(
+        "--compression",
+        choices=("zstd", "none"),
+        default="zstd",
+        help="compression of the bag's chunks (default zstd: a 45 s trial is about 4 MB)",
+    )
     parser.add_argument("--no-analysis", action="store_true", help="record only")
-    parser.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID of the graph (default: inherited)")
-    parser.add_argument("--realtime-priority", type=int, default=0,
-                        help="real-time mode of the robot, IK and perturbation processes: SCHED_FIFO at this "
-                             "priority for all their threads and a CPU wake-up latency request (needs "
-                             "CAP_SYS_NICE; default 0: normal scheduling)")
+    parser.add_argument(
+        "--domain-id",
+        type=int,
+        default=None,
+        help="ROS_DOMAIN_ID of the graph (default: inherited)",
+    )
+    parser.add_argument(
+        "--realtime-priority",
+        type=int,
+        default=0,
+        help="real-time mode of the robot, IK and perturbation processes: SCHED_FIFO at this "
+        "priority for all their threads and a CPU wake-up latency request (needs "
+        "CAP_SYS_NICE; default 0: normal scheduling)",
+    )
     return parser.parse_args(argv)
 
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
-    trial_dir = args.out or Path("bags") / datetime.datetime.now(datetime.timezone.utc).strftime("trial_%Y%m%d_%H%M%S")
+    trial_dir = args.out or Path("bags") / datetime.datetime.now(datetime.timezone.utc).strftime(
+        "trial_%Y%m%d_%H%M%S"
+    )
     try:
-        options = TrialOptions(trial_dir=trial_dir, duration_s=args.duration, rate_hz=args.rate, seed=args.seed,
-                               cutoff_hz=args.cutoff, rms_m=args.rms_mm * 1e-3, compression=args.compression,
-                               analysis=not args.no_analysis, domain_id=args.domain_id,
-                               realtime_priority=args.realtime_priority)
+        options = TrialOptions(
+            trial_dir=trial_dir,
+            duration_s=args.duration,
+            rate_hz=args.rate,
+            seed=args.seed,
+            cutoff_hz=args.cutoff,
+            rms_m=args.rms_mm * 1e-3,
+            compression=args.compression,
+            analysis=not args.no_analysis,
+            domain_id=args.domain_id,
+            realtime_priority=args.realtime_priority,
+        )
     except ValueError as err:
         print(f"stiffness_experiment: {err}", file=sys.stderr)
         return 2

@@ -46,6 +46,7 @@ derivatives; x linearly detrended first), low-passed with a raised-cosine taper 
 Spectral derivatives are exact for band-limited data except near the record ends (the record is
 not periodic), so ``trim_s`` is dropped at each end before the VAF is computed.
 """
+
 from __future__ import annotations
 
 import enum
@@ -63,7 +64,7 @@ _UPPER = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]
 
 
 class Weighting(str, enum.Enum):
-    COHERENCE = "coherence"   # inverse random-error covariance per bin
+    COHERENCE = "coherence"  # inverse random-error covariance per bin
     UNIFORM = "uniform"
 
 
@@ -81,14 +82,14 @@ def design_matrix(f_hz: NDArray[np.float64], symmetric: bool) -> NDArray[np.comp
     """A (nf, 9, 3p): vec Z(f) = A theta, theta = (K, B, I) free entries."""
     basis = _basis(symmetric)
     w = 2.0 * np.pi * np.asarray(f_hz, dtype=np.float64)
-    factors = np.stack([np.ones_like(w), 1j * w, -(w**2)], axis=1)     # (nf, 3) for K, B, I
+    factors = np.stack([np.ones_like(w), 1j * w, -(w**2)], axis=1)  # (nf, 3) for K, B, I
     return (factors[:, None, :, None] * basis[None, :, None, :]).reshape(w.size, 9, -1)
 
 
 def _unpack(theta: NDArray[np.float64], symmetric: bool) -> tuple[NDArray[np.float64], ...]:
     basis = _basis(symmetric)
     p = basis.shape[1]
-    return tuple((basis @ theta[k * p:(k + 1) * p]).reshape(3, 3) for k in range(3))
+    return tuple((basis @ theta[k * p : (k + 1) * p]).reshape(3, 3) for k in range(3))
 
 
 @dataclass(frozen=True)
@@ -112,12 +113,12 @@ class ImpedanceFit:
     viscosity_std: NDArray[np.float64]
     inertia_std: NDArray[np.float64]
     theta: NDArray[np.float64]
-    covariance: NDArray[np.float64]       # of theta
+    covariance: NDArray[np.float64]  # of theta
     band_hz: tuple[float, float]
     n_bins: int
     symmetric: bool
     weighting: Weighting
-    chi2_per_dof: float                   # weighted residual / dof (about 1 for a right model)
+    chi2_per_dof: float  # weighted residual / dof (about 1 for a right model)
     jackknife_groups: int
     refinement: RefinementResult | None = None
     notes: tuple[str, ...] = field(default=())
@@ -131,14 +132,22 @@ class ImpedanceFit:
         return {"stiffness": self.stiffness, "viscosity": self.viscosity, "inertia": self.inertia}
 
     def standard_errors(self) -> dict[str, NDArray[np.float64]]:
-        return {"stiffness": self.stiffness_std, "viscosity": self.viscosity_std, "inertia": self.inertia_std}
+        return {
+            "stiffness": self.stiffness_std,
+            "viscosity": self.viscosity_std,
+            "inertia": self.inertia_std,
+        }
 
     def theta_for(self, stiffness, viscosity, inertia) -> NDArray[np.float64]:
         """The parameter vector of given matrices (for Mahalanobis tests against a truth)."""
         basis = _basis(self.symmetric)
         pinv = np.linalg.pinv(basis)
-        return np.concatenate([pinv @ np.asarray(m, dtype=np.float64).reshape(9)
-                               for m in (stiffness, viscosity, inertia)])
+        return np.concatenate(
+            [
+                pinv @ np.asarray(m, dtype=np.float64).reshape(9)
+                for m in (stiffness, viscosity, inertia)
+            ]
+        )
 
 
 def band_mask(f_hz: NDArray[np.float64], band_hz: tuple[float, float]) -> NDArray[np.bool_]:
@@ -148,8 +157,9 @@ def band_mask(f_hz: NDArray[np.float64], band_hz: tuple[float, float]) -> NDArra
     return (f_hz >= fmin) & (f_hz <= fmax)
 
 
-def _output_error_spectrum(estimate: ImpedanceEstimate, z: NDArray[np.complex128],
-                           mask: NDArray[np.bool_]) -> NDArray[np.complex128]:
+def _output_error_spectrum(
+    estimate: ImpedanceEstimate, z: NDArray[np.complex128], mask: NDArray[np.bool_]
+) -> NDArray[np.complex128]:
     """Residual spectrum of u = y - Z x, after regressing out the transient channels if any."""
     g = estimate.spectra[mask]
     p = estimate.n_regressors
@@ -162,10 +172,13 @@ def _output_error_spectrum(estimate: ImpedanceEstimate, z: NDArray[np.complex128
     return guu - gun @ np.linalg.solve(g[:, nuisance, nuisance], np.conj(np.swapaxes(gun, 1, 2)))
 
 
-def _linear_fit(design: NDArray[np.complex128], z_vec: NDArray[np.complex128],
-                cov: NDArray[np.complex128], weighting: Weighting
-                ) -> tuple[NDArray[np.float64], float]:
-    """theta and chi2 of the weighted complex least-squares problem (module docstring)."""
+def _linear_fit(
+    design: NDArray[np.complex128],
+    z_vec: NDArray[np.complex128],
+    cov: NDArray[np.complex128],
+    weighting: Weighting,
+) -> tuple[NDArray[np.float64], float]:
+    """Theta and chi2 of the weighted complex least-squares problem (module docstring)."""
     if weighting is Weighting.COHERENCE:
         # the Hermitian pseudo-inverse tolerates bins whose noise estimate is (numerically) zero
         weights = np.linalg.pinv(cov, hermitian=True)
@@ -177,22 +190,29 @@ def _linear_fit(design: NDArray[np.complex128], z_vec: NDArray[np.complex128],
     rhs = np.real(np.sum(weighted_design_h @ z_vec[:, :, None], axis=0))[:, 0]
     # scale columns: K, B and I columns differ by w and w^2 (factors of 1e4 at 20 Hz)
     col_scale = 1.0 / np.sqrt(np.diag(normal))
-    theta = col_scale * np.linalg.solve(normal * col_scale[:, None] * col_scale[None, :], col_scale * rhs)
+    theta = col_scale * np.linalg.solve(
+        normal * col_scale[:, None] * col_scale[None, :], col_scale * rhs
+    )
     residual = z_vec - np.einsum("kiq,q->ki", design, theta)
     cov_inv = weights if weighting is Weighting.COHERENCE else np.linalg.pinv(cov, hermitian=True)
     chi2 = float(np.real(np.einsum("ki,kij,kj->", np.conj(residual), cov_inv, residual)))
     return theta, chi2
 
 
-def jackknife_covariance(estimate: ImpedanceEstimate, mask: NDArray[np.bool_], symmetric: bool,
-                         weighting: Weighting, n_groups: int) -> tuple[NDArray[np.float64], int]:
+def jackknife_covariance(
+    estimate: ImpedanceEstimate,
+    mask: NDArray[np.bool_],
+    symmetric: bool,
+    weighting: Weighting,
+    n_groups: int,
+) -> tuple[NDArray[np.float64], int]:
     """Delete-a-group jackknife of theta over groups of consecutive Welch segments.
 
     Each replicate repeats the whole chain (averaged spectra without the group, per-bin Z and its
     noise, weights, fit), so correlations between bins, between overlapping segments and from the
     estimated weights are in the result rather than modelled. Returns (covariance, groups used).
     """
-    segments = estimate.segment_spectra[:, mask]                       # (n_seg, nb, C)
+    segments = estimate.segment_spectra[:, mask]  # (n_seg, nb, C)
     n_seg = segments.shape[0]
     outer = np.conj(segments)[..., :, None] * segments[..., None, :]
     total = outer.sum(axis=0)
@@ -202,7 +222,9 @@ def jackknife_covariance(estimate: ImpedanceEstimate, mask: NDArray[np.bool_], s
     for group in groups:
         kept = n_seg - group.size
         g = (total - outer[group].sum(axis=0)) / kept
-        z, noise, inv_info, _ = impedance_from_spectra(g, kept, estimate.n_regressors, estimate.estimator)
+        z, noise, inv_info, _ = impedance_from_spectra(
+            g, kept, estimate.n_regressors, estimate.estimator
+        )
         cov = row_covariance(noise, inv_info, kept / estimate.overlap_factor)
         replicates.append(_linear_fit(design, z.reshape(-1, 9), cov, weighting)[0])
     replicates = np.asarray(replicates)
@@ -227,42 +249,71 @@ def fit_impedance(
     n_bins = int(mask.sum())
     n_params = 27 if not symmetric else 18
     if n_bins * 18 < 2 * n_params:
-        raise ValueError(f"{band_hz=} holds {n_bins} bins of {estimate.frequency_resolution_hz:.3g} Hz; "
-                         f"need at least {int(np.ceil(2 * n_params / 18))} for {n_params} parameters")
+        raise ValueError(
+            f"{band_hz=} holds {n_bins} bins of {estimate.frequency_resolution_hz:.3g} Hz; "
+            f"need at least {int(np.ceil(2 * n_params / 18))} for {n_params} parameters"
+        )
     if jackknife_groups < 3:
         raise ValueError(f"{jackknife_groups=} must be >= 3")
-    design = design_matrix(estimate.f_hz[mask], symmetric)              # (nb, 9, q)
+    design = design_matrix(estimate.f_hz[mask], symmetric)  # (nb, 9, q)
     z_vec = estimate.impedance[mask].reshape(n_bins, 9)
     theta, chi2 = _linear_fit(design, z_vec, estimate.row_covariance()[mask], weighting)
     chi2_per_dof = chi2 / (9 * n_bins - n_params / 2.0)
-    covariance, n_groups = jackknife_covariance(estimate, mask, symmetric, weighting, jackknife_groups)
+    covariance, n_groups = jackknife_covariance(
+        estimate, mask, symmetric, weighting, jackknife_groups
+    )
 
     refinement = None
     notes: list[str] = []
     if refine:
         if estimate.estimator is not Estimator.H1:
             raise ValueError("refine uses the output-error criterion and needs the h1 estimator")
-        theta, refinement = _refine(estimate, mask, estimate.f_hz[mask], symmetric, theta, covariance,
-                                    refine_max_evaluations)
+        theta, refinement = _refine(
+            estimate,
+            mask,
+            estimate.f_hz[mask],
+            symmetric,
+            theta,
+            covariance,
+            refine_max_evaluations,
+        )
         notes.append("parameters refined by Nelder-Mead; error bars from the linear fit")
 
     stiffness, viscosity, inertia = _unpack(theta, symmetric)
     std = np.sqrt(np.clip(np.diag(covariance), 0.0, None))
     stiffness_std, viscosity_std, inertia_std = (np.abs(m) for m in _unpack(std, symmetric))
     return ImpedanceFit(
-        stiffness=stiffness, viscosity=viscosity, inertia=inertia, stiffness_std=stiffness_std,
-        viscosity_std=viscosity_std, inertia_std=inertia_std, theta=theta, covariance=covariance,
-        band_hz=(float(band_hz[0]), float(band_hz[1])), n_bins=n_bins, symmetric=symmetric,
-        weighting=weighting, chi2_per_dof=chi2_per_dof, jackknife_groups=n_groups,
-        refinement=refinement, notes=tuple(notes))
+        stiffness=stiffness,
+        viscosity=viscosity,
+        inertia=inertia,
+        stiffness_std=stiffness_std,
+        viscosity_std=viscosity_std,
+        inertia_std=inertia_std,
+        theta=theta,
+        covariance=covariance,
+        band_hz=(float(band_hz[0]), float(band_hz[1])),
+        n_bins=n_bins,
+        symmetric=symmetric,
+        weighting=weighting,
+        chi2_per_dof=chi2_per_dof,
+        jackknife_groups=n_groups,
+        refinement=refinement,
+        notes=tuple(notes),
+    )
 
 
-def _refine(estimate: ImpedanceEstimate, mask: NDArray[np.bool_], f: NDArray[np.float64],
-            symmetric: bool, theta0: NDArray[np.float64], covariance: NDArray[np.float64],
-            max_evaluations: int | None) -> tuple[NDArray[np.float64], RefinementResult]:
+def _refine(
+    estimate: ImpedanceEstimate,
+    mask: NDArray[np.bool_],
+    f: NDArray[np.float64],
+    symmetric: bool,
+    theta0: NDArray[np.float64],
+    covariance: NDArray[np.float64],
+    max_evaluations: int | None,
+) -> tuple[NDArray[np.float64], RefinementResult]:
     design = design_matrix(f, symmetric)
     p = estimate.n_regressors
-    gyy = estimate.spectra[mask][:, p:p + 3, p:p + 3]
+    gyy = estimate.spectra[mask][:, p : p + 3, p : p + 3]
     # keeps log det finite for noise-free data
     floor = 1e-12 * np.real(np.trace(gyy, axis1=1, axis2=2))[:, None, None] / 3.0 * np.eye(3)
     step = np.sqrt(np.clip(np.diag(covariance), 0.0, None))
@@ -273,17 +324,33 @@ def _refine(estimate: ImpedanceEstimate, mask: NDArray[np.bool_], f: NDArray[np.
         z = (design @ theta).reshape(-1, 3, 3)
         gee = _output_error_spectrum(estimate, z, mask) + floor
         sign, logdet = np.linalg.slogdet(gee)
-        return float(estimate.n_effective * np.sum(logdet)) if np.all(np.real(sign) > 0) else np.inf
+        return (
+            float(estimate.n_effective * np.sum(logdet)) if np.all(np.real(sign) > 0) else np.inf
+        )
 
     n = theta0.size
     cost0 = cost(np.zeros(n))
     result = scipy.optimize.minimize(
-        cost, np.zeros(n), method="Nelder-Mead",
-        options={"maxfev": max_evaluations or 400 * n, "xatol": 1e-3, "fatol": 1e-6,
-                 "initial_simplex": np.vstack([np.zeros(n), np.eye(n)]), "adaptive": True})
+        cost,
+        np.zeros(n),
+        method="Nelder-Mead",
+        options={
+            "maxfev": max_evaluations or 400 * n,
+            "xatol": 1e-3,
+            "fatol": 1e-6,
+            "initial_simplex": np.vstack([np.zeros(n), np.eye(n)]),
+            "adaptive": True,
+        },
+    )
     theta = theta0 + step * result.x if result.fun <= cost0 else theta0
-    return theta, RefinementResult(bool(result.success), str(result.message), int(result.nit),
-                                   int(result.nfev), cost0, float(min(result.fun, cost0)))
+    return theta, RefinementResult(
+        bool(result.success),
+        str(result.message),
+        int(result.nit),
+        int(result.nfev),
+        cost0,
+        float(min(result.fun, cost0)),
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -297,36 +364,49 @@ def _lowpass_taper(f_hz: NDArray[np.float64], lowpass_hz: float) -> NDArray[np.f
     return 0.5 * (1.0 + np.cos(np.pi * ramp))
 
 
-def predict_force(fit: ImpedanceFit, displacement_m: NDArray[np.float64], fs_hz: float, *,
-                  lowpass_hz: float) -> NDArray[np.float64]:
+def predict_force(
+    fit: ImpedanceFit, displacement_m: NDArray[np.float64], fs_hz: float, *, lowpass_hz: float
+) -> NDArray[np.float64]:
     """Force of the hand on the robot predicted from x (N, 3): F = -(I a + B v + K x), low-passed."""
     x = scipy.signal.detrend(np.asarray(displacement_m, dtype=np.float64), axis=0, type="linear")
     n = x.shape[0]
     f = np.fft.rfftfreq(n, 1.0 / fs_hz)
     spectrum = np.fft.rfft(x, axis=0)
-    y = np.einsum("kji,ki->kj", fit.impedance(f), spectrum) * _lowpass_taper(f, lowpass_hz)[:, None]
+    y = (
+        np.einsum("kji,ki->kj", fit.impedance(f), spectrum)
+        * _lowpass_taper(f, lowpass_hz)[:, None]
+    )
     return -np.fft.irfft(y, n=n, axis=0)
 
 
-def lowpass_force(force_n: NDArray[np.float64], fs_hz: float, *, lowpass_hz: float) -> NDArray[np.float64]:
+def lowpass_force(
+    force_n: NDArray[np.float64], fs_hz: float, *, lowpass_hz: float
+) -> NDArray[np.float64]:
     """The measured force with the same detrend and low-pass as :func:`predict_force`."""
     force = scipy.signal.detrend(np.asarray(force_n, dtype=np.float64), axis=0, type="linear")
     n = force.shape[0]
     f = np.fft.rfftfreq(n, 1.0 / fs_hz)
-    return np.fft.irfft(np.fft.rfft(force, axis=0) * _lowpass_taper(f, lowpass_hz)[:, None], n=n, axis=0)
+    return np.fft.irfft(
+        np.fft.rfft(force, axis=0) * _lowpass_taper(f, lowpass_hz)[:, None], n=n, axis=0
+    )
 
 
 @dataclass(frozen=True)
 class VarianceAccountedFor:
-    per_axis: NDArray[np.float64]   # (3,) VAF of each force axis, 1 = perfect
-    total: float                    # over all three axes together
+    per_axis: NDArray[np.float64]  # (3,) VAF of each force axis, 1 = perfect
+    total: float  # over all three axes together
     lowpass_hz: float
     trim_s: float
 
 
 def variance_accounted_for(
-    fit: ImpedanceFit, displacement_m: NDArray[np.float64], force_n: NDArray[np.float64], fs_hz: float,
-    *, lowpass_hz: float | None = None, trim_s: float = 0.5,
+    fit: ImpedanceFit,
+    displacement_m: NDArray[np.float64],
+    force_n: NDArray[np.float64],
+    fs_hz: float,
+    *,
+    lowpass_hz: float | None = None,
+    trim_s: float = 0.5,
 ) -> VarianceAccountedFor:
     """VAF = 1 - var(F - F_pred) / var(F) of the measured force, both low-passed (module docstring)."""
     lowpass_hz = fit.band_hz[1] if lowpass_hz is None else lowpass_hz
@@ -363,7 +443,7 @@ class StiffnessEllipse:
     planar_axes: NDArray[np.float64]
     orientation_rad: float
     positive_definite: bool
-    asymmetry: float                 # ||K - K^T||_F / ||K + K^T||_F
+    asymmetry: float  # ||K - K^T||_F / ||K + K^T||_F
 
     def planar_outline(self, n_points: int = 181) -> NDArray[np.float64]:
         """(n, 2) points of the xy ellipse [N/m]."""
@@ -387,8 +467,9 @@ def stiffness_ellipse(stiffness: NDArray[np.float64]) -> StiffnessEllipse:
     elif angle > np.pi / 2:
         angle -= np.pi
     asymmetry = float(np.linalg.norm(k - k.T) / max(np.linalg.norm(k + k.T), 1e-300))
-    return StiffnessEllipse(values, vectors, planar_values, planar_vectors, angle,
-                            bool(values[-1] > 0), asymmetry)
+    return StiffnessEllipse(
+        values, vectors, planar_values, planar_vectors, angle, bool(values[-1] > 0), asymmetry
+    )
 
 
 def relative_frobenius_error(estimate: NDArray[np.float64], truth: NDArray[np.float64]) -> float:
@@ -397,7 +478,17 @@ def relative_frobenius_error(estimate: NDArray[np.float64], truth: NDArray[np.fl
 
 
 __all__ = [
-    "ImpedanceFit", "RefinementResult", "StiffnessEllipse", "VarianceAccountedFor", "Weighting",
-    "band_mask", "design_matrix", "fit_impedance", "lowpass_force", "predict_force",
-    "relative_frobenius_error", "stiffness_ellipse", "variance_accounted_for",
+    "ImpedanceFit",
+    "RefinementResult",
+    "StiffnessEllipse",
+    "VarianceAccountedFor",
+    "Weighting",
+    "band_mask",
+    "design_matrix",
+    "fit_impedance",
+    "lowpass_force",
+    "predict_force",
+    "relative_frobenius_error",
+    "stiffness_ellipse",
+    "variance_accounted_for",
 ]

@@ -9,6 +9,7 @@ parameters of all nodes go into one YAML file (``--ros-args --params-file``), wh
 Every child gets ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` unless the caller's environment sets
 a range: DDS discovery stays on this machine.
 """
+
 from __future__ import annotations
 
 import os
@@ -23,8 +24,14 @@ from typing import Any, Mapping, Sequence
 
 import yaml
 
-__all__ = ["NodeSpec", "NodeProcess", "ProcessGraph", "NODE_ENTRY_POINTS", "graph_environment",
-           "write_parameter_file"]
+__all__ = [
+    "NodeSpec",
+    "NodeProcess",
+    "ProcessGraph",
+    "NODE_ENTRY_POINTS",
+    "graph_environment",
+    "write_parameter_file",
+]
 
 #: console script -> (package, module) of every node the experiment starts.
 NODE_ENTRY_POINTS: Mapping[str, tuple[str, str]] = {
@@ -38,7 +45,9 @@ NODE_ENTRY_POINTS: Mapping[str, tuple[str, str]] = {
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGKILL)
 
 
-def graph_environment(base: Mapping[str, str] | None = None, domain_id: int | None = None) -> dict[str, str]:
+def graph_environment(
+    base: Mapping[str, str] | None = None, domain_id: int | None = None
+) -> dict[str, str]:
     """Environment for the node processes: localhost discovery, one thread for BLAS, the domain."""
     env = dict(os.environ if base is None else base)
     env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
@@ -53,7 +62,7 @@ def graph_environment(base: Mapping[str, str] | None = None, domain_id: int | No
 
 
 def node_command(executable: str) -> list[str]:
-    """argv that starts the node ``executable`` (a key of NODE_ENTRY_POINTS)."""
+    """Argv that starts the node ``executable`` (a key of NODE_ENTRY_POINTS)."""
     if executable not in NODE_ENTRY_POINTS:
         raise ValueError(f"unknown node {executable!r}; known: {sorted(NODE_ENTRY_POINTS)}")
     script = Path(sys.executable).parent / executable
@@ -94,7 +103,9 @@ class NodeSpec:
 class NodeProcess:
     """A started node: its process, log file, and a stop that lets it finalise."""
 
-    def __init__(self, spec: NodeSpec, parameter_file: Path | None, log_dir: Path, env: Mapping[str, str]) -> None:
+    def __init__(
+        self, spec: NodeSpec, parameter_file: Path | None, log_dir: Path, env: Mapping[str, str]
+    ) -> None:
         self.spec = spec
         self.log_path = log_dir / f"{spec.node_name}.log"
         # append: a node started again (fault tests) keeps the log of its previous process above
@@ -103,8 +114,13 @@ class NodeProcess:
             self._log.write(f"--- {spec.node_name} started again ---\n".encode())
             self._log.flush()
         self.started_at = time.monotonic()
-        self.process = subprocess.Popen(spec.argv(parameter_file), stdout=self._log, stderr=subprocess.STDOUT,
-                                        env=dict(env), start_new_session=True)
+        self.process = subprocess.Popen(
+            spec.argv(parameter_file),
+            stdout=self._log,
+            stderr=subprocess.STDOUT,
+            env=dict(env),
+            start_new_session=True,
+        )
 
     @property
     def name(self) -> str:
@@ -152,7 +168,9 @@ class NodeProcess:
 class ProcessGraph:
     """Start node processes in order and stop them in reverse order; a context manager."""
 
-    def __init__(self, specs: Sequence[NodeSpec], work_dir: Path, env: Mapping[str, str] | None = None) -> None:
+    def __init__(
+        self, specs: Sequence[NodeSpec], work_dir: Path, env: Mapping[str, str] | None = None
+    ) -> None:
         names = [spec.node_name for spec in specs]
         if len(set(names)) != len(names):
             raise ValueError(f"node names must be unique: {names}")
@@ -161,7 +179,9 @@ class ProcessGraph:
         self.log_dir = self.work_dir / "logs"
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.parameter_file = write_parameter_file(
-            self.work_dir / "parameters.yaml", {spec.node_name: spec.parameters for spec in self.specs})
+            self.work_dir / "parameters.yaml",
+            {spec.node_name: spec.parameters for spec in self.specs},
+        )
         self.env = dict(graph_environment() if env is None else env)
         self.processes: dict[str, NodeProcess] = {}
 
@@ -180,8 +200,11 @@ class ProcessGraph:
 
     def exited(self) -> dict[str, int]:
         """Nodes that have exited, with their exit codes."""
-        return {name: code for name, process in self.processes.items()
-                if (code := process.returncode()) is not None}
+        return {
+            name: code
+            for name, process in self.processes.items()
+            if (code := process.returncode()) is not None
+        }
 
     def stop_all(self, grace_s: float = 10.0) -> dict[str, int]:
         codes = {}

@@ -4,6 +4,7 @@
 
 The declaration and YAML machinery is :mod:`iiwa_common.parameters`.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -17,7 +18,10 @@ def _write_config_files() -> None:
     import importlib
 
     # by name: the nodes import rclpy, and the type check of this core should not follow them
-    for module in (importlib.import_module(f"{__package__}.{name}") for name in ("perturbation_node", "recorder_node")):
+    for module in (
+        importlib.import_module(f"{__package__}.{name}")
+        for name in ("perturbation_node", "recorder_node")
+    ):
         path = CONFIG_DIR / f"{module.NODE_NAME}.yaml"
         path.write_text(module.config_yaml())
         print(f"wrote {path}")

@@ -32,6 +32,7 @@ initial joints) the joint speeds q' = J^+ x' of the 45 s signal reach, at their 
 0.67 x the iiwa 14's velocity limit (joint 4) at 10 Hz but 1.17 x at 15 Hz: a 15 Hz, 1.5 mm
 perturbation is not something the arm can follow (measured with the default seed).
 """
+
 from __future__ import annotations
 
 import enum
@@ -42,11 +43,21 @@ import numpy as np
 from numpy.typing import NDArray
 
 from iiwa_common.kinematics import BASE_FRAME, quaternion_to_matrix
-
 from iiwa_common.parameters import check_finite, param
 
-__all__ = ["AXES", "PerturbationSpec", "perturbation_signal", "fade_envelope", "full_amplitude_mask", "Phase",
-           "PerturbationSchedule", "DEFAULT_CUTOFF_HZ", "NominalSource", "EndAction", "PerturbationNodeConfig"]
+__all__ = [
+    "AXES",
+    "PerturbationSpec",
+    "perturbation_signal",
+    "fade_envelope",
+    "full_amplitude_mask",
+    "Phase",
+    "PerturbationSchedule",
+    "DEFAULT_CUTOFF_HZ",
+    "NominalSource",
+    "EndAction",
+    "PerturbationNodeConfig",
+]
 
 AXES = ("x", "y", "z")
 DEFAULT_CUTOFF_HZ = 10.0
@@ -61,15 +72,26 @@ class PerturbationSpec:
     An invalid value raises ``ValueError`` naming it. Derived: ``n_samples``, ``axis_indices``.
     """
 
-    cutoff_hz: float = param(DEFAULT_CUTOFF_HZ, "Low-pass cutoff of the perturbation [Hz] (brick wall; the thesis "
-                                                "example used 5).")
-    sample_rate_hz: float = param(500.0, "Sample (and publish) rate of the perturbation [Hz]; the FRI rate.")
-    rms_m: float = param(1.5e-3, "RMS displacement per perturbed axis over the full-amplitude part [m] (used when "
-                                 "peak_m is 0).")
-    peak_m: float = param(0.0, "If > 0: scale each perturbed axis to this largest |offset| [m] instead of rms_m.")
+    cutoff_hz: float = param(
+        DEFAULT_CUTOFF_HZ,
+        "Low-pass cutoff of the perturbation [Hz] (brick wall; the thesis example used 5).",
+    )
+    sample_rate_hz: float = param(
+        500.0, "Sample (and publish) rate of the perturbation [Hz]; the FRI rate."
+    )
+    rms_m: float = param(
+        1.5e-3,
+        "RMS displacement per perturbed axis over the full-amplitude part [m] (used when "
+        "peak_m is 0).",
+    )
+    peak_m: float = param(
+        0.0, "If > 0: scale each perturbed axis to this largest |offset| [m] instead of rms_m."
+    )
     duration_s: float = param(45.0, "Length of the perturbation including both fades [s].")
     fade_s: float = param(1.0, "Raised-cosine fade-in and fade-out time at each end [s].")
-    axes: tuple[str, ...] = param(AXES, "Perturbed axes of the base frame, any of x, y, z (the others stay at 0).")
+    axes: tuple[str, ...] = param(
+        AXES, "Perturbed axes of the base frame, any of x, y, z (the others stay at 0)."
+    )
     seed: int = param(0, "Seed of the random streams (one independent stream per axis).")
 
     n_samples: int = field(init=False, repr=False, compare=False)
@@ -79,8 +101,10 @@ class PerturbationSpec:
         check_finite("duration_s", self.duration_s, low=0.0, high=24 * 3600.0, low_open=True)
         check_finite("cutoff_hz", self.cutoff_hz, low=0.0, low_open=True)
         if self.cutoff_hz >= self.sample_rate_hz / 2:
-            raise ValueError(f"cutoff_hz={self.cutoff_hz!r} must be below the Nyquist frequency "
-                             f"{self.sample_rate_hz / 2:g} Hz of sample_rate_hz={self.sample_rate_hz!r}")
+            raise ValueError(
+                f"cutoff_hz={self.cutoff_hz!r} must be below the Nyquist frequency "
+                f"{self.sample_rate_hz / 2:g} Hz of sample_rate_hz={self.sample_rate_hz!r}"
+            )
         check_finite("rms_m", self.rms_m, low=0.0, high=0.1, low_open=True)
         check_finite("peak_m", self.peak_m, low=0.0, high=0.1)
         check_finite("fade_s", self.fade_s, low=0.0, high=self.duration_s)
@@ -88,15 +112,21 @@ class PerturbationSpec:
             raise ValueError(f"seed={self.seed!r} must be an integer >= 0")
         axes = tuple(self.axes)
         if not axes or any(a not in AXES for a in axes) or len(set(axes)) != len(axes):
-            raise ValueError(f"axes={self.axes!r} must be distinct names out of {AXES}, at least one")
+            raise ValueError(
+                f"axes={self.axes!r} must be distinct names out of {AXES}, at least one"
+            )
         object.__setattr__(self, "axes", axes)
         n_samples = round(self.duration_s * self.sample_rate_hz)
         object.__setattr__(self, "n_samples", n_samples)
         if 2 * self.fade_s * self.sample_rate_hz > n_samples - 2:
-            raise ValueError(f"fade_s={self.fade_s!r} leaves no full-amplitude part of duration_s={self.duration_s!r}")
+            raise ValueError(
+                f"fade_s={self.fade_s!r} leaves no full-amplitude part of duration_s={self.duration_s!r}"
+            )
         if self.cutoff_hz * self.duration_s < MIN_BAND_BINS:
-            raise ValueError(f"cutoff_hz={self.cutoff_hz!r} x duration_s={self.duration_s!r} must be >= {MIN_BAND_BINS}"
-                             " (frequency bins in the band)")
+            raise ValueError(
+                f"cutoff_hz={self.cutoff_hz!r} x duration_s={self.duration_s!r} must be >= {MIN_BAND_BINS}"
+                " (frequency bins in the band)"
+            )
 
     @property
     def axis_indices(self) -> tuple[int, ...]:
@@ -112,7 +142,6 @@ class PerturbationSpec:
     def spec_fields(cls) -> tuple[str, ...]:
         """Names of the fields of the spec (also those of subclasses that add node parameters)."""
         return tuple(f.name for f in fields(PerturbationSpec) if f.init)
-
 
 
 def fade_envelope(n_samples: int, sample_rate_hz: float, fade_s: float) -> NDArray[np.float64]:
@@ -180,7 +209,9 @@ class PerturbationSchedule:
     start_delay_s, hold_s : pre-roll and hold durations [s], >= 0.
     """
 
-    def __init__(self, spec: PerturbationSpec, start_delay_s: float = 0.0, hold_s: float = 0.0) -> None:
+    def __init__(
+        self, spec: PerturbationSpec, start_delay_s: float = 0.0, hold_s: float = 0.0
+    ) -> None:
         check_finite("start_delay_s", start_delay_s, low=0.0)
         check_finite("hold_s", hold_s, low=0.0)
         self.spec = spec
@@ -200,7 +231,8 @@ class PerturbationSchedule:
 
     def at(self, elapsed_ns: int) -> tuple[Phase, int]:
         """``(phase, sample index)`` at ``elapsed_ns`` since the start; the index is -1 outside the
-        perturbation (offset zero)."""
+        perturbation (offset zero).
+        """
         if elapsed_ns < self._start_ns:
             return Phase.PRE_ROLL, -1
         if elapsed_ns < self._end_ns:
@@ -247,38 +279,74 @@ class PerturbationNodeConfig(PerturbationSpec):
     (used with ``nominal_source='parameter'``).
     """
 
-    nominal_source: str = param(NominalSource.MEASURED.value,
-                                "Nominal pose: measured (the first /iiwa/ee_pose after the start) or parameter "
-                                "(nominal_position, nominal_orientation).")
-    nominal_position: tuple[float, ...] = param((0.5, 0.0, 0.5), "Nominal end-effector position x, y, z in "
-                                                                 "frame_id [m] (nominal_source parameter).")
-    nominal_orientation: tuple[float, ...] = param((0.0, 1.0, 0.0, 0.0),
-                                                   "Nominal orientation quaternion x, y, z, w (normalised; "
-                                                   "nominal_source parameter).")
-    clock_source: str = param(ClockSource.ROBOT.value,
-                              "What paces the samples: robot (one target per /iiwa/ee_pose sample, stamped with "
-                              "its stamp: locked to the robot's period, as an FRI client answers each state) or "
-                              "monotonic (its own loop at sample_rate_hz, stamped with the node clock).")
-    robot_lead_periods: int = param(1, "With clock_source robot: the target answering a robot sample is for the "
-                                       "sample this many periods (1 / sample_rate_hz) later, and stamped with its "
-                                       "time, so it is at the IK node before that sample is (0: the same sample).")
-    robot_timeout_s: float = param(2.0, "With clock_source robot: end the trial (exit 1) when no /iiwa/ee_pose came "
-                                        "for this long [s].")
-    wait_for_subscribers: int = param(0, "Before starting, wait until the target and offset topics each have this "
-                                         "many subscriptions (e.g. 2: iiwa_ik and the recorder).")
-    start_timeout_s: float = param(15.0, "Give up (exit 1) if the subscribers or, with nominal_source measured, "
-                                         "an /iiwa/ee_pose have not come within this time [s].")
-    frame_id: str = param(BASE_FRAME, "Frame of the targets and offsets (and of the measured pose).")
-    start_delay_s: float = param(1.0, "Publish the nominal pose this long before the perturbation starts [s].")
-    hold_s: float = param(1.0, "Publish the nominal pose this long after the perturbation ends [s].")
-    end_action: str = param(EndAction.EXIT.value, "After the hold: exit (stop, exit code 0) or hold (keep "
-                                                  "publishing the nominal pose until shut down).")
-    qos_depth: int = param(100, "History depth of the reliable target and offset publishers (covers a burst of "
-                                "caught-up ticks, so that a reliable recorder loses none).")
-    realtime_priority: int = param(0, "SCHED_FIFO priority (1-99) of the loop thread and, when the node runs as "
-                                      "its own process, of all its threads (DDS's too); 0: normal scheduling "
-                                      "(needs CAP_SYS_NICE or an rtprio limit).")
-    diagnostics_rate_hz: float = param(2.0, "Rate of /perturbation/diagnostics (progress) [Hz], 0.1 to 10.")
+    nominal_source: str = param(
+        NominalSource.MEASURED.value,
+        "Nominal pose: measured (the first /iiwa/ee_pose after the start) or parameter "
+        "(nominal_position, nominal_orientation).",
+    )
+    nominal_position: tuple[float, ...] = param(
+        (0.5, 0.0, 0.5),
+        "Nominal end-effector position x, y, z in frame_id [m] (nominal_source parameter).",
+    )
+    nominal_orientation: tuple[float, ...] = param(
+        (0.0, 1.0, 0.0, 0.0),
+        "Nominal orientation quaternion x, y, z, w (normalised; nominal_source parameter).",
+    )
+    clock_source: str = param(
+        ClockSource.ROBOT.value,
+        "What paces the samples: robot (one target per /iiwa/ee_pose sample, stamped with "
+        "its stamp: locked to the robot's period, as an FRI client answers each state) or "
+        "monotonic (its own loop at sample_rate_hz, stamped with the node clock).",
+    )
+    robot_lead_periods: int = param(
+        1,
+        "With clock_source robot: the target answering a robot sample is for the "
+        "sample this many periods (1 / sample_rate_hz) later, and stamped with its "
+        "time, so it is at the IK node before that sample is (0: the same sample).",
+    )
+    robot_timeout_s: float = param(
+        2.0,
+        "With clock_source robot: end the trial (exit 1) when no /iiwa/ee_pose came "
+        "for this long [s].",
+    )
+    wait_for_subscribers: int = param(
+        0,
+        "Before starting, wait until the target and offset topics each have this "
+        "many subscriptions (e.g. 2: iiwa_ik and the recorder).",
+    )
+    start_timeout_s: float = param(
+        15.0,
+        "Give up (exit 1) if the subscribers or, with nominal_source measured, "
+        "an /iiwa/ee_pose have not come within this time [s].",
+    )
+    frame_id: str = param(
+        BASE_FRAME, "Frame of the targets and offsets (and of the measured pose)."
+    )
+    start_delay_s: float = param(
+        1.0, "Publish the nominal pose this long before the perturbation starts [s]."
+    )
+    hold_s: float = param(
+        1.0, "Publish the nominal pose this long after the perturbation ends [s]."
+    )
+    end_action: str = param(
+        EndAction.EXIT.value,
+        "After the hold: exit (stop, exit code 0) or hold (keep "
+        "publishing the nominal pose until shut down).",
+    )
+    qos_depth: int = param(
+        100,
+        "History depth of the reliable target and offset publishers (covers a burst of "
+        "caught-up ticks, so that a reliable recorder loses none).",
+    )
+    realtime_priority: int = param(
+        0,
+        "SCHED_FIFO priority (1-99) of the loop thread and, when the node runs as "
+        "its own process, of all its threads (DDS's too); 0: normal scheduling "
+        "(needs CAP_SYS_NICE or an rtprio limit).",
+    )
+    diagnostics_rate_hz: float = param(
+        2.0, "Rate of /perturbation/diagnostics (progress) [Hz], 0.1 to 10."
+    )
 
     T_nominal: NDArray[np.float64] = field(init=False, repr=False, compare=False)
 
@@ -286,15 +354,22 @@ class PerturbationNodeConfig(PerturbationSpec):
         super().__post_init__()
         check_finite("robot_timeout_s", self.robot_timeout_s, low=0.0, low_open=True)
         if not (isinstance(self.robot_lead_periods, int) and 0 <= self.robot_lead_periods <= 100):
-            raise ValueError(f"robot_lead_periods={self.robot_lead_periods!r} must be an integer in [0, 100]")
-        for name, enum_type in (("nominal_source", NominalSource), ("end_action", EndAction),
-                                ("clock_source", ClockSource)):
+            raise ValueError(
+                f"robot_lead_periods={self.robot_lead_periods!r} must be an integer in [0, 100]"
+            )
+        for name, enum_type in (
+            ("nominal_source", NominalSource),
+            ("end_action", EndAction),
+            ("clock_source", ClockSource),
+        ):
             values = tuple(e.value for e in enum_type)
             if getattr(self, name) not in values:
                 raise ValueError(f"{name}={getattr(self, name)!r} must be one of {values}")
         for name, size in (("nominal_position", 3), ("nominal_orientation", 4)):
             value = tuple(getattr(self, name))
-            if len(value) != size or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in value):
+            if len(value) != size or not all(
+                isinstance(v, (int, float)) and math.isfinite(v) for v in value
+            ):
                 raise ValueError(f"{name}={getattr(self, name)!r} must be {size} finite numbers")
             object.__setattr__(self, name, tuple(float(v) for v in value))
         try:
@@ -302,13 +377,19 @@ class PerturbationNodeConfig(PerturbationSpec):
         except ValueError as err:
             raise ValueError(f"nominal_orientation={self.nominal_orientation!r}: {err}") from err
         check_finite("start_timeout_s", self.start_timeout_s, low=0.0, low_open=True)
-        if not (isinstance(self.wait_for_subscribers, int) and 0 <= self.wait_for_subscribers <= 100):
-            raise ValueError(f"wait_for_subscribers={self.wait_for_subscribers!r} must be an integer in [0, 100]")
+        if not (
+            isinstance(self.wait_for_subscribers, int) and 0 <= self.wait_for_subscribers <= 100
+        ):
+            raise ValueError(
+                f"wait_for_subscribers={self.wait_for_subscribers!r} must be an integer in [0, 100]"
+            )
         check_finite("start_delay_s", self.start_delay_s, low=0.0, high=3600.0)
         check_finite("hold_s", self.hold_s, low=0.0, high=3600.0)
         check_finite("diagnostics_rate_hz", self.diagnostics_rate_hz, low=0.1, high=10.0)
         if not (isinstance(self.realtime_priority, int) and 0 <= self.realtime_priority <= 99):
-            raise ValueError(f"realtime_priority={self.realtime_priority!r} must be an integer in [0, 99]")
+            raise ValueError(
+                f"realtime_priority={self.realtime_priority!r} must be an integer in [0, 99]"
+            )
         if not (isinstance(self.qos_depth, int) and 1 <= self.qos_depth <= 10_000):
             raise ValueError(f"qos_depth={self.qos_depth!r} must be an integer in [1, 10000]")
         if not self.frame_id:
@@ -321,7 +402,9 @@ class PerturbationNodeConfig(PerturbationSpec):
     @property
     def spec(self) -> PerturbationSpec:
         """The perturbation part."""
-        return PerturbationSpec(**{name: getattr(self, name) for name in PerturbationSpec.spec_fields()})
+        return PerturbationSpec(
+            **{name: getattr(self, name) for name in PerturbationSpec.spec_fields()}
+        )
 
     def schedule(self) -> PerturbationSchedule:
         """The schedule of this trial (computes the signal)."""

@@ -19,6 +19,7 @@ so the offsets are exactly uniform in time; a loop that wakes late publishes the
 to back, and only beyond ``MAX_CATCH_UP_TICKS`` it skips ahead (the skipped samples are counted).
 The executor serves only parameters and the diagnostics timer.
 """
+
 from __future__ import annotations
 
 import sys
@@ -33,10 +34,17 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 
 from iiwa_common import ros_io
+from iiwa_common.parameters import declare_config, parameters_yaml
 from iiwa_common.realtime import prepare_loop_thread, prepare_process
 
-from iiwa_common.parameters import declare_config, parameters_yaml
-from .perturbation import ClockSource, EndAction, NominalSource, PerturbationNodeConfig, PerturbationSchedule, Phase
+from .perturbation import (
+    ClockSource,
+    EndAction,
+    NominalSource,
+    PerturbationNodeConfig,
+    PerturbationSchedule,
+    Phase,
+)
 
 NODE_NAME = "perturbation"
 TARGET_TOPIC = "/teleop/ee_target"
@@ -60,7 +68,8 @@ def vector3_stamped(vector: np.ndarray, frame_id: str, stamp_ns: int) -> Vector3
 class TargetMessages:
     """The target and offset messages of a trial, serialized once (``ros_io.CdrTemplate``): each tick
     writes the position, the offset and the stamp into the bytes and publishes them, which skips
-    rclpy's conversion of two Python messages per tick (the larger part of a publish's CPU)."""
+    rclpy's conversion of two Python messages per tick (the larger part of a publish's CPU).
+    """
 
     def __init__(self, T_nominal: np.ndarray, frame_id: str) -> None:
         self.nominal_position = T_nominal[:3, 3].copy()
@@ -106,13 +115,19 @@ class PerturbationNode(Node):
         qos = ros_io.realtime_qos("reliable", config.qos_depth)
         self._target_pub = self.create_publisher(PoseStamped, TARGET_TOPIC, qos)
         self._offset_pub = self.create_publisher(Vector3Stamped, OFFSET_TOPIC, qos)
-        self._diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, ros_io.DIAGNOSTICS_QOS)
+        self._diagnostics_pub = self.create_publisher(
+            DiagnosticArray, DIAGNOSTICS_TOPIC, ros_io.DIAGNOSTICS_QOS
+        )
         self._measured_sub = None
         self._follows_robot = config.clock_source == ClockSource.ROBOT.value
         if config.nominal_source == NominalSource.MEASURED.value or self._follows_robot:
             self._measured_sub = self.create_subscription(
-                PoseStamped, MEASURED_POSE_TOPIC, _unused, ros_io.REALTIME_QOS,
-                callback_group=ros_io.DirectTakeCallbackGroup())  # taken by the loop thread
+                PoseStamped,
+                MEASURED_POSE_TOPIC,
+                _unused,
+                ros_io.REALTIME_QOS,
+                callback_group=ros_io.DirectTakeCallbackGroup(),
+            )  # taken by the loop thread
         self.create_timer(1.0 / config.diagnostics_rate_hz, self._publish_diagnostics)
 
         self.finished = threading.Event()
@@ -126,7 +141,9 @@ class PerturbationNode(Node):
         self.max_lateness_s = 0.0
         self._elapsed_ns = 0
         self._stop = threading.Event()
-        self._loop_thread = threading.Thread(target=self._run, name=f"{node_name}_loop", daemon=True)
+        self._loop_thread = threading.Thread(
+            target=self._run, name=f"{node_name}_loop", daemon=True
+        )
         self._loop_thread.start()
 
     @property
@@ -178,11 +195,16 @@ class PerturbationNode(Node):
     def _wait_for_subscribers(self, deadline: float) -> bool:
         """Wait (until ``deadline``, monotonic) for ``wait_for_subscribers`` on both topics; False on timeout."""
         wanted = self._config.wait_for_subscribers
-        while min(pub.get_subscription_count() for pub in (self._target_pub, self._offset_pub)) < wanted:
+        while (
+            min(pub.get_subscription_count() for pub in (self._target_pub, self._offset_pub))
+            < wanted
+        ):
             if self._stop.wait(0.01) or time.monotonic() > deadline:
                 if not self._stop.is_set():
-                    self.get_logger().error(f"fewer than wait_for_subscribers={wanted} subscriptions on "
-                                            f"{TARGET_TOPIC} / {OFFSET_TOPIC} within start_timeout_s: not starting")
+                    self.get_logger().error(
+                        f"fewer than wait_for_subscribers={wanted} subscriptions on "
+                        f"{TARGET_TOPIC} / {OFFSET_TOPIC} within start_timeout_s: not starting"
+                    )
                 return False
         return True
 
@@ -199,22 +221,33 @@ class PerturbationNode(Node):
                 continue
             msg = taken[0]
             if msg.header.frame_id != config.frame_id:
-                self.get_logger().warning(f"{MEASURED_POSE_TOPIC} in frame {msg.header.frame_id!r}, expected "
-                                          f"{config.frame_id!r}: ignored", throttle_duration_sec=WARN_THROTTLE_S)
+                self.get_logger().warning(
+                    f"{MEASURED_POSE_TOPIC} in frame {msg.header.frame_id!r}, expected "
+                    f"{config.frame_id!r}: ignored",
+                    throttle_duration_sec=WARN_THROTTLE_S,
+                )
                 continue
             try:
                 T = ros_io.pose_to_matrix(msg.pose)
             except ValueError as err:
-                self.get_logger().warning(f"{MEASURED_POSE_TOPIC}: {err}", throttle_duration_sec=WARN_THROTTLE_S)
+                self.get_logger().warning(
+                    f"{MEASURED_POSE_TOPIC}: {err}", throttle_duration_sec=WARN_THROTTLE_S
+                )
                 continue
             if not self._follows_robot:
-                self.destroy_subscription(self._measured_sub)  # not needed any more; spare DDS the 500 Hz
+                self.destroy_subscription(
+                    self._measured_sub
+                )  # not needed any more; spare DDS the 500 Hz
                 self._measured_sub = None
-            self.get_logger().info(f"nominal position from {MEASURED_POSE_TOPIC}: {np.round(T[:3, 3], 4).tolist()}")
+            self.get_logger().info(
+                f"nominal position from {MEASURED_POSE_TOPIC}: {np.round(T[:3, 3], 4).tolist()}"
+            )
             return T
         if not self._stop.is_set():
-            self.get_logger().error(f"no pose on {MEASURED_POSE_TOPIC} within start_timeout_s="
-                                    f"{config.start_timeout_s} s: not starting")
+            self.get_logger().error(
+                f"no pose on {MEASURED_POSE_TOPIC} within start_timeout_s="
+                f"{config.start_timeout_s} s: not starting"
+            )
         return None
 
     def _publish_loop(self) -> None:
@@ -236,9 +269,13 @@ class PerturbationNode(Node):
             behind_ticks = (time.monotonic_ns() - start_ns) // period_ns - tick
             if behind_ticks > MAX_CATCH_UP_TICKS:
                 tick += behind_ticks
-                self.samples_skipped += self._perturbation_samples_between(tick - behind_ticks, tick)
+                self.samples_skipped += self._perturbation_samples_between(
+                    tick - behind_ticks, tick
+                )
             due_ns = tick * period_ns
-            self.max_lateness_s = max(self.max_lateness_s, (time.monotonic_ns() - start_ns - due_ns) * 1e-9)
+            self.max_lateness_s = max(
+                self.max_lateness_s, (time.monotonic_ns() - start_ns - due_ns) * 1e-9
+            )
             if not self._publish_tick(due_ns, start_stamp_ns + due_ns, hold_forever):
                 return
             tick += 1
@@ -268,10 +305,16 @@ class PerturbationNode(Node):
             taken = ros_io.take_newest(sub)
             if taken is None:
                 # the first sample may take as long as the start; after that the robot must keep its period
-                timeout_s = config.robot_timeout_s if start_stamp_ns is not None else config.start_timeout_s
+                timeout_s = (
+                    config.robot_timeout_s
+                    if start_stamp_ns is not None
+                    else config.start_timeout_s
+                )
                 if time.monotonic() - last_sample_at > timeout_s:
-                    self.get_logger().error(f"no {MEASURED_POSE_TOPIC} for {timeout_s} s (robot_timeout_s, or "
-                                            "start_timeout_s before the first): ending the trial")
+                    self.get_logger().error(
+                        f"no {MEASURED_POSE_TOPIC} for {timeout_s} s (robot_timeout_s, or "
+                        "start_timeout_s before the first): ending the trial"
+                    )
                     return False
                 waiter.wait(config.robot_timeout_s / 10)
                 continue
@@ -284,7 +327,8 @@ class PerturbationNode(Node):
                 continue  # a repeated or older robot sample: it was answered already
             if last_elapsed_ns >= 0:
                 self.samples_skipped += self._perturbation_samples_between(
-                    last_elapsed_ns // period_ns + 1, elapsed_ns // period_ns)
+                    last_elapsed_ns // period_ns + 1, elapsed_ns // period_ns
+                )
             last_elapsed_ns = elapsed_ns
             if not self._publish_tick(elapsed_ns, stamp_ns, hold_forever):
                 return True
@@ -326,9 +370,19 @@ class PerturbationNode(Node):
             "max_lateness_s": self.max_lateness_s,
         }
         level = "ERROR" if self.exit_code == 1 else "WARN" if self.samples_skipped else "OK"
-        message = phase.value if phase else "starting: waiting for subscribers or the measured pose"
-        self._diagnostics_pub.publish(ros_io.diagnostic_array(
-            self.get_clock().now().nanoseconds, f"{self.get_name()}: perturbation", "", level, message, values))
+        message = (
+            phase.value if phase else "starting: waiting for subscribers or the measured pose"
+        )
+        self._diagnostics_pub.publish(
+            ros_io.diagnostic_array(
+                self.get_clock().now().nanoseconds,
+                f"{self.get_name()}: perturbation",
+                "",
+                level,
+                message,
+                values,
+            )
+        )
 
 
 def _unused(msg) -> None:
@@ -337,12 +391,16 @@ def _unused(msg) -> None:
 
 def config_yaml() -> str:
     """config/perturbation.yaml as generated from :class:`PerturbationNodeConfig`."""
-    return parameters_yaml(PerturbationNodeConfig, NODE_NAME, [
-        "Parameters of the perturbation node (stiffness_node/perturbation_node.py); the defaults of",
-        "PerturbationNodeConfig (perturbation.py). Generated: .venv/bin/python -m stiffness_node.parameters",
-        "Lengths in m, times in s, rates in Hz. All read-only (fixed for the trial).",
-        "Run: perturbation --ros-args --params-file stiffness_node/config/perturbation.yaml",
-    ])
+    return parameters_yaml(
+        PerturbationNodeConfig,
+        NODE_NAME,
+        [
+            "Parameters of the perturbation node (stiffness_node/perturbation_node.py); the defaults of",
+            "PerturbationNodeConfig (perturbation.py). Generated: .venv/bin/python -m stiffness_node.parameters",
+            "Lengths in m, times in s, rates in Hz. All read-only (fixed for the trial).",
+            "Run: perturbation --ros-args --params-file stiffness_node/config/perturbation.yaml",
+        ],
+    )
 
 
 def main(args=None) -> int:
@@ -354,7 +412,9 @@ def main(args=None) -> int:
         print(f"{NODE_NAME}: invalid parameters: {err}", file=sys.stderr)
         rclpy.try_shutdown()
         return 1
-    prepare_process(node.config.realtime_priority, node.get_logger())  # DDS's threads too, not only the loop
+    prepare_process(
+        node.config.realtime_priority, node.get_logger()
+    )  # DDS's threads too, not only the loop
     exit_code = 0
     try:
         executor = SingleThreadedExecutor(context=node.context)

@@ -3,6 +3,7 @@
 Each ``*_figure`` function returns a :class:`matplotlib.figure.Figure`; :func:`save_figure`
 writes it as PNG and SVG.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -15,7 +16,7 @@ from matplotlib.ticker import NullLocator
 from numpy.typing import NDArray
 
 from .bag_io import Trial
-from .fit import ImpedanceFit, StiffnessEllipse, predict_force, lowpass_force
+from .fit import ImpedanceFit, StiffnessEllipse, lowpass_force, predict_force
 from .spectral import ImpedanceEstimate
 
 AXES = "xyz"
@@ -32,7 +33,9 @@ def _figure(width_in: float, height_in: float, layout: str | None = "constrained
     return fig
 
 
-def save_figure(fig: Figure, stem: str | Path, formats: Sequence[str] = ("png", "svg")) -> list[Path]:
+def save_figure(
+    fig: Figure, stem: str | Path, formats: Sequence[str] = ("png", "svg")
+) -> list[Path]:
     """Write ``stem.<format>`` for each format; returns the paths."""
     paths = []
     for fmt in formats:
@@ -49,9 +52,14 @@ def _apply_style(fig: Figure) -> None:
         ax.tick_params(labelsize=8)
 
 
-def impedance_figure(estimate: ImpedanceEstimate, fit: ImpedanceFit | None = None, *,
-                     truth: dict[str, NDArray[np.float64]] | None = None,
-                     kind: str = "magnitude", f_max_hz: float | None = None) -> Figure:
+def impedance_figure(
+    estimate: ImpedanceEstimate,
+    fit: ImpedanceFit | None = None,
+    *,
+    truth: dict[str, NDArray[np.float64]] | None = None,
+    kind: str = "magnitude",
+    f_max_hz: float | None = None,
+) -> Figure:
     """3x3 grid of |Z_ij(f)| (log-log, with the 2-sigma random-error band) or phase [deg]."""
     if kind not in ("magnitude", "phase"):
         raise ValueError(f"{kind=} must be 'magnitude' or 'phase'")
@@ -61,7 +69,9 @@ def impedance_figure(estimate: ImpedanceEstimate, fit: ImpedanceFit | None = Non
     f = estimate.f_hz[shown]
     z = estimate.impedance[shown]
     sigma = estimate.impedance_std[shown]
-    in_band = (f >= fit.band_hz[0]) & (f <= fit.band_hz[1]) if fit is not None else np.ones(f.size, bool)
+    in_band = (
+        (f >= fit.band_hz[0]) & (f <= fit.band_hz[1]) if fit is not None else np.ones(f.size, bool)
+    )
     fig = _figure(10.0, 8.0, layout=None)
     fig.subplots_adjust(left=0.08, right=0.98, bottom=0.07, top=0.89, wspace=0.28, hspace=0.32)
     axes = fig.subplots(3, 3, sharex=True)
@@ -76,33 +86,75 @@ def impedance_figure(estimate: ImpedanceEstimate, fit: ImpedanceFit | None = Non
             if kind == "magnitude":
                 mag = np.abs(z[:, i, j])
                 # a log axis cannot show mag - 2 sigma <= 0: the band's lower edge stops at mag / 5
-                ax.fill_between(f, np.maximum(mag - 2 * sigma[:, i, j], mag / 5),
-                                mag + 2 * sigma[:, i, j], color=MEASURED, alpha=0.2, lw=0,
-                                label="estimate ± 2σ")
+                ax.fill_between(
+                    f,
+                    np.maximum(mag - 2 * sigma[:, i, j], mag / 5),
+                    mag + 2 * sigma[:, i, j],
+                    color=MEASURED,
+                    alpha=0.2,
+                    lw=0,
+                    label="estimate ± 2σ",
+                )
                 ax.loglog(f, mag, ".", ms=3, color=MEASURED, label="estimate (Welch)")
                 if model is not None:
-                    ax.loglog(f, np.abs(model[:, i, j]), "-", color=MODEL, lw=1.5, label="I-B-K fit")
+                    ax.loglog(
+                        f, np.abs(model[:, i, j]), "-", color=MODEL, lw=1.5, label="I-B-K fit"
+                    )
                 if truth_z is not None:
-                    ax.loglog(f, np.abs(truth_z[:, i, j]), "--", color=TRUTH, lw=1.0, label="ground truth")
-                shown_values = [mag[in_band]] + ([np.abs(model[:, i, j])] if model is not None else [])
-                low, high = np.min(np.concatenate(shown_values)), np.max(np.concatenate(shown_values))
+                    ax.loglog(
+                        f,
+                        np.abs(truth_z[:, i, j]),
+                        "--",
+                        color=TRUTH,
+                        lw=1.0,
+                        label="ground truth",
+                    )
+                shown_values = [mag[in_band]] + (
+                    [np.abs(model[:, i, j])] if model is not None else []
+                )
+                low, high = (
+                    np.min(np.concatenate(shown_values)),
+                    np.max(np.concatenate(shown_values)),
+                )
                 ax.set_ylim(low / 3, high * 3)
             else:
-                ax.semilogx(f, np.degrees(np.angle(z[:, i, j])), ".", ms=3, color=MEASURED,
-                            label="estimate (Welch)")
+                ax.semilogx(
+                    f,
+                    np.degrees(np.angle(z[:, i, j])),
+                    ".",
+                    ms=3,
+                    color=MEASURED,
+                    label="estimate (Welch)",
+                )
                 if model is not None:
-                    ax.semilogx(f, np.degrees(np.angle(model[:, i, j])), "-", color=MODEL, lw=1.5,
-                                label="I-B-K fit")
+                    ax.semilogx(
+                        f,
+                        np.degrees(np.angle(model[:, i, j])),
+                        "-",
+                        color=MODEL,
+                        lw=1.5,
+                        label="I-B-K fit",
+                    )
                 if truth_z is not None:
-                    ax.semilogx(f, np.degrees(np.angle(truth_z[:, i, j])), "--", color=TRUTH, lw=1.0,
-                                label="ground truth")
+                    ax.semilogx(
+                        f,
+                        np.degrees(np.angle(truth_z[:, i, j])),
+                        "--",
+                        color=TRUTH,
+                        lw=1.0,
+                        label="ground truth",
+                    )
                 ax.set_ylim(-185, 185)
                 ax.set_yticks([-180, -90, 0, 90, 180])
             if fit is not None:
                 ax.axvspan(f[0], fit.band_hz[0], color="0.9", lw=0)
                 ax.axvspan(fit.band_hz[1], f[-1], color="0.9", lw=0)
             # a fixed title position and no y minor ticks: automatic ones cost most of the draw time
-            ax.set_title(f"$Z_{{{AXES[i]}{AXES[j]}}}$: force {AXES[i]}, displacement {AXES[j]}", y=1.0, pad=4)
+            ax.set_title(
+                f"$Z_{{{AXES[i]}{AXES[j]}}}$: force {AXES[i]}, displacement {AXES[j]}",
+                y=1.0,
+                pad=4,
+            )
             ax.yaxis.set_minor_locator(NullLocator())
             ax.set_xlim(f[0], f[-1])
             ax.grid(True, which="major", lw=0.3, alpha=0.5)
@@ -111,24 +163,37 @@ def impedance_figure(estimate: ImpedanceEstimate, fit: ImpedanceFit | None = Non
             if j == 0:
                 ax.set_ylabel("|Z| [N/m]" if kind == "magnitude" else "phase [deg]")
     handles, labels = axes[0, 0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="center", bbox_to_anchor=(0.5, 0.945), ncol=len(labels), frameon=False,
-               fontsize=9)
+    fig.legend(
+        handles,
+        labels,
+        loc="center",
+        bbox_to_anchor=(0.5, 0.945),
+        ncol=len(labels),
+        frameon=False,
+        fontsize=9,
+    )
     what = "magnitude" if kind == "magnitude" else "phase"
     fig.suptitle(f"Endpoint impedance {what}, -F = Z X (grey: outside the fit band)", y=0.995)
     _apply_style(fig)
     return fig
 
 
-def coherence_figure(estimate: ImpedanceEstimate, fit: ImpedanceFit | None = None,
-                     f_max_hz: float | None = None) -> Figure:
+def coherence_figure(
+    estimate: ImpedanceEstimate, fit: ImpedanceFit | None = None, f_max_hz: float | None = None
+) -> Figure:
     """Multiple coherence of each force axis with the displacement."""
     f_max_hz = f_max_hz or (fit.band_hz[1] * 1.5 if fit else estimate.f_hz[-1])
     shown = estimate.f_hz <= f_max_hz
     fig = _figure(6.5, 3.5)
     ax = fig.subplots()
     for j, color in enumerate(("#1f77b4", "#ff7f0e", "#2ca02c")):
-        ax.semilogx(estimate.f_hz[shown], estimate.coherence[shown, j], "-", color=color,
-                    label=f"force {AXES[j]}")
+        ax.semilogx(
+            estimate.f_hz[shown],
+            estimate.coherence[shown, j],
+            "-",
+            color=color,
+            label=f"force {AXES[j]}",
+        )
     if fit is not None:
         ax.axvspan(*fit.band_hz, color="0.92", lw=0, label="fit band")
     ax.set_ylim(0, 1.02)
@@ -141,8 +206,13 @@ def coherence_figure(estimate: ImpedanceEstimate, fit: ImpedanceFit | None = Non
     return fig
 
 
-def time_series_figure(trial: Trial, fit: ImpedanceFit | None = None, *, start_s: float | None = None,
-                       duration_s: float = 2.0) -> Figure:
+def time_series_figure(
+    trial: Trial,
+    fit: ImpedanceFit | None = None,
+    *,
+    start_s: float | None = None,
+    duration_s: float = 2.0,
+) -> Figure:
     """Excerpt of displacement [mm] and force [N] per axis, with the force predicted by the fit."""
     fs = trial.sample_rate_hz
     n = trial.t_s.size
@@ -161,10 +231,18 @@ def time_series_figure(trial: Trial, fit: ImpedanceFit | None = None, *, start_s
         filtered = lowpass_force(trial.force_n, fs, lowpass_hz=lowpass)[window]
     for i in range(3):
         ax_x, ax_f = axes[i]
-        ax_x.plot(t, 1e3 * trial.displacement_m[window, i], color=MEASURED, lw=0.8, label="measured")
+        ax_x.plot(
+            t, 1e3 * trial.displacement_m[window, i], color=MEASURED, lw=0.8, label="measured"
+        )
         if trial.reference_m is not None:
-            ax_x.plot(t, 1e3 * trial.reference_m[window, i], color="0.5", lw=0.6, ls="--",
-                      label="commanded offset")
+            ax_x.plot(
+                t,
+                1e3 * trial.reference_m[window, i],
+                color="0.5",
+                lw=0.6,
+                ls="--",
+                label="commanded offset",
+            )
         ax_x.set_ylabel(f"$x_{AXES[i]}$ [mm]")
         ax_f.plot(t, force[window, i], color="0.6", lw=0.6, label="measured")
         if predicted is not None:
@@ -190,17 +268,26 @@ def ellipse_figure(ellipse: StiffnessEllipse, truth: StiffnessEllipse | None = N
     outline = ellipse.planar_outline()
     ax.plot(outline[:, 0], outline[:, 1], color=MODEL, lw=1.8, label="estimate")
     for value, axis in zip(ellipse.planar_principal_n_per_m, ellipse.planar_axes.T):
-        ax.plot([-value * axis[0], value * axis[0]], [-value * axis[1], value * axis[1]],
-                color=MODEL, lw=0.8, ls=":")
+        ax.plot(
+            [-value * axis[0], value * axis[0]],
+            [-value * axis[1], value * axis[1]],
+            color=MODEL,
+            lw=0.8,
+            ls=":",
+        )
     if truth is not None:
         outline_t = truth.planar_outline()
-        ax.plot(outline_t[:, 0], outline_t[:, 1], color=TRUTH, lw=1.2, ls="--", label="ground truth")
+        ax.plot(
+            outline_t[:, 0], outline_t[:, 1], color=TRUTH, lw=1.2, ls="--", label="ground truth"
+        )
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("force x per unit displacement [N/m]")
     ax.set_ylabel("force y per unit displacement [N/m]")
     k1, k2 = ellipse.planar_principal_n_per_m
-    ax.set_title(f"xy stiffness ellipse: {k1:.0f} / {k2:.0f} N/m, "
-                 f"major axis {np.degrees(ellipse.orientation_rad):.0f}° from x")
+    ax.set_title(
+        f"xy stiffness ellipse: {k1:.0f} / {k2:.0f} N/m, "
+        f"major axis {np.degrees(ellipse.orientation_rad):.0f}° from x"
+    )
     ax.grid(True, lw=0.3, alpha=0.5)
     ax.legend(loc="upper right")
 
@@ -211,8 +298,12 @@ def ellipse_figure(ellipse: StiffnessEllipse, truth: StiffnessEllipse | None = N
     surface = np.einsum("ij,jab->iab", k_sym, sphere)
     ax3.plot_wireframe(*surface, color=MODEL, lw=0.3, alpha=0.6)
     for value, axis, color in zip(ellipse.principal_n_per_m, ellipse.axes.T, ("k", "0.35", "0.6")):
-        ax3.plot(*np.outer([-value, value], axis).T, color=color, lw=2,
-                 label=f"{value:.0f} N/m along ({axis[0]:.2f}, {axis[1]:.2f}, {axis[2]:.2f})")
+        ax3.plot(
+            *np.outer([-value, value], axis).T,
+            color=color,
+            lw=2,
+            label=f"{value:.0f} N/m along ({axis[0]:.2f}, {axis[1]:.2f}, {axis[2]:.2f})",
+        )
     limit = float(np.max(np.abs(ellipse.principal_n_per_m)))
     for setter in (ax3.set_xlim, ax3.set_ylim, ax3.set_zlim):
         setter(-limit, limit)
@@ -226,4 +317,10 @@ def ellipse_figure(ellipse: StiffnessEllipse, truth: StiffnessEllipse | None = N
     return fig
 
 
-__all__ = ["coherence_figure", "ellipse_figure", "impedance_figure", "save_figure", "time_series_figure"]
+__all__ = [
+    "coherence_figure",
+    "ellipse_figure",
+    "impedance_figure",
+    "save_figure",
+    "time_series_figure",
+]

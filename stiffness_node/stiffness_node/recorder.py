@@ -22,6 +22,7 @@ Measured (2 topics x 500 Hz, SIGKILL mid-stream, defaults chunk_period_s 0.1, ta
 5 runs): the last surviving message was 16-98 ms older than the kill; everything before it was
 there, in order. With rosbags' own 1 MiB chunks the same kill after 2.5 s left an empty file.
 """
+
 from __future__ import annotations
 
 import enum
@@ -31,22 +32,47 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Sequence
 
-from rosbags.interfaces import Connection, Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
+from rosbags.interfaces import (
+    Connection,
+    Qos,
+    QosDurability,
+    QosHistory,
+    QosLiveliness,
+    QosReliability,
+    QosTime,
+)
 from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer, WriterError
 from rosbags.rosbag2.storage_mcap import McapWriter
 from rosbags.typesys import Stores, get_typestore
 
 from iiwa_common.parameters import check_finite, param
 
-__all__ = ["TopicSpec", "EXPERIMENT_TOPICS", "parse_topic_spec", "Reliability", "Durability", "RequestedQos",
-           "adapt_to_offers", "qos_from_profile", "RecorderConfig", "RecorderError", "BagWriter", "TYPESTORE",
-           "default_bag_name", "Compression"]
+__all__ = [
+    "TopicSpec",
+    "EXPERIMENT_TOPICS",
+    "parse_topic_spec",
+    "Reliability",
+    "Durability",
+    "RequestedQos",
+    "adapt_to_offers",
+    "qos_from_profile",
+    "RecorderConfig",
+    "RecorderError",
+    "BagWriter",
+    "TYPESTORE",
+    "default_bag_name",
+    "Compression",
+]
 
 #: Message definitions and RIHS01 hashes of the bag (they equal rclpy's on Jazzy: FEASIBILITY.md, section 6).
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 
-if not callable(getattr(McapWriter, "close_chunk", None)):  # the internal BagWriter relies on (module notes)
-    raise ImportError("rosbags' McapWriter has no close_chunk(): BagWriter cannot bound its chunks")
+if not callable(
+    getattr(McapWriter, "close_chunk", None)
+):  # the internal BagWriter relies on (module notes)
+    raise ImportError(
+        "rosbags' McapWriter has no close_chunk(): BagWriter cannot bound its chunks"
+    )
 
 
 class RecorderError(Exception):
@@ -65,8 +91,10 @@ class TopicSpec:
         if not _TOPIC_NAME.fullmatch(self.topic):
             raise ValueError(f"topic={self.topic!r} is not an absolute ROS topic name")
         if self.msgtype not in TYPESTORE.fielddefs:
-            raise ValueError(f"type {self.msgtype!r} of {self.topic} is not a message type of rosbags' "
-                             "ROS2_JAZZY typestore (write it as pkg/msg/Name)")
+            raise ValueError(
+                f"type {self.msgtype!r} of {self.topic} is not a message type of rosbags' "
+                "ROS2_JAZZY typestore (write it as pkg/msg/Name)"
+            )
 
 
 _TOPIC_NAME = re.compile(r"(/[A-Za-z_][A-Za-z0-9_]*)+")
@@ -122,7 +150,10 @@ class RequestedQos:
     @classmethod
     def initial(cls, spec: TopicSpec) -> "RequestedQos":
         """Reliable, and transient local where the table says so: what the contract's publishers offer."""
-        return cls(Reliability.RELIABLE, Durability.TRANSIENT_LOCAL if spec.transient_local else Durability.VOLATILE)
+        return cls(
+            Reliability.RELIABLE,
+            Durability.TRANSIENT_LOCAL if spec.transient_local else Durability.VOLATILE,
+        )
 
 
 def adapt_to_offers(requested: RequestedQos, offers: Iterable[Qos]) -> RequestedQos:
@@ -146,20 +177,25 @@ def _qos_time(duration: Any) -> QosTime:
 
 
 def qos_from_profile(profile: Any) -> Qos:
-    """rosbags Qos of an rclpy QoSProfile (the policy enums share rmw's values)."""
-    return Qos(history=QosHistory(int(profile.history)), depth=int(profile.depth),
-               reliability=QosReliability(int(profile.reliability)),
-               durability=QosDurability(int(profile.durability)),
-               deadline=_qos_time(profile.deadline), lifespan=_qos_time(profile.lifespan),
-               liveliness=QosLiveliness(int(profile.liveliness)),
-               liveliness_lease_duration=_qos_time(profile.liveliness_lease_duration),
-               avoid_ros_namespace_conventions=bool(profile.avoid_ros_namespace_conventions))
+    """Rosbags Qos of an rclpy QoSProfile (the policy enums share rmw's values)."""
+    return Qos(
+        history=QosHistory(int(profile.history)),
+        depth=int(profile.depth),
+        reliability=QosReliability(int(profile.reliability)),
+        durability=QosDurability(int(profile.durability)),
+        deadline=_qos_time(profile.deadline),
+        lifespan=_qos_time(profile.lifespan),
+        liveliness=QosLiveliness(int(profile.liveliness)),
+        liveliness_lease_duration=_qos_time(profile.liveliness_lease_duration),
+        avoid_ros_namespace_conventions=bool(profile.avoid_ros_namespace_conventions),
+    )
 
 
 # ------------------------------------------------------------------------------------------ config
 class Compression(enum.Enum):
     """MCAP chunk compression. The experiment's ~0.6 MB/s become ~0.08 MB/s with zstd, at the same
-    recorder CPU (measured); rosbags, mcap and mcap_ros2 readers all decompress it."""
+    recorder CPU (measured); rosbags, mcap and mcap_ros2 readers all decompress it.
+    """
 
     NONE = "none"  # as ros2 bag record
     ZSTD = "zstd"  # zstd per chunk, each chunk on its own (a truncated file stays readable)
@@ -177,17 +213,34 @@ class RecorderConfig:
     Derived: ``topics`` (the experiment table plus ``extra_topics``), ``bag_path``.
     """
 
-    output_path: str = param("", "Bag directory to create (refused if it exists); empty: "
-                                 "rosbag2_YYYY_MM_DD-HH_MM_SS in the working directory.")
-    extra_topics: tuple[str, ...] = param((), "More topics to record, as 'topic:type' (type pkg/msg/Name) or "
-                                              "'topic:type:transient_local'.")
-    qos_depth: int = param(1000, "History depth of every recorder subscription (reliable unless a publisher "
-                                 "offers only best effort).")
-    take_period_s: float = param(0.01, "Period of the loop that takes all queued messages in batches [s].")
-    chunk_period_s: float = param(0.1, "Close the pending MCAP chunk and flush at least this often [s]: the "
-                                       "data a SIGKILL can lose.")
-    compression: str = param(Compression.ZSTD.value, "MCAP chunk compression: zstd (8x smaller here, no measurable "
-                                                     "CPU) or none (as ros2 bag record).")
+    output_path: str = param(
+        "",
+        "Bag directory to create (refused if it exists); empty: "
+        "rosbag2_YYYY_MM_DD-HH_MM_SS in the working directory.",
+    )
+    extra_topics: tuple[str, ...] = param(
+        (),
+        "More topics to record, as 'topic:type' (type pkg/msg/Name) or "
+        "'topic:type:transient_local'.",
+    )
+    qos_depth: int = param(
+        1000,
+        "History depth of every recorder subscription (reliable unless a publisher "
+        "offers only best effort).",
+    )
+    take_period_s: float = param(
+        0.01, "Period of the loop that takes all queued messages in batches [s]."
+    )
+    chunk_period_s: float = param(
+        0.1,
+        "Close the pending MCAP chunk and flush at least this often [s]: the "
+        "data a SIGKILL can lose.",
+    )
+    compression: str = param(
+        Compression.ZSTD.value,
+        "MCAP chunk compression: zstd (8x smaller here, no measurable "
+        "CPU) or none (as ros2 bag record).",
+    )
 
     topics: tuple[TopicSpec, ...] = field(init=False, repr=False, compare=False)
     bag_path: Path = field(init=False, repr=False, compare=False)
@@ -201,7 +254,9 @@ class RecorderConfig:
         if self.compression not in values:
             raise ValueError(f"compression={self.compression!r} must be one of {values}")
         if isinstance(self.extra_topics, str):
-            raise ValueError(f"extra_topics={self.extra_topics!r} must be a list of 'topic:type' strings")
+            raise ValueError(
+                f"extra_topics={self.extra_topics!r} must be a list of 'topic:type' strings"
+            )
         try:
             extra = tuple(parse_topic_spec(text) for text in self.extra_topics)
         except ValueError as err:
@@ -247,11 +302,18 @@ class BagWriter:
         If ``path`` exists (never overwritten) or cannot be created.
     """
 
-    def __init__(self, path: Path | str, *, chunk_period_s: float = 0.1,
-                 compression: Compression = Compression.NONE) -> None:
+    def __init__(
+        self,
+        path: Path | str,
+        *,
+        chunk_period_s: float = 0.1,
+        compression: Compression = Compression.NONE,
+    ) -> None:
         self.path = Path(path)
         if self.path.exists():
-            raise RecorderError(f"{self.path} exists already: refusing to overwrite it (choose another output_path)")
+            raise RecorderError(
+                f"{self.path} exists already: refusing to overwrite it (choose another output_path)"
+            )
         self._writer = _Writer(self.path, version=9, storage_plugin=StoragePlugin.MCAP)
         if compression is Compression.ZSTD:
             self._writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
@@ -260,7 +322,9 @@ class BagWriter:
         except (WriterError, OSError) as err:
             raise RecorderError(f"cannot create the bag {self.path}: {err}") from err
         self._chunk_period_ns = round(chunk_period_s * 1e9)
-        self._chunk_opened_ns: int | None = None  # monotonic time of the first message of the pending chunk
+        self._chunk_opened_ns: int | None = (
+            None  # monotonic time of the first message of the pending chunk
+        )
         self._connections: dict[str, Connection] = {}
         self.counts: dict[str, int] = {}
         self.chunks_closed = 0
@@ -276,8 +340,9 @@ class BagWriter:
 
     def add_topic(self, topic: str, msgtype: str, offered_qos: Sequence[Qos] = ()) -> None:
         """Register ``topic`` with its type and the QoS profiles its publishers offer (metadata only)."""
-        self._connections[topic] = self._writer.add_connection(topic, msgtype, typestore=TYPESTORE,
-                                                               offered_qos_profiles=list(offered_qos))
+        self._connections[topic] = self._writer.add_connection(
+            topic, msgtype, typestore=TYPESTORE, offered_qos_profiles=list(offered_qos)
+        )
         self.counts[topic] = 0
 
     def write(self, topic: str, raw: bytes, log_time_ns: int) -> None:

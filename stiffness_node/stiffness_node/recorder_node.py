@@ -27,6 +27,7 @@ reliable volatile messages sent in between are lost.
 Stopping: SIGINT or SIGTERM (:func:`main`), or :meth:`RecorderNode.destroy_node` in-process,
 takes what is still queued, then writes the summary and ``metadata.yaml``.
 """
+
 from __future__ import annotations
 
 import importlib
@@ -46,17 +47,32 @@ from rclpy.signals import SignalHandlerOptions
 from rclpy.subscription import Subscription
 
 from iiwa_common import ros_io
-
 from iiwa_common.parameters import declare_config, parameters_yaml
-from .recorder import (BagWriter, Compression, Durability, RecorderConfig, RecorderError, Reliability, RequestedQos,
-                       TopicSpec, adapt_to_offers, qos_from_profile)
+
+from .recorder import (
+    BagWriter,
+    Compression,
+    Durability,
+    RecorderConfig,
+    RecorderError,
+    Reliability,
+    RequestedQos,
+    TopicSpec,
+    adapt_to_offers,
+    qos_from_profile,
+)
 
 NODE_NAME = "recorder"
 STATUS_TOPIC = "/recorder/status"
 GRAPH_CHECK_PERIOD_S = 0.5  # how often publisher counts are compared (QoS adaptation)
-_RELIABILITY = {Reliability.RELIABLE: ReliabilityPolicy.RELIABLE, Reliability.BEST_EFFORT: ReliabilityPolicy.BEST_EFFORT}
-_DURABILITY = {Durability.VOLATILE: DurabilityPolicy.VOLATILE,
-               Durability.TRANSIENT_LOCAL: DurabilityPolicy.TRANSIENT_LOCAL}
+_RELIABILITY = {
+    Reliability.RELIABLE: ReliabilityPolicy.RELIABLE,
+    Reliability.BEST_EFFORT: ReliabilityPolicy.BEST_EFFORT,
+}
+_DURABILITY = {
+    Durability.VOLATILE: DurabilityPolicy.VOLATILE,
+    Durability.TRANSIENT_LOCAL: DurabilityPolicy.TRANSIENT_LOCAL,
+}
 
 
 def message_class(msgtype: str) -> type:
@@ -96,17 +112,26 @@ class RecorderNode(Node):
         super().__init__(node_name, **kwargs)
         config = declare_config(self, RecorderConfig)
         self._config = config
-        self._writer = BagWriter(config.bag_path, chunk_period_s=config.chunk_period_s,
-                                 compression=Compression(config.compression))
+        self._writer = BagWriter(
+            config.bag_path,
+            chunk_period_s=config.chunk_period_s,
+            compression=Compression(config.compression),
+        )
         self._direct = ros_io.DirectTakeCallbackGroup()  # taken by the loop, never by the executor
-        self._recorded = [self._subscribe(spec, RequestedQos.initial(spec)) for spec in config.topics]
-        self._diagnostics_pub = self.create_publisher(DiagnosticArray, STATUS_TOPIC, ros_io.DIAGNOSTICS_QOS)
+        self._recorded = [
+            self._subscribe(spec, RequestedQos.initial(spec)) for spec in config.topics
+        ]
+        self._diagnostics_pub = self.create_publisher(
+            DiagnosticArray, STATUS_TOPIC, ros_io.DIAGNOSTICS_QOS
+        )
         self.create_timer(1.0, self._publish_diagnostics)
         self.loop_errors = 0
         self._counts_snapshot: dict[str, int] = {spec.topic: 0 for spec in config.topics}
         self._matched_snapshot: dict[str, int] = {spec.topic: 0 for spec in config.topics}
         self._stop = threading.Event()
-        self._loop_thread = threading.Thread(target=self._run, name=f"{node_name}_loop", daemon=True)
+        self._loop_thread = threading.Thread(
+            target=self._run, name=f"{node_name}_loop", daemon=True
+        )
         self._loop_thread.start()
         self.get_logger().info(f"recording {len(config.topics)} topics into {config.bag_path}")
 
@@ -146,30 +171,41 @@ class RecorderNode(Node):
 
     # ------------------------------------------------------------------ subscriptions
     def _subscribe(self, spec: TopicSpec, requested: RequestedQos) -> _Recorded:
-        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=self._config.qos_depth,
-                         reliability=_RELIABILITY[requested.reliability], durability=_DURABILITY[requested.durability])
+        qos = QoSProfile(
+            history=HistoryPolicy.KEEP_LAST,
+            depth=self._config.qos_depth,
+            reliability=_RELIABILITY[requested.reliability],
+            durability=_DURABILITY[requested.durability],
+        )
         msg_type = message_class(spec.msgtype)
-        subscription = self.create_subscription(msg_type, spec.topic, _unused, qos, callback_group=self._direct,
-                                                raw=True)
+        subscription = self.create_subscription(
+            msg_type, spec.topic, _unused, qos, callback_group=self._direct, raw=True
+        )
         return _Recorded(spec, msg_type, requested, subscription)
 
     def _check_graph(self) -> None:
         """Adapt each subscription whose publisher count changed to what its publishers offer; note the
-        matched publishers (a publisher that sees the recorder may not be matched on this side yet)."""
-        self._matched_snapshot = {r.spec.topic: r.subscription.get_publisher_count() for r in self._recorded}
+        matched publishers (a publisher that sees the recorder may not be matched on this side yet).
+        """
+        self._matched_snapshot = {
+            r.spec.topic: r.subscription.get_publisher_count() for r in self._recorded
+        }
         for i, recorded in enumerate(self._recorded):
             count = self.count_publishers(recorded.spec.topic)
             if count == recorded.publishers_seen:
                 continue
             recorded.publishers_seen = count
-            offers = [qos_from_profile(info.qos_profile)
-                      for info in self.get_publishers_info_by_topic(recorded.spec.topic)]
+            offers = [
+                qos_from_profile(info.qos_profile)
+                for info in self.get_publishers_info_by_topic(recorded.spec.topic)
+            ]
             adapted = adapt_to_offers(recorded.requested, offers)
             if adapted == recorded.requested:
                 continue
             self.get_logger().warning(
                 f"a publisher of {recorded.spec.topic} offers {adapted.reliability.value} / {adapted.durability.value}: "
-                f"subscribing so (best effort may lose messages)")
+                f"subscribing so (best effort may lose messages)"
+            )
             self._write_batch([recorded])  # what the old subscription holds, before it goes
             self.destroy_subscription(recorded.subscription)
             self._recorded[i] = self._subscribe(recorded.spec, adapted)
@@ -192,7 +228,9 @@ class RecorderNode(Node):
                     if self._stop.is_set() or not self.context.ok():
                         break
                     self.loop_errors += 1
-                    self.get_logger().error(f"recorder loop: {type(err).__name__}: {err}", throttle_duration_sec=1.0)
+                    self.get_logger().error(
+                        f"recorder loop: {type(err).__name__}: {err}", throttle_duration_sec=1.0
+                    )
                 self._stop.wait(max(0.0, started + period_s - time.monotonic()))
             if self.context.ok():
                 self._write_batch(self._recorded)  # what arrived since the last batch
@@ -202,8 +240,10 @@ class RecorderNode(Node):
             self._writer.close()
             self._counts_snapshot = dict(self._writer.counts)
             counts = ", ".join(f"{topic} {n}" for topic, n in self._writer.counts.items())
-            self.get_logger().info(f"bag {self._writer.path} closed: {sum(self._writer.counts.values())} messages "
-                                   f"({counts or 'none'})")
+            self.get_logger().info(
+                f"bag {self._writer.path} closed: {sum(self._writer.counts.values())} messages "
+                f"({counts or 'none'})"
+            )
 
     def _write_batch(self, recorded: list[_Recorded]) -> None:
         batch: list[tuple[int, str, bytes]] = []
@@ -222,7 +262,9 @@ class RecorderNode(Node):
 
     def _add_topic(self, topic: str) -> None:
         spec = next(r.spec for r in self._recorded if r.spec.topic == topic)
-        offers = [qos_from_profile(info.qos_profile) for info in self.get_publishers_info_by_topic(topic)]
+        offers = [
+            qos_from_profile(info.qos_profile) for info in self.get_publishers_info_by_topic(topic)
+        ]
         self._writer.add_topic(topic, spec.msgtype, offers)
 
     # ------------------------------------------------------------------ diagnostics (executor)
@@ -235,11 +277,21 @@ class RecorderNode(Node):
         values["messages"] = sum(counts.values())
         values["chunks_closed"] = self._writer.chunks_closed
         values["loop_errors"] = self.loop_errors
-        level = "ERROR" if not self._loop_thread.is_alive() and not self._stop.is_set() else (
-            "WARN" if self.loop_errors else "OK")
-        self._diagnostics_pub.publish(ros_io.diagnostic_array(
-            self.get_clock().now().nanoseconds, f"{self.get_name()}: recorder", "", level,
-            f"recording into {self._config.bag_path}", values))
+        level = (
+            "ERROR"
+            if not self._loop_thread.is_alive() and not self._stop.is_set()
+            else ("WARN" if self.loop_errors else "OK")
+        )
+        self._diagnostics_pub.publish(
+            ros_io.diagnostic_array(
+                self.get_clock().now().nanoseconds,
+                f"{self.get_name()}: recorder",
+                "",
+                level,
+                f"recording into {self._config.bag_path}",
+                values,
+            )
+        )
 
 
 def _unused(msg) -> None:
@@ -248,12 +300,16 @@ def _unused(msg) -> None:
 
 def config_yaml() -> str:
     """config/recorder.yaml as generated from :class:`RecorderConfig`."""
-    return parameters_yaml(RecorderConfig, NODE_NAME, [
-        "Parameters of the recorder node (stiffness_node/recorder_node.py); the defaults of",
-        "RecorderConfig (recorder.py). Generated: .venv/bin/python -m stiffness_node.parameters",
-        "Times in s. All read-only. The recorded topics are the table EXPERIMENT_TOPICS plus extra_topics.",
-        "Run: recorder --ros-args --params-file stiffness_node/config/recorder.yaml -p output_path:=bags/trial_1",
-    ])
+    return parameters_yaml(
+        RecorderConfig,
+        NODE_NAME,
+        [
+            "Parameters of the recorder node (stiffness_node/recorder_node.py); the defaults of",
+            "RecorderConfig (recorder.py). Generated: .venv/bin/python -m stiffness_node.parameters",
+            "Times in s. All read-only. The recorded topics are the table EXPERIMENT_TOPICS plus extra_topics.",
+            "Run: recorder --ros-args --params-file stiffness_node/config/recorder.yaml -p output_path:=bags/trial_1",
+        ],
+    )
 
 
 def main(args=None) -> int:

@@ -1,5 +1,7 @@
 """JSON and Markdown report of a stiffness analysis (K, B, I with error bars, VAF, coherence,
-settings, data quality, comparison with the ground truth when the bag carries one)."""
+settings, data quality, comparison with the ground truth when the bag carries one).
+"""
+
 from __future__ import annotations
 
 import json
@@ -11,7 +13,13 @@ from typing import Any
 import numpy as np
 
 from .bag_io import Trial
-from .fit import ImpedanceFit, StiffnessEllipse, VarianceAccountedFor, relative_frobenius_error, stiffness_ellipse
+from .fit import (
+    ImpedanceFit,
+    StiffnessEllipse,
+    VarianceAccountedFor,
+    relative_frobenius_error,
+    stiffness_ellipse,
+)
 from .spectral import ImpedanceEstimate
 
 MATRIX_UNITS = {"stiffness": "N/m", "viscosity": "N s/m", "inertia": "kg"}
@@ -54,7 +62,9 @@ def ground_truth_comparison(fit: ImpedanceFit, truth: dict[str, Any]) -> dict[st
             "relative_frobenius_error": relative_frobenius_error(estimates[name], true),
             "elements_within_2_sigma": float(np.mean(np.abs(delta) <= COVERAGE_SIGMAS * sigma)),
             # ||delta||_F <= 2 sqrt(sum sigma^2): the matrix's error bars hold the truth
-            "within_frobenius_2_sigma": bool(np.linalg.norm(delta) <= COVERAGE_SIGMAS * np.sqrt(np.sum(sigma**2))),
+            "within_frobenius_2_sigma": bool(
+                np.linalg.norm(delta) <= COVERAGE_SIGMAS * np.sqrt(np.sum(sigma**2))
+            ),
         }
     truth_ellipse = stiffness_ellipse(matrices["stiffness"])
     out["truth_stiffness_positive_definite"] = truth_ellipse.positive_definite
@@ -62,32 +72,49 @@ def ground_truth_comparison(fit: ImpedanceFit, truth: dict[str, Any]) -> dict[st
     return _jsonable(out)
 
 
-def build_report(trial: Trial, estimate: ImpedanceEstimate, fit: ImpedanceFit, vaf: VarianceAccountedFor,
-                 ellipse: StiffnessEllipse, settings: dict[str, Any]) -> dict[str, Any]:
+def build_report(
+    trial: Trial,
+    estimate: ImpedanceEstimate,
+    fit: ImpedanceFit,
+    vaf: VarianceAccountedFor,
+    ellipse: StiffnessEllipse,
+    settings: dict[str, Any],
+) -> dict[str, Any]:
     """Everything of an analysis as a JSON-able dict."""
     band = (estimate.f_hz >= fit.band_hz[0]) & (estimate.f_hz <= fit.band_hz[1])
     coherence_band = estimate.coherence[band]
     report: dict[str, Any] = {
         "bag": trial.path,
         "convention": "F_hand_on_robot = -(I a + B v + K x); -F(f) = Z(f) X(f), Z(s) = I s^2 + B s + K, "
-                      "s = j 2 pi f; rows: force axes, columns: displacement axes; base frame",
+        "s = j 2 pi f; rows: force axes, columns: displacement axes; base frame",
         "fit": {
-            **{name: {"value": m, "std": fit.standard_errors()[name], "unit": MATRIX_UNITS[name]}
-               for name, m in fit.matrices().items()},
-            "band_hz": fit.band_hz, "n_bins": fit.n_bins, "symmetric": fit.symmetric,
-            "weighting": fit.weighting, "chi2_per_dof": fit.chi2_per_dof,
+            **{
+                name: {"value": m, "std": fit.standard_errors()[name], "unit": MATRIX_UNITS[name]}
+                for name, m in fit.matrices().items()
+            },
+            "band_hz": fit.band_hz,
+            "n_bins": fit.n_bins,
+            "symmetric": fit.symmetric,
+            "weighting": fit.weighting,
+            "chi2_per_dof": fit.chi2_per_dof,
             "error_bars": f"standard errors by a delete-a-group jackknife over {fit.jackknife_groups} "
-                          "groups of Welch segments",
-            "refinement": fit.refinement, "notes": fit.notes,
+            "groups of Welch segments",
+            "refinement": fit.refinement,
+            "notes": fit.notes,
         },
-        "vaf": {"per_axis": vaf.per_axis, "total": vaf.total, "lowpass_hz": vaf.lowpass_hz,
-                "trim_s": vaf.trim_s},
+        "vaf": {
+            "per_axis": vaf.per_axis,
+            "total": vaf.total,
+            "lowpass_hz": vaf.lowpass_hz,
+            "trim_s": vaf.trim_s,
+        },
         "stiffness_ellipse": {
             "principal_stiffness_n_per_m": ellipse.principal_n_per_m,
             "principal_axes_columns": ellipse.axes,
             "xy_principal_stiffness_n_per_m": ellipse.planar_principal_n_per_m,
             "xy_major_axis_deg_from_x": float(np.degrees(ellipse.orientation_rad)),
-            "positive_definite": ellipse.positive_definite, "asymmetry": ellipse.asymmetry,
+            "positive_definite": ellipse.positive_definite,
+            "asymmetry": ellipse.asymmetry,
         },
         "coherence": {
             "band_mean_per_force_axis": coherence_band.mean(axis=0),
@@ -95,12 +122,18 @@ def build_report(trial: Trial, estimate: ImpedanceEstimate, fit: ImpedanceFit, v
             "fraction_of_band_bins_above_0.9": float(np.mean(coherence_band > 0.9)),
         },
         "spectral": {
-            "estimator": estimate.estimator, "leakage_correction": estimate.leakage_correction,
-            "window": estimate.settings.window, "nperseg": estimate.settings.nperseg,
-            "noverlap": estimate.settings.noverlap, "detrend": estimate.settings.detrend,
-            "frequency_resolution_hz": estimate.frequency_resolution_hz, "n_averages": estimate.n_averages,
+            "estimator": estimate.estimator,
+            "leakage_correction": estimate.leakage_correction,
+            "window": estimate.settings.window,
+            "nperseg": estimate.settings.nperseg,
+            "noverlap": estimate.settings.noverlap,
+            "detrend": estimate.settings.detrend,
+            "frequency_resolution_hz": estimate.frequency_resolution_hz,
+            "n_averages": estimate.n_averages,
             "n_effective": estimate.n_effective,
-            "median_relative_random_error_in_band": np.median(estimate.relative_random_error[band], axis=0),
+            "median_relative_random_error_in_band": np.median(
+                estimate.relative_random_error[band], axis=0
+            ),
         },
         "settings": settings,
         "data_quality": trial.quality.to_dict(),
@@ -114,43 +147,75 @@ def build_report(trial: Trial, estimate: ImpedanceEstimate, fit: ImpedanceFit, v
 def _matrix_md(value: Any, std: Any) -> str:
     rows = ["| | x | y | z |", "|---|---|---|---|"]
     for axis, row_v, row_s in zip("xyz", value, std):
-        rows.append(f"| **{axis}** | " + " | ".join(f"{v:.4g} ± {2 * s:.2g}" for v, s in zip(row_v, row_s)) + " |")
+        rows.append(
+            f"| **{axis}** | "
+            + " | ".join(f"{v:.4g} ± {2 * s:.2g}" for v, s in zip(row_v, row_s))
+            + " |"
+        )
     return "\n".join(rows)
 
 
 def markdown_report(report: dict[str, Any]) -> str:
     fit = report["fit"]
-    lines = [f"# Stiffness analysis of `{report['bag']}`", "", f"Convention: {report['convention']}.", "",
-             f"Fit band {fit['band_hz'][0]:g}-{fit['band_hz'][1]:g} Hz ({fit['n_bins']} bins), "
-             f"{'symmetric' if fit['symmetric'] else 'full'} matrices, {fit['weighting']} weighting, "
-             f"chi2/dof {fit['chi2_per_dof']:.2f}. Values ± 2 standard errors ({fit['error_bars']}).", ""]
+    lines = [
+        f"# Stiffness analysis of `{report['bag']}`",
+        "",
+        f"Convention: {report['convention']}.",
+        "",
+        f"Fit band {fit['band_hz'][0]:g}-{fit['band_hz'][1]:g} Hz ({fit['n_bins']} bins), "
+        f"{'symmetric' if fit['symmetric'] else 'full'} matrices, {fit['weighting']} weighting, "
+        f"chi2/dof {fit['chi2_per_dof']:.2f}. Values ± 2 standard errors ({fit['error_bars']}).",
+        "",
+    ]
     for name in ("stiffness", "viscosity", "inertia"):
-        lines += [f"## {name.capitalize()} [{fit[name]['unit']}]", "", _matrix_md(fit[name]["value"], fit[name]["std"]), ""]
+        lines += [
+            f"## {name.capitalize()} [{fit[name]['unit']}]",
+            "",
+            _matrix_md(fit[name]["value"], fit[name]["std"]),
+            "",
+        ]
     vaf, ell, coh = report["vaf"], report["stiffness_ellipse"], report["coherence"]
-    lines += ["## Summary", "",
-              f"- VAF of the force (< {vaf['lowpass_hz']:g} Hz): total {100 * vaf['total']:.1f} %, per axis "
-              + ", ".join(f"{100 * v:.1f} %" for v in vaf["per_axis"]),
-              "- principal stiffnesses: " + ", ".join(f"{v:.0f}" for v in ell["principal_stiffness_n_per_m"])
-              + f" N/m; K {'is' if ell['positive_definite'] else 'is NOT'} positive definite; "
-              f"xy ellipse major axis {ell['xy_major_axis_deg_from_x']:.0f}° from x",
-              "- mean coherence in band per force axis: " + ", ".join(f"{v:.3f}" for v in coh["band_mean_per_force_axis"]),
-              ""]
+    lines += [
+        "## Summary",
+        "",
+        f"- VAF of the force (< {vaf['lowpass_hz']:g} Hz): total {100 * vaf['total']:.1f} %, per axis "
+        + ", ".join(f"{100 * v:.1f} %" for v in vaf["per_axis"]),
+        "- principal stiffnesses: "
+        + ", ".join(f"{v:.0f}" for v in ell["principal_stiffness_n_per_m"])
+        + f" N/m; K {'is' if ell['positive_definite'] else 'is NOT'} positive definite; "
+        f"xy ellipse major axis {ell['xy_major_axis_deg_from_x']:.0f}° from x",
+        "- mean coherence in band per force axis: "
+        + ", ".join(f"{v:.3f}" for v in coh["band_mean_per_force_axis"]),
+        "",
+    ]
     dq = report["data_quality"]
-    lines += ["## Data quality", "",
-              f"- source: {dq['source']}, {dq['n_samples']} samples at {dq['sample_rate_hz']:.4g} Hz "
-              f"({dq['duration_s']:.1f} s){', RECOVERED from an incomplete file' if dq['recovered'] else ''}"]
+    lines += [
+        "## Data quality",
+        "",
+        f"- source: {dq['source']}, {dq['n_samples']} samples at {dq['sample_rate_hz']:.4g} Hz "
+        f"({dq['duration_s']:.1f} s){', RECOVERED from an incomplete file' if dq['recovered'] else ''}",
+    ]
     for role, q in dq["topics"].items():
-        lines.append(f"- {role} `{q['topic']}`: {q['n_messages']} messages, {q['rate_hz']:.4g} Hz, jitter RMS "
-                     f"{1e6 * q['jitter_rms_s']:.0f} µs, {q['n_gaps']} gaps (longest {1e3 * q['longest_gap_s']:.1f} ms)")
+        lines.append(
+            f"- {role} `{q['topic']}`: {q['n_messages']} messages, {q['rate_hz']:.4g} Hz, jitter RMS "
+            f"{1e6 * q['jitter_rms_s']:.0f} µs, {q['n_gaps']} gaps (longest {1e3 * q['longest_gap_s']:.1f} ms)"
+        )
     lines += [f"- note: {note}" for note in dq["notes"]]
     gt = report.get("ground_truth")
     if gt:
-        lines += ["", "## Ground truth comparison", "", "| matrix | relative Frobenius error | elements within 2σ | within Frobenius 2σ |",
-                  "|---|---|---|---|"]
+        lines += [
+            "",
+            "## Ground truth comparison",
+            "",
+            "| matrix | relative Frobenius error | elements within 2σ | within Frobenius 2σ |",
+            "|---|---|---|---|",
+        ]
         for name in ("stiffness", "viscosity", "inertia"):
             g = gt[name]
-            lines.append(f"| {name} | {100 * g['relative_frobenius_error']:.2f} % | "
-                         f"{100 * g['elements_within_2_sigma']:.0f} % | {'yes' if g['within_frobenius_2_sigma'] else 'no'} |")
+            lines.append(
+                f"| {name} | {100 * g['relative_frobenius_error']:.2f} % | "
+                f"{100 * g['elements_within_2_sigma']:.0f} % | {'yes' if g['within_frobenius_2_sigma'] else 'no'} |"
+            )
     return "\n".join(lines) + "\n"
 
 

@@ -60,6 +60,7 @@ spectrum of y - Z x for the estimate used. Neighbouring bins of a tapered window
 multiply the variance it computes as if bins were independent by a bin factor (1.94 for Hann);
 see :func:`window_correlation_factors`.
 """
+
 from __future__ import annotations
 
 import enum
@@ -98,18 +99,25 @@ class WelchSettings:
         scipy.signal.get_window(self.window, self.nperseg)  # raises ValueError for unknown windows
 
     @classmethod
-    def from_overlap(cls, nperseg: int, overlap: float = 0.5, window: str = "hann",
-                     detrend: str = "constant") -> "WelchSettings":
+    def from_overlap(
+        cls, nperseg: int, overlap: float = 0.5, window: str = "hann", detrend: str = "constant"
+    ) -> "WelchSettings":
         if not 0.0 <= overlap < 1.0:
             raise ValueError(f"{overlap=} must be in [0, 1)")
         return cls(int(nperseg), int(round(overlap * nperseg)), window, detrend)
 
     def n_segments(self, n_samples: int) -> int:
-        return 0 if n_samples < self.nperseg else (n_samples - self.noverlap) // (self.nperseg - self.noverlap)
+        return (
+            0
+            if n_samples < self.nperseg
+            else (n_samples - self.noverlap) // (self.nperseg - self.noverlap)
+        )
 
 
 def segment_spectra(
-    u: NDArray[np.float64], fs_hz: float, settings: WelchSettings,
+    u: NDArray[np.float64],
+    fs_hz: float,
+    settings: WelchSettings,
 ) -> tuple[NDArray[np.float64], NDArray[np.complex128]]:
     """Scaled FFTs of all Welch segments of all channels, computed once.
 
@@ -122,7 +130,7 @@ def segment_spectra(
         raise ValueError(f"u.shape={u.shape} must be (N, channels)")
     segments = _detrended_segments(u, settings)
     window = scipy.signal.get_window(settings.window, settings.nperseg)
-    spectra = np.fft.rfft(segments * window, axis=-1)            # (n_seg, C, nf)
+    spectra = np.fft.rfft(segments * window, axis=-1)  # (n_seg, C, nf)
     f_hz = np.fft.rfftfreq(settings.nperseg, 1.0 / fs_hz)
     scale = np.full(f_hz.size, 2.0 / (fs_hz * np.sum(window**2)))
     scale[0] /= 2.0
@@ -132,22 +140,29 @@ def segment_spectra(
 
 
 def cross_spectral_matrix(
-    u: NDArray[np.float64], fs_hz: float, *, nperseg: int, noverlap: int | None = None,
-    window: str = "hann", detrend: str = "constant",
+    u: NDArray[np.float64],
+    fs_hz: float,
+    *,
+    nperseg: int,
+    noverlap: int | None = None,
+    window: str = "hann",
+    detrend: str = "constant",
 ) -> tuple[NDArray[np.float64], NDArray[np.complex128]]:
     """All cross-spectral densities of the channels of ``u`` (N, C) in one pass.
 
     ``G[k, i, j] == scipy.signal.csd(u[:, i], u[:, j], fs_hz, window, nperseg, noverlap,
     detrend=detrend)[1][k]`` (defaults as scipy's; ``noverlap=None`` means nperseg // 2).
     """
-    settings = WelchSettings(nperseg, nperseg // 2 if noverlap is None else noverlap, window, detrend)
+    settings = WelchSettings(
+        nperseg, nperseg // 2 if noverlap is None else noverlap, window, detrend
+    )
     f_hz, spectra = segment_spectra(u, fs_hz, settings)
     return f_hz, _average_cross(spectra)
 
 
 def _average_cross(spectra: NDArray[np.complex128]) -> NDArray[np.complex128]:
     """mean_s conj(U_s) U_s^T per bin: (n_seg, nf, C) -> (nf, C, C)."""
-    by_bin = np.moveaxis(spectra, 0, 1)                               # (nf, n_seg, C)
+    by_bin = np.moveaxis(spectra, 0, 1)  # (nf, n_seg, C)
     return np.conj(np.swapaxes(by_bin, 1, 2)) @ by_bin / spectra.shape[0]
 
 
@@ -188,18 +203,18 @@ class ImpedanceEstimate:
     estimator only)], so that later stages (fit refinement) can use any block.
     """
 
-    f_hz: NDArray[np.float64]                  # (nf,)
-    impedance: NDArray[np.complex128]          # (nf, 3, 3) Z, rows force axes [N/m]
-    impedance_std: NDArray[np.float64]         # (nf, 3, 3) std of each Z element [N/m]
-    coherence: NDArray[np.float64]             # (nf, 3) multiple coherence per force axis
+    f_hz: NDArray[np.float64]  # (nf,)
+    impedance: NDArray[np.complex128]  # (nf, 3, 3) Z, rows force axes [N/m]
+    impedance_std: NDArray[np.float64]  # (nf, 3, 3) std of each Z element [N/m]
+    coherence: NDArray[np.float64]  # (nf, 3) multiple coherence per force axis
     relative_random_error: NDArray[np.float64]  # (nf, 3) Bendat & Piersol bound per force axis
-    noise_spectrum: NDArray[np.complex128]     # (nf, 3, 3) Gnn of the residual (dof-corrected for H1)
+    noise_spectrum: NDArray[np.complex128]  # (nf, 3, 3) Gnn of the residual (dof-corrected for H1)
     input_inverse_information: NDArray[np.complex128]  # (nf, 3, 3) P of the covariance formula
-    spectra: NDArray[np.complex128]            # (nf, C, C)
-    segment_spectra: NDArray[np.complex128]    # (n_seg, nf, C) scaled segment FFTs of those channels
+    spectra: NDArray[np.complex128]  # (nf, C, C)
+    segment_spectra: NDArray[np.complex128]  # (n_seg, nf, C) scaled segment FFTs of those channels
     n_regressors: int
     n_averages: int
-    n_effective: float                         # n_averages / overlap_factor
+    n_effective: float  # n_averages / overlap_factor
     overlap_factor: float
     bin_factor: float
     estimator: Estimator
@@ -213,11 +228,14 @@ class ImpedanceEstimate:
 
     def row_covariance(self) -> NDArray[np.complex128]:
         """(nf, 9, 9) covariance of vec(Z) (row-major: index 3 j + i for Z[j, i])."""
-        return row_covariance(self.noise_spectrum, self.input_inverse_information, self.n_effective)
+        return row_covariance(
+            self.noise_spectrum, self.input_inverse_information, self.n_effective
+        )
 
 
-def row_covariance(noise: NDArray[np.complex128], inv_info: NDArray[np.complex128],
-                   n_effective: float) -> NDArray[np.complex128]:
+def row_covariance(
+    noise: NDArray[np.complex128], inv_info: NDArray[np.complex128], n_effective: float
+) -> NDArray[np.complex128]:
     """Cov(vec Z) = kron(Gnn^T, P) / n per bin (module docstring)."""
     gnn_t = np.swapaxes(noise, 1, 2)
     kron = gnn_t[:, :, None, :, None] * inv_info[:, None, :, None, :]
@@ -232,13 +250,15 @@ def _solve(a: NDArray[np.complex128], b: NDArray[np.complex128]) -> NDArray[np.c
         return np.stack([np.linalg.lstsq(ak, bk, rcond=None)[0] for ak, bk in zip(a, b)])
 
 
-def window_derivatives(window: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """w' and w'' [per sample] of a periodic window by spectral differentiation (exact for hann)."""
+def window_derivatives(
+    window: NDArray[np.float64],
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """W' and w'' [per sample] of a periodic window by spectral differentiation (exact for hann)."""
     n = window.size
     jk = 2j * np.pi * np.fft.rfftfreq(n)
     spectrum = np.fft.rfft(window)
     if n % 2 == 0:
-        spectrum[-1] = 0.0   # the Nyquist term has no odd derivative
+        spectrum[-1] = 0.0  # the Nyquist term has no odd derivative
     return np.fft.irfft(spectrum * jk, n=n), np.fft.irfft(spectrum * jk**2, n=n)
 
 
@@ -248,20 +268,33 @@ def _detrended_segments(u: NDArray[np.float64], settings: WelchSettings) -> NDAr
     if n_seg < 1:
         raise ValueError(f"{u.shape[0]} samples are fewer than nperseg={settings.nperseg}")
     step = settings.nperseg - settings.noverlap
-    segments = np.lib.stride_tricks.sliding_window_view(u, settings.nperseg, axis=0)[::step][:n_seg]
+    segments = np.lib.stride_tricks.sliding_window_view(u, settings.nperseg, axis=0)[::step][
+        :n_seg
+    ]
     if settings.detrend != "none":
         segments = scipy.signal.detrend(segments, axis=-1, type=settings.detrend)
     return segments
 
 
 def impedance_from_spectra(
-    g: NDArray[np.complex128], n_seg: int, p: int, estimator: Estimator,
-) -> tuple[NDArray[np.complex128], NDArray[np.complex128], NDArray[np.complex128], NDArray[np.float64]]:
+    g: NDArray[np.complex128],
+    n_seg: int,
+    p: int,
+    estimator: Estimator,
+) -> tuple[
+    NDArray[np.complex128], NDArray[np.complex128], NDArray[np.complex128], NDArray[np.float64]
+]:
     """Z (nf, 3, 3), residual spectrum, P and multiple coherence from the averaged spectra ``g``
-    of the channels [regressors (p), y (3), instruments (p, reference only)]."""
+    of the channels [regressors (p), y (3), instruments (p, reference only)].
+    """
     a_idx, y_blk = slice(0, p), slice(p, p + 3)
-    gaa, gay, gyy, gya = g[:, a_idx, a_idx], g[:, a_idx, y_blk], g[:, y_blk, y_blk], g[:, y_blk, a_idx]
-    zaug_t_h1 = _solve(gaa, gay)                                       # (nf, p, 3)
+    gaa, gay, gyy, gya = (
+        g[:, a_idx, a_idx],
+        g[:, a_idx, y_blk],
+        g[:, y_blk, y_blk],
+        g[:, y_blk, a_idx],
+    )
+    zaug_t_h1 = _solve(gaa, gay)  # (nf, p, 3)
     gnn_h1 = gyy - gya @ zaug_t_h1
     gyy_diag = np.real(np.einsum("kjj->kj", gyy))
     coherence = np.clip(1.0 - np.real(np.einsum("kjj->kj", gnn_h1)) / gyy_diag, 0.0, 1.0)
@@ -274,7 +307,7 @@ def impedance_from_spectra(
         q_idx = slice(p + 3, 2 * p + 3)
         gqa, gqq, gqy = g[:, q_idx, a_idx], g[:, q_idx, q_idx], g[:, q_idx, y_blk]
         zaug_t = _solve(gqa, gqy)
-        zc = np.conj(np.swapaxes(zaug_t, 1, 2))                       # conj(Zaug) (nf, 3, p)
+        zc = np.conj(np.swapaxes(zaug_t, 1, 2))  # conj(Zaug) (nf, 3, p)
         noise = gyy - zc @ gay - gya @ zaug_t + zc @ gaa @ zaug_t
         gqa_inv = np.linalg.pinv(gqa)
         inv_info = (gqa_inv @ gqq @ np.conj(np.swapaxes(gqa_inv, 1, 2)))[:, :3, :3]
@@ -312,17 +345,23 @@ def estimate_impedance(
     window = scipy.signal.get_window(settings.window, settings.nperseg)
     if leakage_correction:
         if settings.detrend == "linear":
-            raise ValueError("leakage_correction needs detrend='constant' or 'none' (a linear "
-                             "detrend of y is not Z times the detrended x)")
+            raise ValueError(
+                "leakage_correction needs detrend='constant' or 'none' (a linear "
+                "detrend of y is not Z times the detrended x)"
+            )
         if not window[0] <= 1e-3 * window.max():
-            raise ValueError(f"leakage_correction needs a window that vanishes at the segment ends; "
-                             f"window={settings.window!r} does not (use hann)")
-    segments = _detrended_segments(np.hstack(channels), settings)     # (n_seg, 6 or 9, nperseg)
+            raise ValueError(
+                f"leakage_correction needs a window that vanishes at the segment ends; "
+                f"window={settings.window!r} does not (use hann)"
+            )
+    segments = _detrended_segments(np.hstack(channels), settings)  # (n_seg, 6 or 9, nperseg)
     n_seg = segments.shape[0]
     n_regressors = 9 if leakage_correction else 3
     if n_seg < n_regressors + 2:
-        raise ValueError(f"only {n_seg} Welch segments of nperseg={settings.nperseg}; need >= "
-                         f"{n_regressors + 2} (use a shorter nperseg or a longer trial)")
+        raise ValueError(
+            f"only {n_seg} Welch segments of nperseg={settings.nperseg}; need >= "
+            f"{n_regressors + 2} (use a shorter nperseg or a longer trial)"
+        )
     f_all = np.fft.rfftfreq(settings.nperseg, 1.0 / fs_hz)
     scale = np.full(f_all.size, 2.0 / (fs_hz * np.sum(window**2)))
     scale[0] /= 2.0
@@ -347,21 +386,42 @@ def estimate_impedance(
     impedance, noise, inv_info, coherence = impedance_from_spectra(g, n_seg, p, estimator)
     noise_diag = np.real(np.einsum("kjj->kj", noise))
     info_diag = np.real(np.einsum("kii->ki", inv_info))
-    impedance_std = np.sqrt(np.clip(noise_diag[:, :, None] * info_diag[:, None, :], 0.0, None) / n_eff)
+    impedance_std = np.sqrt(
+        np.clip(noise_diag[:, :, None] * info_diag[:, None, :], 0.0, None) / n_eff
+    )
     with np.errstate(divide="ignore", invalid="ignore"):
         rel_err = np.sqrt((1.0 - coherence) / (2.0 * coherence * n_eff))
     return ImpedanceEstimate(
-        f_hz=f_hz, impedance=impedance, impedance_std=impedance_std, coherence=coherence,
+        f_hz=f_hz,
+        impedance=impedance,
+        impedance_std=impedance_std,
+        coherence=coherence,
         relative_random_error=np.where(np.isfinite(rel_err), rel_err, np.inf),
-        noise_spectrum=noise, input_inverse_information=inv_info, spectra=g,
-        segment_spectra=spectra_segments, n_regressors=p,
-        n_averages=n_seg, n_effective=n_eff, overlap_factor=overlap_factor, bin_factor=bin_factor,
-        estimator=estimator, leakage_correction=leakage_correction, settings=settings,
-        fs_hz=float(fs_hz))
+        noise_spectrum=noise,
+        input_inverse_information=inv_info,
+        spectra=g,
+        segment_spectra=spectra_segments,
+        n_regressors=p,
+        n_averages=n_seg,
+        n_effective=n_eff,
+        overlap_factor=overlap_factor,
+        bin_factor=bin_factor,
+        estimator=estimator,
+        leakage_correction=leakage_correction,
+        settings=settings,
+        fs_hz=float(fs_hz),
+    )
 
 
 __all__ = [
-    "Estimator", "ImpedanceEstimate", "WelchSettings", "cross_spectral_matrix",
-    "estimate_impedance", "impedance_from_spectra", "row_covariance", "segment_spectra",
-    "window_correlation_factors", "window_derivatives",
+    "Estimator",
+    "ImpedanceEstimate",
+    "WelchSettings",
+    "cross_spectral_matrix",
+    "estimate_impedance",
+    "impedance_from_spectra",
+    "row_covariance",
+    "segment_spectra",
+    "window_correlation_factors",
+    "window_derivatives",
 ]

@@ -1,14 +1,20 @@
 """stiffness_node.bag_io: bags from rosbags and mcap-ros2-support, the numpy CDR fast path against
 the rosbags deserializer, uniform resampling and data quality, every bad-input error, and the
 recovery of a bag whose recorder was killed (no metadata.yaml, .mcap cut at several offsets)."""
+
 import shutil
 
 import numpy as np
 import pytest
 from rosbags.typesys import Stores, get_typestore
+from stiffness_synthetic import (
+    ground_truth_json,
+    synthetic_trial,
+    write_mcap_ros2_file,
+    write_rosbags_bag,
+)
 
 from stiffness_node import bag_io
-from stiffness_synthetic import ground_truth_json, synthetic_trial, write_mcap_ros2_file, write_rosbags_bag
 
 T0_NS = 1_700_000_000_123_000_000
 REST = np.array([0.5, 0.0, 0.6])
@@ -38,13 +44,20 @@ def test_fast_cdr_decoding_equals_rosbags(msgtype, frame_id):
     raws, expected = [], []
     for i in range(7):
         vec = rng.standard_normal(3)
-        stamp = T["builtin_interfaces/msg/Time"](sec=int(1e9) + i, nanosec=int(rng.integers(0, 10**9)))
+        stamp = T["builtin_interfaces/msg/Time"](
+            sec=int(1e9) + i, nanosec=int(rng.integers(0, 10**9))
+        )
         header = T["std_msgs/msg/Header"](stamp=stamp, frame_id=frame_id)
         v3 = T["geometry_msgs/msg/Vector3"](x=vec[0], y=vec[1], z=vec[2])
         point = T["geometry_msgs/msg/Point"](x=vec[0], y=vec[1], z=vec[2])
         if msgtype.endswith("PoseStamped"):
-            msg = cls(header=header, pose=T["geometry_msgs/msg/Pose"](
-                position=point, orientation=T["geometry_msgs/msg/Quaternion"](x=0.1, y=0.2, z=0.3, w=0.9)))
+            msg = cls(
+                header=header,
+                pose=T["geometry_msgs/msg/Pose"](
+                    position=point,
+                    orientation=T["geometry_msgs/msg/Quaternion"](x=0.1, y=0.2, z=0.3, w=0.9),
+                ),
+            )
         elif msgtype.endswith("WrenchStamped"):
             msg = cls(header=header, wrench=T["geometry_msgs/msg/Wrench"](force=v3, torque=v3))
         elif msgtype.endswith("PointStamped"):
@@ -63,8 +76,12 @@ def test_fast_cdr_decoding_equals_rosbags(msgtype, frame_id):
 def test_fast_path_falls_back_to_the_deserializer_for_big_endian():
     msgtype = "geometry_msgs/msg/Vector3Stamped"
     T = TS.types
-    msg = T[msgtype](header=T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=3, nanosec=4),
-                                                    frame_id="f"), vector=T["geometry_msgs/msg/Vector3"](x=1.0, y=2.0, z=3.0))
+    msg = T[msgtype](
+        header=T["std_msgs/msg/Header"](
+            stamp=T["builtin_interfaces/msg/Time"](sec=3, nanosec=4), frame_id="f"
+        ),
+        vector=T["geometry_msgs/msg/Vector3"](x=1.0, y=2.0, z=3.0),
+    )
     big = bytes(TS.serialize_cdr(msg, msgtype, little_endian=False))
     with pytest.raises(ValueError, match="little-endian"):
         bag_io.decode_vector_stamped([big], msgtype)
@@ -100,35 +117,52 @@ def test_reads_a_bare_mcap_from_mcap_ros2(tmp_path):
 def test_jitter_and_gaps_are_resampled_and_reported(tmp_path):
     t_ns, pos, force, _ = arrays(n=2000)
     rng = np.random.default_rng(3)
-    jittered = t_ns + rng.integers(-100_000, 100_000, t_ns.size)    # +-0.1 ms
+    jittered = t_ns + rng.integers(-100_000, 100_000, t_ns.size)  # +-0.1 ms
     keep = np.ones(t_ns.size, bool)
-    keep[1000:1010] = False                                           # a 22 ms gap
-    write_rosbags_bag(tmp_path / "b", jittered[keep], pos[keep], force[keep],
-                      topics={"pose": "/robot/pose", "wrench": "/ft/wrench"})
-    trial = bag_io.read_trial(tmp_path / "b", topics=bag_io.TrialTopics(
-        displacement="/robot/pose", force="/ft/wrench", reference=None, ground_truth=None))
+    keep[1000:1010] = False  # a 22 ms gap
+    write_rosbags_bag(
+        tmp_path / "b",
+        jittered[keep],
+        pos[keep],
+        force[keep],
+        topics={"pose": "/robot/pose", "wrench": "/ft/wrench"},
+    )
+    trial = bag_io.read_trial(
+        tmp_path / "b",
+        topics=bag_io.TrialTopics(
+            displacement="/robot/pose", force="/ft/wrench", reference=None, ground_truth=None
+        ),
+    )
     q = trial.quality.topics["force"]
     assert q.n_gaps == 1 and q.longest_gap_s == pytest.approx(0.022, abs=3e-4)
     assert 2e-5 < q.jitter_rms_s < 1e-4
     assert np.allclose(np.diff(trial.t_s), 1 / trial.sample_rate_hz)
     # resampled values are the straight line between neighbouring stamps
     i = 500
-    t_query = int(round(trial.t_s[i] * 1e9))          # relative ns: float64 holds them exactly
+    t_query = int(round(trial.t_s[i] * 1e9))  # relative ns: float64 holds them exactly
     expected = np.interp(t_query, (jittered[keep] - trial.t0_ns).astype(float), force[keep][:, 0])
     assert trial.force_n[i, 0] == pytest.approx(expected, rel=1e-9)
 
 
 def test_missing_topic_is_named(rosbags_bag):
     path, _ = rosbags_bag
-    with pytest.raises(bag_io.MissingTopicError, match=r"trial: force topic /nope is not in the bag"):
+    with pytest.raises(
+        bag_io.MissingTopicError, match=r"trial: force topic /nope is not in the bag"
+    ):
         bag_io.read_trial(path, topics=bag_io.TrialTopics(force="/nope"))
     with pytest.raises(bag_io.MissingTopicError, match="reference topic /perturbation/missing"):
-        bag_io.read_trial(path, topics=bag_io.TrialTopics(reference="/perturbation/missing"), require_reference=True)
+        bag_io.read_trial(
+            path,
+            topics=bag_io.TrialTopics(reference="/perturbation/missing"),
+            require_reference=True,
+        )
 
 
 def test_too_little_data_for_the_resolution(rosbags_bag):
     path, _ = rosbags_bag
-    with pytest.raises(bag_io.InsufficientDataError, match=r"trial: topics /iiwa/ee_pose.*needs at least 100000"):
+    with pytest.raises(
+        bag_io.InsufficientDataError, match=r"trial: topics /iiwa/ee_pose.*needs at least 100000"
+    ):
         bag_io.read_trial(path, min_samples=100_000)
 
 
@@ -136,7 +170,9 @@ def test_non_monotonic_stamps_are_named(tmp_path):
     t_ns, pos, force, _ = arrays(n=300)
     t_ns[150] = t_ns[148]
     write_rosbags_bag(tmp_path / "b", t_ns, pos, force)
-    with pytest.raises(bag_io.NonMonotonicStampsError, match=r"b: topic /iiwa/ee_pose: header stamps not strictly"):
+    with pytest.raises(
+        bag_io.NonMonotonicStampsError, match=r"b: topic /iiwa/ee_pose: header stamps not strictly"
+    ):
         bag_io.read_trial(tmp_path / "b")
 
 
@@ -205,6 +241,6 @@ def test_truncated_file_without_recovery_or_complete_chunk(killed_bag, tmp_path)
     with pytest.raises(bag_io.TruncatedBagError, match="cut.mcap: file ends early"):
         bag_io.read_trial(bare, recover=False)
     with mcap.open("r+b") as f:
-        f.truncate(5000)           # inside the first chunk: nothing can be recovered
+        f.truncate(5000)  # inside the first chunk: nothing can be recovered
     with pytest.raises(bag_io.TruncatedBagError, match="killed: no complete chunk"):
         bag_io.read_trial(bag)

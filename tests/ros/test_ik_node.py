@@ -3,6 +3,7 @@
 A fake robot node in the same executor publishes /joint_states (KUKA convention, shuffled joint
 order) and follows every command perfectly; targets are published from the test thread.
 """
+
 from __future__ import annotations
 
 import time
@@ -17,13 +18,20 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
+from urdf_oracle import URDF  # the URDF oracle (tests/data/iiwa14.urdf)
 
 from iiwa_common import ros_io
+from iiwa_common.kinematics import (
+    JOINT_NAMES,
+    T_FLANGE_DH_TO_URDF,
+    dh_from_kuka,
+    elbow_position,
+    forward_kinematics,
+    kuka_from_dh,
+    pose_error,
+)
 from iiwa_ik_node import ik_node
 from iiwa_ik_node.ik_node import IKNode
-from iiwa_common.kinematics import (JOINT_NAMES, T_FLANGE_DH_TO_URDF, dh_from_kuka, elbow_position, forward_kinematics,
-                                     kuka_from_dh, pose_error)
-from test_kuka_convention import URDF  # the URDF oracle (tests/data/iiwa14.urdf)
 
 Q_HOME = np.array([0.1, 0.5, -0.1, -1.2, 0.1, 0.8, 0.2])  # DH
 SHUFFLE = [3, 0, 6, 1, 5, 2, 4]
@@ -44,7 +52,10 @@ class Graph:
             raise
 
     def _build(self, overrides):
-        self.ik = IKNode(context=self.ctx, parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()])
+        self.ik = IKNode(
+            context=self.ctx,
+            parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()],
+        )
         self.robot = rclpy.create_node("fake_robot", context=self.ctx)
         qos = ros_io.realtime_qos(self.ik.config.qos_reliability, 100)
         self.target_pub = self.robot.create_publisher(PoseStamped, ik_node.TARGET_TOPIC, qos)
@@ -57,16 +68,28 @@ class Graph:
         self.q_robot = Q_HOME.copy()
         self.after_joint_state = None  # called with the stamp of each joint state published
         self.robot.create_subscription(JointState, ik_node.COMMAND_TOPIC, self._on_command, qos)
-        self.robot.create_subscription(Float64MultiArray, ik_node.FORWARD_COMMAND_TOPIC,
-                                       lambda m: self.forward.append(np.array(m.data)), ros_io.RELIABLE_REALTIME_QOS)
-        self.robot.create_subscription(DiagnosticArray, ik_node.DIAGNOSTICS_TOPIC, self.diagnostics.append,
-                                       ros_io.DIAGNOSTICS_QOS)
+        self.robot.create_subscription(
+            Float64MultiArray,
+            ik_node.FORWARD_COMMAND_TOPIC,
+            lambda m: self.forward.append(np.array(m.data)),
+            ros_io.RELIABLE_REALTIME_QOS,
+        )
+        self.robot.create_subscription(
+            DiagnosticArray,
+            ik_node.DIAGNOSTICS_TOPIC,
+            self.diagnostics.append,
+            ros_io.DIAGNOSTICS_QOS,
+        )
         self.robot.create_timer(0.01, self._publish_joint_state)
         self.executor = SingleThreadedExecutor(context=self.ctx)
         self.executor.add_node(self.ik)
         self.executor.add_node(self.robot)
-        assert self.spin_until(lambda: self.target_pub.get_subscription_count() >= 1
-                               and self.robot.count_publishers(ik_node.COMMAND_TOPIC) >= 1)
+        assert self.spin_until(
+            lambda: (
+                self.target_pub.get_subscription_count() >= 1
+                and self.robot.count_publishers(ik_node.COMMAND_TOPIC) >= 1
+            )
+        )
 
     def _on_command(self, msg: JointState) -> None:
         q_kuka = ros_io.joint_positions(msg, JOINT_NAMES)
@@ -87,7 +110,9 @@ class Graph:
     def now_ns(self) -> int:
         return self.robot.get_clock().now().nanoseconds
 
-    def send(self, T, stamp_ns: int | None = None, frame_id: str = "iiwa_link_0", quaternion=None) -> int:
+    def send(
+        self, T, stamp_ns: int | None = None, frame_id: str = "iiwa_link_0", quaternion=None
+    ) -> int:
         stamp_ns = self.now_ns() if stamp_ns is None else stamp_ns
         msg = ros_io.pose_stamped(T, frame_id, stamp_ns)
         if quaternion is not None:
@@ -158,8 +183,13 @@ def test_stream_of_targets_yields_commands_whose_fk_matches(make_graph):
     # the last command of each stamp is where the arm settled for that target
     settled = {stamp: q for stamp, q in graph.commands if stamp in sent}
     assert len(settled) >= 0.9 * len(sent)
-    errors = np.array([pose_error(forward_kinematics(q, model), sent[stamp]) for stamp, q in settled.items()])
-    assert np.all(errors[:, 0] < 1e-4) and np.all(errors[:, 1] < 1e-3), (graph.ik.core.counters, graph.ik.core.last_error)
+    errors = np.array(
+        [pose_error(forward_kinematics(q, model), sent[stamp]) for stamp, q in settled.items()]
+    )
+    assert np.all(errors[:, 0] < 1e-4) and np.all(errors[:, 1] < 1e-3), (
+        graph.ik.core.counters,
+        graph.ik.core.last_error,
+    )
     # the published angles are KUKA's: read through the iiwa 14 URDF, the flange is at the target
     last_stamp, _ = graph.commands[-1]
     flange = URDF.link_poses(graph.commands_kuka[-1])["iiwa_link_ee"]
@@ -173,8 +203,12 @@ def test_joint_state_trigger_answers_each_robot_state_once(make_graph):
     graph = make_graph(**RELIABLE, command_trigger="joint_state")
     model = graph.ik.config.model
     joint_states = []
-    graph.robot.create_subscription(JointState, ik_node.JOINT_STATE_TOPIC, joint_states.append,
-                                    ros_io.realtime_qos("reliable", 100))
+    graph.robot.create_subscription(
+        JointState,
+        ik_node.JOINT_STATE_TOPIC,
+        joint_states.append,
+        ros_io.realtime_qos("reliable", 100),
+    )
     sent = {}
     for k in range(90):  # 0.1 mm steps at ~300 Hz
         T = home_pose(model, (0.0002 * k / 2, 0.0, 0.0))
@@ -183,7 +217,9 @@ def test_joint_state_trigger_answers_each_robot_state_once(make_graph):
     graph.spin_for(0.1)
     states, commands = len(joint_states), len(graph.commands)
     assert 0.5 * states <= commands <= states + 1  # at most one answer per state
-    assert commands <= 0.85 * len(sent)  # targets were superseded, not answered one by one (that gives ~all)
+    assert commands <= 0.85 * len(
+        sent
+    )  # targets were superseded, not answered one by one (that gives ~all)
     last_stamp, q = graph.commands[-1]
     assert pose_error(forward_kinematics(q, model), sent[last_stamp])[0] < 1e-4
 
@@ -196,7 +232,9 @@ def test_joint_state_trigger_solves_the_next_states_target_before_that_state(mak
     model = graph.ik.config.model
     sent = {}
 
-    def send_next_target(state_stamp_ns):  # half a robot period (10 ms) ahead: due at the next state
+    def send_next_target(
+        state_stamp_ns,
+    ):  # half a robot period (10 ms) ahead: due at the next state
         T = home_pose(model, (0.0001 * len(sent), 0.0, 0.0))
         sent[graph.send(T, stamp_ns=state_stamp_ns + 5_000_000)] = T
 
@@ -222,7 +260,8 @@ def test_elbow_target_is_honoured(make_graph):
         graph.send_elbow(elbow_target)
         graph.send(T)
         return bool(graph.commands) and np.linalg.norm(
-            elbow_position(graph.commands[-1][1], model) - elbow_target) < 0.5 * np.linalg.norm(elbow_home - elbow_target)
+            elbow_position(graph.commands[-1][1], model) - elbow_target
+        ) < 0.5 * np.linalg.norm(elbow_home - elbow_target)
 
     assert graph.spin_until(moved, timeout_s=10.0)
     q_before = graph.commands[-1][1]
@@ -238,7 +277,9 @@ def test_elbow_target_is_honoured(make_graph):
 
     assert graph.spin_until(still, timeout_s=10.0)
     q = graph.commands[-1][1]
-    assert np.linalg.norm(elbow_position(q, model) - elbow_target) < 0.5 * np.linalg.norm(elbow_home - elbow_target)
+    assert np.linalg.norm(elbow_position(q, model) - elbow_target) < 0.5 * np.linalg.norm(
+        elbow_home - elbow_target
+    )
     position_error, rotation_error = pose_error(forward_kinematics(q, model), T)
     assert position_error < 1e-4 and rotation_error < 1e-3
 
@@ -264,8 +305,12 @@ def test_bad_input_is_rejected_and_the_next_good_one_served(make_graph, case):
     rejected_before = graph.ik.core.counters["inputs_rejected"]
 
     def rejected():
-        graph.send(home_pose(model, bad.get("offset", (0.0, 0.0, 0.0))), stamp_ns=bad_stamp,
-                   frame_id=bad.get("frame_id", "iiwa_link_0"), quaternion=bad.get("quaternion"))
+        graph.send(
+            home_pose(model, bad.get("offset", (0.0, 0.0, 0.0))),
+            stamp_ns=bad_stamp,
+            frame_id=bad.get("frame_id", "iiwa_link_0"),
+            quaternion=bad.get("quaternion"),
+        )
         return graph.ik.core.counters["inputs_rejected"] > rejected_before
 
     assert graph.spin_until(rejected)
@@ -292,10 +337,12 @@ def test_a_30_cm_jump_is_followed_within_the_velocity_limits(make_graph):
 
     def arrived():
         graph.send(T_jump)  # a teleop stream keeps the target fresh
-        return pose_error(forward_kinematics(graph.commands[-1][1], config.model), T_jump)[0] < 1e-4
+        return (
+            pose_error(forward_kinematics(graph.commands[-1][1], config.model), T_jump)[0] < 1e-4
+        )
 
     assert graph.spin_until(arrived, timeout_s=10.0)
-    q = np.array([q for _, q in graph.commands[n_before - 1:]])
+    q = np.array([q for _, q in graph.commands[n_before - 1 :]])
     assert len(q) > 100  # the jump took many rate-limited steps
     # dt between commands is capped at the period, so no step may exceed v_max * scale * period
     assert np.all(np.abs(np.diff(q, axis=0)) <= config.max_step_rad + 1e-9)
@@ -322,7 +369,9 @@ def test_parameter_overrides_and_runtime_changes(make_graph):
     graph = make_graph(method="nr", command_period_s=0.002, tool_length_m=0.05, frame_id="world")
     node = graph.ik
     assert node.config.method == "nr" and node.config.command_period_s == 0.002
-    assert node.config.model.tool_length_m == 0.05 and node.get_parameter("frame_id").value == "world"
+    assert (
+        node.config.model.tool_length_m == 0.05 and node.get_parameter("frame_id").value == "world"
+    )
     refused = node.set_parameters([Parameter("velocity_limit_scale", value=2.0)])[0]
     assert not refused.successful and "velocity_limit_scale" in refused.reason
     assert not node.set_parameters([Parameter("qos_depth", value=5)])[0].successful  # read-only
@@ -355,7 +404,9 @@ def test_a_misspelt_parameter_refuses_to_start():
 def test_integers_are_accepted_for_float_parameters(make_graph):
     graph = make_graph(velocity_limit_scale=1, stale_timeout_s=1)
     node = graph.ik
-    assert node.config.velocity_limit_scale == 1.0 and isinstance(node.config.velocity_limit_scale, float)
+    assert node.config.velocity_limit_scale == 1.0 and isinstance(
+        node.config.velocity_limit_scale, float
+    )
     assert node.set_parameters([Parameter("reseed_threshold_rad", value=1)])[0].successful
     assert node.config.reseed_threshold_rad == 1.0
     assert not node.set_parameters([Parameter("max_iterations", value=2.5)])[0].successful
@@ -363,7 +414,9 @@ def test_integers_are_accepted_for_float_parameters(make_graph):
 
 def test_float64_multi_array_matches_the_joint_state(make_graph):
     graph = make_graph(publish_forward_commands=True, **RELIABLE)
-    assert graph.spin_until(lambda: graph.robot.count_publishers(ik_node.FORWARD_COMMAND_TOPIC) >= 1)
+    assert graph.spin_until(
+        lambda: graph.robot.count_publishers(ik_node.FORWARD_COMMAND_TOPIC) >= 1
+    )
     graph.spin_for(0.2)  # let the reliable forward subscription match
     T_far = home_pose(graph.ik.config.model, (0.0, 0.05, 0.0))
 

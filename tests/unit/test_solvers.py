@@ -1,4 +1,5 @@
 """IK solvers: round trips, joint limits, the thesis's sample case, elbow targets, validation."""
+
 import math
 
 import numpy as np
@@ -25,7 +26,11 @@ def cold_cases(n, seed, perturb_deg=45.0):
 def assert_solution(result, T_target, tol=1e-6):
     """Check a result independently of its own flag: FK of q, and the joint limits."""
     position_error, rotation_error = K.pose_error(K.forward_kinematics(result.q), T_target)
-    assert position_error < tol and rotation_error < tol, (result.reason, position_error, rotation_error)
+    assert position_error < tol and rotation_error < tol, (
+        result.reason,
+        position_error,
+        rotation_error,
+    )
     assert MODEL.within_limits(result.q)
     assert result.success
     assert result.position_error == pytest.approx(position_error, abs=1e-12)
@@ -68,10 +73,16 @@ def test_solutions_never_leave_the_joint_limits(method):
     model = K.iiwa14_model(limit_margin_rad=np.deg2rad(5.0))
     solver = S.IKSolver(method, S.IKOptions(max_iterations=30, restarts=2), model=model)
     for k in range(40):
-        T = K.forward_kinematics(rng.uniform(K.IIWA14.q_min, K.IIWA14.q_max))  # may need the margin
+        T = K.forward_kinematics(
+            rng.uniform(K.IIWA14.q_min, K.IIWA14.q_max)
+        )  # may need the margin
         if k % 3 == 0:
             T[:3, 3] = rng.uniform(-2.0, 2.0, 3)  # mostly out of reach
-        q_seed = rng.uniform(-4.0, 4.0, 7) if k % 2 else np.where(rng.random(7) < 0.5, model.q_min, model.q_max)
+        q_seed = (
+            rng.uniform(-4.0, 4.0, 7)
+            if k % 2
+            else np.where(rng.random(7) < 0.5, model.q_min, model.q_max)
+        )
         result = solver.solve(T, q_seed)
         assert model.within_limits(result.q), (k, result.q)
         if not result.success:
@@ -106,15 +117,24 @@ class TestThesisSampleCase:
     def test_solved_with_the_thesis_parameters(self, method, max_iterations):
         """Table 5.2's values; the thesis's BFGS (H_0 = I, Armijo) crawls along the q6 limit
         that its unconstrained MATLAB run crossed (its solutions have q6 = 120.2-120.3 deg)."""
-        result = S.IKSolver(method, S.IKOptions.thesis(max_iterations=max_iterations)).solve(self.T, self.q_seed)
+        result = S.IKSolver(method, S.IKOptions.thesis(max_iterations=max_iterations)).solve(
+            self.T, self.q_seed
+        )
         assert_solution(result, self.T)
 
-    @pytest.mark.parametrize("q_thesis_deg", [[43.3, -8.92, -33.9, -70, -5.14, 120.3, 7.43],
-                                              [37.6, -8.39, -29.7, -70, -4.30, 120.2, 6.21]])
+    @pytest.mark.parametrize(
+        "q_thesis_deg",
+        [
+            [43.3, -8.92, -33.9, -70, -5.14, 120.3, 7.43],
+            [37.6, -8.39, -29.7, -70, -4.30, 120.2, 6.21],
+        ],
+    )
     def test_the_thesis_solutions_reach_the_same_pose_with_our_fk(self, q_thesis_deg):
         """Its redundant solutions (Tables 5.4, 5.6), printed to 3 digits, give the target pose
         with our DH table: the same kinematics up to the rounding of the printed angles."""
-        position_error, rotation_error = K.pose_error(K.forward_kinematics(np.deg2rad(q_thesis_deg)), self.T)
+        position_error, rotation_error = K.pose_error(
+            K.forward_kinematics(np.deg2rad(q_thesis_deg)), self.T
+        )
         assert position_error < 1e-3 and rotation_error < 2e-3
 
 
@@ -126,7 +146,9 @@ def test_warm_started_path_tracks_without_jumps():
     t = np.arange(200) * 1e-3
     for k, tk in enumerate(t):
         T = T0.copy()
-        T[:3, 3] += 0.02 * np.array([math.sin(2 * math.pi * tk), math.cos(2 * math.pi * tk) - 1.0, 0.0])
+        T[:3, 3] += 0.02 * np.array(
+            [math.sin(2 * math.pi * tk), math.cos(2 * math.pi * tk) - 1.0, 0.0]
+        )
         result = solver.solve(T, q)
         assert_solution(result, T)
         assert result.iterations <= 3
@@ -151,7 +173,9 @@ class TestElbowTarget:
         result = S.solve(self.T, self.q_true, method, elbow=elbow_target)
         assert_solution(result, self.T)
         assert result.elbow_error < 2e-3
-        assert result.elbow_error == pytest.approx(np.linalg.norm(K.elbow_position(result.q) - elbow_target))
+        assert result.elbow_error == pytest.approx(
+            np.linalg.norm(K.elbow_position(result.q) - elbow_target)
+        )
 
     @pytest.mark.parametrize("method", METHODS)
     def test_unreachable_elbow_target_pulls_the_elbow_towards_it(self, method):
@@ -164,7 +188,9 @@ class TestElbowTarget:
 
     def test_elbow_weight_zero_leaves_the_elbow_alone(self):
         elbow_target = K.elbow_position(self.q_true) + np.array([0.0, 0.3, 0.0])
-        result = S.solve(self.T, self.q_true, "lm", elbow=elbow_target, weights=S.IKWeights(elbow=0.0))
+        result = S.solve(
+            self.T, self.q_true, "lm", elbow=elbow_target, weights=S.IKWeights(elbow=0.0)
+        )
         np.testing.assert_allclose(result.q, self.q_true, atol=1e-9)
 
 
@@ -204,7 +230,7 @@ class ThesisReference:
             phi = 0.5 * e @ e
             candidate = lam / nu  # eq. 3.9: lambda / nu, then lambda, then lambda nu^w
             while True:
-                delta = np.linalg.solve(J.T @ J + candidate ** 2 * np.eye(7), J.T @ e)  # eq. 3.7
+                delta = np.linalg.solve(J.T @ J + candidate**2 * np.eye(7), J.T @ e)  # eq. 3.7
                 if self.phi(q + delta) <= phi:
                     q, lam = q + delta, candidate
                     break
@@ -226,14 +252,21 @@ class ThesisReference:
             y = -J.T @ e - g
             g = g + y
             rho = 1.0 / (y @ s)  # eq. 3.15-3.18
-            H = (np.eye(7) - rho * np.outer(s, y)) @ H @ (np.eye(7) - rho * np.outer(y, s)) + rho * np.outer(s, s)
+            H = (np.eye(7) - rho * np.outer(s, y)) @ H @ (
+                np.eye(7) - rho * np.outer(y, s)
+            ) + rho * np.outer(s, s)
         return q
 
 
-@pytest.mark.parametrize("method, overrides", [
-    ("nr", {}), ("lm", {}), ("bfgs", {}),
-    ("lm", {"lm_lambda0": 0.3, "lm_nu": 3.0}),  # a damping large enough for the rule to matter
-])
+@pytest.mark.parametrize(
+    "method, overrides",
+    [
+        ("nr", {}),
+        ("lm", {}),
+        ("bfgs", {}),
+        ("lm", {"lm_lambda0": 0.3, "lm_nu": 3.0}),  # a damping large enough for the rule to matter
+    ],
+)
 def test_iterates_follow_the_thesis_equations(method, overrides):
     """Iterate by iterate, the compiled searches with Table 5.2's parameters take the steps of a
     plain transcription of eq. 3.1-3.19 (far from the limits, where the methods coincide)."""
@@ -243,22 +276,32 @@ def test_iterates_follow_the_thesis_equations(method, overrides):
     reference = ThesisReference(T)
     thesis = S.IKOptions.thesis(**overrides)
     for iterations in range(1, 5):
-        options = S.IKOptions.thesis(max_iterations=iterations, stop_at_tolerance=False, **overrides)
+        options = S.IKOptions.thesis(
+            max_iterations=iterations, stop_at_tolerance=False, **overrides
+        )
         q = S.IKSolver(method, options).solve(T, q_seed).q
         if method == "nr":
             expected = reference.nr(q_seed, iterations)
         elif method == "lm":
             expected = reference.lm(q_seed, iterations, thesis.lm_lambda0, thesis.lm_nu)
         else:
-            expected = reference.bfgs_armijo(q_seed, iterations, thesis.bfgs_alpha0, thesis.bfgs_beta, thesis.bfgs_c1)
-        np.testing.assert_allclose(q, expected, atol=1e-9, err_msg=f"{method} after {iterations} iterations")
+            expected = reference.bfgs_armijo(
+                q_seed, iterations, thesis.bfgs_alpha0, thesis.bfgs_beta, thesis.bfgs_c1
+            )
+        np.testing.assert_allclose(
+            q, expected, atol=1e-9, err_msg=f"{method} after {iterations} iterations"
+        )
 
 
 @pytest.mark.parametrize("line_search", ["armijo", "wolfe"])
 @pytest.mark.parametrize("initial_hessian", ["identity", "gauss_newton"])
 def test_bfgs_variants_converge(line_search, initial_hessian):
-    options = S.IKOptions(bfgs_line_search=line_search, bfgs_initial_hessian=initial_hessian,
-                          max_iterations=500, restarts=5)
+    options = S.IKOptions(
+        bfgs_line_search=line_search,
+        bfgs_initial_hessian=initial_hessian,
+        max_iterations=500,
+        restarts=5,
+    )
     for q_true, q_seed, T in cold_cases(8, seed=16, perturb_deg=20.0):
         assert_solution(S.IKSolver("bfgs", options).solve(T, q_seed), T)
 
@@ -348,7 +391,9 @@ def test_a_far_elbow_target_never_costs_a_reachable_pose(method, distance_m):
         elbow_target = K.elbow_position(q) + distance_m * direction / np.linalg.norm(direction)
         result = S.solve(T, q, method, elbow=elbow_target)
         assert_solution(result, T)
-        assert result.elbow_error <= np.linalg.norm(K.elbow_position(q) - elbow_target) + 1e-3  # polish slack
+        assert (
+            result.elbow_error <= np.linalg.norm(K.elbow_position(q) - elbow_target) + 1e-3
+        )  # polish slack
 
 
 def test_nr_elbow_trade_off_does_not_make_the_elbow_worse():
@@ -373,7 +418,9 @@ def test_no_decrease_ends_the_search_with_a_reason():
     T = K.forward_kinematics(np.zeros(7))
     T[:3, 3] = [0.0, 0.0, 2.0]
     assert S.solve(T, np.zeros(7), "lm").reason is S.Reason.STALLED
-    assert S.solve(T, np.zeros(7), "bfgs").reason is S.Reason.METHOD_CRITERION  # gradient 0 (eq. 3.12)
+    assert (
+        S.solve(T, np.zeros(7), "bfgs").reason is S.Reason.METHOD_CRITERION
+    )  # gradient 0 (eq. 3.12)
 
 
 def _strided(a):
@@ -397,7 +444,9 @@ def test_read_only_and_strided_inputs_give_the_same_solution(make):
 def test_only_the_ratio_of_the_weights_matters(scale):
     q_true, q_seed, T = cold_cases(1, seed=23, perturb_deg=30.0)[0]
     reference = S.solve(T, q_seed, "lm")
-    scaled = S.solve(T, q_seed, "lm", weights=S.IKWeights(position=scale, orientation=scale, elbow=0.1 * scale))
+    scaled = S.solve(
+        T, q_seed, "lm", weights=S.IKWeights(position=scale, orientation=scale, elbow=0.1 * scale)
+    )
     np.testing.assert_array_equal(scaled.q, reference.q)
     assert scaled.success
 
@@ -408,7 +457,9 @@ def test_position_and_orientation_weights_act_on_their_own_errors():
     T[:3, 3] *= 1.4  # beyond the reach of the arm
     seed = np.deg2rad([20, 40, 10, -70, 30, 50, 10])
     heavy_position = S.solve(T, seed, "lm", weights=S.IKWeights(position=100.0, orientation=1.0))
-    heavy_orientation = S.solve(T, seed, "lm", weights=S.IKWeights(position=1.0, orientation=100.0))
+    heavy_orientation = S.solve(
+        T, seed, "lm", weights=S.IKWeights(position=1.0, orientation=100.0)
+    )
     assert heavy_position.position_error < heavy_orientation.position_error
     assert heavy_position.rotation_error > heavy_orientation.rotation_error
 
@@ -424,6 +475,7 @@ def test_nr_stops_by_its_own_rule():
 def test_wolfe_line_search_meets_the_strong_wolfe_conditions():
     """_ik_kernels._wolfe on random descent directions, far from the limits: eq. 3.19 and 3.20."""
     from iiwa_ik_node import _ik_kernels as kernels
+
     solver = S.IKSolver("bfgs")
     model = solver._model_stack.copy()
     model[4], model[5] = -1e9, 1e9  # no limits: the conditions hold exactly
@@ -433,8 +485,19 @@ def test_wolfe_line_search_meets_the_strong_wolfe_conditions():
 
     def phi_and_gradient(q, T):
         residual, jacobian = np.empty(15), np.empty((15, 7))
-        phi = kernels.evaluate(q, *model[:4], T, np.zeros(3), sqrt_w[0], sqrt_w[1], 0.0, np.empty((8, 4, 4)),
-                               residual, jacobian, np.empty(3))
+        phi = kernels.evaluate(
+            q,
+            *model[:4],
+            T,
+            np.zeros(3),
+            sqrt_w[0],
+            sqrt_w[1],
+            0.0,
+            np.empty((8, 4, 4)),
+            residual,
+            jacobian,
+            np.empty(3),
+        )
         return phi, -jacobian.T @ residual
 
     for _ in range(200):
@@ -444,9 +507,18 @@ def test_wolfe_line_search_meets_the_strong_wolfe_conditions():
         phi0, g = phi_and_gradient(q, T)
         p = -g * rng.uniform(0.1, 50.0)
         slope = g @ p
-        buffers = [np.empty((8, 4, 4)), np.empty(7), np.empty(15), np.empty((15, 7)), np.empty(3), np.empty(7),
-                   np.empty(2)]
-        alpha = kernels._wolfe(q, p, phi0, slope, math.inf, settings, model, T, np.zeros(3), sqrt_w, *buffers)
+        buffers = [
+            np.empty((8, 4, 4)),
+            np.empty(7),
+            np.empty(15),
+            np.empty((15, 7)),
+            np.empty(3),
+            np.empty(7),
+            np.empty(2),
+        ]
+        alpha = kernels._wolfe(
+            q, p, phi0, slope, math.inf, settings, model, T, np.zeros(3), sqrt_w, *buffers
+        )
         assert alpha > 0.0
         phi_alpha, g_alpha = phi_and_gradient(q + alpha * p, T)
         assert phi_alpha <= phi0 + c1 * alpha * slope
@@ -456,14 +528,27 @@ def test_wolfe_line_search_meets_the_strong_wolfe_conditions():
 def test_kernel_residual_jacobian_matches_finite_differences():
     """The 15x7 model Jacobian of the weighted residual, elbow rows included."""
     from iiwa_ik_node import _ik_kernels as kernels
+
     m = MODEL
     rng = np.random.default_rng(26)
     sqrt_w = (1.3, 0.7, 0.4)
 
     def residual(q, T, elbow):
         r, J = np.empty(15), np.empty((15, 7))
-        kernels.evaluate(q, m.a, m.cos_alpha, m.sin_alpha, m.d, T, elbow, *sqrt_w, np.empty((8, 4, 4)), r, J,
-                         np.empty(3))
+        kernels.evaluate(
+            q,
+            m.a,
+            m.cos_alpha,
+            m.sin_alpha,
+            m.d,
+            T,
+            elbow,
+            *sqrt_w,
+            np.empty((8, 4, 4)),
+            r,
+            J,
+            np.empty(3),
+        )
         return r, J
 
     h = 1e-6
@@ -473,21 +558,28 @@ def test_kernel_residual_jacobian_matches_finite_differences():
         elbow = rng.uniform(-0.5, 0.5, 3)
         _, J = residual(q, T, elbow)
         # r = sqrt(W) (target - model): the model Jacobian is -dr/dq
-        numeric = np.column_stack([-(residual(q + h * e, T, elbow)[0] - residual(q - h * e, T, elbow)[0]) / (2 * h)
-                                   for e in np.eye(7)])
+        numeric = np.column_stack(
+            [
+                -(residual(q + h * e, T, elbow)[0] - residual(q - h * e, T, elbow)[0]) / (2 * h)
+                for e in np.eye(7)
+            ]
+        )
         np.testing.assert_allclose(J, numeric, atol=1e-8)
 
 
-@pytest.mark.parametrize("options, match", [
-    (dict(lm_nu=1e300), "lm_nu"),
-    (dict(lm_lambda0=1e5), "lm_lambda_max"),
-    (dict(lm_lambda_max=1e-7), "lm_lambda_max"),
-    (dict(restart_seed=-1), "restart_seed"),
-    (dict(restart_seed=1.5), "restart_seed"),
-    (dict(max_iterations=10 ** 10), "max_iterations"),
-    (dict(max_iterations=True), "max_iterations"),
-    (dict(elbow_max_pull_m=0.0), "elbow_max_pull_m"),
-])
+@pytest.mark.parametrize(
+    "options, match",
+    [
+        (dict(lm_nu=1e300), "lm_nu"),
+        (dict(lm_lambda0=1e5), "lm_lambda_max"),
+        (dict(lm_lambda_max=1e-7), "lm_lambda_max"),
+        (dict(restart_seed=-1), "restart_seed"),
+        (dict(restart_seed=1.5), "restart_seed"),
+        (dict(max_iterations=10**10), "max_iterations"),
+        (dict(max_iterations=True), "max_iterations"),
+        (dict(elbow_max_pull_m=0.0), "elbow_max_pull_m"),
+    ],
+)
 def test_option_values_out_of_range_are_refused(options, match):
     with pytest.raises(ValueError, match=match):
         S.IKOptions(**options)

@@ -1,4 +1,5 @@
 """Tests of the message conversions and of taking messages directly from subscriptions (real rclpy)."""
+
 from __future__ import annotations
 
 import time
@@ -32,7 +33,9 @@ def test_pose_matrix_round_trip():
 @pytest.mark.parametrize("quaternion", [(0, 0, 0, 0), (np.nan, 0, 0, 1)])
 def test_pose_to_matrix_refuses_bad_quaternions(quaternion):
     pose = Pose()
-    pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w = map(float, quaternion)
+    pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w = map(
+        float, quaternion
+    )
     with pytest.raises(ValueError, match="normalised"):
         ros_io.pose_to_matrix(pose)
 
@@ -42,12 +45,18 @@ def test_joint_state_by_names_in_any_order():
     msg = ros_io.joint_state(JOINT_NAMES, q, 5)
     np.testing.assert_array_equal(ros_io.joint_positions(msg, JOINT_NAMES), q)
     order = [3, 0, 6, 1, 5, 2, 4]
-    shuffled = JointState(name=[JOINT_NAMES[i] for i in order] + ["gripper"], position=[*q[order], 9.0])
+    shuffled = JointState(
+        name=[JOINT_NAMES[i] for i in order] + ["gripper"], position=[*q[order], 9.0]
+    )
     np.testing.assert_array_equal(ros_io.joint_positions(shuffled, JOINT_NAMES), q)
     with pytest.raises(ValueError, match="lacks"):
-        ros_io.joint_positions(JointState(name=list(JOINT_NAMES[:6]), position=list(q[:6])), JOINT_NAMES)
+        ros_io.joint_positions(
+            JointState(name=list(JOINT_NAMES[:6]), position=list(q[:6])), JOINT_NAMES
+        )
     with pytest.raises(ValueError, match="names"):
-        ros_io.joint_positions(JointState(name=list(JOINT_NAMES), position=list(q[:6])), JOINT_NAMES)
+        ros_io.joint_positions(
+            JointState(name=list(JOINT_NAMES), position=list(q[:6])), JOINT_NAMES
+        )
 
 
 def test_float64_multi_array_and_diagnostics():
@@ -55,11 +64,17 @@ def test_float64_multi_array_and_diagnostics():
     msg = ros_io.diagnostic_array(7, "ik", "iiwa14", "WARN", "m", {"a": 1, "b": 0.5, "c": "x"})
     status = msg.status[0]
     assert status.level == status.WARN and {kv.key: kv.value for kv in status.values} == {
-        "a": "1", "b": "0.5", "c": "x"}
+        "a": "1",
+        "b": "0.5",
+        "c": "x",
+    }
 
 
 def test_realtime_qos():
-    assert ros_io.REALTIME_QOS.reliability == ReliabilityPolicy.BEST_EFFORT and ros_io.REALTIME_QOS.depth == 1
+    assert (
+        ros_io.REALTIME_QOS.reliability == ReliabilityPolicy.BEST_EFFORT
+        and ros_io.REALTIME_QOS.depth == 1
+    )
     assert ros_io.realtime_qos("reliable", 5).reliability == ReliabilityPolicy.RELIABLE
     with pytest.raises(ValueError):
         ros_io.realtime_qos("maybe")
@@ -98,7 +113,9 @@ def test_take_all_and_newest_without_the_executor(node):
     group = ros_io.DirectTakeCallbackGroup()
     called = []
     qos = ros_io.realtime_qos("reliable", 10)
-    sub = node.create_subscription(PoseStamped, "/io_test", called.append, qos, callback_group=group)
+    sub = node.create_subscription(
+        PoseStamped, "/io_test", called.append, qos, callback_group=group
+    )
     pub = node.create_publisher(PoseStamped, "/io_test", qos)
     assert ros_io.take_newest(sub) is None and ros_io.take_all(sub) == []
     publish_and_wait(node, pub, sub, [stamped(k) for k in range(1, 6)])
@@ -115,8 +132,13 @@ def test_take_all_and_newest_without_the_executor(node):
 def test_subscription_waiter_wakes_on_a_message_and_times_out_without(node):
     node, _ = node
     qos = ros_io.realtime_qos("reliable", 10)
-    sub = node.create_subscription(PoseStamped, "/io_wait", lambda m: None, qos,
-                                   callback_group=ros_io.DirectTakeCallbackGroup())
+    sub = node.create_subscription(
+        PoseStamped,
+        "/io_wait",
+        lambda m: None,
+        qos,
+        callback_group=ros_io.DirectTakeCallbackGroup(),
+    )
     pub = node.create_publisher(PoseStamped, "/io_wait", qos)
     waiter = ros_io.SubscriptionWaiter(sub, node.context)
     started = time.monotonic()
@@ -139,9 +161,13 @@ def test_joint_state_with_a_duplicate_name_is_refused():
 def test_stamp_of_serialized_messages_with_a_header():
     from rclpy.serialization import serialize_message
 
-    for msg in (ros_io.pose_stamped(np.eye(4), "iiwa_link_0", 1_234_567_890_123_456_789),
-                ros_io.joint_state(["a", "b"], np.zeros(2), 42)):
-        assert ros_io.stamp_ns_of_cdr(serialize_message(msg)) == ros_io.stamp_to_ns(msg.header.stamp)
+    for msg in (
+        ros_io.pose_stamped(np.eye(4), "iiwa_link_0", 1_234_567_890_123_456_789),
+        ros_io.joint_state(["a", "b"], np.zeros(2), 42),
+    ):
+        assert ros_io.stamp_ns_of_cdr(serialize_message(msg)) == ros_io.stamp_to_ns(
+            msg.header.stamp
+        )
     with pytest.raises(ValueError, match="CDR"):
         ros_io.stamp_ns_of_cdr(b"\x00\x00\x00\x00" + bytes(8))
 
@@ -149,8 +175,16 @@ def test_stamp_of_serialized_messages_with_a_header():
 def test_subscription_waiter_on_two_subscriptions_wakes_on_either(node):
     node, _ = node
     qos = ros_io.realtime_qos("reliable", 10)
-    subs = [node.create_subscription(PoseStamped, topic, lambda m: None, qos,
-                                     callback_group=ros_io.DirectTakeCallbackGroup()) for topic in ("/io_a", "/io_b")]
+    subs = [
+        node.create_subscription(
+            PoseStamped,
+            topic,
+            lambda m: None,
+            qos,
+            callback_group=ros_io.DirectTakeCallbackGroup(),
+        )
+        for topic in ("/io_a", "/io_b")
+    ]
     pubs = [node.create_publisher(PoseStamped, topic, qos) for topic in ("/io_a", "/io_b")]
     waiter = ros_io.SubscriptionWaiter(subs[0], node.context, subs[1])
     started = time.monotonic()

@@ -4,6 +4,7 @@ The fast streams (/joint_states, /iiwa/ee_pose, /iiwa/ee_wrench) are taken direc
 reliable queues (ros_io.take_all) so the test's executor only serves /iiwa/fri_state, the ground
 truth and the service client.
 """
+
 from __future__ import annotations
 
 import json
@@ -25,12 +26,18 @@ from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
 from iiwa_common import realtime, ros_io
-from iiwa_common.kinematics import JOINT_NAMES, KUKA_JOINT_SIGN, dh_from_kuka, forward_kinematics, geometric_jacobian
+from iiwa_common.kinematics import (
+    JOINT_NAMES,
+    KUKA_JOINT_SIGN,
+    dh_from_kuka,
+    forward_kinematics,
+    geometric_jacobian,
+)
 from sim_bridge import bridge_node
 from sim_bridge.bridge_node import SimBridgeNode
 from sim_bridge.sim_core import SimConfig, config_yaml
 
-CONFIG_YAML = Path(__file__).resolve().parents[1] / "sim_bridge" / "config" / "sim_bridge.yaml"
+CONFIG_YAML = Path(__file__).resolve().parents[2] / "sim_bridge" / "config" / "sim_bridge.yaml"
 
 
 class Graph:
@@ -43,27 +50,44 @@ class Graph:
         self.fri_states: list[dict[str, str]] = []
         self.truths: list[dict] = []
         try:
-            self.sim = SimBridgeNode(context=self.ctx,
-                                     parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()])
+            self.sim = SimBridgeNode(
+                context=self.ctx,
+                parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()],
+            )
             node = self.test_node = rclpy.create_node("sim_test", context=self.ctx)
             direct = ros_io.DirectTakeCallbackGroup()
-            self.streams = {topic: node.create_subscription(kind, topic, lambda m: None, ros_io.RECORDER_QOS,
-                                                            callback_group=direct)
-                            for topic, kind in ((bridge_node.JOINT_STATE_TOPIC, JointState),
-                                                (bridge_node.EE_POSE_TOPIC, PoseStamped),
-                                                (bridge_node.EE_WRENCH_TOPIC, WrenchStamped))}
+            self.streams = {
+                topic: node.create_subscription(
+                    kind, topic, lambda m: None, ros_io.RECORDER_QOS, callback_group=direct
+                )
+                for topic, kind in (
+                    (bridge_node.JOINT_STATE_TOPIC, JointState),
+                    (bridge_node.EE_POSE_TOPIC, PoseStamped),
+                    (bridge_node.EE_WRENCH_TOPIC, WrenchStamped),
+                )
+            }
             self.received: dict[str, list] = {topic: [] for topic in self.streams}
-            node.create_subscription(DiagnosticArray, bridge_node.FRI_STATE_TOPIC, self._on_fri_state,
-                                     ros_io.DIAGNOSTICS_QOS)
-            self.command_pub = node.create_publisher(JointState, bridge_node.COMMAND_TOPIC, ros_io.RELIABLE_REALTIME_QOS)
+            node.create_subscription(
+                DiagnosticArray,
+                bridge_node.FRI_STATE_TOPIC,
+                self._on_fri_state,
+                ros_io.DIAGNOSTICS_QOS,
+            )
+            self.command_pub = node.create_publisher(
+                JointState, bridge_node.COMMAND_TOPIC, ros_io.RELIABLE_REALTIME_QOS
+            )
             self.start_client = node.create_client(Trigger, bridge_node.START_SERVICE)
             self.executor = SingleThreadedExecutor(context=self.ctx)
             self.executor.add_node(self.sim)
             self.executor.add_node(node)
             self._spinner = threading.Thread(target=self._spin, daemon=True)
             self._spinner.start()
-            assert self.wait_until(lambda: self.command_pub.get_subscription_count() >= 1
-                                   and all(s.get_publisher_count() >= 1 for s in self.streams.values()))
+            assert self.wait_until(
+                lambda: (
+                    self.command_pub.get_subscription_count() >= 1
+                    and all(s.get_publisher_count() >= 1 for s in self.streams.values())
+                )
+            )
         except BaseException:
             self.close()
             raise
@@ -83,9 +107,12 @@ class Graph:
         self.fri_states.append(values)
 
     def subscribe_ground_truth(self):
-        self.test_node.create_subscription(String, bridge_node.GROUND_TRUTH_TOPIC,
-                                           lambda m: self.truths.append(json.loads(m.data)),
-                                           bridge_node.GROUND_TRUTH_QOS)
+        self.test_node.create_subscription(
+            String,
+            bridge_node.GROUND_TRUTH_TOPIC,
+            lambda m: self.truths.append(json.loads(m.data)),
+            bridge_node.GROUND_TRUTH_QOS,
+        )
 
     def take(self) -> None:
         for topic, sub in self.streams.items():
@@ -152,17 +179,25 @@ def by_stamp(messages):
 
 def test_yaml_equals_the_config_defaults():
     on_disk = yaml.safe_load(CONFIG_YAML.read_text())["sim_bridge"]["ros__parameters"]
-    defaults = {f.name: list(f.default) if isinstance(f.default, tuple) else f.default
-                for f in SimConfig.parameter_fields()}
+    defaults = {
+        f.name: list(f.default) if isinstance(f.default, tuple) else f.default
+        for f in SimConfig.parameter_fields()
+    }
     assert on_disk == defaults
-    assert CONFIG_YAML.read_text() == config_yaml()  # regenerate with sim_core.config_yaml() after a change
+    assert (
+        CONFIG_YAML.read_text() == config_yaml()
+    )  # regenerate with sim_core.config_yaml() after a change
     assert all(f.metadata["description"] for f in SimConfig.parameter_fields())
 
 
 def test_publishes_every_period_with_exact_stamps_and_consistent_fk(make_graph):
     period_s = 0.002
     graph = make_graph(period_s=period_s)
-    joint_topic, pose_topic, wrench_topic = bridge_node.JOINT_STATE_TOPIC, bridge_node.EE_POSE_TOPIC, bridge_node.EE_WRENCH_TOPIC
+    joint_topic, pose_topic, wrench_topic = (
+        bridge_node.JOINT_STATE_TOPIC,
+        bridge_node.EE_POSE_TOPIC,
+        bridge_node.EE_WRENCH_TOPIC,
+    )
     graph.activate()  # commanding: the hand's spring and its torques are on
     graph.received = {topic: [] for topic in graph.received}
     started = time.monotonic()
@@ -180,7 +215,11 @@ def test_publishes_every_period_with_exact_stamps_and_consistent_fk(make_graph):
     assert np.mean(intervals == period_ns) >= 0.99
     assert np.sum(intervals // period_ns - 1) <= graph.sim.timing.skipped_periods
     poses, wrenches = by_stamp(graph.received[pose_topic]), by_stamp(graph.received[wrench_topic])
-    common = [m for m in joint_states if ros_io.stamp_to_ns(m.header.stamp) in poses.keys() & wrenches.keys()]
+    common = [
+        m
+        for m in joint_states
+        if ros_io.stamp_to_ns(m.header.stamp) in poses.keys() & wrenches.keys()
+    ]
     assert len(common) >= 0.9 * len(joint_states)
     for msg in common[::10]:
         stamp = ros_io.stamp_to_ns(msg.header.stamp)
@@ -188,7 +227,9 @@ def test_publishes_every_period_with_exact_stamps_and_consistent_fk(make_graph):
         q_dh = dh_from_kuka(np.array(msg.position))
         pose = poses[stamp]
         assert pose.header.frame_id == "iiwa_link_0"
-        np.testing.assert_allclose(ros_io.pose_to_matrix(pose.pose), forward_kinematics(q_dh), atol=1e-9)
+        np.testing.assert_allclose(
+            ros_io.pose_to_matrix(pose.pose), forward_kinematics(q_dh), atol=1e-9
+        )
         force = np.array([getattr(wrenches[stamp].wrench.force, axis) for axis in "xyz"])
         effort_dh = np.array(msg.effort) * KUKA_JOINT_SIGN
         np.testing.assert_allclose(effort_dh, geometric_jacobian(q_dh)[:3].T @ force, atol=1e-9)
@@ -204,14 +245,20 @@ def test_follows_commands_and_a_jump_stops_until_the_service_restarts(make_graph
         q = q + step
         graph.command(q)
         time.sleep(0.005)
-    assert graph.wait_until(lambda: np.max(np.abs(graph.measured_kuka() - q)) < 1e-4 or graph.command(q))
+    assert graph.wait_until(
+        lambda: np.max(np.abs(graph.measured_kuka() - q)) < 1e-4 or graph.command(q)
+    )
     assert graph.state() == "COMMANDING_ACTIVE" and graph.fri_states[-1]["safety_stops"] == "0"
 
     jump = q + np.r_[0.0, 0.0, 0.0, 0.5, 0.0, 0.0, 0.0]
     graph.command(jump)
     assert graph.wait_until(lambda: graph.state() == "MONITORING_READY")
     stopped = graph.fri_states[-1]
-    assert stopped["last_stop_reason"] == "jump" and stopped["safety_stops"] == "1" and stopped["commanding"] == "false"
+    assert (
+        stopped["last_stop_reason"] == "jump"
+        and stopped["safety_stops"] == "1"
+        and stopped["commanding"] == "false"
+    )
     for _ in range(20):  # ignored: the robot holds
         graph.command(jump)
         time.sleep(0.005)
@@ -231,8 +278,11 @@ def test_commands_in_any_joint_order_are_followed_and_a_missing_joint_stops(make
     q = graph.activate() + np.r_[0.002, 0.0, 0.0, -0.002, 0.0, 0.0, 0.001]
     order = [6, 2, 0, 1, 5, 3, 4]
     shuffled = JointState(name=[JOINT_NAMES[i] for i in order], position=q[order].tolist())
-    assert graph.wait_until(lambda: graph.command_pub.publish(shuffled)
-                            or np.max(np.abs(graph.measured_kuka() - q)) < 1e-4)
+    assert graph.wait_until(
+        lambda: (
+            graph.command_pub.publish(shuffled) or np.max(np.abs(graph.measured_kuka() - q)) < 1e-4
+        )
+    )
     assert graph.state() == "COMMANDING_ACTIVE"
     graph.command_pub.publish(JointState(name=list(JOINT_NAMES[:6]), position=q[:6].tolist()))
     assert graph.wait_until(lambda: graph.state() == "MONITORING_READY")
@@ -249,23 +299,34 @@ def test_ground_truth_reaches_a_late_subscriber(make_graph):
     assert truth["seed"] == 5 and truth["force_noise_std"] == 0.2 and truth["period_s"] == 0.01
     assert truth["stiffness"][0] == [300.0, -60.0, 20.0]
     T = ros_io.pose_to_matrix(graph.received[bridge_node.EE_POSE_TOPIC][0].pose)
-    np.testing.assert_allclose(truth["rest_position"], T[:3, 3], atol=1e-3)  # where commanding started
+    np.testing.assert_allclose(
+        truth["rest_position"], T[:3, 3], atol=1e-3
+    )  # where commanding started
 
 
 def test_initial_pose_and_a_timeout_after_the_commands_stop(make_graph):
     q_initial = [0.1, 0.5, -0.1, -1.2, 0.1, 1.0, 0.3]
-    graph = make_graph(period_s=0.005, initial_joint_positions=q_initial, command_timeout_periods=10)
+    graph = make_graph(
+        period_s=0.005, initial_joint_positions=q_initial, command_timeout_periods=10
+    )
     np.testing.assert_allclose(graph.activate(), q_initial, atol=1e-12)
     assert graph.wait_until(lambda: graph.state() == "MONITORING_READY")  # 50 ms without a command
     assert graph.fri_states[-1]["last_stop_reason"] == "command_timeout"
 
 
-@pytest.mark.parametrize("name, value, match", [
-    ("period_s", 0.003, "period_s"), ("servo_bandwidth_hz", 600.0, "servo_bandwidth_hz"),
-    ("initial_joint_positions", [0.0] * 6, "initial_joint_positions"), ("limb_stiffness_n_per_m", [1.0] * 8, "stiffness"),
-    ("qos_depth", 0, "qos_depth"), ("perod_s", 0.002, "unknown parameters"),
-    ("realtime_priority", 100, "realtime_priority"), ("spin_wait_s", 0.002, "spin_wait_s"),
-])
+@pytest.mark.parametrize(
+    "name, value, match",
+    [
+        ("period_s", 0.003, "period_s"),
+        ("servo_bandwidth_hz", 600.0, "servo_bandwidth_hz"),
+        ("initial_joint_positions", [0.0] * 6, "initial_joint_positions"),
+        ("limb_stiffness_n_per_m", [1.0] * 8, "stiffness"),
+        ("qos_depth", 0, "qos_depth"),
+        ("perod_s", 0.002, "unknown parameters"),
+        ("realtime_priority", 100, "realtime_priority"),
+        ("spin_wait_s", 0.002, "spin_wait_s"),
+    ],
+)
 def test_invalid_parameters_refuse_to_start(name, value, match):
     ctx = Context()
     rclpy.init(context=ctx)
@@ -282,7 +343,9 @@ def test_main_exits_1_with_the_reason(capsys):
 
 
 def test_a_refused_realtime_priority_leaves_the_loop_running_and_says_so(make_graph, monkeypatch):
-    monkeypatch.setattr(realtime, "set_thread_realtime_priority", lambda priority: "refused for the test")
+    monkeypatch.setattr(
+        realtime, "set_thread_realtime_priority", lambda priority: "refused for the test"
+    )
     graph = make_graph(period_s=0.005, realtime_priority=10)
     assert graph.wait_until(lambda: len(graph.received[bridge_node.JOINT_STATE_TOPIC]) >= 20)
     assert graph.sim.loop_scheduling == "SCHED_OTHER (SCHED_FIFO 10 refused: refused for the test)"
@@ -299,8 +362,14 @@ def test_loop_timing_counts_the_periods_over_the_jitter_budget():
         deadline = k * period_ns
         timing.add(deadline, deadline + late.get(k, 1_000), 50_000)
     values = timing.summary_and_reset(period_ns)
-    errors = np.abs(np.diff([k * period_ns + late.get(k, 1_000) for k in range(1, 101)]) - period_ns)
+    errors = np.abs(
+        np.diff([k * period_ns + late.get(k, 1_000) for k in range(1, 101)]) - period_ns
+    )
     assert values["intervals"] == 99
-    assert values["period_error_over_budget"] == np.count_nonzero(errors > PERIOD_ERROR_BUDGET_NS) == 4
+    assert (
+        values["period_error_over_budget"]
+        == np.count_nonzero(errors > PERIOD_ERROR_BUDGET_NS)
+        == 4
+    )
     assert values["period_error_max_s"] == pytest.approx(0.299e-3)
     assert values["wake_latency_max_s"] == pytest.approx(0.3e-3)

@@ -3,6 +3,7 @@
 Oracles: rosbags' CDR serializer (independent of Fast CDR; writes zero padding, exact sizes),
 rclpy's and rosbags' (strict) deserializers, and a subscriber in another process.
 """
+
 from __future__ import annotations
 
 import array
@@ -38,7 +39,9 @@ def rosbags_bytes(msg) -> bytes:
     name = ros_type_name(msg)
     definition = TYPESTORE.get_msgdef(name)
     # decode leniently (rclpy's bytes may carry junk at the end), re-encode with rosbags
-    decoded, _ = definition.deserialize_cdr_le(serialize_message(msg)[4:], 0, definition.cls, TYPESTORE)
+    decoded, _ = definition.deserialize_cdr_le(
+        serialize_message(msg)[4:], 0, definition.cls, TYPESTORE
+    )
     return bytes(TYPESTORE.serialize_cdr(decoded, name))
 
 
@@ -48,19 +51,30 @@ def joint_state_position_only() -> JointState:
 
 
 def joint_state_full() -> JointState:
-    msg = JointState(name=list(JOINT_NAMES), position=np.arange(7.0).tolist(), velocity=[0.5] * 7,
-                     effort=[-1.0] * 7)
+    msg = JointState(
+        name=list(JOINT_NAMES),
+        position=np.arange(7.0).tolist(),
+        velocity=[0.5] * 7,
+        effort=[-1.0] * 7,
+    )
     msg.header.frame_id = "odd"  # a 4-byte string: the sequence length after it needs no padding
     return msg
 
 
 def diagnostics() -> DiagnosticArray:
-    return ros_io.diagnostic_array(123, "fri", "iiwa", "WARN", "stopped", {"a": 1, "reason": "jump"})
+    return ros_io.diagnostic_array(
+        123, "fri", "iiwa", "WARN", "stopped", {"a": 1, "reason": "jump"}
+    )
 
 
 def battery() -> BatteryState:  # float32 scalars and sequence, uint8, bool, strings
-    return BatteryState(voltage=24.5, cell_voltage=[3.5, 3.6, 3.7], present=True, location="x",
-                        power_supply_status=2)
+    return BatteryState(
+        voltage=24.5,
+        cell_voltage=[3.5, 3.6, 3.7],
+        present=True,
+        location="x",
+        power_supply_status=2,
+    )
 
 
 def imu() -> Imu:  # fixed float64[9] arrays
@@ -70,10 +84,18 @@ def imu() -> Imu:  # fixed float64[9] arrays
 
 
 MESSAGES = {
-    "JointState full": joint_state_full, "JointState position only": joint_state_position_only,
-    "PoseStamped": PoseStamped, "WrenchStamped": WrenchStamped, "DiagnosticArray": diagnostics,
-    "BatteryState": battery, "Imu": imu, "Empty": Empty, "String": lambda: String(data="abc"),
-    "PolygonStamped": lambda: PolygonStamped(polygon=Polygon(points=[Point32(x=1.0), Point32(y=2.0)])),
+    "JointState full": joint_state_full,
+    "JointState position only": joint_state_position_only,
+    "PoseStamped": PoseStamped,
+    "WrenchStamped": WrenchStamped,
+    "DiagnosticArray": diagnostics,
+    "BatteryState": battery,
+    "Imu": imu,
+    "Empty": Empty,
+    "String": lambda: String(data="abc"),
+    "PolygonStamped": lambda: PolygonStamped(
+        polygon=Polygon(points=[Point32(x=1.0), Point32(y=2.0)])
+    ),
 }
 
 
@@ -148,11 +170,16 @@ def test_views_write_into_the_bytes_and_later_writes_show():
     first = template.to_bytes()
     template.view("position")[1] = 7.0  # a fresh view of the same bytes
     assert list(template.to_message().position) == [1.5, 7.0]
-    assert list(rclpy.serialization.deserialize_message(first, JointState).position) == [1.5, -2.5]  # a copy
+    assert list(rclpy.serialization.deserialize_message(first, JointState).position) == [
+        1.5,
+        -2.5,
+    ]  # a copy
 
 
 def test_a_sequence_of_messages_of_one_type_is_one_view():
-    template = ros_io.CdrTemplate(PolygonStamped(polygon=Polygon(points=[Point32(x=1.0), Point32(y=2.0)])))
+    template = ros_io.CdrTemplate(
+        PolygonStamped(polygon=Polygon(points=[Point32(x=1.0), Point32(y=2.0)]))
+    )
     points = template.view("polygon.points")
     assert points.dtype == np.float32 and points.tolist() == [1.0, 0.0, 0.0, 0.0, 2.0, 0.0]
     points[5] = 3.0
@@ -172,7 +199,9 @@ def test_misuse_is_refused():
         template.view("pose.velocity")
     with pytest.raises(ValueError, match="contiguous"):
         template.view("header.stamp")  # int32 and uint32
-    channels = PointCloud(channels=[ChannelFloat32(name="a", values=[1.0]), ChannelFloat32(name="b", values=[2.0])])
+    channels = PointCloud(
+        channels=[ChannelFloat32(name="a", values=[1.0]), ChannelFloat32(name="b", values=[2.0])]
+    )
     with pytest.raises(ValueError, match="contiguous"):
         ros_io.CdrTemplate(channels).view("channels")  # float32 runs with the names between them
     with pytest.raises(ValueError, match="no header.stamp"):
@@ -205,8 +234,12 @@ node.destroy_node(); ctx.try_shutdown()
 
 def test_a_subscriber_in_another_process_receives_the_raw_messages():
     topic, count = f"/cdr_template_test_{os.getpid()}", 20
-    child = subprocess.Popen([sys.executable, "-c", SUBSCRIBER, topic, str(count)], stdout=subprocess.PIPE,
-                             text=True, env=dict(os.environ))
+    child = subprocess.Popen(
+        [sys.executable, "-c", SUBSCRIBER, topic, str(count)],
+        stdout=subprocess.PIPE,
+        text=True,
+        env=dict(os.environ),
+    )
     ctx = Context()
     rclpy.init(context=ctx)
     node = rclpy.create_node("cdr_publisher", context=ctx)
@@ -220,13 +253,21 @@ def test_a_subscriber_in_another_process_receives_the_raw_messages():
         template = ros_io.joint_state_template(JOINT_NAMES)
         sent = []
         for k in range(count):
-            values = {name: np.arange(7.0) * (k + 1) + i for i, name in enumerate(("position", "velocity", "effort"))}
+            values = {
+                name: np.arange(7.0) * (k + 1) + i
+                for i, name in enumerate(("position", "velocity", "effort"))
+            }
             for name, v in values.items():
                 template.view(name)[:] = v
             template.set_stamp(1_000_000_000 + k)
             pub.publish(template.to_bytes())
-            sent.append({"stamp": 1_000_000_000 + k, "name": list(JOINT_NAMES),
-                         **{name: v.tolist() for name, v in values.items()}})
+            sent.append(
+                {
+                    "stamp": 1_000_000_000 + k,
+                    "name": list(JOINT_NAMES),
+                    **{name: v.tolist() for name, v in values.items()},
+                }
+            )
             time.sleep(0.002)
         out, _ = child.communicate(timeout=30)
     finally:
@@ -239,13 +280,17 @@ def test_a_subscriber_in_another_process_receives_the_raw_messages():
 
 # ------------------------------------------------------------------------------------------ JointStateCdrReader
 def serialized_joint_state(names, positions, frame_id="", velocity=()) -> bytes:
-    msg = JointState(name=list(names), position=list(map(float, positions)), velocity=list(map(float, velocity)))
+    msg = JointState(
+        name=list(names), position=list(map(float, positions)), velocity=list(map(float, velocity))
+    )
     msg.header.frame_id = frame_id
     msg.header.stamp = ros_io.ns_to_stamp(1_234_567_891)
     return serialize_message(msg)
 
 
-@pytest.mark.parametrize("frame_id", ["", "a", "ab", "abc", "abcd", "abcde"])  # every alignment of what follows
+@pytest.mark.parametrize(
+    "frame_id", ["", "a", "ab", "abc", "abcd", "abcde"]
+)  # every alignment of what follows
 @pytest.mark.parametrize("names", [JOINT_NAMES, ("j",), ("", "b", "cc"), ("gelenk_ä", "x")])
 def test_reader_reads_the_positions_in_place(frame_id, names, monkeypatch):
     positions = np.linspace(-1.0, 1.0, len(names))
@@ -258,17 +303,32 @@ def test_reader_reads_the_positions_in_place(frame_id, names, monkeypatch):
     assert result.dtype == np.float64 and result.flags.writeable
 
 
-@pytest.mark.parametrize("message_names, message_positions, expected", [
-    ([JOINT_NAMES[i] for i in (6, 0, 1, 2, 3, 4, 5)], [6.0, 0, 1, 2, 3, 4, 5], np.arange(7.0)),  # other order
-    ([*JOINT_NAMES, "gripper"], [*range(7), 9.0], np.arange(7.0)),  # an extra joint
-    (["iiwa_joint_1x", *JOINT_NAMES[1:]], None, "lacks"),  # a name that starts like the expected one
-    (JOINT_NAMES, range(6), "names but 6 positions"),  # one position missing
-    (JOINT_NAMES, range(8), "names but 8 positions"),
-    (JOINT_NAMES[:6], range(6), "lacks"),
-])
-def test_reader_falls_back_to_joint_positions_with_its_errors(message_names, message_positions, expected):
-    raw = serialized_joint_state(message_names, range(len(message_names)) if message_positions is None
-                                 else message_positions)
+@pytest.mark.parametrize(
+    "message_names, message_positions, expected",
+    [
+        (
+            [JOINT_NAMES[i] for i in (6, 0, 1, 2, 3, 4, 5)],
+            [6.0, 0, 1, 2, 3, 4, 5],
+            np.arange(7.0),
+        ),  # other order
+        ([*JOINT_NAMES, "gripper"], [*range(7), 9.0], np.arange(7.0)),  # an extra joint
+        (
+            ["iiwa_joint_1x", *JOINT_NAMES[1:]],
+            None,
+            "lacks",
+        ),  # a name that starts like the expected one
+        (JOINT_NAMES, range(6), "names but 6 positions"),  # one position missing
+        (JOINT_NAMES, range(8), "names but 8 positions"),
+        (JOINT_NAMES[:6], range(6), "lacks"),
+    ],
+)
+def test_reader_falls_back_to_joint_positions_with_its_errors(
+    message_names, message_positions, expected
+):
+    raw = serialized_joint_state(
+        message_names,
+        range(len(message_names)) if message_positions is None else message_positions,
+    )
     reader = ros_io.JointStateCdrReader(JOINT_NAMES)
     if isinstance(expected, str):
         with pytest.raises(ValueError, match=expected):
@@ -283,15 +343,21 @@ def test_reader_ignores_whatever_is_in_the_padding(monkeypatch):
     msg.header.frame_id = "ab"
     size, _, padding = ros_io.cdr_layout(msg)
     raw = bytearray(serialize_message(msg)[:size])
-    assert len(padding) >= len(JOINT_NAMES)  # "iiwa_joint_k" + NUL is 13 bytes: padding after every name
+    assert len(padding) >= len(
+        JOINT_NAMES
+    )  # "iiwa_joint_k" + NUL is 13 bytes: padding after every name
     for start, stop in padding:
         raw[start:stop] = b"\xaa" * (stop - start)
     monkeypatch.setattr(ros_io, "deserialize_message", lambda *a: pytest.fail("deserialized"))
-    np.testing.assert_array_equal(ros_io.JointStateCdrReader(JOINT_NAMES).positions(bytes(raw)), np.arange(7.0))
+    np.testing.assert_array_equal(
+        ros_io.JointStateCdrReader(JOINT_NAMES).positions(bytes(raw)), np.arange(7.0)
+    )
 
 
 # ------------------------------------------------------------------------------------------ PoseStamped read in place
-@pytest.mark.parametrize("frame_id", ["", "a", "ab", "abc", "abcd", "iiwa_link_0", "world_frame_12", "bâse_ø"])
+@pytest.mark.parametrize(
+    "frame_id", ["", "a", "ab", "abc", "abcd", "iiwa_link_0", "world_frame_12", "bâse_ø"]
+)
 def test_pose_stamped_read_in_place_equals_the_deserialized_message(frame_id):
     rng = np.random.default_rng(len(frame_id))
     msg = PoseStamped()
@@ -302,7 +368,9 @@ def test_pose_stamped_read_in_place_equals_the_deserialized_message(frame_id):
     p.x, p.y, p.z, o.x, o.y, o.z, o.w = (float(v) for v in values)
     stamp_ns, read_frame, position, quaternion = ros_io.pose_stamped_of_cdr(serialize_message(msg))
     assert stamp_ns == 1_765_000_000_123_456_789 and read_frame == frame_id
-    np.testing.assert_array_equal([*position, *quaternion], values)  # NaN stays NaN: validation is the caller's
+    np.testing.assert_array_equal(
+        [*position, *quaternion], values
+    )  # NaN stays NaN: validation is the caller's
 
 
 def test_pose_stamped_in_big_endian_cdr_is_deserialized():
@@ -311,15 +379,22 @@ def test_pose_stamped_in_big_endian_cdr_is_deserialized():
     msg.header.stamp.sec = 7
     msg.pose.position.x, msg.pose.orientation.w = 0.25, 1.0
     name = ros_type_name(msg)
-    decoded, _ = TYPESTORE.get_msgdef(name).deserialize_cdr_le(serialize_message(msg)[4:], 0,
-                                                               TYPESTORE.get_msgdef(name).cls, TYPESTORE)
+    decoded, _ = TYPESTORE.get_msgdef(name).deserialize_cdr_le(
+        serialize_message(msg)[4:], 0, TYPESTORE.get_msgdef(name).cls, TYPESTORE
+    )
     big_endian = bytes(TYPESTORE.serialize_cdr(decoded, name, little_endian=False))
     assert big_endian[:4] != ros_io.CDR_HEADER
-    assert ros_io.pose_stamped_of_cdr(big_endian) == (7_000_000_000, "iiwa_link_0", (0.25, 0.0, 0.0),
-                                                      (0.0, 0.0, 0.0, 1.0))
+    assert ros_io.pose_stamped_of_cdr(big_endian) == (
+        7_000_000_000,
+        "iiwa_link_0",
+        (0.25, 0.0, 0.0),
+        (0.0, 0.0, 0.0, 1.0),
+    )
 
 
-@pytest.mark.parametrize("raw", [b"", b"\x00\x01\x00\x00", b"\x00\x01\x00\x00" + bytes(20), b"garbage" * 3])
+@pytest.mark.parametrize(
+    "raw", [b"", b"\x00\x01\x00\x00", b"\x00\x01\x00\x00" + bytes(20), b"garbage" * 3]
+)
 def test_bytes_that_are_no_pose_stamped_are_refused(raw):
     with pytest.raises(ValueError):
         ros_io.pose_stamped_of_cdr(raw)

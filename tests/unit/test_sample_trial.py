@@ -1,5 +1,6 @@
 """The sample trial in bags/ (made by stiffness_experiment) is analysed offline on a fresh clone, and
 the analysis finds the simulated arm it carries as ground truth."""
+
 import json
 import subprocess
 import sys
@@ -9,7 +10,7 @@ import numpy as np
 
 from stiffness_node import bag_io
 
-SAMPLE = Path(__file__).resolve().parents[1] / "bags" / "sample_trial"
+SAMPLE = Path(__file__).resolve().parents[2] / "bags" / "sample_trial"
 
 
 def test_sample_trial_is_a_complete_recording_with_its_ground_truth():
@@ -21,8 +22,19 @@ def test_sample_trial_is_a_complete_recording_with_its_ground_truth():
 
 
 def test_stiffness_cli_on_the_sample_trial_recovers_the_arm(tmp_path):
-    completed = subprocess.run([str(Path(sys.executable).parent / "stiffness"), str(SAMPLE), "--out", str(tmp_path),
-                                "--no-plots", "--quiet"], capture_output=True, text=True, timeout=120)
+    completed = subprocess.run(
+        [
+            str(Path(sys.executable).parent / "stiffness"),
+            str(SAMPLE),
+            "--out",
+            str(tmp_path),
+            "--no-plots",
+            "--quiet",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert completed.returncode == 0, completed.stderr
     assert str(tmp_path / "report.json") in completed.stdout
     report = json.loads((tmp_path / "report.json").read_text())

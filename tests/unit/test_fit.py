@@ -1,10 +1,11 @@
 """stiffness_node.fit: I-B-K recovery on a cross-coupled limb (tests/stiffness_synthetic.py),
 symmetric constraint, refinement, honest error bars, VAF and the stiffness ellipse."""
+
 import numpy as np
 import pytest
+from stiffness_synthetic import B_TRUE, I_TRUE, K_TRUE, synthetic_trial
 
 from stiffness_node import fit, spectral
-from stiffness_synthetic import B_TRUE, I_TRUE, K_TRUE, synthetic_trial
 
 FS = 500.0
 TRUTH = {"stiffness": K_TRUE, "viscosity": B_TRUE, "inertia": I_TRUE}
@@ -16,7 +17,9 @@ def estimate_of(seed=0, duration_s=45.0, **kwargs):
 
 
 def errors(result):
-    return {name: fit.relative_frobenius_error(m, TRUTH[name]) for name, m in result.matrices().items()}
+    return {
+        name: fit.relative_frobenius_error(m, TRUTH[name]) for name, m in result.matrices().items()
+    }
 
 
 @pytest.mark.parametrize("symmetric", [False, True])
@@ -48,7 +51,10 @@ def test_error_bars_are_calibrated_over_seeds():
     for seed in range(8):
         estimate, _, _ = estimate_of(seed=10 + seed, duration_s=30, force_noise_n=0.5)
         result = fit.fit_impedance(estimate, jackknife_groups=15)
-        z.append((result.theta - result.theta_for(K_TRUE, B_TRUE, I_TRUE)) / np.sqrt(np.diag(result.covariance)))
+        z.append(
+            (result.theta - result.theta_for(K_TRUE, B_TRUE, I_TRUE))
+            / np.sqrt(np.diag(result.covariance))
+        )
     spread = np.sqrt(np.mean(np.square(z)))
     assert 0.6 < spread < 1.4
 
@@ -71,8 +77,14 @@ def test_refinement_lowers_its_cost_and_keeps_accuracy():
     assert errors(refined)["stiffness"] < 1.5 * errors(linear)["stiffness"] + 0.01
     with pytest.raises(ValueError, match="h1"):
         x, force, x_true = synthetic_trial(0, duration_s=30)
-        iv = spectral.estimate_impedance(x, force, FS, spectral.WelchSettings(1000, 500), reference_m=x_true,
-                                         estimator="reference")
+        iv = spectral.estimate_impedance(
+            x,
+            force,
+            FS,
+            spectral.WelchSettings(1000, 500),
+            reference_m=x_true,
+            estimator="reference",
+        )
         fit.fit_impedance(iv, refine=True)
 
 
@@ -93,12 +105,16 @@ def test_predicted_force_matches_the_time_domain_model():
     estimate, x, force = estimate_of(duration_s=30)
     result = fit.fit_impedance(estimate)
     predicted = fit.predict_force(result, x, FS, lowpass_hz=40.0)
-    np.testing.assert_allclose(predicted[500:-500], (force - force.mean(axis=0))[500:-500], atol=0.02 * force.std())
+    np.testing.assert_allclose(
+        predicted[500:-500], (force - force.mean(axis=0))[500:-500], atol=0.02 * force.std()
+    )
 
 
 def test_stiffness_ellipse_of_a_known_matrix():
     angle = np.radians(30)
-    rot = np.array([[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0], [0, 0, 1]])
+    rot = np.array(
+        [[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0], [0, 0, 1]]
+    )
     k = rot @ np.diag([400.0, 100.0, 250.0]) @ rot.T + np.array([[0, 5, 0], [-5, 0, 0], [0, 0, 0]])
     ellipse = fit.stiffness_ellipse(k)
     np.testing.assert_allclose(ellipse.principal_n_per_m, [400, 250, 100])

@@ -1,4 +1,5 @@
 """Kinematics core: hand-computed poses, Jacobians against finite differences, the elbow, the model."""
+
 import math
 
 import numpy as np
@@ -73,7 +74,9 @@ def numerical_geometric_jacobian(q, h=1e-6):
 
 def test_geometric_jacobian_matches_finite_differences():
     for q in random_configurations(30):
-        np.testing.assert_allclose(K.geometric_jacobian(q), numerical_geometric_jacobian(q), atol=1e-8)
+        np.testing.assert_allclose(
+            K.geometric_jacobian(q), numerical_geometric_jacobian(q), atol=1e-8
+        )
 
 
 def test_elbow_is_the_origin_of_frame_3_and_depends_on_q1_q2_only():
@@ -86,16 +89,23 @@ def test_elbow_is_the_origin_of_frame_3_and_depends_on_q1_q2_only():
         np.testing.assert_allclose(K.elbow_position(q_other), elbow, atol=1e-14)
         # DH convention: [-l2 s2 c1, -l2 s2 s1, l1 + l2 c2] (eq. 3.21 holds for KUKA's angles)
         l1, l2 = D1, D3
-        expected = [-l2 * math.sin(q[1]) * math.cos(q[0]), -l2 * math.sin(q[1]) * math.sin(q[0]),
-                    l1 + l2 * math.cos(q[1])]
+        expected = [
+            -l2 * math.sin(q[1]) * math.cos(q[0]),
+            -l2 * math.sin(q[1]) * math.sin(q[0]),
+            l1 + l2 * math.cos(q[1]),
+        ]
         np.testing.assert_allclose(elbow, expected, atol=1e-15)
 
 
 def test_elbow_jacobian_matches_finite_differences():
     h = 1e-6
     for q in random_configurations(30):
-        numeric = np.column_stack([(K.elbow_position(q + h * e) - K.elbow_position(q - h * e)) / (2 * h)
-                                   for e in np.eye(7)])
+        numeric = np.column_stack(
+            [
+                (K.elbow_position(q + h * e) - K.elbow_position(q - h * e)) / (2 * h)
+                for e in np.eye(7)
+            ]
+        )
         J = K.elbow_jacobian(q)
         np.testing.assert_allclose(J, numeric, atol=1e-9)
         assert np.all(J[:, 2:] == 0.0)
@@ -105,7 +115,11 @@ def test_pose_error_of_known_offsets():
     T = K.forward_kinematics(np.deg2rad([10, 20, 30, 40, 50, 60, 70]))
     offset = np.eye(4)
     angle = 0.123
-    offset[:3, :3] = [[1, 0, 0], [0, math.cos(angle), -math.sin(angle)], [0, math.sin(angle), math.cos(angle)]]
+    offset[:3, :3] = [
+        [1, 0, 0],
+        [0, math.cos(angle), -math.sin(angle)],
+        [0, math.sin(angle), math.cos(angle)],
+    ]
     offset[:3, 3] = [0.003, -0.004, 0.0]
     position_error, rotation_error = K.pose_error(T @ offset, T)
     assert position_error == pytest.approx(0.005, abs=1e-15)
@@ -132,8 +146,14 @@ def test_model_table_limits_and_validation():
     with pytest.raises(ValueError):
         model.q_max[0] = 0.0  # the model's arrays are read-only
     with pytest.raises(ValueError, match="zero-offset"):
-        K.RobotModel(a=[0, 0, 0.05, 0, 0, 0, 0], alpha=model.alpha, d=model.d, q_min=model.q_min,
-                     q_max=model.q_max, v_max=model.v_max)
+        K.RobotModel(
+            a=[0, 0, 0.05, 0, 0, 0, 0],
+            alpha=model.alpha,
+            d=model.d,
+            q_min=model.q_min,
+            q_max=model.q_max,
+            v_max=model.v_max,
+        )
 
 
 def test_clip_and_within_limits():

@@ -1,4 +1,5 @@
 """Smoke test of benchmarks/sim_bench.py --quick: it runs, and the node kept commanding at both rates."""
+
 from __future__ import annotations
 
 import re
@@ -6,15 +7,21 @@ import subprocess
 import sys
 from pathlib import Path
 
-BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "sim_bench.py"
+BENCH = Path(__file__).resolve().parents[2] / "benchmarks" / "sim_bench.py"
 
 
 def test_quick_benchmark_prints_both_tables():
-    result = subprocess.run([sys.executable, str(BENCH), "--quick"], capture_output=True, text=True, timeout=60)
+    result = subprocess.run(
+        [sys.executable, str(BENCH), "--quick"], capture_output=True, text=True, timeout=60
+    )
     assert result.returncode == 0, result.stderr
     out = result.stdout
-    core_rows = re.findall(r"^\| (stiff|compliant) servo.*\| ([0-9.]+) \| ([0-9.]+) \|$", out, re.M)
-    assert len(core_rows) == 4 and all(float(speed) > 1.0 for *_, speed in core_rows)  # faster than real time
+    core_rows = re.findall(
+        r"^\| (stiff|compliant) servo.*\| ([0-9.]+) \| ([0-9.]+) \|$", out, re.M
+    )
+    assert len(core_rows) == 4 and all(
+        float(speed) > 1.0 for *_, speed in core_rows
+    )  # faster than real time
     for rate in ("500 Hz", "1000 Hz"):
         row = next(line for line in out.splitlines() if line.startswith(f"| {rate} |"))
         cells = [cell.strip() for cell in row.strip("|").split("|")]

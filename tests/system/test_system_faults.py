@@ -19,6 +19,7 @@ streams directly from deep reliable queues (``ros_io.take_all``) in a collector 
 serves only the Trigger client. Node logs go to ``tmp_path/graph/logs``; assertion messages carry
 their tails. Measured numbers are printed (``pytest -s`` or ``-rP``).
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -41,12 +42,19 @@ from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
 from iiwa_common import ros_io
-from iiwa_ik_node.ik_core import IKConfig
 from iiwa_common.kinematics import IIWA14, JOINT_NAMES
+from iiwa_ik_node.ik_core import IKConfig
 from sim_bridge.sim_core import SimConfig
 from stiffness_node import analysis_cli, bag_io
-from stiffness_node.experiment import (FRI_STATE_TOPIC, IK_DIAGNOSTICS_TOPIC, PERTURBATION_DIAGNOSTICS_TOPIC,
-                                       READY_STATES, RECORDER_STATUS_TOPIC, TrialOptions, trial_node_specs)
+from stiffness_node.experiment import (
+    FRI_STATE_TOPIC,
+    IK_DIAGNOSTICS_TOPIC,
+    PERTURBATION_DIAGNOSTICS_TOPIC,
+    READY_STATES,
+    RECORDER_STATUS_TOPIC,
+    TrialOptions,
+    trial_node_specs,
+)
 from stiffness_node.graph import ProcessGraph, graph_environment
 from stiffness_node.perturbation import DEFAULT_CUTOFF_HZ
 from stiffness_node.recorder import RecorderConfig
@@ -66,16 +74,21 @@ COMMAND_TIMEOUT_S = SIM.command_timeout_periods * PERIOD_S
 V_MAX = IIWA14.v_max
 #: Round-off and stamp jitter allowance of the per-sample velocity checks (relative).
 VELOCITY_SLACK = 1e-6
-INJECTED_FRAME = "fault_injection"  # frame_id of the commands the test injects (told apart from the IK's)
+INJECTED_FRAME = (
+    "fault_injection"  # frame_id of the commands the test injects (told apart from the IK's)
+)
 #: Short trial timeline: the perturbation starts 0.5 s after the nominal pose, fades in over 0.5 s.
 PERTURBATION_OVERRIDES = {"start_delay_s": 0.5, "fade_s": 0.5}
-MID_TRIAL_S = 1.2  # perturbation elapsed time (incl. the pre-roll) after which a fault is "mid-trial"
+MID_TRIAL_S = (
+    1.2  # perturbation elapsed time (incl. the pre-roll) after which a fault is "mid-trial"
+)
 START_TIMEOUT_S = 30.0
 WAIT_TIMEOUT_S = 10.0
 
 
-def assert_no_spurious_stop(system: "System", expected_stops: int, when: str,
-                            fri: dict[str, str] | None = None) -> None:
+def assert_no_spurious_stop(
+    system: "System", expected_stops: int, when: str, fri: dict[str, str] | None = None
+) -> None:
     """No safety stop beyond those the test caused (``fri``: the FRI state taken while the graph ran;
     default: the newest). These tests found robot stops under load, on velocity_limit: an IK node
     held off the CPU sent a burst of steps that reached the robot within one period. The IK node now
@@ -83,7 +96,8 @@ def assert_no_spurious_stop(system: "System", expected_stops: int, when: str,
     fri = system.fri() if fri is None else fri
     assert int(fri.get("safety_stops", "0")) <= expected_stops, (
         f"a safety stop the test did not cause ({when}): {fri.get('last_stop_reason')}; "
-        f"FRI transitions:\n{system.fri_transitions()}")
+        f"FRI transitions:\n{system.fri_transitions()}"
+    )
 
 
 def domain_for(offset: int) -> int:
@@ -118,28 +132,46 @@ class Observer:
     """
 
     JOINT_TOPICS = (JOINT_STATES, COMMANDS)
-    STATUS_TOPICS = (FRI_STATE_TOPIC, IK_DIAGNOSTICS_TOPIC, RECORDER_STATUS_TOPIC, PERTURBATION_DIAGNOSTICS_TOPIC)
+    STATUS_TOPICS = (
+        FRI_STATE_TOPIC,
+        IK_DIAGNOSTICS_TOPIC,
+        RECORDER_STATUS_TOPIC,
+        PERTURBATION_DIAGNOSTICS_TOPIC,
+    )
 
     def __init__(self, domain_id: int) -> None:
         self.context = Context()
-        rclpy.init(context=self.context, domain_id=domain_id, args=["--ros-args", "--disable-external-lib-logs"])
+        rclpy.init(
+            context=self.context,
+            domain_id=domain_id,
+            args=["--ros-args", "--disable-external-lib-logs"],
+        )
         self.node = rclpy.create_node("fault_test_observer", context=self.context)
         direct = ros_io.DirectTakeCallbackGroup()
         subscribe = lambda kind, topic: self.node.create_subscription(  # noqa: E731
-            kind, topic, lambda msg: None, ros_io.RECORDER_QOS, callback_group=direct)
+            kind, topic, lambda msg: None, ros_io.RECORDER_QOS, callback_group=direct
+        )
         self.subs = {topic: subscribe(JointState, topic) for topic in self.JOINT_TOPICS}
-        self.subs.update({topic: subscribe(DiagnosticArray, topic) for topic in self.STATUS_TOPICS})
+        self.subs.update(
+            {topic: subscribe(DiagnosticArray, topic) for topic in self.STATUS_TOPICS}
+        )
         self.subs[OFFSETS] = subscribe(Vector3Stamped, OFFSETS)
         self.joints: dict[str, list[tuple]] = {topic: [] for topic in self.JOINT_TOPICS}
-        self.status: dict[str, list[tuple[int, dict[str, str]]]] = {topic: [] for topic in self.STATUS_TOPICS}
+        self.status: dict[str, list[tuple[int, dict[str, str]]]] = {
+            topic: [] for topic in self.STATUS_TOPICS
+        }
         self.offset_stamps: list[int] = []
         self.lock = threading.Lock()
-        self.injector = self.node.create_publisher(JointState, COMMANDS, ros_io.RELIABLE_REALTIME_QOS)
+        self.injector = self.node.create_publisher(
+            JointState, COMMANDS, ros_io.RELIABLE_REALTIME_QOS
+        )
         self.start_client = self.node.create_client(Trigger, START_SERVICE)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
-        self._threads = [threading.Thread(target=self._spin, name="observer-executor", daemon=True),
-                         threading.Thread(target=self._collect, name="observer-collector", daemon=True)]
+        self._threads = [
+            threading.Thread(target=self._spin, name="observer-executor", daemon=True),
+            threading.Thread(target=self._collect, name="observer-collector", daemon=True),
+        ]
         for thread in self._threads:
             thread.start()
 
@@ -166,13 +198,25 @@ class Observer:
         with self.lock:
             for topic in self.JOINT_TOPICS:
                 self.joints[topic].extend(
-                    (ros_io.stamp_to_ns(msg.header.stamp), info["source_timestamp"], info["received_timestamp"],
-                     np.array(msg.position), msg.header.frame_id, info["publication_sequence_number"])
-                    for msg, info in batches[topic])
+                    (
+                        ros_io.stamp_to_ns(msg.header.stamp),
+                        info["source_timestamp"],
+                        info["received_timestamp"],
+                        np.array(msg.position),
+                        msg.header.frame_id,
+                        info["publication_sequence_number"],
+                    )
+                    for msg, info in batches[topic]
+                )
             for topic in self.STATUS_TOPICS:
-                self.status[topic].extend((ros_io.stamp_to_ns(msg.header.stamp) or now_ns, diagnostic_values(msg))
-                                          for msg, _ in batches[topic] if msg.status)
-            self.offset_stamps.extend(ros_io.stamp_to_ns(msg.header.stamp) for msg, _ in batches[OFFSETS])
+                self.status[topic].extend(
+                    (ros_io.stamp_to_ns(msg.header.stamp) or now_ns, diagnostic_values(msg))
+                    for msg, _ in batches[topic]
+                    if msg.status
+                )
+            self.offset_stamps.extend(
+                ros_io.stamp_to_ns(msg.header.stamp) for msg, _ in batches[OFFSETS]
+            )
 
     # ---------------------------------------------------------------- queries
     def latest(self, topic: str) -> dict[str, str]:
@@ -183,34 +227,53 @@ class Observer:
         with self.lock:
             return [(t, v) for t, v in self.status[topic] if t >= since_ns]
 
-    def joint_stream(self, topic: str, since_ns: int = 0, until_ns: int | None = None, *,
-                     by: str = "stamp", injected: bool = False) -> dict[str, np.ndarray]:
+    def joint_stream(
+        self,
+        topic: str,
+        since_ns: int = 0,
+        until_ns: int | None = None,
+        *,
+        by: str = "stamp",
+        injected: bool = False,
+    ) -> dict[str, np.ndarray]:
         """Arrays of a joint stream (``by`` 'stamp' or 'source' time selects the window); the injected
         commands only with ``injected=True``."""
         column = {"stamp": 0, "source": 1}[by]
         with self.lock:
-            rows = [r for r in self.joints[topic]
-                    if r[column] >= since_ns and (until_ns is None or r[column] < until_ns)
-                    and (r[4] == INJECTED_FRAME) == injected]
-        return {"stamp": np.array([r[0] for r in rows], dtype=np.int64),
-                "source": np.array([r[1] for r in rows], dtype=np.int64),
-                "received": np.array([r[2] for r in rows], dtype=np.int64),
-                "sequence": np.array([r[5] or 0 for r in rows], dtype=np.int64),
-                "q": np.array([r[3] for r in rows]).reshape(-1, 7)}
+            rows = [
+                r
+                for r in self.joints[topic]
+                if r[column] >= since_ns
+                and (until_ns is None or r[column] < until_ns)
+                and (r[4] == INJECTED_FRAME) == injected
+            ]
+        return {
+            "stamp": np.array([r[0] for r in rows], dtype=np.int64),
+            "source": np.array([r[1] for r in rows], dtype=np.int64),
+            "received": np.array([r[2] for r in rows], dtype=np.int64),
+            "sequence": np.array([r[5] or 0 for r in rows], dtype=np.int64),
+            "q": np.array([r[3] for r in rows]).reshape(-1, 7),
+        }
 
     def measured_now(self) -> np.ndarray:
         with self.lock:
             return self.joints[JOINT_STATES][-1][3].copy()
 
     def inject(self, q_kuka: np.ndarray) -> None:
-        self.injector.publish(ros_io.joint_state(JOINT_NAMES, q_kuka, time.time_ns(), INJECTED_FRAME))
+        self.injector.publish(
+            ros_io.joint_state(JOINT_NAMES, q_kuka, time.time_ns(), INJECTED_FRAME)
+        )
 
     def start_commanding(self, timeout_s: float = WAIT_TIMEOUT_S) -> Trigger.Response:
-        assert self.start_client.wait_for_service(timeout_sec=timeout_s), f"{START_SERVICE} not available"
+        assert self.start_client.wait_for_service(timeout_sec=timeout_s), (
+            f"{START_SERVICE} not available"
+        )
         future = self.start_client.call_async(Trigger.Request())
         deadline = time.monotonic() + timeout_s
         while not future.done():
-            assert time.monotonic() < deadline, f"{START_SERVICE}: no response within {timeout_s} s"
+            assert time.monotonic() < deadline, (
+                f"{START_SERVICE}: no response within {timeout_s} s"
+            )
             time.sleep(0.005)
         return future.result()
 
@@ -226,15 +289,28 @@ class Observer:
 class System:
     """The trial graph (node processes) and the observer; waits that fail with the nodes' log tails."""
 
-    def __init__(self, tmp_path: Path, domain_id: int, duration_s: float,
-                 node_overrides: dict[str, dict[str, Any]] | None = None) -> None:
+    def __init__(
+        self,
+        tmp_path: Path,
+        domain_id: int,
+        duration_s: float,
+        node_overrides: dict[str, dict[str, Any]] | None = None,
+    ) -> None:
         overrides = {"perturbation": dict(PERTURBATION_OVERRIDES)}
         for name, values in (node_overrides or {}).items():
             overrides.setdefault(name, {}).update(values)
-        self.options = TrialOptions(trial_dir=tmp_path / "trial", duration_s=duration_s, rate_hz=RATE_HZ,
-                                    domain_id=domain_id, node_overrides=overrides)
-        self.graph = ProcessGraph(trial_node_specs(self.options), tmp_path / "graph",
-                                  graph_environment(domain_id=domain_id))
+        self.options = TrialOptions(
+            trial_dir=tmp_path / "trial",
+            duration_s=duration_s,
+            rate_hz=RATE_HZ,
+            domain_id=domain_id,
+            node_overrides=overrides,
+        )
+        self.graph = ProcessGraph(
+            trial_node_specs(self.options),
+            tmp_path / "graph",
+            graph_environment(domain_id=domain_id),
+        )
         self.observer = Observer(domain_id)
         self.expected_exits: set[str] = set()
 
@@ -243,18 +319,24 @@ class System:
         return Path(self.options.trial_dir)
 
     def logs(self, lines: int = 15) -> str:
-        return "\n".join(f"--- {name} (pid {p.pid}, exit {p.returncode()}):\n{p.log_tail(lines)}"
-                         for name, p in self.graph.processes.items())
+        return "\n".join(
+            f"--- {name} (pid {p.pid}, exit {p.returncode()}):\n{p.log_tail(lines)}"
+            for name, p in self.graph.processes.items()
+        )
 
     def check_alive(self) -> None:
         died = {n: c for n, c in self.graph.exited().items() if n not in self.expected_exits}
         assert not died, f"nodes exited unexpectedly: {died}\n{self.logs()}"
 
-    def wait_for(self, condition: Callable[[], bool], what: str, timeout_s: float = WAIT_TIMEOUT_S) -> None:
+    def wait_for(
+        self, condition: Callable[[], bool], what: str, timeout_s: float = WAIT_TIMEOUT_S
+    ) -> None:
         deadline = time.monotonic() + timeout_s
         while not condition():
             self.check_alive()
-            assert time.monotonic() < deadline, f"timed out after {timeout_s:g} s waiting until {what}\n{self.logs()}"
+            assert time.monotonic() < deadline, (
+                f"timed out after {timeout_s:g} s waiting until {what}\n{self.logs()}"
+            )
             time.sleep(0.005)
 
     def fri(self) -> dict[str, str]:
@@ -267,25 +349,46 @@ class System:
         started = time.monotonic()
         for name in ("recorder", "sim_bridge", "iiwa_ik"):
             self.graph.start(name)
-        self.wait_for(lambda: int(obs.latest(RECORDER_STATUS_TOPIC).get("/iiwa/ee_pose", "0")) > 0,
-                      "the recorder records the robot", START_TIMEOUT_S)
-        self.wait_for(lambda: self.fri().get("session_state") in READY_STATES, "the robot is ready for commands",
-                      START_TIMEOUT_S)
-        self.wait_for(lambda: bool(obs.latest(IK_DIAGNOSTICS_TOPIC)), "the IK node reports", START_TIMEOUT_S)
+        self.wait_for(
+            lambda: int(obs.latest(RECORDER_STATUS_TOPIC).get("/iiwa/ee_pose", "0")) > 0,
+            "the recorder records the robot",
+            START_TIMEOUT_S,
+        )
+        self.wait_for(
+            lambda: self.fri().get("session_state") in READY_STATES,
+            "the robot is ready for commands",
+            START_TIMEOUT_S,
+        )
+        self.wait_for(
+            lambda: bool(obs.latest(IK_DIAGNOSTICS_TOPIC)), "the IK node reports", START_TIMEOUT_S
+        )
         # the observer's deep queues must be matched before anything is counted
-        self.wait_for(lambda: all(obs.subs[t].get_publisher_count() >= 1 for t in (JOINT_STATES, COMMANDS))
-                      and obs.injector.get_subscription_count() >= 2, "the observer is matched")
+        self.wait_for(
+            lambda: (
+                all(obs.subs[t].get_publisher_count() >= 1 for t in (JOINT_STATES, COMMANDS))
+                and obs.injector.get_subscription_count() >= 2
+            ),
+            "the observer is matched",
+        )
         self.graph.start("perturbation")
-        self.wait_for(lambda: self.fri().get("session_state") == "COMMANDING_ACTIVE", "the robot is commanded",
-                      START_TIMEOUT_S)
-        self.wait_for(lambda: obs.latest(PERTURBATION_DIAGNOSTICS_TOPIC).get("phase") == "perturbing"
-                      and float(obs.latest(PERTURBATION_DIAGNOSTICS_TOPIC)["elapsed_s"]) >= MID_TRIAL_S,
-                      "the perturbation is mid-trial")
+        self.wait_for(
+            lambda: self.fri().get("session_state") == "COMMANDING_ACTIVE",
+            "the robot is commanded",
+            START_TIMEOUT_S,
+        )
+        self.wait_for(
+            lambda: (
+                obs.latest(PERTURBATION_DIAGNOSTICS_TOPIC).get("phase") == "perturbing"
+                and float(obs.latest(PERTURBATION_DIAGNOSTICS_TOPIC)["elapsed_s"]) >= MID_TRIAL_S
+            ),
+            "the perturbation is mid-trial",
+        )
         self.bring_up_s = time.monotonic() - started
         assert_no_spurious_stop(self, 0, "before the fault")
         fri = self.fri()
         assert fri["safety_stops"] == "0" and fri["session_state"] == "COMMANDING_ACTIVE", (
-            f"the trial stopped before any fault: {fri}\n{self.fri_transitions()}\n{self.logs()}")
+            f"the trial stopped before any fault: {fri}\n{self.fri_transitions()}\n{self.logs()}"
+        )
 
     def fri_transitions(self) -> str:
         """The FRI session's changes of state / stop reason so far, one per line (stamps relative)."""
@@ -306,8 +409,12 @@ class System:
 
 
 @contextlib.contextmanager
-def running_trial(tmp_path: Path, offset: int, duration_s: float = 30.0,
-                  node_overrides: dict[str, dict[str, Any]] | None = None) -> Iterator[System]:
+def running_trial(
+    tmp_path: Path,
+    offset: int,
+    duration_s: float = 30.0,
+    node_overrides: dict[str, dict[str, Any]] | None = None,
+) -> Iterator[System]:
     """A mid-trial graph on domain ``domain_for(offset)``; every node stopped afterwards, even on failure."""
     system = System(tmp_path, domain_for(offset), duration_s, node_overrides)
     try:
@@ -318,8 +425,9 @@ def running_trial(tmp_path: Path, offset: int, duration_s: float = 30.0,
 
 
 # ------------------------------------------------------------------------------------------ checks
-def velocity_violations(stream: dict[str, np.ndarray], time_key: str = "stamp",
-                        min_dt_s: float = 0.0) -> tuple[float, int]:
+def velocity_violations(
+    stream: dict[str, np.ndarray], time_key: str = "stamp", min_dt_s: float = 0.0
+) -> tuple[float, int]:
     """Largest |dq| / (v_max dt) over consecutive samples, and the index of the worst sample
     (``dt`` of the ``time_key`` times, at least ``min_dt_s``)."""
     q, t = stream["q"], stream[time_key]
@@ -334,21 +442,28 @@ def velocity_violations(stream: dict[str, np.ndarray], time_key: str = "stamp",
 
 def measured_at(states: dict[str, np.ndarray], t_ns: np.ndarray) -> np.ndarray:
     """The newest measured joints stamped at or before each time (the robot's state when a command went out)."""
-    index = np.clip(np.searchsorted(states["stamp"], t_ns, side="right") - 1, 0, len(states["stamp"]) - 1)
+    index = np.clip(
+        np.searchsorted(states["stamp"], t_ns, side="right") - 1, 0, len(states["stamp"]) - 1
+    )
     return states["q"][index]
 
 
 def assert_follows(system: System, since_ns: int, what: str) -> dict[str, float]:
     """After ``since_ns`` the robot is commanded and tracks the IK's commands again; returns numbers."""
     obs = system.observer
-    system.wait_for(lambda: len(obs.joint_stream(JOINT_STATES, since_ns)["stamp"]) >= int(0.6 * RATE_HZ),
-                    f"0.6 s of joint states after {what}")
+    system.wait_for(
+        lambda: len(obs.joint_stream(JOINT_STATES, since_ns)["stamp"]) >= int(0.6 * RATE_HZ),
+        f"0.6 s of joint states after {what}",
+    )
     states = obs.joint_stream(JOINT_STATES, since_ns)
     commands = obs.joint_stream(COMMANDS, since_ns, by="source")
     # the IK node answers most periods (one command per target it takes; it skips a target it took late)
-    assert len(commands["stamp"]) >= int(0.3 * RATE_HZ), (f"{len(commands['stamp'])} commands in 0.6 s after "
-                                                          f"{what}\n{system.logs()}")
-    settled = commands["source"] >= since_ns + int(0.1e9)  # servo transient of the first 0.1 s excluded
+    assert len(commands["stamp"]) >= int(0.3 * RATE_HZ), (
+        f"{len(commands['stamp'])} commands in 0.6 s after {what}\n{system.logs()}"
+    )
+    settled = commands["source"] >= since_ns + int(
+        0.1e9
+    )  # servo transient of the first 0.1 s excluded
     tracking = np.abs(commands["q"][settled] - measured_at(states, commands["source"][settled]))
     motion = float(np.ptp(states["q"], axis=0).max())
     return {"tracking_error_max_rad": float(tracking.max()), "motion_ptp_rad": motion}
@@ -361,56 +476,85 @@ def test_safety_stop_holds_and_restart_follows_without_a_jump(tmp_path):
         stops_before = int(system.fri()["safety_stops"])
         t_inject = time.time_ns()
         q_jump = obs.measured_now()
-        q_jump[6] += 0.3  # > max_command_deviation_rad 0.2, within the joint 7 limit: the guard's "jump"
+        q_jump[6] += (
+            0.3  # > max_command_deviation_rad 0.2, within the joint 7 limit: the guard's "jump"
+        )
 
-        def stopped() -> bool:  # the IK commands every period too: re-inject until one is the newest
+        def stopped() -> (
+            bool
+        ):  # the IK commands every period too: re-inject until one is the newest
             obs.inject(q_jump)
             return int(system.fri().get("safety_stops", "0")) > stops_before
 
         system.wait_for(stopped, "the injected jump command stops the robot", timeout_s=2.0)
         fri = system.fri()
-        assert (fri["session_state"], fri["commanding"], fri["last_stop_reason"], fri["safety_stops"]) == (
-            "MONITORING_READY", "false", "jump", str(stops_before + 1)), fri
+        assert (
+            fri["session_state"],
+            fri["commanding"],
+            fri["last_stop_reason"],
+            fri["safety_stops"],
+        ) == ("MONITORING_READY", "false", "jump", str(stops_before + 1)), fri
         assert fri["_level"] == "1", f"a safety stop is a WARN: {fri}"
         injected = len(obs.joint_stream(COMMANDS, t_inject, by="source", injected=True)["stamp"])
-        t_stop = next(t for t, v in obs.history(FRI_STATE_TOPIC) if int(v["safety_stops"]) > stops_before)
+        t_stop = next(
+            t for t, v in obs.history(FRI_STATE_TOPIC) if int(v["safety_stops"]) > stops_before
+        )
 
         # hold: 0.6 s of joint states after the stop
-        system.wait_for(lambda: obs.joint_stream(JOINT_STATES, t_stop)["stamp"].size >= int(0.6 * RATE_HZ),
-                        "0.6 s of joint states after the stop")
+        system.wait_for(
+            lambda: obs.joint_stream(JOINT_STATES, t_stop)["stamp"].size >= int(0.6 * RATE_HZ),
+            "0.6 s of joint states after the stop",
+        )
         held = obs.joint_stream(JOINT_STATES, t_stop + int(0.1e9))  # after the brake's transient
         hold_ptp = float(np.ptp(held["q"], axis=0).max())
         assert hold_ptp < 1e-4, f"the stopped robot moved {hold_ptp:.2e} rad"
         # the IK node, unaware, keeps commanding the perturbation near where the robot stands
         ik_during = obs.joint_stream(COMMANDS, t_stop + int(0.1e9), by="source")
         # most periods (the IK merges two targets when it takes them late): > 0.3 of 0.5 s at 500 Hz
-        assert ik_during["stamp"].size > 0.3 * 0.5 * RATE_HZ, f"{ik_during['stamp'].size} IK commands in 0.5 s"
+        assert ik_during["stamp"].size > 0.3 * 0.5 * RATE_HZ, (
+            f"{ik_during['stamp'].size} IK commands in 0.5 s"
+        )
         ik_offset = float(np.abs(ik_during["q"] - held["q"].mean(axis=0)).max())
-        assert ik_offset < START_TOLERANCE_RAD, (f"IK commands ran {ik_offset:.3f} rad from the held robot: "
-                                                 f"a restart would be refused or jump")
+        assert ik_offset < START_TOLERANCE_RAD, (
+            f"IK commands ran {ik_offset:.3f} rad from the held robot: "
+            f"a restart would be refused or jump"
+        )
 
         # restart
         t_call = time.time_ns()
         response = obs.start_commanding()
         assert response.success and "COMMANDING_WAIT" in response.message, response
-        system.wait_for(lambda: system.fri()["session_state"] == "COMMANDING_ACTIVE", "commanding restarts")
-        t_active = next(t for t, v in obs.history(FRI_STATE_TOPIC, t_call)
-                        if v["session_state"] == "COMMANDING_ACTIVE")
+        system.wait_for(
+            lambda: system.fri()["session_state"] == "COMMANDING_ACTIVE", "commanding restarts"
+        )
+        t_active = next(
+            t
+            for t, v in obs.history(FRI_STATE_TOPIC, t_call)
+            if v["session_state"] == "COMMANDING_ACTIVE"
+        )
         follow = assert_follows(system, t_active, "the restart")
         assert_no_spurious_stop(system, stops_before + 1, "after the restart")
         states = obs.joint_stream(JOINT_STATES, t_inject - int(0.5e9))
         worst, index = velocity_violations(states)
         first = obs.joint_stream(COMMANDS, t_call, by="source")
-        first_gap = float(np.abs(first["q"][0] - measured_at(states, first["source"][:1])[0]).max())
-        print(f"\nsafety stop (bring-up {system.bring_up_s:.1f} s): {injected} injected jump commands until the stop; "
-              f"hold ptp {hold_ptp:.2e} rad; IK "
-              f"commands within {ik_offset * 1e3:.2f} mrad of the held robot; first command after the restart "
-              f"{first_gap * 1e3:.2f} mrad from measured; stop->active {(t_active - t_stop) * 1e-9:.2f} s; joint "
-              f"steps <= {worst:.3f} x v_max*dt; after restart {follow}")
+        first_gap = float(
+            np.abs(first["q"][0] - measured_at(states, first["source"][:1])[0]).max()
+        )
+        print(
+            f"\nsafety stop (bring-up {system.bring_up_s:.1f} s): {injected} injected jump commands until the stop; "
+            f"hold ptp {hold_ptp:.2e} rad; IK "
+            f"commands within {ik_offset * 1e3:.2f} mrad of the held robot; first command after the restart "
+            f"{first_gap * 1e3:.2f} mrad from measured; stop->active {(t_active - t_stop) * 1e-9:.2f} s; joint "
+            f"steps <= {worst:.3f} x v_max*dt; after restart {follow}"
+        )
         assert first_gap < START_TOLERANCE_RAD
-        assert worst <= 1.0 + VELOCITY_SLACK, (f"joint step {worst:.2f} x v_max*dt at stamp "
-                                               f"{states['stamp'][index + 1]} (stop {t_stop}, active {t_active})")
-        assert follow["tracking_error_max_rad"] < 0.01 and follow["motion_ptp_rad"] > 10 * hold_ptp, follow
+        assert worst <= 1.0 + VELOCITY_SLACK, (
+            f"joint step {worst:.2f} x v_max*dt at stamp "
+            f"{states['stamp'][index + 1]} (stop {t_stop}, active {t_active})"
+        )
+        assert (
+            follow["tracking_error_max_rad"] < 0.01 and follow["motion_ptp_rad"] > 10 * hold_ptp
+        ), follow
         assert system.fri()["safety_stops"] == str(stops_before + 1), system.fri()
 
 
@@ -421,21 +565,32 @@ def test_ik_node_restart_reseeds_from_joint_states_without_a_jump(tmp_path):
         system.expected_exits.add("iiwa_ik")
         t_kill = time.time_ns()
         assert system.graph.processes["iiwa_ik"].kill() == -signal.SIGKILL
-        system.wait_for(lambda: system.fri()["last_stop_reason"] == "command_timeout",
-                        "the robot drops out on its command timeout", timeout_s=2.0)
+        system.wait_for(
+            lambda: system.fri()["last_stop_reason"] == "command_timeout",
+            "the robot drops out on its command timeout",
+            timeout_s=2.0,
+        )
         fri = system.fri()
-        assert (fri["session_state"], fri["commanding"], fri["safety_stops"]) == ("MONITORING_READY", "false", "1"), fri
+        assert (fri["session_state"], fri["commanding"], fri["safety_stops"]) == (
+            "MONITORING_READY",
+            "false",
+            "1",
+        ), fri
         t_stop = next(t for t, v in obs.history(FRI_STATE_TOPIC) if v["safety_stops"] == "1")
         last_old = int(obs.joint_stream(COMMANDS, by="source")["source"].max())
         timeout_s = (t_stop - last_old) * 1e-9
         assert COMMAND_TIMEOUT_S - 2 * PERIOD_S <= timeout_s <= COMMAND_TIMEOUT_S + 0.1, (
-            f"stopped {timeout_s:.3f} s after the last command, the timeout is {COMMAND_TIMEOUT_S} s")
+            f"stopped {timeout_s:.3f} s after the last command, the timeout is {COMMAND_TIMEOUT_S} s"
+        )
 
         system.expected_exits.discard("iiwa_ik")
         t_restart = time.time_ns()
         system.graph.start("iiwa_ik")
-        system.wait_for(lambda: obs.joint_stream(COMMANDS, t_restart, by="source")["stamp"].size >= 20,
-                        "the new IK process commands", START_TIMEOUT_S)
+        system.wait_for(
+            lambda: obs.joint_stream(COMMANDS, t_restart, by="source")["stamp"].size >= 20,
+            "the new IK process commands",
+            START_TIMEOUT_S,
+        )
         restart_s = (time.time_ns() - t_restart) * 1e-9
         states = obs.joint_stream(JOINT_STATES, t_kill - int(0.5e9))
         new = obs.joint_stream(COMMANDS, t_restart, by="source")
@@ -445,48 +600,74 @@ def test_ik_node_restart_reseeds_from_joint_states_without_a_jump(tmp_path):
         # reader is matched) is the measured position plus at most n rate-limited steps
         first_step = np.abs(new["q"][0] - measured_at(states, new["source"][:1])[0])
         n_first = int(new["sequence"][0])
-        ik_parameters = next(spec.parameters for spec in system.graph.specs if spec.node_name == "iiwa_ik")
-        max_step = IKConfig(**{k: v for k, v in ik_parameters.items() if k in IKConfig.__dataclass_fields__}
-                            ).max_step_rad  # the trial's rate limit (velocity_limit_scale, command_period_s)
+        ik_parameters = next(
+            spec.parameters for spec in system.graph.specs if spec.node_name == "iiwa_ik"
+        )
+        max_step = IKConfig(
+            **{k: v for k, v in ik_parameters.items() if k in IKConfig.__dataclass_fields__}
+        ).max_step_rad  # the trial's rate limit (velocity_limit_scale, command_period_s)
         assert 1 <= n_first and np.all(first_step <= n_first * max_step * (1 + VELOCITY_SLACK)), (
-            f"command {n_first} of the new process {first_step} rad from measured, one step is {max_step}")
+            f"command {n_first} of the new process {first_step} rad from measured, one step is {max_step}"
+        )
         held = obs.joint_stream(JOINT_STATES, t_stop + int(0.1e9))
         hold_ptp = float(np.ptp(held["q"], axis=0).max())
-        assert system.fri()["session_state"] == "MONITORING_READY", "commands must not restart the robot by themselves"
-        assert seed_gap <= START_TOLERANCE_RAD, (f"the new IK process's first commands are {seed_gap:.3f} rad from "
-                                                 f"the measured joints\n{system.logs()}")
+        assert system.fri()["session_state"] == "MONITORING_READY", (
+            "commands must not restart the robot by themselves"
+        )
+        assert seed_gap <= START_TOLERANCE_RAD, (
+            f"the new IK process's first commands are {seed_gap:.3f} rad from "
+            f"the measured joints\n{system.logs()}"
+        )
         assert hold_ptp < 1e-4, f"the robot moved {hold_ptp:.2e} rad while nobody commanded it"
 
         t_call = time.time_ns()
         response = obs.start_commanding()
         assert response.success and "COMMANDING_WAIT" in response.message, response
-        system.wait_for(lambda: system.fri()["session_state"] == "COMMANDING_ACTIVE", "commanding restarts")
-        t_active = next(t for t, v in obs.history(FRI_STATE_TOPIC, t_call)
-                        if v["session_state"] == "COMMANDING_ACTIVE")
+        system.wait_for(
+            lambda: system.fri()["session_state"] == "COMMANDING_ACTIVE", "commanding restarts"
+        )
+        t_active = next(
+            t
+            for t, v in obs.history(FRI_STATE_TOPIC, t_call)
+            if v["session_state"] == "COMMANDING_ACTIVE"
+        )
         follow = assert_follows(system, t_active, "the restart")
         assert_no_spurious_stop(system, 1, "after the restart")
         states = obs.joint_stream(JOINT_STATES, t_kill - int(0.5e9))
         worst, index = velocity_violations(states)
         first = obs.joint_stream(COMMANDS, t_call, by="source")
-        first_gap = float(np.abs(first["q"][0] - measured_at(states, first["source"][:1])[0]).max())
+        first_gap = float(
+            np.abs(first["q"][0] - measured_at(states, first["source"][:1])[0]).max()
+        )
         ik = obs.latest(IK_DIAGNOSTICS_TOPIC)
-        print(f"\nIK restart (bring-up {system.bring_up_s:.1f} s): command timeout after {timeout_s:.3f} s; "
-              f"new process "
-              f"commanding {restart_s:.1f} s after its start, its first command seen (no. {n_first}) "
-              f"{first_step.max() * 1e3:.2f} mrad from measured (one step {max_step.min() * 1e3:.2f}-{max_step.max() * 1e3:.2f} mrad), its first 20 within {seed_gap * 1e3:.2f} mrad of "
-              f"measured; hold ptp {hold_ptp:.2e} rad; first command after the restart {first_gap * 1e3:.2f} mrad "
-              f"from measured; joint steps <= {worst:.3f} x v_max*dt; after restart {follow}; IK: {ik.get('status')}")
-        assert worst <= 1.0 + VELOCITY_SLACK, (f"joint step {worst:.2f} x v_max*dt at stamp "
-                                               f"{states['stamp'][index + 1]} (stop {t_stop}, active {t_active})")
+        print(
+            f"\nIK restart (bring-up {system.bring_up_s:.1f} s): command timeout after {timeout_s:.3f} s; "
+            f"new process "
+            f"commanding {restart_s:.1f} s after its start, its first command seen (no. {n_first}) "
+            f"{first_step.max() * 1e3:.2f} mrad from measured (one step {max_step.min() * 1e3:.2f}-{max_step.max() * 1e3:.2f} mrad), its first 20 within {seed_gap * 1e3:.2f} mrad of "
+            f"measured; hold ptp {hold_ptp:.2e} rad; first command after the restart {first_gap * 1e3:.2f} mrad "
+            f"from measured; joint steps <= {worst:.3f} x v_max*dt; after restart {follow}; IK: {ik.get('status')}"
+        )
+        assert worst <= 1.0 + VELOCITY_SLACK, (
+            f"joint step {worst:.2f} x v_max*dt at stamp "
+            f"{states['stamp'][index + 1]} (stop {t_stop}, active {t_active})"
+        )
         assert first_gap < START_TOLERANCE_RAD
-        assert follow["tracking_error_max_rad"] < 0.01 and follow["motion_ptp_rad"] > 10 * hold_ptp, follow
+        assert (
+            follow["tracking_error_max_rad"] < 0.01 and follow["motion_ptp_rad"] > 10 * hold_ptp
+        ), follow
         assert system.fri()["safety_stops"] == "1", system.fri()
 
 
 # ------------------------------------------------------------------------------------------ 3. recorder killed
 KILL_RECORDER_AT_S = 12.0  # perturbation elapsed time (0.5 s pre-roll, 0.5 s fade-in) at the kill
-PAUSE_RECORDER_AT_S, PAUSE_RECORDER_S = 5.0, 0.5  # a recorder held off the CPU for 250 samples at 500 Hz
-ANALYSIS_NPERSEG = 500  # 1 s segments (1 Hz bins, 9 in the perturbation's 10 Hz band); ~12 s give 23 averages
+PAUSE_RECORDER_AT_S, PAUSE_RECORDER_S = (
+    5.0,
+    0.5,
+)  # a recorder held off the CPU for 250 samples at 500 Hz
+ANALYSIS_NPERSEG = (
+    500  # 1 s segments (1 Hz bins, 9 in the perturbation's 10 Hz band); ~12 s give 23 averages
+)
 
 
 def test_killed_recorder_leaves_an_analysable_bag(tmp_path):
@@ -494,51 +675,92 @@ def test_killed_recorder_leaves_an_analysable_bag(tmp_path):
     with running_trial(tmp_path, offset=2) as system:
         obs = system.observer
         # first the recorder is paused (SIGSTOP) for 250 robot samples: it must go on afterwards
-        system.wait_for(lambda: float(obs.latest(PERTURBATION_DIAGNOSTICS_TOPIC)["elapsed_s"]) >= PAUSE_RECORDER_AT_S,
-                        f"{PAUSE_RECORDER_AT_S} s into the perturbation", PAUSE_RECORDER_AT_S + WAIT_TIMEOUT_S)
+        system.wait_for(
+            lambda: (
+                float(obs.latest(PERTURBATION_DIAGNOSTICS_TOPIC)["elapsed_s"])
+                >= PAUSE_RECORDER_AT_S
+            ),
+            f"{PAUSE_RECORDER_AT_S} s into the perturbation",
+            PAUSE_RECORDER_AT_S + WAIT_TIMEOUT_S,
+        )
         recorder_process = system.graph.processes["recorder"].process
         recorder_process.send_signal(signal.SIGSTOP)
         time.sleep(PAUSE_RECORDER_S)
         recorder_process.send_signal(signal.SIGCONT)
-        system.wait_for(lambda: float(obs.latest(PERTURBATION_DIAGNOSTICS_TOPIC)["elapsed_s"]) >= KILL_RECORDER_AT_S,
-                        f"{KILL_RECORDER_AT_S} s into the perturbation", KILL_RECORDER_AT_S + WAIT_TIMEOUT_S)
+        system.wait_for(
+            lambda: (
+                float(obs.latest(PERTURBATION_DIAGNOSTICS_TOPIC)["elapsed_s"])
+                >= KILL_RECORDER_AT_S
+            ),
+            f"{KILL_RECORDER_AT_S} s into the perturbation",
+            KILL_RECORDER_AT_S + WAIT_TIMEOUT_S,
+        )
         system.expected_exits.add("recorder")
         t_kill = time.time_ns()
         assert system.graph.processes["recorder"].kill() == -signal.SIGKILL
         # the robot does not depend on the recorder: commanding goes on
-        system.wait_for(lambda: obs.joint_stream(JOINT_STATES, t_kill)["stamp"].size >= 100, "0.2 s after the kill")
+        system.wait_for(
+            lambda: obs.joint_stream(JOINT_STATES, t_kill)["stamp"].size >= 100,
+            "0.2 s after the kill",
+        )
         assert_no_spurious_stop(system, 0, "around the recorder's kill")
-        assert system.fri()["session_state"] == "COMMANDING_ACTIVE" and system.fri()["safety_stops"] == "0", (
-            system.fri())
+        assert (
+            system.fri()["session_state"] == "COMMANDING_ACTIVE"
+            and system.fri()["safety_stops"] == "0"
+        ), system.fri()
     bag = system.bag_dir
-    assert not (bag / "metadata.yaml").exists(), "a SIGKILLed recorder cannot have finalised the bag"
+    assert not (bag / "metadata.yaml").exists(), (
+        "a SIGKILLed recorder cannot have finalised the bag"
+    )
     trial = bag_io.read_trial(bag, recover=True)
     quality = trial.quality
     assert quality.recovered and quality.recovery is not None, quality
     last_ns = trial.t0_ns + int(round(trial.t_s[-1] * 1e9))
     lost_s = (t_kill - last_ns) * 1e-9
-    bound_s = recorder.chunk_period_s + recorder.take_period_s + 0.2  # + scheduling on 2 shared cores
-    args = analysis_cli.build_parser().parse_args([str(bag), "--out", str(tmp_path / "analysis"), "--no-plots",
-                                                   "--quiet", "--nperseg", str(ANALYSIS_NPERSEG),
-                                                   "--band", "1", f"{DEFAULT_CUTOFF_HZ:g}", "--symmetric"])
+    bound_s = (
+        recorder.chunk_period_s + recorder.take_period_s + 0.2
+    )  # + scheduling on 2 shared cores
+    args = analysis_cli.build_parser().parse_args(
+        [
+            str(bag),
+            "--out",
+            str(tmp_path / "analysis"),
+            "--no-plots",
+            "--quiet",
+            "--nperseg",
+            str(ANALYSIS_NPERSEG),
+            "--band",
+            "1",
+            f"{DEFAULT_CUTOFF_HZ:g}",
+            "--symmetric",
+        ]
+    )
     output = analysis_cli.analyse(args)
     k = np.array(output.report["fit"]["stiffness"]["value"], dtype=float)
     k_true = np.array(trial.ground_truth["stiffness"], dtype=float)
     k_error = float(np.linalg.norm(k - k_true) / np.linalg.norm(k_true))
     recovery = quality.recovery
-    print(f"\nrecorder killed (bring-up {system.bring_up_s:.1f} s): {quality.duration_s:.2f} s of trial recovered "
-          f"({recovery.bytes_recovered} of {recovery.bytes_total} bytes, {recovery.complete_chunks} chunks); lost "
-          f"{lost_s * 1e3:.0f} ms before the kill (bound {bound_s * 1e3:.0f} ms); K diag "
-          f"{np.round(np.diag(k)).tolist()} vs truth {np.diag(k_true).tolist()}, relative (Frobenius) error {k_error:.1%}")
-    assert 0 <= lost_s < bound_s, f"the bag ends {lost_s:.3f} s before the kill (bound {bound_s:.3f} s)"
+    print(
+        f"\nrecorder killed (bring-up {system.bring_up_s:.1f} s): {quality.duration_s:.2f} s of trial recovered "
+        f"({recovery.bytes_recovered} of {recovery.bytes_total} bytes, {recovery.complete_chunks} chunks); lost "
+        f"{lost_s * 1e3:.0f} ms before the kill (bound {bound_s * 1e3:.0f} ms); K diag "
+        f"{np.round(np.diag(k)).tolist()} vs truth {np.diag(k_true).tolist()}, relative (Frobenius) error {k_error:.1%}"
+    )
+    assert 0 <= lost_s < bound_s, (
+        f"the bag ends {lost_s:.3f} s before the kill (bound {bound_s:.3f} s)"
+    )
     # the pause: the recorder goes on afterwards (its holes are at most about the pause). Measured
     # here: often nothing, often a 0.15-0.34 s hole in one stream (the receiver's shared-memory
     # queue overflows while it is stopped and the reliable repair does not get all of it back).
     messages, *_ = bag_io._read_messages(bag, [COMMANDS], recover=True, progress=None)
     command_stamps = np.array([ros_io.stamp_ns_of_cdr(raw) for raw in messages[COMMANDS].raw])
-    assert command_stamps.size > 0.5 * KILL_RECORDER_AT_S / PERIOD_S  # recorded (the pause takes 250 or more)
-    holes_s = {"commands": float(np.diff(np.sort(command_stamps)).max()) * 1e-9,
-               **{role: quality.topics[role].longest_gap_s for role in ("displacement", "force")}}
+    assert (
+        command_stamps.size > 0.5 * KILL_RECORDER_AT_S / PERIOD_S
+    )  # recorded (the pause takes 250 or more)
+    holes_s = {
+        "commands": float(np.diff(np.sort(command_stamps)).max()) * 1e-9,
+        **{role: quality.topics[role].longest_gap_s for role in ("displacement", "force")},
+    }
     print(f"recorder paused {PAUSE_RECORDER_S} s: longest holes {holes_s}")
     assert all(hole < 2 * PAUSE_RECORDER_S for hole in holes_s.values()), holes_s
     assert np.all(np.isfinite(k)) and np.all(np.linalg.eigvalsh(0.5 * (k + k.T)) > 0), k
@@ -570,11 +792,39 @@ DOWN = (1.0, 0.0, 0.0, 0.0)  # x, y, z, w: the tool pointing down (the sim's sta
 GARBAGE = [
     ("nan_position", (math.nan, 0.0, 0.46), DOWN, "iiwa_link_0", 0.0, "non_finite"),
     ("inf_position", (0.62, -math.inf, 0.46), DOWN, "iiwa_link_0", 0.0, "non_finite"),
-    ("nan_quaternion", NOMINAL_POSITION, (math.nan, 0.0, 0.0, 1.0), "iiwa_link_0", 0.0, "non_finite"),
+    (
+        "nan_quaternion",
+        NOMINAL_POSITION,
+        (math.nan, 0.0, 0.0, 1.0),
+        "iiwa_link_0",
+        0.0,
+        "non_finite",
+    ),
     ("huge_position", (1e6, 0.0, 0.46), DOWN, "iiwa_link_0", 0.0, "out_of_workspace"),
-    ("max_float_position", (1.7e308, 1.7e308, 1.7e308), DOWN, "iiwa_link_0", 0.0, "out_of_workspace"),
-    ("zero_quaternion", NOMINAL_POSITION, (0.0, 0.0, 0.0, 0.0), "iiwa_link_0", 0.0, "bad_quaternion"),
-    ("tiny_quaternion", NOMINAL_POSITION, (1e-9, 0.0, 0.0, 1e-9), "iiwa_link_0", 0.0, "bad_quaternion"),
+    (
+        "max_float_position",
+        (1.7e308, 1.7e308, 1.7e308),
+        DOWN,
+        "iiwa_link_0",
+        0.0,
+        "out_of_workspace",
+    ),
+    (
+        "zero_quaternion",
+        NOMINAL_POSITION,
+        (0.0, 0.0, 0.0, 0.0),
+        "iiwa_link_0",
+        0.0,
+        "bad_quaternion",
+    ),
+    (
+        "tiny_quaternion",
+        NOMINAL_POSITION,
+        (1e-9, 0.0, 0.0, 1e-9),
+        "iiwa_link_0",
+        0.0,
+        "bad_quaternion",
+    ),
     ("wrong_frame", NOMINAL_POSITION, DOWN, "world", 0.0, "wrong_frame"),
     ("empty_frame", NOMINAL_POSITION, DOWN, "", 0.0, "wrong_frame"),
     ("future_stamp", NOMINAL_POSITION, DOWN, "iiwa_link_0", 10.0, "future_stamp"),
@@ -588,7 +838,9 @@ class GarbageFlood(threading.Thread):
 
     def __init__(self, node, rate_hz: float, duration_s: float) -> None:
         super().__init__(name="garbage-flood", daemon=True)
-        self.publisher = node.create_publisher(PoseStamped, TARGETS, ros_io.realtime_qos("reliable", 10))
+        self.publisher = node.create_publisher(
+            PoseStamped, TARGETS, ros_io.realtime_qos("reliable", 10)
+        )
         self.period_ns = int(round(1e9 / rate_hz))
         self.count = int(round(rate_hz * duration_s))
         self.sent = 0
@@ -645,13 +897,19 @@ def test_garbage_flood_is_rejected_while_valid_targets_are_served(tmp_path):
         counters_before = obs.latest(IK_DIAGNOSTICS_TOPIC)
         rss_before = rss_bytes(ik_pid)
         flood = GarbageFlood(obs.node, FLOOD_RATE_HZ, FLOOD_S)
-        system.wait_for(lambda: flood.publisher.get_subscription_count() >= 2, "the flood is matched (IK, recorder)")
+        system.wait_for(
+            lambda: flood.publisher.get_subscription_count() >= 2,
+            "the flood is matched (IK, recorder)",
+        )
         t_before = time.time_ns()
         flood.start()
         system.wait_for(lambda: not flood.is_alive(), "the flood ends", FLOOD_S + 5.0)
         t_start, t_end = flood.started_ns, flood.ended_ns
         # the IK's first report after the flood (it reports at 2 Hz) holds the counts of all of it
-        system.wait_for(lambda: obs.history(IK_DIAGNOSTICS_TOPIC, t_end + int(0.05e9)), "an IK report after the flood")
+        system.wait_for(
+            lambda: obs.history(IK_DIAGNOSTICS_TOPIC, t_end + int(0.05e9)),
+            "an IK report after the flood",
+        )
         rss_after = rss_bytes(ik_pid)
         counters = obs.latest(IK_DIAGNOSTICS_TOPIC)
         fri = system.fri()
@@ -663,8 +921,11 @@ def test_garbage_flood_is_rejected_while_valid_targets_are_served(tmp_path):
             offsets = np.array(obs.offset_stamps, dtype=np.int64)
     valid = offsets[(offsets >= t_start) & (offsets < t_end)]
     achieved_hz = flood.sent / ((t_end - t_start) * 1e-9)
-    delta = {key: int(counters.get(key, "0")) - int(counters_before.get(key, "0"))
-             for key in set(counters) | set(counters_before) if key.startswith(("target", "inputs_rejected"))}
+    delta = {
+        key: int(counters.get(key, "0")) - int(counters_before.get(key, "0"))
+        for key in set(counters) | set(counters_before)
+        if key.startswith(("target", "inputs_rejected"))
+    }
     served, latency = first_command_latencies(commands)
     _, baseline_latency = first_command_latencies(baseline)
     served_fraction = float(np.isin(valid, served).mean())
@@ -677,32 +938,52 @@ def test_garbage_flood_is_rejected_while_valid_targets_are_served(tmp_path):
     worst, index = velocity_violations(commands, "source", min_dt_s=PERIOD_S)
     p99, delay_p99 = float(np.percentile(latency, 99)), float(np.percentile(delays, 99))
     growth_mb = (rss_after - rss_before) / 2**20
-    print(f"\ngarbage flood (bring-up {system.bring_up_s:.1f} s): {flood.sent} garbage targets at {achieved_hz:.0f} Hz "
-          f"(reliable keep-last 10); IK counters {dict(sorted(delta.items()))}; {len(commands['stamp'])} commands; "
-          f"{served_fraction:.1%} of {valid.size} valid targets answered by their own command, every one answered (or superseded) within p99 {delay_p99 * 1e3:.1f} ms, max "
-          f"{delays.max() * 1e3:.1f} ms; longest command gap {gaps_s.max() * 1e3:.1f} ms; latency target -> command "
-          f"p50 {np.median(latency) * 1e3:.2f} ms p99 {p99 * 1e3:.2f} ms max {latency.max() * 1e3:.2f} ms (before the "
-          f"flood: p99 {np.percentile(baseline_latency, 99) * 1e3:.2f} ms); steps <= {worst:.3f} x v_max*max(dt, "
-          f"period) ({raw_worst:.3f} x v_max*dt of publication); IK RSS {rss_before / 2**20:.1f} MB, "
-          f"{growth_mb:+.2f} MB")
+    print(
+        f"\ngarbage flood (bring-up {system.bring_up_s:.1f} s): {flood.sent} garbage targets at {achieved_hz:.0f} Hz "
+        f"(reliable keep-last 10); IK counters {dict(sorted(delta.items()))}; {len(commands['stamp'])} commands; "
+        f"{served_fraction:.1%} of {valid.size} valid targets answered by their own command, every one answered (or superseded) within p99 {delay_p99 * 1e3:.1f} ms, max "
+        f"{delays.max() * 1e3:.1f} ms; longest command gap {gaps_s.max() * 1e3:.1f} ms; latency target -> command "
+        f"p50 {np.median(latency) * 1e3:.2f} ms p99 {p99 * 1e3:.2f} ms max {latency.max() * 1e3:.2f} ms (before the "
+        f"flood: p99 {np.percentile(baseline_latency, 99) * 1e3:.2f} ms); steps <= {worst:.3f} x v_max*max(dt, "
+        f"period) ({raw_worst:.3f} x v_max*dt of publication); IK RSS {rss_before / 2**20:.1f} MB, "
+        f"{growth_mb:+.2f} MB"
+    )
     logs = system.logs()
     assert achieved_hz > 0.9 * FLOOD_RATE_HZ and flood.sent == int(FLOOD_RATE_HZ * FLOOD_S), (
-        f"the flood ran at {achieved_hz:.0f} Hz only")
+        f"the flood ran at {achieved_hz:.0f} Hz only"
+    )
     # no unsafe command; the robot never stopped
     assert in_limits, "a command outside the joint limits"
-    assert worst <= 1.0 + VELOCITY_SLACK, f"command step {worst:.2f} x v_max*dt at {commands['source'][index + 1]}"
+    assert worst <= 1.0 + VELOCITY_SLACK, (
+        f"command step {worst:.2f} x v_max*dt at {commands['source'][index + 1]}"
+    )
     # valid targets still served, with bounded latency; garbage never answered
     assert np.isin(served, offsets).all(), "a command answers a stamp no valid target had"
-    assert served_fraction > 0.3, f"only {served_fraction:.1%} of the valid targets were answered\n{logs}"
-    assert gaps_s.max() < COMMAND_GAP_BOUND_S, f"commands stopped for {gaps_s.max() * 1e3:.0f} ms\n{logs}"
+    assert served_fraction > 0.3, (
+        f"only {served_fraction:.1%} of the valid targets were answered\n{logs}"
+    )
+    assert gaps_s.max() < COMMAND_GAP_BOUND_S, (
+        f"commands stopped for {gaps_s.max() * 1e3:.0f} ms\n{logs}"
+    )
     assert p99 < LATENCY_P99_BOUND_S, f"latency p99 {p99 * 1e3:.1f} ms under the flood\n{logs}"
-    assert delay_p99 < SERVICE_DELAY_P99_BOUND_S, f"service delay p99 {delay_p99 * 1e3:.1f} ms\n{logs}"
+    assert delay_p99 < SERVICE_DELAY_P99_BOUND_S, (
+        f"service delay p99 {delay_p99 * 1e3:.1f} ms\n{logs}"
+    )
     # every kind of garbage counted, and no more rejections than garbage sent
     for reason in sorted({g[5] for g in GARBAGE}):
-        assert delta.get(f"target_rejected_{reason}", 0) > 0, f"no {reason} rejection counted: {delta}"
+        assert delta.get(f"target_rejected_{reason}", 0) > 0, (
+            f"no {reason} rejection counted: {delta}"
+        )
     assert 0.5 * flood.sent <= delta["inputs_rejected"] <= flood.sent, (
-        f"{delta['inputs_rejected']} rejections counted for {flood.sent} garbage targets: {delta}")
-    assert rss_after - rss_before < RSS_GROWTH_BOUND_B, f"IK RSS grew by {growth_mb:.1f} MB over the flood"
+        f"{delta['inputs_rejected']} rejections counted for {flood.sent} garbage targets: {delta}"
+    )
+    assert rss_after - rss_before < RSS_GROWTH_BOUND_B, (
+        f"IK RSS grew by {growth_mb:.1f} MB over the flood"
+    )
     # the robot's own verdict on the command stream, last: every other check above has passed
-    assert_no_spurious_stop(system, 0, "during the flood", fri)  # taken before the graph was stopped
-    assert fri["session_state"] == "COMMANDING_ACTIVE" and fri["safety_stops"] == "0", f"{fri}\n{logs}"
+    assert_no_spurious_stop(
+        system, 0, "during the flood", fri
+    )  # taken before the graph was stopped
+    assert fri["session_state"] == "COMMANDING_ACTIVE" and fri["safety_stops"] == "0", (
+        f"{fri}\n{logs}"
+    )

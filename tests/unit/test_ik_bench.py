@@ -1,5 +1,6 @@
 """Smoke test of benchmarks/ik_bench.py: a --quick run (scipy peer only) makes every table and our LM
 solves the quick cases. No timing assertions: the machine is shared."""
+
 import importlib.util
 import json
 import sys
@@ -7,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "ik_bench.py"
+BENCH = Path(__file__).resolve().parents[2] / "benchmarks" / "ik_bench.py"
 
 
 @pytest.fixture(scope="module")
@@ -28,8 +29,14 @@ def test_quick_run_makes_the_tables(ik_bench, tmp_path, capsys):
     assert ik_bench.main(["--quick", "--peers", "scipy", "--json", str(out_json)]) == 0
     text = capsys.readouterr().out
 
-    for heading in ("## 1. The thesis's experiment", "## 2. Teleoperation", "## 3. Cold targets",
-                    "## 4. Arbitrary seeds", "## 5. Targets", "## 6. Kernel costs"):
+    for heading in (
+        "## 1. The thesis's experiment",
+        "## 2. Teleoperation",
+        "## 3. Cold targets",
+        "## 4. Arbitrary seeds",
+        "## 5. Targets",
+        "## 6. Kernel costs",
+    ):
         assert heading in text
     # the thesis's Table 5.3 is printed beside ours, for each method
     assert text.count("**thesis Table 5.3**") == 3
@@ -48,4 +55,8 @@ def test_quick_run_makes_the_tables(ik_bench, tmp_path, capsys):
     assert results["warm"]["ours lm"]["success_rate"] == 1.0
     assert results["warm"]["ours lm"]["jumps"] == 0
     assert results["warm"]["ours lm"]["n"] == data["meta"]["n_warm"]
-    assert set(results["thesis"]) >= {"nr default", "lm thesis (Table 5.2)", "bfgs Table 5.2, thesis stop rules only"}
+    assert set(results["thesis"]) >= {
+        "nr default",
+        "lm thesis (Table 5.2)",
+        "bfgs Table 5.2, thesis stop rules only",
+    }

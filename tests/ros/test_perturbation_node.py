@@ -3,6 +3,7 @@
 A listener in the same context takes /teleop/ee_target and /perturbation/offset directly (reliable,
 deep queues: every message counts); a fake robot publishes /iiwa/ee_pose for the measured mode.
 """
+
 from __future__ import annotations
 
 import os
@@ -26,10 +27,22 @@ from stiffness_node.perturbation_node import PerturbationNode
 
 RATE_HZ = 500.0
 # 1 s of perturbation between 0.2 s of pre-roll and hold: ~700 ticks
-SHORT = {"duration_s": 1.0, "fade_s": 0.2, "start_delay_s": 0.2, "hold_s": 0.2, "wait_for_subscribers": 1}
-NOMINAL = {"clock_source": "monotonic", "nominal_source": "parameter", "nominal_position": [0.45, -0.1, 0.55],
-           "nominal_orientation": [0.0, 1.0, 0.0, 0.0]}
-T_MEASURED = np.array([[0.0, -1.0, 0.0, 0.5], [1.0, 0.0, 0.0, 0.2], [0.0, 0.0, 1.0, 0.7], [0.0, 0.0, 0.0, 1.0]])
+SHORT = {
+    "duration_s": 1.0,
+    "fade_s": 0.2,
+    "start_delay_s": 0.2,
+    "hold_s": 0.2,
+    "wait_for_subscribers": 1,
+}
+NOMINAL = {
+    "clock_source": "monotonic",
+    "nominal_source": "parameter",
+    "nominal_position": [0.45, -0.1, 0.55],
+    "nominal_orientation": [0.0, 1.0, 0.0, 0.0],
+}
+T_MEASURED = np.array(
+    [[0.0, -1.0, 0.0, 0.5], [1.0, 0.0, 0.0, 0.2], [0.0, 0.0, 1.0, 0.7], [0.0, 0.0, 0.0, 1.0]]
+)
 
 
 class Graph:
@@ -43,22 +56,37 @@ class Graph:
             self.peer = rclpy.create_node("listener", context=self.ctx)
             qos = ros_io.realtime_qos("reliable", 5000)
             direct = ros_io.DirectTakeCallbackGroup()
-            self.target_sub = self.peer.create_subscription(PoseStamped, perturbation_node.TARGET_TOPIC, print, qos,
-                                                            callback_group=direct)
-            self.offset_sub = self.peer.create_subscription(Vector3Stamped, perturbation_node.OFFSET_TOPIC, print,
-                                                            qos, callback_group=direct)
-            self.robot_stamps: list[int] = []  # the fake robot's samples: exactly periodic stamps, as sim_bridge's
+            self.target_sub = self.peer.create_subscription(
+                PoseStamped, perturbation_node.TARGET_TOPIC, print, qos, callback_group=direct
+            )
+            self.offset_sub = self.peer.create_subscription(
+                Vector3Stamped, perturbation_node.OFFSET_TOPIC, print, qos, callback_group=direct
+            )
+            self.robot_stamps: list[
+                int
+            ] = []  # the fake robot's samples: exactly periodic stamps, as sim_bridge's
             if measured_pose:
-                pose_pub = self.peer.create_publisher(PoseStamped, perturbation_node.MEASURED_POSE_TOPIC, 10)
-                period_ns, t0_ns = int(1e9 / robot_rate_hz), self.peer.get_clock().now().nanoseconds
+                pose_pub = self.peer.create_publisher(
+                    PoseStamped, perturbation_node.MEASURED_POSE_TOPIC, 10
+                )
+                period_ns, t0_ns = (
+                    int(1e9 / robot_rate_hz),
+                    self.peer.get_clock().now().nanoseconds,
+                )
 
                 def publish_robot_sample():
                     self.robot_stamps.append(t0_ns + len(self.robot_stamps) * period_ns)
-                    pose_pub.publish(ros_io.pose_stamped(T_MEASURED, "iiwa_link_0", self.robot_stamps[-1]))
+                    pose_pub.publish(
+                        ros_io.pose_stamped(T_MEASURED, "iiwa_link_0", self.robot_stamps[-1])
+                    )
 
-                self.robot_timer = self.peer.create_timer(1.0 / robot_rate_hz, publish_robot_sample)
-            self.node = PerturbationNode(context=self.ctx,
-                                         parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()])
+                self.robot_timer = self.peer.create_timer(
+                    1.0 / robot_rate_hz, publish_robot_sample
+                )
+            self.node = PerturbationNode(
+                context=self.ctx,
+                parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()],
+            )
             self.executor = SingleThreadedExecutor(context=self.ctx)
             self.executor.add_node(self.node)
             self.executor.add_node(self.peer)
@@ -141,19 +169,26 @@ def test_publishes_nominal_plus_offset_at_its_rate_then_ends(graph_factory):
     assert 0.8 * ticks <= received_span <= ticks + 1
     assert len(g.targets) >= 0.99 * received_span  # nothing lost once matched
     periods = np.diff(stamps(g.targets))
-    assert np.all(periods % round(1e9 / RATE_HZ) == 0) and np.mean(periods == round(1e9 / RATE_HZ)) > 0.99
+    assert (
+        np.all(periods % round(1e9 / RATE_HZ) == 0)
+        and np.mean(periods == round(1e9 / RATE_HZ)) > 0.99
+    )
     # target = nominal + offset, nominal orientation
     nominal = np.array(NOMINAL["nominal_position"])
     np.testing.assert_allclose(positions(g.targets) - nominal, vectors(g.offsets), atol=1e-12)
     quaternions = np.array([ros_io.pose_to_arrays(m.pose)[1] for m in g.targets])
-    np.testing.assert_allclose(np.abs(quaternions @ np.array(NOMINAL["nominal_orientation"])), 1.0, atol=1e-12)
+    np.testing.assert_allclose(
+        np.abs(quaternions @ np.array(NOMINAL["nominal_orientation"])), 1.0, atol=1e-12
+    )
     # the offsets are the signal's samples, in order; zeros before and after it
     published = vectors(g.offsets)
     row = {tuple(r): k for k, r in enumerate(schedule.offset_m) if np.any(r)}
     indices = np.array([row[tuple(r)] for r in published if np.any(r)])
     assert np.all(np.diff(indices) > 0)
     assert len(indices) >= 0.95 * (len(schedule) - 2)
-    assert len(indices) <= g.node.samples_published <= len(indices) + 2  # the fade's end samples are 0
+    assert (
+        len(indices) <= g.node.samples_published <= len(indices) + 2
+    )  # the fade's end samples are 0
     assert g.node.samples_published + g.node.samples_skipped == len(schedule)
     first, last = np.flatnonzero(np.any(published, axis=1))[[0, -1]]
     assert first >= 0.9 * SHORT["start_delay_s"] * RATE_HZ
@@ -166,8 +201,11 @@ def test_measured_nominal_is_the_first_ee_pose(graph_factory):
     g.settle()
     assert g.node.exit_code == 0
     np.testing.assert_allclose(g.node.T_nominal, T_MEASURED, atol=1e-12)
-    np.testing.assert_allclose(positions(g.targets) - vectors(g.offsets), np.tile(T_MEASURED[:3, 3], (len(g.targets), 1)),
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        positions(g.targets) - vectors(g.offsets),
+        np.tile(T_MEASURED[:3, 3], (len(g.targets), 1)),
+        atol=1e-12,
+    )
     T_first = ros_io.pose_to_matrix(g.targets[0].pose)
     np.testing.assert_allclose(T_first[:3, :3], T_MEASURED[:3, :3], atol=1e-12)
 
@@ -184,36 +222,76 @@ def test_end_action_hold_keeps_publishing_the_nominal(graph_factory):
     g = graph_factory(**SHORT, **NOMINAL, end_action="hold")
     assert g.spin_until(g.node.perturbation_done.is_set)
     done_at = len(g.targets)
-    assert g.spin_until(lambda: len(g.targets) > done_at + 0.4 * RATE_HZ, timeout_s=3.0)  # past the 0.2 s hold
+    assert g.spin_until(
+        lambda: len(g.targets) > done_at + 0.4 * RATE_HZ, timeout_s=3.0
+    )  # past the 0.2 s hold
     assert not g.node.finished.is_set()
     g.settle()
     np.testing.assert_array_equal(vectors(g.offsets[done_at:]), 0.0)
 
 
-@pytest.mark.parametrize("overrides, match", [
-    ({"cutoff_hz": 300.0}, "cutoff_hz"), ({"nominal_source": "guess"}, "nominal_source"),
-    ({"cutoff_hz": "fast"}, "cutoff_hz"), ({"cutof_hz": 5.0}, "unknown parameters"),
-])
+@pytest.mark.parametrize(
+    "overrides, match",
+    [
+        ({"cutoff_hz": 300.0}, "cutoff_hz"),
+        ({"nominal_source": "guess"}, "nominal_source"),
+        ({"cutoff_hz": "fast"}, "cutoff_hz"),
+        ({"cutof_hz": 5.0}, "unknown parameters"),
+    ],
+)
 def test_invalid_parameters_are_refused(overrides, match):
     ctx = Context()
     rclpy.init(context=ctx)
     try:
         with pytest.raises(ValueError, match=match):
-            PerturbationNode(context=ctx, parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()])
+            PerturbationNode(
+                context=ctx,
+                parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()],
+            )
     finally:
         ctx.try_shutdown()
 
 
-@pytest.mark.parametrize("arguments, returncode, stderr", [
-    (["-p", "clock_source:=monotonic", "-p", "nominal_source:=parameter", "-p", "duration_s:=1", "-p", "fade_s:=0.2", "-p", "start_delay_s:=0",
-      "-p", "hold_s:=0"], 0, ""),
-    (["-p", "cutoff_hz:=300.0"], 1, "invalid parameters: cutoff_hz=300.0 must be below the Nyquist"),
-])
-def test_console_script_exits_after_the_trial_or_on_invalid_parameters(arguments, returncode, stderr):
+@pytest.mark.parametrize(
+    "arguments, returncode, stderr",
+    [
+        (
+            [
+                "-p",
+                "clock_source:=monotonic",
+                "-p",
+                "nominal_source:=parameter",
+                "-p",
+                "duration_s:=1",
+                "-p",
+                "fade_s:=0.2",
+                "-p",
+                "start_delay_s:=0",
+                "-p",
+                "hold_s:=0",
+            ],
+            0,
+            "",
+        ),
+        (
+            ["-p", "cutoff_hz:=300.0"],
+            1,
+            "invalid parameters: cutoff_hz=300.0 must be below the Nyquist",
+        ),
+    ],
+)
+def test_console_script_exits_after_the_trial_or_on_invalid_parameters(
+    arguments, returncode, stderr
+):
     executable = Path(sys.executable).parent / "perturbation"
     started = time.monotonic()
-    completed = subprocess.run([str(executable), "--ros-args", *arguments], env=dict(os.environ),
-                               capture_output=True, text=True, timeout=60)
+    completed = subprocess.run(
+        [str(executable), "--ros-args", *arguments],
+        env=dict(os.environ),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert completed.returncode == returncode, completed.stdout + completed.stderr
     assert stderr in completed.stderr
     if returncode == 0:
@@ -229,7 +307,9 @@ def test_robot_clock_answers_each_robot_sample_with_its_stamp(graph_factory):
     target_stamps = stamps(g.targets)
     np.testing.assert_array_equal(target_stamps, stamps(g.offsets))
     # each target is for the robot sample one period after the one it answers (robot_lead_periods 1)
-    assert np.all(np.isin(target_stamps - round(1e9 / RATE_HZ), g.robot_stamps)) and np.all(np.diff(target_stamps) > 0)
+    assert np.all(np.isin(target_stamps - round(1e9 / RATE_HZ), g.robot_stamps)) and np.all(
+        np.diff(target_stamps) > 0
+    )
     assert len(np.unique(target_stamps)) == len(target_stamps)  # each robot sample answered once
     # the offset of a target is the signal's sample at that robot time since the first answered one
     schedule = g.node.schedule

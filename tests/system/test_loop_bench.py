@@ -1,5 +1,6 @@
 """Smoke test of benchmarks/loop_bench.py --quick: the closed loop runs in separate processes and in one,
 commands flow, and the table has a row per configuration with its measured numbers."""
+
 from __future__ import annotations
 
 import os
@@ -8,18 +9,28 @@ import subprocess
 import sys
 from pathlib import Path
 
-BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "loop_bench.py"
+BENCH = Path(__file__).resolve().parents[2] / "benchmarks" / "loop_bench.py"
 
 
 def test_quick_loop_benchmark_prints_its_table():
     env = dict(os.environ, ROS_DOMAIN_ID=str(100 + (os.getpid() + 7) % 100))  # its own graph
-    result = subprocess.run([sys.executable, str(BENCH), "--quick", "--one-process"], capture_output=True,
-                            text=True, timeout=180, env=env)
+    result = subprocess.run(
+        [sys.executable, str(BENCH), "--quick", "--one-process"],
+        capture_output=True,
+        text=True,
+        timeout=180,
+        env=env,
+    )
     assert result.returncode == 0, result.stdout + result.stderr
-    rows = re.findall(r"^ +500 +joint_state +(separate|one) +(\d+) +([0-9.]+) +([0-9.]+) +([0-9.]+) +(-?\d+) +(-?\d+)",
-                      result.stdout, re.M)
+    rows = re.findall(
+        r"^ +500 +joint_state +(separate|one) +(\d+) +([0-9.]+) +([0-9.]+) +([0-9.]+) +(-?\d+) +(-?\d+)",
+        result.stdout,
+        re.M,
+    )
     assert {row[0] for row in rows} == {"separate", "one"}, result.stdout
-    assert re.search(r"500 Hz separate: [0-9.]+ % of its wake-ups more than one period late", result.stdout)
+    assert re.search(
+        r"500 Hz separate: [0-9.]+ % of its wake-ups more than one period late", result.stdout
+    )
     for processes, commands, late, held, unanswered, median, p99 in rows:
         assert int(commands) > 0.8 * 3 * 500  # 3 s at 500 Hz: the loop kept running
         assert 0 <= float(held) <= 100 and 0 <= float(late) <= 100

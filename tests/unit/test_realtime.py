@@ -1,9 +1,9 @@
 """Loop-thread scheduling (iiwa_common.realtime): the timer slack is set per thread, SCHED_FIFO is
 applied or refused with the reason, and the loop is told what it runs with."""
+
 import ctypes
 import os
 import threading
-
 
 from iiwa_common import realtime
 
@@ -33,15 +33,18 @@ def test_normal_scheduling_sets_the_timer_slack_of_the_calling_thread_only():
     prctl = ctypes.CDLL(None).prctl
     logger = Logger()
     slack_before = prctl(PR_GET_TIMERSLACK, 0, 0, 0, 0)
-    scheduling, slack = in_new_thread(lambda: (realtime.prepare_loop_thread(0, logger),
-                                               prctl(PR_GET_TIMERSLACK, 0, 0, 0, 0)))
+    scheduling, slack = in_new_thread(
+        lambda: (realtime.prepare_loop_thread(0, logger), prctl(PR_GET_TIMERSLACK, 0, 0, 0, 0))
+    )
     assert scheduling == ("SCHED_OTHER", "1 ns") and slack == realtime.LOOP_TIMER_SLACK_NS
     assert prctl(PR_GET_TIMERSLACK, 0, 0, 0, 0) == slack_before  # this thread untouched
     assert not logger.warnings
 
 
 def test_a_refused_priority_is_reported_and_the_loop_runs_on(monkeypatch):
-    monkeypatch.setattr(realtime, "set_thread_realtime_priority", lambda priority: "not permitted here")
+    monkeypatch.setattr(
+        realtime, "set_thread_realtime_priority", lambda priority: "not permitted here"
+    )
     logger = Logger()
     scheduling = in_new_thread(lambda: realtime.prepare_loop_thread(20, logger))
     assert scheduling.scheduling == "SCHED_OTHER (SCHED_FIFO 20 refused: not permitted here)"
@@ -50,7 +53,10 @@ def test_a_refused_priority_is_reported_and_the_loop_runs_on(monkeypatch):
 
 def test_an_accepted_priority_is_reported(monkeypatch):
     monkeypatch.setattr(realtime, "set_thread_realtime_priority", lambda priority: "")
-    assert in_new_thread(lambda: realtime.prepare_loop_thread(20, Logger())).scheduling == "SCHED_FIFO 20"
+    assert (
+        in_new_thread(lambda: realtime.prepare_loop_thread(20, Logger())).scheduling
+        == "SCHED_FIFO 20"
+    )
 
 
 def test_realtime_priority_applies_to_the_thread_or_says_why_not(monkeypatch):
@@ -65,7 +71,9 @@ def test_realtime_priority_applies_to_the_thread_or_says_why_not(monkeypatch):
         raise PermissionError(1, "Operation not permitted")
 
     monkeypatch.setattr(os, "sched_setscheduler", refuse)
-    assert realtime.set_thread_realtime_priority(1).startswith("Operation not permitted (needs CAP_SYS_NICE")
+    assert realtime.set_thread_realtime_priority(1).startswith(
+        "Operation not permitted (needs CAP_SYS_NICE"
+    )
 
 
 PROCESS_PRIORITY_PROBE = """
@@ -90,15 +98,22 @@ def test_process_priority_applies_to_every_thread_and_to_threads_started_later()
     import subprocess
     import sys
 
-    out = subprocess.run([sys.executable, "-c", PROCESS_PRIORITY_PROBE], capture_output=True, text=True, timeout=60,
-                         check=True).stdout
+    out = subprocess.run(
+        [sys.executable, "-c", PROCESS_PRIORITY_PROBE],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
+    ).stdout
     result = json.loads(out)
     assert abs(result["switch_interval"] - realtime.GIL_SWITCH_INTERVAL_S) < 1e-9
     assert len(result["policies"]) >= 3  # main, the earlier thread, the later thread
     if result["scheduling"].startswith("SCHED_FIFO 1"):
         assert set(result["policies"].values()) == {os.SCHED_FIFO}
     else:  # refused here (no CAP_SYS_NICE): said so, nothing changed
-        assert "refused" in result["scheduling"] and os.SCHED_FIFO not in result["policies"].values()
+        assert (
+            "refused" in result["scheduling"] and os.SCHED_FIFO not in result["policies"].values()
+        )
 
 
 def test_normal_process_scheduling_only_shortens_the_gil_switch_interval_and_freezes(monkeypatch):
@@ -108,7 +123,9 @@ def test_normal_process_scheduling_only_shortens_the_gil_switch_interval_and_fre
     calls = []
     monkeypatch.setattr(sys, "setswitchinterval", lambda value: calls.append(value))
     monkeypatch.setattr(gc, "freeze", lambda: calls.append("freeze"))
-    monkeypatch.setattr(realtime, "request_cpu_wakeup_latency", lambda *a: calls.append("latency request"))
+    monkeypatch.setattr(
+        realtime, "request_cpu_wakeup_latency", lambda *a: calls.append("latency request")
+    )
     assert realtime.prepare_process(0, Logger()) == "SCHED_OTHER"
     assert calls == [realtime.GIL_SWITCH_INTERVAL_S, "freeze"]
     assert os.sched_getscheduler(0) != os.SCHED_FIFO
@@ -119,10 +136,16 @@ def test_a_realtime_process_requests_zero_cpu_wakeup_latency(monkeypatch):
     monkeypatch.setattr("sys.setswitchinterval", lambda value: None)
     monkeypatch.setattr("gc.freeze", lambda: None)
     monkeypatch.setattr(realtime, "set_process_realtime_priority", lambda priority: "")
-    monkeypatch.setattr(realtime, "request_cpu_wakeup_latency", lambda latency_us=0: requests.append(latency_us) or "")
+    monkeypatch.setattr(
+        realtime,
+        "request_cpu_wakeup_latency",
+        lambda latency_us=0: requests.append(latency_us) or "",
+    )
     assert realtime.prepare_process(7, Logger()) == "SCHED_FIFO 7, CPU wake-up latency 0 us"
     assert requests == [0]
-    monkeypatch.setattr(realtime, "request_cpu_wakeup_latency", lambda latency_us=0: "Permission denied")
+    monkeypatch.setattr(
+        realtime, "request_cpu_wakeup_latency", lambda latency_us=0: "Permission denied"
+    )
     logger = Logger()
     assert "no CPU latency request: Permission denied" in realtime.prepare_process(7, logger)
     assert logger.warnings
@@ -142,9 +165,14 @@ def test_the_cpu_latency_request_writes_an_int32_and_keeps_the_file_open(tmp_pat
 
 
 def test_a_refused_process_priority_is_reported(monkeypatch):
-    monkeypatch.setattr(realtime, "set_process_realtime_priority", lambda priority: "not permitted here")
+    monkeypatch.setattr(
+        realtime, "set_process_realtime_priority", lambda priority: "not permitted here"
+    )
     monkeypatch.setattr("sys.setswitchinterval", lambda value: None)
     monkeypatch.setattr("gc.freeze", lambda: None)
     logger = Logger()
-    assert realtime.prepare_process(5, logger) == "SCHED_OTHER (SCHED_FIFO 5 refused: not permitted here)"
+    assert (
+        realtime.prepare_process(5, logger)
+        == "SCHED_OTHER (SCHED_FIFO 5 refused: not permitted here)"
+    )
     assert logger.warnings and "realtime_priority 5" in logger.warnings[0]

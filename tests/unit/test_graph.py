@@ -1,4 +1,5 @@
 """The experiment's process graph (no rclpy): commands, parameter file, environment, stopping."""
+
 import sys
 import textwrap
 
@@ -20,17 +21,28 @@ def test_node_command_prefers_the_console_script_beside_the_interpreter():
 def test_argv_names_the_node_the_parameter_file_and_remappings(tmp_path):
     spec = NodeSpec("iiwa_ik", "ik_left", {"method": "nr"}, {"/teleop/ee_target": "/left/target"})
     argv = spec.argv(tmp_path / "p.yaml")
-    assert argv[argv.index("--ros-args"):] == ["--ros-args", "-r", "__node:=ik_left", "--params-file",
-                                              str(tmp_path / "p.yaml"), "-r", "/teleop/ee_target:=/left/target"]
+    assert argv[argv.index("--ros-args") :] == [
+        "--ros-args",
+        "-r",
+        "__node:=ik_left",
+        "--params-file",
+        str(tmp_path / "p.yaml"),
+        "-r",
+        "/teleop/ee_target:=/left/target",
+    ]
 
 
 def test_parameter_file_is_ros2_yaml(tmp_path):
-    specs = [NodeSpec("iiwa_ik", "iiwa_ik", {"method": "lm", "command_period_s": 0.002}),
-             NodeSpec("sim_bridge", "sim_bridge", {"period_s": 0.002, "initial_positions": [0.0] * 7})]
+    specs = [
+        NodeSpec("iiwa_ik", "iiwa_ik", {"method": "lm", "command_period_s": 0.002}),
+        NodeSpec("sim_bridge", "sim_bridge", {"period_s": 0.002, "initial_positions": [0.0] * 7}),
+    ]
     g = ProcessGraph(specs, tmp_path)
     document = yaml.safe_load(g.parameter_file.read_text())
-    assert document == {"iiwa_ik": {"ros__parameters": {"method": "lm", "command_period_s": 0.002}},
-                        "sim_bridge": {"ros__parameters": {"period_s": 0.002, "initial_positions": [0.0] * 7}}}
+    assert document == {
+        "iiwa_ik": {"ros__parameters": {"method": "lm", "command_period_s": 0.002}},
+        "sim_bridge": {"ros__parameters": {"period_s": 0.002, "initial_positions": [0.0] * 7}},
+    }
     with pytest.raises(ValueError, match="unique"):
         ProcessGraph(specs + specs[:1], tmp_path)
 
@@ -38,7 +50,12 @@ def test_parameter_file_is_ros2_yaml(tmp_path):
 def test_environment_keeps_discovery_on_this_machine():
     env = graph.graph_environment({"PATH": "/bin"}, domain_id=42)
     assert env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST" and env["ROS_DOMAIN_ID"] == "42"
-    assert graph.graph_environment({"ROS_AUTOMATIC_DISCOVERY_RANGE": "OFF"})["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "OFF"
+    assert (
+        graph.graph_environment({"ROS_AUTOMATIC_DISCOVERY_RANGE": "OFF"})[
+            "ROS_AUTOMATIC_DISCOVERY_RANGE"
+        ]
+        == "OFF"
+    )
     with pytest.raises(ValueError, match="domain_id"):
         graph.graph_environment({}, domain_id=300)
 
@@ -57,7 +74,9 @@ SLEEPER = textwrap.dedent("""
 def test_stop_lets_a_node_finalise_then_escalates(tmp_path, monkeypatch, behaviour, expected_code):
     script = tmp_path / "sleeper.py"
     script.write_text(SLEEPER)
-    monkeypatch.setattr(graph, "node_command", lambda executable: [sys.executable, str(script), behaviour])
+    monkeypatch.setattr(
+        graph, "node_command", lambda executable: [sys.executable, str(script), behaviour]
+    )
     g = ProcessGraph([NodeSpec("recorder", "recorder")], tmp_path)
     process = g.start("recorder")
     for _ in range(500):  # the child has installed its handler once it printed
@@ -66,5 +85,7 @@ def test_stop_lets_a_node_finalise_then_escalates(tmp_path, monkeypatch, behavio
         process.wait(0.01)
     with pytest.raises(RuntimeError, match="already running"):
         g.start("recorder")
-    assert process.stop(grace_s=1.0) == expected_code  # SIGINT honoured, or SIGTERM after the grace
+    assert (
+        process.stop(grace_s=1.0) == expected_code
+    )  # SIGINT honoured, or SIGTERM after the grace
     assert g.exited() == {"recorder": expected_code}

@@ -13,107 +13,34 @@ rotations itself; it shares no code with ``iiwa_common.kinematics``. Found (and 
 * ``iiwa_link_ee`` (the flange) in DH frame 7 = pure translation of 0.126 - 0.1199 = 0.0061 m
   along z (no rotation): ``T_FLANGE_DH_TO_URDF``.
 """
+
 from __future__ import annotations
 
 import importlib
 import math
-import xml.etree.ElementTree as ET
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 kin = importlib.import_module("iiwa_common.kinematics")
 
-URDF_PATH = Path(__file__).parent / "data" / "iiwa14.urdf"
-BASE_LINK = "iiwa_link_0"
-EE_LINK = "iiwa_link_ee"
+from urdf_oracle import BASE_LINK, EE_LINK, URDF  # noqa: E402
+
 SEED = 20240611
 N_RANDOM = 200
 ATOL = 1e-12
 
 EXPECTED_SIGN = np.array([1.0, -1.0, 1.0, -1.0, 1.0, -1.0, 1.0])
 EXPECTED_T_FLANGE = np.array(
-    [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.126 - 0.1199], [0.0, 0.0, 0.0, 1.0]]
+    [
+        [1.0, 0.0, 0.0, 0.0],
+        [0.0, 1.0, 0.0, 0.0],
+        [0.0, 0.0, 1.0, 0.126 - 0.1199],
+        [0.0, 0.0, 0.0, 1.0],
+    ]
 )
 
 
-# --------------------------------------------------------------------------- URDF oracle
-def _floats(text: str | None, default: str) -> np.ndarray:
-    return np.array([float(v) for v in (text if text is not None else default).split()])
-
-
-def _rpy_matrix(roll: float, pitch: float, yaw: float) -> np.ndarray:
-    """URDF rpy: fixed-axis roll about x, then pitch about y, then yaw about z (R = Rz Ry Rx)."""
-    cr, sr = math.cos(roll), math.sin(roll)
-    cp, sp = math.cos(pitch), math.sin(pitch)
-    cy, sy = math.cos(yaw), math.sin(yaw)
-    rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
-    ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
-    rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
-    return rz @ ry @ rx
-
-
-def _axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
-    """Rodrigues' formula."""
-    k = axis / np.linalg.norm(axis)
-    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + math.sin(angle) * kx + (1 - math.cos(angle)) * kx @ kx
-
-
-class UrdfChain:
-    """Serial chain from the root link to ``tip`` of a URDF; FK in the URDF's joint convention."""
-
-    def __init__(self, path: Path, tip: str):
-        root = ET.parse(path).getroot()
-        by_child = {j.find("child").get("link"): j for j in root.findall("joint")}
-        joints = []
-        link = tip
-        while link in by_child:
-            joints.insert(0, by_child[link])
-            link = by_child[link].find("parent").get("link")
-        self.root_link = link
-        self.joints = []  # (name, type, origin 4x4, axis, child link, lower, upper)
-        for j in joints:
-            origin = j.find("origin")
-            xyz = _floats(origin.get("xyz") if origin is not None else None, "0 0 0")
-            rpy = _floats(origin.get("rpy") if origin is not None else None, "0 0 0")
-            t = np.eye(4)
-            t[:3, :3] = _rpy_matrix(*rpy)
-            t[:3, 3] = xyz
-            axis_el = j.find("axis")
-            axis = _floats(axis_el.get("xyz") if axis_el is not None else None, "1 0 0")
-            limit = j.find("limit")
-            lower = float(limit.get("lower")) if limit is not None else math.nan
-            upper = float(limit.get("upper")) if limit is not None else math.nan
-            self.joints.append((j.get("name"), j.get("type"), t, axis, j.find("child").get("link"), lower, upper))
-        self.revolute = [jt for jt in self.joints if jt[1] == "revolute"]
-
-    def link_poses(self, q_kuka) -> dict[str, np.ndarray]:
-        """Pose of every link of the chain in the root link's frame."""
-        q = iter(np.asarray(q_kuka, dtype=float))
-        t = np.eye(4)
-        poses = {self.root_link: t.copy()}
-        for _name, jtype, origin, axis, child, _lo, _hi in self.joints:
-            t = t @ origin
-            if jtype in ("revolute", "continuous"):
-                m = np.eye(4)
-                m[:3, :3] = _axis_angle(axis, next(q))
-                t = t @ m
-            poses[child] = t.copy()
-        return poses
-
-    def joint_axes_world(self, q_kuka) -> np.ndarray:
-        """(7, 3) unit axes of the revolute joints in the root frame (positive rotation sense)."""
-        q = np.asarray(q_kuka, dtype=float)
-        poses = self.link_poses(q)
-        out = []
-        for _name, _jtype, _origin, axis, child, _lo, _hi in self.revolute:
-            out.append(poses[child][:3, :3] @ (axis / np.linalg.norm(axis)))
-        return np.array(out)
-
-
-URDF = UrdfChain(URDF_PATH, EE_LINK)
 Q_MAX_URDF = np.array([jt[6] for jt in URDF.revolute])
 Q_MIN_URDF = np.array([jt[5] for jt in URDF.revolute])
 
@@ -134,7 +61,12 @@ def test_urdf_is_the_iiwa14_r820_chain():
     assert [jt[0] for jt in URDF.revolute] == [f"iiwa_joint_{i}" for i in range(1, 8)]
     # Zero pose: the arm straight up; shoulder, elbow, wrist, flange heights of the iiwa 14 R820.
     p = URDF.link_poses(np.zeros(7))
-    for link, z in (("iiwa_link_2", 0.36), ("iiwa_link_4", 0.78), ("iiwa_link_6", 1.18), (EE_LINK, 1.306)):
+    for link, z in (
+        ("iiwa_link_2", 0.36),
+        ("iiwa_link_4", 0.78),
+        ("iiwa_link_6", 1.18),
+        (EE_LINK, 1.306),
+    ):
         np.testing.assert_allclose(p[link][:3, 3], [0.0, 0.0, z], atol=ATOL, err_msg=link)
     np.testing.assert_allclose(p[EE_LINK][:3, :3], np.eye(3), atol=ATOL)
 
@@ -142,12 +74,16 @@ def test_urdf_is_the_iiwa14_r820_chain():
 def test_model_preconditions():
     """T_FLANGE_DH_TO_URDF is defined for the default model: no tool, d7 = 0.1199 m."""
     assert getattr(kin.IIWA14, "tool_length_m", 0.0) == 0.0
-    np.testing.assert_allclose(kin.forward_kinematics(np.zeros(7))[:3, 3], [0, 0, 0.36 + 0.42 + 0.40 + 0.1199], atol=ATOL)
+    np.testing.assert_allclose(
+        kin.forward_kinematics(np.zeros(7))[:3, 3], [0, 0, 0.36 + 0.42 + 0.40 + 0.1199], atol=ATOL
+    )
 
 
 # --------------------------------------------------------------------------- limits and signs
 def test_joint_limits_equal_the_model():
-    np.testing.assert_allclose(Q_MAX_URDF, np.deg2rad([170, 120, 170, 120, 170, 120, 175]), atol=1e-10)
+    np.testing.assert_allclose(
+        Q_MAX_URDF, np.deg2rad([170, 120, 170, 120, 170, 120, 175]), atol=1e-10
+    )
     np.testing.assert_allclose(np.asarray(kin.IIWA14.q_max), Q_MAX_URDF, atol=1e-10)
     q_min = np.asarray(getattr(kin.IIWA14, "q_min", -np.asarray(kin.IIWA14.q_max)))
     np.testing.assert_allclose(q_min, Q_MIN_URDF, atol=1e-10)
@@ -184,7 +120,9 @@ def test_single_joint_turns_the_same_way(joint):
         qk[i] = angle
         # Same rotation sense: URDF joint axis (positive = KUKA positive) == S_i * DH axis z_{i-1}.
         z_dh = kin.frame_transforms(kin.dh_from_kuka(qk))[i][:3, 2]
-        np.testing.assert_allclose(URDF.joint_axes_world(qk)[i], EXPECTED_SIGN[i] * z_dh, atol=ATOL)
+        np.testing.assert_allclose(
+            URDF.joint_axes_world(qk)[i], EXPECTED_SIGN[i] * z_dh, atol=ATOL
+        )
         # Same flange pose.
         np.testing.assert_allclose(_project_ee_pose(qk), URDF.link_poses(qk)[EE_LINK], atol=ATOL)
     # Physical direction at the zero pose, KUKA convention.
@@ -206,7 +144,9 @@ def test_base_frame_is_dh_frame_0():
         np.testing.assert_allclose(frames[0], np.eye(4), atol=ATOL)
         np.testing.assert_allclose(URDF.joint_axes_world(qk)[0], [0.0, 0.0, 1.0], atol=ATOL)
         # Shoulder (joints 2/3 intersection) is fixed at 0.36 m above the base in both.
-        np.testing.assert_allclose(frames[1][:3, 3], URDF.link_poses(qk)["iiwa_link_2"][:3, 3], atol=ATOL)
+        np.testing.assert_allclose(
+            frames[1][:3, 3], URDF.link_poses(qk)["iiwa_link_2"][:3, 3], atol=ATOL
+        )
 
 
 def test_flange_transform_constant():
@@ -239,7 +179,13 @@ def test_elbow_is_urdf_joint4_origin():
 
 # --------------------------------------------------------------------------- thesis eq. 3.21
 def _thesis_elbow(q1: float, q2: float, l1: float = 0.36, l2: float = 0.42) -> np.ndarray:
-    return np.array([l2 * math.sin(q2) * math.cos(q1), l2 * math.sin(q2) * math.sin(q1), l1 + l2 * math.cos(q2)])
+    return np.array(
+        [
+            l2 * math.sin(q2) * math.cos(q1),
+            l2 * math.sin(q2) * math.sin(q1),
+            l1 + l2 * math.cos(q2),
+        ]
+    )
 
 
 def test_thesis_elbow_equation_holds_in_kuka_convention():
@@ -253,7 +199,9 @@ def test_thesis_elbow_equation_holds_in_kuka_convention():
         elbow_dh = kin.frame_transforms(q_dh)[3][:3, 3]
         np.testing.assert_allclose(_thesis_elbow(qk[0], qk[1]), elbow_urdf, atol=ATOL)
         np.testing.assert_allclose(_thesis_elbow(qk[0], qk[1]), elbow_dh, atol=ATOL)
-        if abs(math.sin(qk[1])) > 0.05:  # with DH angles the equation mirrors the elbow through the z axis
+        if (
+            abs(math.sin(qk[1])) > 0.05
+        ):  # with DH angles the equation mirrors the elbow through the z axis
             assert np.abs(_thesis_elbow(q_dh[0], q_dh[1]) - elbow_dh).max() > 0.01
             mirrored = _thesis_elbow(q_dh[0], q_dh[1]) * np.array([-1.0, -1.0, 1.0])
             np.testing.assert_allclose(mirrored, elbow_dh, atol=ATOL)

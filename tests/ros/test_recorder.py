@@ -4,6 +4,7 @@
 Bags are read back with rosbags' AnyReader and mcap_ros2 (complete bags) and with mcap's
 StreamReader up to the truncation (a killed recorder's bag: no summary, no metadata.yaml).
 """
+
 from __future__ import annotations
 
 import json
@@ -21,9 +22,9 @@ import yaml
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped, Vector3Stamped, WrenchStamped
 from mcap.exceptions import EndOfFile
+from mcap.reader import make_reader
 from mcap.records import Channel, Message
 from mcap.stream_reader import StreamReader
-from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 from rclpy.context import Context
 from rclpy.parameter import Parameter
@@ -35,19 +36,35 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 
 from iiwa_common import ros_io
-from stiffness_node import recorder_node
 from iiwa_common.parameters import parameter_fields
+from stiffness_node import recorder_node
 from stiffness_node.parameters import CONFIG_DIR
-from stiffness_node.recorder import (EXPERIMENT_TOPICS, TYPESTORE, BagWriter, Compression, Durability, RecorderConfig,
-                                     RecorderError, Reliability, RequestedQos, TopicSpec, adapt_to_offers,
-                                     parse_topic_spec, qos_from_profile)
+from stiffness_node.recorder import (
+    EXPERIMENT_TOPICS,
+    TYPESTORE,
+    BagWriter,
+    Compression,
+    Durability,
+    RecorderConfig,
+    RecorderError,
+    Reliability,
+    RequestedQos,
+    TopicSpec,
+    adapt_to_offers,
+    parse_topic_spec,
+    qos_from_profile,
+)
 from stiffness_node.recorder_node import RecorderNode
 
 RECORDER = Path(sys.executable).parent / "recorder"
 RELIABLE_10 = ros_io.realtime_qos("reliable", 10)
 BEST_EFFORT_10 = ros_io.realtime_qos("best_effort", 10)
-LATCHED = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
+LATCHED = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+)
 
 
 # ------------------------------------------------------------------------------------------ messages
@@ -65,7 +82,9 @@ def offset(i: int, stamp_ns: int) -> Vector3Stamped:
 
 
 def joints(i: int, stamp_ns: int) -> JointState:
-    return ros_io.joint_state([f"iiwa_joint_{j}" for j in range(1, 8)], np.full(7, 0.01 * i), stamp_ns)
+    return ros_io.joint_state(
+        [f"iiwa_joint_{j}" for j in range(1, 8)], np.full(7, 0.01 * i), stamp_ns
+    )
 
 
 def wrench(i: int, stamp_ns: int) -> WrenchStamped:
@@ -100,7 +119,9 @@ def read_bag(path: Path) -> dict[str, list[tuple[int, object]]]:
     messages: dict[str, list[tuple[int, object]]] = {}
     with AnyReader([path], default_typestore=TYPESTORE) as reader:
         for connection, t_ns, raw in reader.messages(connections=reader.connections):
-            messages.setdefault(connection.topic, []).append((t_ns, reader.deserialize(raw, connection.msgtype)))
+            messages.setdefault(connection.topic, []).append(
+                (t_ns, reader.deserialize(raw, connection.msgtype))
+            )
     return messages
 
 
@@ -108,7 +129,9 @@ def read_mcap_ros2(mcap_path: Path) -> dict[str, list[object]]:
     """{topic: [decoded message]} of a complete MCAP file, with mcap_ros2 (the other reader)."""
     messages: dict[str, list[object]] = {}
     with mcap_path.open("rb") as f:
-        for _, channel, _, decoded in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
+        for _, channel, _, decoded in make_reader(
+            f, decoder_factories=[DecoderFactory()]
+        ).iter_decoded_messages():
             messages.setdefault(channel.topic, []).append(decoded)
     return messages
 
@@ -130,57 +153,103 @@ def read_truncated(mcap_path: Path) -> dict[str, list[bytes]]:
 
 
 # ------------------------------------------------------------------------------------------ core
-@pytest.mark.parametrize("text, expected", [
-    ("/chatter:std_msgs/String", TopicSpec("/chatter", "std_msgs/msg/String")),
-    ("/a/b:geometry_msgs/msg/PoseStamped", TopicSpec("/a/b", "geometry_msgs/msg/PoseStamped")),
-    ("/latched:std_msgs/msg/String:transient_local", TopicSpec("/latched", "std_msgs/msg/String", True)),
-])
+@pytest.mark.parametrize(
+    "text, expected",
+    [
+        ("/chatter:std_msgs/String", TopicSpec("/chatter", "std_msgs/msg/String")),
+        ("/a/b:geometry_msgs/msg/PoseStamped", TopicSpec("/a/b", "geometry_msgs/msg/PoseStamped")),
+        (
+            "/latched:std_msgs/msg/String:transient_local",
+            TopicSpec("/latched", "std_msgs/msg/String", True),
+        ),
+    ],
+)
 def test_topic_specs_parse(text, expected):
     assert parse_topic_spec(text) == expected
 
 
-@pytest.mark.parametrize("text, match", [
-    ("/chatter", "must be 'topic:type'"), ("chatter:std_msgs/String", "not an absolute"),
-    ("/chatter:std_msgs/NoSuchType", "not a message type"), ("/x:std_msgs/String:latched", "must be 'topic:type'"),
-])
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        ("/chatter", "must be 'topic:type'"),
+        ("chatter:std_msgs/String", "not an absolute"),
+        ("/chatter:std_msgs/NoSuchType", "not a message type"),
+        ("/x:std_msgs/String:latched", "must be 'topic:type'"),
+    ],
+)
 def test_bad_topic_specs_are_refused(text, match):
     with pytest.raises(ValueError, match=match):
         parse_topic_spec(text)
 
 
 def _offer(reliability, durability):
-    return qos_from_profile(QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=reliability,
-                                       durability=durability))
+    return qos_from_profile(
+        QoSProfile(
+            history=HistoryPolicy.KEEP_LAST,
+            depth=10,
+            reliability=reliability,
+            durability=durability,
+        )
+    )
 
 
 RELIABLE_VOLATILE = RequestedQos(Reliability.RELIABLE, Durability.VOLATILE)
 RELIABLE_LATCHED = RequestedQos(Reliability.RELIABLE, Durability.TRANSIENT_LOCAL)
 
 
-@pytest.mark.parametrize("requested, offers, expected", [
-    (RELIABLE_VOLATILE, [], RELIABLE_VOLATILE),
-    (RELIABLE_VOLATILE, [(ReliabilityPolicy.RELIABLE, DurabilityPolicy.TRANSIENT_LOCAL)], RELIABLE_VOLATILE),
-    (RELIABLE_VOLATILE, [(ReliabilityPolicy.RELIABLE, DurabilityPolicy.VOLATILE),
-                         (ReliabilityPolicy.BEST_EFFORT, DurabilityPolicy.VOLATILE)],
-     RequestedQos(Reliability.BEST_EFFORT, Durability.VOLATILE)),
-    (RELIABLE_LATCHED, [(ReliabilityPolicy.RELIABLE, DurabilityPolicy.TRANSIENT_LOCAL)], RELIABLE_LATCHED),
-    (RELIABLE_LATCHED, [(ReliabilityPolicy.RELIABLE, DurabilityPolicy.VOLATILE)], RELIABLE_VOLATILE),
-])
+@pytest.mark.parametrize(
+    "requested, offers, expected",
+    [
+        (RELIABLE_VOLATILE, [], RELIABLE_VOLATILE),
+        (
+            RELIABLE_VOLATILE,
+            [(ReliabilityPolicy.RELIABLE, DurabilityPolicy.TRANSIENT_LOCAL)],
+            RELIABLE_VOLATILE,
+        ),
+        (
+            RELIABLE_VOLATILE,
+            [
+                (ReliabilityPolicy.RELIABLE, DurabilityPolicy.VOLATILE),
+                (ReliabilityPolicy.BEST_EFFORT, DurabilityPolicy.VOLATILE),
+            ],
+            RequestedQos(Reliability.BEST_EFFORT, Durability.VOLATILE),
+        ),
+        (
+            RELIABLE_LATCHED,
+            [(ReliabilityPolicy.RELIABLE, DurabilityPolicy.TRANSIENT_LOCAL)],
+            RELIABLE_LATCHED,
+        ),
+        (
+            RELIABLE_LATCHED,
+            [(ReliabilityPolicy.RELIABLE, DurabilityPolicy.VOLATILE)],
+            RELIABLE_VOLATILE,
+        ),
+    ],
+)
 def test_requests_are_downgraded_only_as_far_as_the_offers_need(requested, offers, expected):
     assert adapt_to_offers(requested, [_offer(*o) for o in offers]) == expected
 
 
 def test_qos_profile_conversion_keeps_the_policies():
     qos = qos_from_profile(LATCHED)
-    assert (qos.reliability, qos.durability, qos.depth) == (QosReliability.RELIABLE, QosDurability.TRANSIENT_LOCAL, 1)
+    assert (qos.reliability, qos.durability, qos.depth) == (
+        QosReliability.RELIABLE,
+        QosDurability.TRANSIENT_LOCAL,
+        1,
+    )
 
 
-@pytest.mark.parametrize("changes, match", [
-    ({"qos_depth": 0}, "qos_depth"), ({"take_period_s": 0.0}, "take_period_s"),
-    ({"chunk_period_s": 0.001}, "chunk_period_s"), ({"compression": "lz4"}, "compression"),
-    ({"extra_topics": ("/joint_states:sensor_msgs/JointState",)}, "recorded already"),
-    ({"extra_topics": ("/x:y",)}, "extra_topics"),
-])
+@pytest.mark.parametrize(
+    "changes, match",
+    [
+        ({"qos_depth": 0}, "qos_depth"),
+        ({"take_period_s": 0.0}, "take_period_s"),
+        ({"chunk_period_s": 0.001}, "chunk_period_s"),
+        ({"compression": "lz4"}, "compression"),
+        ({"extra_topics": ("/joint_states:sensor_msgs/JointState",)}, "recorded already"),
+        ({"extra_topics": ("/x:y",)}, "extra_topics"),
+    ],
+)
 def test_invalid_configs_are_refused_with_the_parameter_name(changes, match):
     with pytest.raises(ValueError, match=match):
         RecorderConfig(**changes)
@@ -195,10 +264,14 @@ def test_config_records_the_table_plus_extra_topics():
 
 def test_config_yaml_matches_the_dataclass():
     on_disk = (CONFIG_DIR / "recorder.yaml").read_text()
-    assert on_disk == recorder_node.config_yaml(), "regenerate: .venv/bin/python -m stiffness_node.parameters"
+    assert on_disk == recorder_node.config_yaml(), (
+        "regenerate: .venv/bin/python -m stiffness_node.parameters"
+    )
     values = yaml.safe_load(on_disk)["recorder"]["ros__parameters"]
-    assert values == {f.name: list(f.default) if isinstance(f.default, tuple) else f.default
-                      for f in parameter_fields(RecorderConfig)}
+    assert values == {
+        f.name: list(f.default) if isinstance(f.default, tuple) else f.default
+        for f in parameter_fields(RecorderConfig)
+    }
 
 
 def test_bag_writer_refuses_an_existing_directory(tmp_path):
@@ -207,7 +280,9 @@ def test_bag_writer_refuses_an_existing_directory(tmp_path):
 
 
 @pytest.mark.parametrize("compression", list(Compression))
-def test_bag_writer_chunks_are_on_disk_before_close_and_the_closed_bag_reads_everywhere(tmp_path, compression):
+def test_bag_writer_chunks_are_on_disk_before_close_and_the_closed_bag_reads_everywhere(
+    tmp_path, compression
+):
     bag = tmp_path / "bag"
     writer = BagWriter(bag, chunk_period_s=0.1, compression=compression)
     writer.add_topic("/teleop/ee_target", "geometry_msgs/msg/PoseStamped")
@@ -219,7 +294,9 @@ def test_bag_writer_chunks_are_on_disk_before_close_and_the_closed_bag_reads_eve
     assert not writer.maybe_close_chunk(time.monotonic_ns())  # the new chunk is younger than 0.1 s
     # before close: two chunks (80 messages) readable from the file, the other 20 pending in memory
     survived = read_truncated(writer.mcap_path)["/teleop/ee_target"]
-    assert [header_stamp(deserialize_message(raw, PoseStamped)) for raw in survived] == [t0 + i for i in range(80)]
+    assert [header_stamp(deserialize_message(raw, PoseStamped)) for raw in survived] == [
+        t0 + i for i in range(80)
+    ]
     writer.close()
     messages = read_bag(bag)["/teleop/ee_target"]
     assert [t for t, _ in messages] == [t0 + i for i in range(100)]
@@ -253,7 +330,9 @@ def publish_streams(publishers, n: int, rate_hz: float) -> dict[str, list[int]]:
     return stamps
 
 
-def test_round_trip_records_every_message_in_order_with_stamps_and_the_latched_ground_truth(tmp_path):
+def test_round_trip_records_every_message_in_order_with_stamps_and_the_latched_ground_truth(
+    tmp_path,
+):
     ctx = Context()
     rclpy.init(context=ctx)
     bag = tmp_path / "trial"
@@ -261,16 +340,27 @@ def test_round_trip_records_every_message_in_order_with_stamps_and_the_latched_g
     recorder = None
     try:
         truth_pub = peer.create_publisher(String, "/sim_bridge/ground_truth", LATCHED)
-        truth_pub.publish(String(data=GROUND_TRUTH))  # before the recorder exists: only transient local gets it
+        truth_pub.publish(
+            String(data=GROUND_TRUTH)
+        )  # before the recorder exists: only transient local gets it
         publishers = [peer.create_publisher(cls, topic, qos) for topic, cls, _, qos in STREAMS]
-        recorder = RecorderNode(context=ctx, parameter_overrides=[Parameter("output_path", value=str(bag))])
+        recorder = RecorderNode(
+            context=ctx, parameter_overrides=[Parameter("output_path", value=str(bag))]
+        )
         # the best-effort joint command publisher matches only after the recorder adapted (<= 0.5 s)
-        assert wait_until(lambda: all(p.get_subscription_count() >= 1 for p in publishers)
-                          and min(recorder.matched_publishers[t] for t, *_ in STREAMS) >= 1, 5.0)
+        assert wait_until(
+            lambda: (
+                all(p.get_subscription_count() >= 1 for p in publishers)
+                and min(recorder.matched_publishers[t] for t, *_ in STREAMS) >= 1
+            ),
+            5.0,
+        )
         assert wait_until(lambda: recorder.counts["/sim_bridge/ground_truth"] == 1, 5.0)
         n = 300
         published = publish_streams(publishers, n, rate_hz=300.0)
-        assert wait_until(lambda: all(recorder.counts[t] >= n for t, *_ in STREAMS), 5.0), recorder.counts
+        assert wait_until(lambda: all(recorder.counts[t] >= n for t, *_ in STREAMS), 5.0), (
+            recorder.counts
+        )
         assert recorder.requested_qos("/iiwa/joint_command").reliability is Reliability.BEST_EFFORT
         assert recorder.requested_qos("/teleop/ee_target") == RELIABLE_VOLATILE
         recorder.destroy_node()  # finalises the bag
@@ -286,17 +376,30 @@ def test_round_trip_records_every_message_in_order_with_stamps_and_the_latched_g
         log_times = [t for t, _ in messages[topic]]
         assert [header_stamp(m) for _, m in messages[topic]] == published[topic], topic
         assert log_times == sorted(log_times)
-        assert all(0 <= t - stamp < 10**9 for t, stamp in zip(log_times, published[topic]))  # receive time
-    assert [m.position[0] for _, m in messages["/joint_states"]] == pytest.approx([0.01 * i for i in range(n)])
+        assert all(
+            0 <= t - stamp < 10**9 for t, stamp in zip(log_times, published[topic])
+        )  # receive time
+    assert [m.position[0] for _, m in messages["/joint_states"]] == pytest.approx(
+        [0.01 * i for i in range(n)]
+    )
     assert [m.data for _, m in messages["/sim_bridge/ground_truth"]] == [GROUND_TRUTH]
     metadata = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
     topics = {t["topic_metadata"]["name"]: t for t in metadata["topics_with_message_count"]}
     assert topics["/iiwa/ee_wrench"]["message_count"] == n
-    assert topics["/iiwa/joint_command"]["topic_metadata"]["offered_qos_profiles"][0]["reliability"] == "best_effort"
-    assert topics["/sim_bridge/ground_truth"]["topic_metadata"]["offered_qos_profiles"][0]["durability"] == \
-        "transient_local"
+    assert (
+        topics["/iiwa/joint_command"]["topic_metadata"]["offered_qos_profiles"][0]["reliability"]
+        == "best_effort"
+    )
+    assert (
+        topics["/sim_bridge/ground_truth"]["topic_metadata"]["offered_qos_profiles"][0][
+            "durability"
+        ]
+        == "transient_local"
+    )
     decoded = read_mcap_ros2(bag / "trial.mcap")
-    assert {topic: len(ms) for topic, ms in decoded.items()} == {topic: len(ms) for topic, ms in messages.items()}
+    assert {topic: len(ms) for topic, ms in decoded.items()} == {
+        topic: len(ms) for topic, ms in messages.items()
+    }
     assert [header_stamp(m) for m in decoded["/iiwa/fri_state"]] == published["/iiwa/fri_state"]
 
 
@@ -305,7 +408,9 @@ def test_recorder_refuses_to_overwrite_a_bag(tmp_path):
     rclpy.init(context=ctx)
     try:
         with pytest.raises(RecorderError, match="exists already"):
-            RecorderNode(context=ctx, parameter_overrides=[Parameter("output_path", value=str(tmp_path))])
+            RecorderNode(
+                context=ctx, parameter_overrides=[Parameter("output_path", value=str(tmp_path))]
+            )
     finally:
         ctx.try_shutdown()
 
@@ -318,14 +423,26 @@ class RecorderProcess:
 
     def __init__(self, bag: Path, *parameters: str):
         arguments = [a for p in (f"output_path:={bag}", *parameters) for a in ("-p", p)]
-        self.process = subprocess.Popen([str(RECORDER), "--ros-args", *arguments], env=dict(os.environ),
-                                        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        self.process = subprocess.Popen(
+            [str(RECORDER), "--ros-args", *arguments],
+            env=dict(os.environ),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
         self.ctx = Context()
         rclpy.init(context=self.ctx)
         self.node = rclpy.create_node("experiment", context=self.ctx)
-        self.publishers = [self.node.create_publisher(cls, topic, RELIABLE_10) for topic, cls, _ in self.TOPICS]
-        diagnostics = self.node.create_subscription(DiagnosticArray, recorder_node.STATUS_TOPIC, print,
-                                                    ros_io.DIAGNOSTICS_QOS, callback_group=ros_io.DirectTakeCallbackGroup())
+        self.publishers = [
+            self.node.create_publisher(cls, topic, RELIABLE_10) for topic, cls, _ in self.TOPICS
+        ]
+        diagnostics = self.node.create_subscription(
+            DiagnosticArray,
+            recorder_node.STATUS_TOPIC,
+            print,
+            ros_io.DIAGNOSTICS_QOS,
+            callback_group=ros_io.DirectTakeCallbackGroup(),
+        )
         # cross-process discovery and matching can take seconds; both sides must have matched (the
         # recorder says so in its diagnostics), or the first messages may be lost
         assert wait_until(lambda: self._recorder_matched(diagnostics), 15.0), self.output()
@@ -338,7 +455,9 @@ class RecorderProcess:
                 return True
         return False
 
-    def publish(self, duration_s: float, rate_hz: float = 500.0, *, kill_after_s: float | None = None) -> int | None:
+    def publish(
+        self, duration_s: float, rate_hz: float = 500.0, *, kill_after_s: float | None = None
+    ) -> int | None:
         """Publish on both topics for ``duration_s``; optionally SIGKILL the recorder on the way (its time [ns])."""
         killed_ns = None
         start = time.monotonic()
@@ -348,7 +467,11 @@ class RecorderProcess:
             for (_, _, make), publisher in zip(self.TOPICS, self.publishers):
                 publisher.publish(make(len(self.sent_ns), stamp_ns))
             self.sent_ns.append(stamp_ns)
-            if kill_after_s is not None and killed_ns is None and time.monotonic() - start >= kill_after_s:
+            if (
+                kill_after_s is not None
+                and killed_ns is None
+                and time.monotonic() - start >= kill_after_s
+            ):
                 self.process.kill()
                 killed_ns = time.time_ns()
             i += 1
@@ -390,7 +513,9 @@ def test_sigkill_leaves_every_chunk_but_the_last_chunk_period(tmp_path):
     """The documented bound: a killed recorder loses < chunk_period_s + take_period_s (+ scheduling)."""
     bag = tmp_path / "bag"
     chunk_period_s, take_period_s = 0.1, 0.01
-    recorder = RecorderProcess(bag, f"chunk_period_s:={chunk_period_s}", f"take_period_s:={take_period_s}")
+    recorder = RecorderProcess(
+        bag, f"chunk_period_s:={chunk_period_s}", f"take_period_s:={take_period_s}"
+    )
     try:
         killed_ns = recorder.publish(2.0, kill_after_s=1.5)
         recorder.process.wait(timeout=5)
@@ -402,7 +527,14 @@ def test_sigkill_leaves_every_chunk_but_the_last_chunk_period(tmp_path):
     sent_before_kill = [t for t in recorder.sent_ns if t < killed_ns]
     for topic, cls, _ in RecorderProcess.TOPICS:
         stamps = [header_stamp(deserialize_message(raw, cls)) for raw in survived[topic]]
-        assert stamps == recorder.sent_ns[:len(stamps)], topic  # a prefix: nothing missing, nothing reordered
+        assert stamps == recorder.sent_ns[: len(stamps)], (
+            topic
+        )  # a prefix: nothing missing, nothing reordered
         lost_s = (killed_ns - stamps[-1]) * 1e-9
         # 0.1 s of margin for a loaded machine (two shared cores)
-        assert lost_s < chunk_period_s + take_period_s + 0.1, (topic, lost_s, len(stamps), len(sent_before_kill))
+        assert lost_s < chunk_period_s + take_period_s + 0.1, (
+            topic,
+            lost_s,
+            len(stamps),
+            len(sent_before_kill),
+        )

@@ -1,5 +1,6 @@
 """The FRI-like session (sim_bridge.fri): every transition of the table, each safety stop, the restart,
 connection quality; and how SimCore drives it (auto start, rest position of the hand)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -12,8 +13,12 @@ from sim_bridge.sim_core import SimConfig, SimCore
 
 Q = np.array([0.0, -0.6, 0.0, 1.3, 0.0, -1.2, 0.0])  # DH, measured position in these tests
 PERIOD_S = 0.002
-CONFIG = FriConfig(period_s=PERIOD_S, command_timeout_periods=20, start_tolerance_rad=0.05,
-                   max_command_deviation_rad=0.2)
+CONFIG = FriConfig(
+    period_s=PERIOD_S,
+    command_timeout_periods=20,
+    start_tolerance_rad=0.05,
+    max_command_deviation_rad=0.2,
+)
 SMALL = IIWA14.v_max * PERIOD_S * 0.5  # a step at half the velocity limit
 
 
@@ -53,12 +58,18 @@ def test_open_monitoring_ready_and_commanding_wait():
     assert session.state is SessionState.MONITORING_READY
     assert session.quality is ConnectionQuality.EXCELLENT
     session.cycle(Q + 0.01, Q)  # a command before commanding is requested does nothing
-    assert session.state is SessionState.MONITORING_READY and session.counters["commands_ignored"] == 1
+    assert (
+        session.state is SessionState.MONITORING_READY
+        and session.counters["commands_ignored"] == 1
+    )
     np.testing.assert_array_equal(session.reference, Q)
     ok, message = session.request_commanding()
     assert ok and session.state is SessionState.COMMANDING_WAIT and "0.05" in message
-    assert [t.to_state for t in session.history] == [SessionState.MONITORING_WAIT, SessionState.MONITORING_READY,
-                                                     SessionState.COMMANDING_WAIT]
+    assert [t.to_state for t in session.history] == [
+        SessionState.MONITORING_WAIT,
+        SessionState.MONITORING_READY,
+        SessionState.COMMANDING_WAIT,
+    ]
 
 
 def test_commanding_wait_accepts_only_a_command_close_to_the_measured_joints():
@@ -101,8 +112,10 @@ def _limit_command(q):
 STOPS = {  # name: (command from the reference and measured position, reason)
     "jump": (lambda ref, q: q + np.r_[0.0, 0.0, 0.0, 0.3, 0.0, 0.0, 0.0], StopReason.JUMP),
     "joint_limit": (lambda ref, q: _limit_command(q), StopReason.JOINT_LIMIT),
-    "velocity_limit": (lambda ref, q: ref + np.r_[0, 0, 0, 0, 0, 2.0, 0] * IIWA14.v_max * PERIOD_S,
-                       StopReason.VELOCITY_LIMIT),
+    "velocity_limit": (
+        lambda ref, q: ref + np.r_[0, 0, 0, 0, 0, 2.0, 0] * IIWA14.v_max * PERIOD_S,
+        StopReason.VELOCITY_LIMIT,
+    ),
     "non_finite": (lambda ref, q: np.r_[ref[:6], np.inf], StopReason.NON_FINITE),
     "malformed": (lambda ref, q: ref[:6], StopReason.NON_FINITE),
 }
@@ -112,7 +125,9 @@ STOPS = {  # name: (command from the reference and measured position, reason)
 def test_a_bad_command_makes_a_safety_stop_that_holds_position(name):
     make_command, reason = STOPS[name]
     session = session_in(SessionState.COMMANDING_ACTIVE)
-    if name == "joint_limit":  # get near the limit first, within the velocity limit, so only the limit fails
+    if (
+        name == "joint_limit"
+    ):  # get near the limit first, within the velocity limit, so only the limit fails
         session = FriSession(CONFIG)
         q_near = Q.copy()
         q_near[1] = IIWA14.q_max[1] - 1e-6
@@ -131,7 +146,10 @@ def test_a_bad_command_makes_a_safety_stop_that_holds_position(name):
     session.cycle(reference, q_measured)  # ignored until a restart
     np.testing.assert_array_equal(session.reference, q_measured)
     status = session.status()
-    assert status["session_state"] == "MONITORING_READY" and status["last_stop_reason"] == reason.value
+    assert (
+        status["session_state"] == "MONITORING_READY"
+        and status["last_stop_reason"] == reason.value
+    )
     assert status["safety_stops"] == "1" and status["commanding"] == "false"
 
 
@@ -143,10 +161,14 @@ def test_the_checks_run_in_order_limit_before_jump_before_velocity():
     assert session.check_command(far_and_out, reference, PERIOD_S) is StopReason.JOINT_LIMIT
     far = reference + 0.3
     assert session.check_command(far, reference, PERIOD_S) is StopReason.JUMP
-    assert session.check_command(far, reference, 1.0) is StopReason.JUMP  # slow enough, still a jump
+    assert (
+        session.check_command(far, reference, 1.0) is StopReason.JUMP
+    )  # slow enough, still a jump
     fast = reference + 2 * IIWA14.v_max * PERIOD_S
     assert session.check_command(fast, reference, PERIOD_S) is StopReason.VELOCITY_LIMIT
-    assert session.check_command(fast, reference, 2.5 * PERIOD_S) is None  # the clock says more time passed
+    assert (
+        session.check_command(fast, reference, 2.5 * PERIOD_S) is None
+    )  # the clock says more time passed
 
 
 def test_the_velocity_check_uses_the_longer_of_the_counted_and_the_clock_elapsed_time():
@@ -154,10 +176,15 @@ def test_the_velocity_check_uses_the_longer_of_the_counted_and_the_clock_elapsed
     fast = session.reference + 1.5 * IIWA14.v_max * PERIOD_S
     session.cycle(fast, fast, elapsed_s=2 * PERIOD_S)  # the loop stalled: two periods of wall time
     assert session.state is SessionState.COMMANDING_ACTIVE
-    session.cycle(fast + 1.5 * IIWA14.v_max * PERIOD_S, fast, elapsed_s=0.5 * PERIOD_S)  # counted time wins
+    session.cycle(
+        fast + 1.5 * IIWA14.v_max * PERIOD_S, fast, elapsed_s=0.5 * PERIOD_S
+    )  # counted time wins
     assert session.last_stop_reason == StopReason.VELOCITY_LIMIT.value
     # the report says which joint and how fast: 1.5 x v_max over the counted period, for every joint
-    assert session.status()["last_stop_detail"].startswith("joint ") and "(1.50 x v_max)" in session.last_stop_detail
+    assert (
+        session.status()["last_stop_detail"].startswith("joint ")
+        and "(1.50 x v_max)" in session.last_stop_detail
+    )
 
 
 def test_no_command_for_the_timeout_stops_commanding():
@@ -215,24 +242,39 @@ def test_connection_quality_follows_late_periods_and_missing_commands():
     session.open(Q)
     for _ in range(fri.QUALITY_WINDOW_PERIODS):
         session.cycle(None, Q, on_time=False)  # a loop that is always late never gets ready
-    assert session.quality is ConnectionQuality.POOR and session.state is SessionState.MONITORING_WAIT
+    assert (
+        session.quality is ConnectionQuality.POOR and session.state is SessionState.MONITORING_WAIT
+    )
     version = session.version
     for _ in range(fri.QUALITY_WINDOW_PERIODS):
         session.cycle(None, Q)
-    assert session.quality is ConnectionQuality.EXCELLENT and session.state is SessionState.MONITORING_READY
+    assert (
+        session.quality is ConnectionQuality.EXCELLENT
+        and session.state is SessionState.MONITORING_READY
+    )
     assert session.version > version  # quality changes are changes a publisher sends
     session.request_commanding()
     session.cycle(Q, Q)
     for k in range(fri.QUALITY_WINDOW_PERIODS):  # a command every other period
         session.cycle(Q if k % 2 else None, Q)
-    assert session.quality is ConnectionQuality.POOR and session.state is SessionState.COMMANDING_ACTIVE
+    assert (
+        session.quality is ConnectionQuality.POOR
+        and session.state is SessionState.COMMANDING_ACTIVE
+    )
     for k in range(fri.QUALITY_WINDOW_PERIODS):  # one period in 12 without a command: 92 %
         session.cycle(None if k % 12 == 0 else Q, Q)
     assert session.quality is ConnectionQuality.GOOD
 
 
-@pytest.mark.parametrize("name, value", [("period_s", 0.0), ("command_timeout_periods", 0),
-                                         ("start_tolerance_rad", -1.0), ("max_command_deviation_rad", np.nan)])
+@pytest.mark.parametrize(
+    "name, value",
+    [
+        ("period_s", 0.0),
+        ("command_timeout_periods", 0),
+        ("start_tolerance_rad", -1.0),
+        ("max_command_deviation_rad", np.nan),
+    ],
+)
 def test_invalid_fri_config_is_refused(name, value):
     with pytest.raises(ValueError, match=name):
         FriConfig(**{name: value})
@@ -245,16 +287,22 @@ def test_sim_core_starts_commanding_by_itself_and_sets_the_rest_position():
         sample = core.step(None)
     assert core.fri.state is SessionState.COMMANDING_WAIT
     assert core.ground_truth()["rest_position"] is None and core.ground_truth_version == 0
-    np.testing.assert_array_equal(sample.forces.impedance, 0.0)  # no rest position yet: no spring force
+    np.testing.assert_array_equal(
+        sample.forces.impedance, 0.0
+    )  # no rest position yet: no spring force
     command = sample.q_measured + 0.002
     sample = core.step(command)
     assert core.fri.commanding and core.ground_truth_version == 1
     rest = np.array(core.ground_truth()["rest_position"])
     sample = core.step(command)
     # the hand's spring acts from the position where commanding started
-    np.testing.assert_allclose(sample.forces.impedance,
-                               core.limb.impedance.force(sample.ee_position - rest, sample.ee_velocity,
-                                                         sample.ee_acceleration), atol=1e-12)
+    np.testing.assert_allclose(
+        sample.forces.impedance,
+        core.limb.impedance.force(
+            sample.ee_position - rest, sample.ee_velocity, sample.ee_acceleration
+        ),
+        atol=1e-12,
+    )
     assert np.linalg.norm(sample.ee_position - rest) > 0  # it moved toward the new command
 
 
@@ -273,5 +321,7 @@ def test_sim_core_external_torque_is_j_transpose_of_the_measured_force():
     sample = core.step(sample.q_measured + 0.01)
     for _ in range(5):
         sample = core.step(core.fri.reference + 0.001)
-    np.testing.assert_allclose(sample.tau_external, core.robot.jacobian.T @ sample.forces.measured, atol=1e-12)
+    np.testing.assert_allclose(
+        sample.tau_external, core.robot.jacobian.T @ sample.forces.measured, atol=1e-12
+    )
     assert np.any(sample.tau_external != 0.0)

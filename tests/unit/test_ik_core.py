@@ -1,4 +1,5 @@
 """Unit tests of the rclpy-free IK node core: config, validation, and the safety of the command step."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -9,11 +10,11 @@ import yaml
 from scipy.spatial.transform import Rotation
 
 from iiwa_common import kinematics
+from iiwa_common.kinematics import forward_kinematics, pose_error
 from iiwa_ik_node import ik_core
 from iiwa_ik_node.ik_core import Command, IKConfig, IKCore, Rejection, Status
-from iiwa_common.kinematics import forward_kinematics, pose_error
 
-CONFIG_YAML = Path(__file__).resolve().parents[1] / "iiwa_ik_node" / "config" / "iiwa_ik.yaml"
+CONFIG_YAML = Path(__file__).resolve().parents[2] / "iiwa_ik_node" / "config" / "iiwa_ik.yaml"
 Q_HOME = np.array([0.1, 0.5, -0.1, -1.2, 0.1, 0.8, 0.2])  # DH, well inside the limits
 PERIOD_NS = 1_000_000
 T0_NS = 1_000_000_000_000
@@ -23,15 +24,21 @@ def pose_arrays(T):
     return T[:3, 3].copy(), Rotation.from_matrix(T[:3, :3]).as_quat()  # (x, y, z, w)
 
 
-def start_core(config: IKConfig | None = None, q_measured=Q_HOME, **core_kwargs) -> tuple[IKCore, int]:
+def start_core(
+    config: IKConfig | None = None, q_measured=Q_HOME, **core_kwargs
+) -> tuple[IKCore, int]:
     core = IKCore(config or IKConfig(), **core_kwargs)
     core.on_measurement(q_measured, T0_NS)
     return core, T0_NS
 
 
-def send_target(core: IKCore, T, t_ns: int, stamp_ns: int | None = None, frame_id: str = "iiwa_link_0"):
+def send_target(
+    core: IKCore, T, t_ns: int, stamp_ns: int | None = None, frame_id: str = "iiwa_link_0"
+):
     position, quaternion = pose_arrays(T)
-    return core.on_target(position, quaternion, frame_id, t_ns if stamp_ns is None else stamp_ns, t_ns)
+    return core.on_target(
+        position, quaternion, frame_id, t_ns if stamp_ns is None else stamp_ns, t_ns
+    )
 
 
 def run_until_settled(core: IKCore, t_ns: int, steps: int = 5000) -> tuple[list[Command], int]:
@@ -58,15 +65,32 @@ def test_defaults_are_valid_and_match_the_yaml():
     assert all(f.metadata["description"] for f in IKConfig.parameter_fields())
 
 
-@pytest.mark.parametrize("name, value", [
-    ("method", "gauss"), ("position_tolerance_m", 0.0), ("rotation_tolerance_rad", float("nan")),
-    ("max_iterations", 0), ("weight_position", -1.0), ("weight_orientation", 0.0), ("weight_elbow", -0.1),
-    ("tool_length_m", -0.01), ("joint_limit_margin_rad", -0.1), ("joint_limit_margin_rad", 3.0),
-    ("velocity_limit_scale", 0.0), ("velocity_limit_scale", 1.5), ("command_period_s", 0.0),
-    ("command_period_s", 1.0), ("stale_timeout_s", float("inf")), ("frame_id", ""),
-    ("max_future_stamp_s", -1.0), ("reseed_threshold_rad", 0.0), ("qos_depth", 0),
-    ("qos_reliability", "sometimes"), ("diagnostics_rate_hz", 100.0),
-])
+@pytest.mark.parametrize(
+    "name, value",
+    [
+        ("method", "gauss"),
+        ("position_tolerance_m", 0.0),
+        ("rotation_tolerance_rad", float("nan")),
+        ("max_iterations", 0),
+        ("weight_position", -1.0),
+        ("weight_orientation", 0.0),
+        ("weight_elbow", -0.1),
+        ("tool_length_m", -0.01),
+        ("joint_limit_margin_rad", -0.1),
+        ("joint_limit_margin_rad", 3.0),
+        ("velocity_limit_scale", 0.0),
+        ("velocity_limit_scale", 1.5),
+        ("command_period_s", 0.0),
+        ("command_period_s", 1.0),
+        ("stale_timeout_s", float("inf")),
+        ("frame_id", ""),
+        ("max_future_stamp_s", -1.0),
+        ("reseed_threshold_rad", 0.0),
+        ("qos_depth", 0),
+        ("qos_reliability", "sometimes"),
+        ("diagnostics_rate_hz", 100.0),
+    ],
+)
 def test_invalid_values_are_refused_with_the_parameter_name(name, value):
     with pytest.raises(ValueError, match=name):
         IKConfig().replace(**{name: value})
@@ -78,23 +102,38 @@ def test_unknown_parameter_is_refused():
 
 
 # ------------------------------------------------------------------------------------------ validation
-@pytest.mark.parametrize("position, quaternion, frame_id, stamp_offset_s, expected", [
-    ([0.5, 0.0, 0.5], [0, 0, 0, 1], "iiwa_link_0", 0.0, None),
-    ([0.5, 0.0, 0.5], [0, 0, 0, 3.0], "iiwa_link_0", 0.0, None),  # normalised
-    ([0.5, 0.0, 0.5], [0, 0, 0, 1], "iiwa_link_0", -100.0, None),  # old is fine here (staleness is by arrival)
-    ([np.nan, 0.0, 0.5], [0, 0, 0, 1], "iiwa_link_0", 0.0, Rejection.NON_FINITE),
-    ([0.5, np.inf, 0.5], [0, 0, 0, 1], "iiwa_link_0", 0.0, Rejection.NON_FINITE),
-    ([0.5, 0.0, 0.5], [0, 0, np.nan, 1], "iiwa_link_0", 0.0, Rejection.NON_FINITE),
-    ([0.5, 0.0, 0.5], [0, 0, 0, 0], "iiwa_link_0", 0.0, Rejection.BAD_QUATERNION),
-    ([0.5, 0.0, 0.5], [1e-9, 0, 0, 0], "iiwa_link_0", 0.0, Rejection.BAD_QUATERNION),
-    ([0.5, 0.0, 0.5], [0, 0, 0, 1], "world", 0.0, Rejection.WRONG_FRAME),
-    ([0.5, 0.0, 0.5], [0, 0, 0, 1], "", 0.0, Rejection.WRONG_FRAME),
-    ([0.5, 0.0, 0.5], [0, 0, 0, 1], "iiwa_link_0", 5.0, Rejection.FUTURE_STAMP),
-])
+@pytest.mark.parametrize(
+    "position, quaternion, frame_id, stamp_offset_s, expected",
+    [
+        ([0.5, 0.0, 0.5], [0, 0, 0, 1], "iiwa_link_0", 0.0, None),
+        ([0.5, 0.0, 0.5], [0, 0, 0, 3.0], "iiwa_link_0", 0.0, None),  # normalised
+        (
+            [0.5, 0.0, 0.5],
+            [0, 0, 0, 1],
+            "iiwa_link_0",
+            -100.0,
+            None,
+        ),  # old is fine here (staleness is by arrival)
+        ([np.nan, 0.0, 0.5], [0, 0, 0, 1], "iiwa_link_0", 0.0, Rejection.NON_FINITE),
+        ([0.5, np.inf, 0.5], [0, 0, 0, 1], "iiwa_link_0", 0.0, Rejection.NON_FINITE),
+        ([0.5, 0.0, 0.5], [0, 0, np.nan, 1], "iiwa_link_0", 0.0, Rejection.NON_FINITE),
+        ([0.5, 0.0, 0.5], [0, 0, 0, 0], "iiwa_link_0", 0.0, Rejection.BAD_QUATERNION),
+        ([0.5, 0.0, 0.5], [1e-9, 0, 0, 0], "iiwa_link_0", 0.0, Rejection.BAD_QUATERNION),
+        ([0.5, 0.0, 0.5], [0, 0, 0, 1], "world", 0.0, Rejection.WRONG_FRAME),
+        ([0.5, 0.0, 0.5], [0, 0, 0, 1], "", 0.0, Rejection.WRONG_FRAME),
+        ([0.5, 0.0, 0.5], [0, 0, 0, 1], "iiwa_link_0", 5.0, Rejection.FUTURE_STAMP),
+    ],
+)
 def test_validate_pose(position, quaternion, frame_id, stamp_offset_s, expected):
     now_ns = T0_NS
-    T, rejection = ik_core.validate_pose(np.array(position), np.array(quaternion, dtype=float), frame_id,
-                                         now_ns + int(stamp_offset_s * 1e9), now_ns, IKConfig())
+    T, rejection = ik_core.validate_pose(
+        np.array(position),
+        np.array(quaternion, dtype=float),
+        frame_id,
+        now_ns + int(stamp_offset_s * 1e9),
+        now_ns,
+        IKConfig(),
+    )
     assert rejection is expected
     if expected is None:
         np.testing.assert_allclose(T[:3, :3].T @ T[:3, :3], np.eye(3), atol=1e-12)
@@ -106,8 +145,11 @@ def test_validate_pose(position, quaternion, frame_id, stamp_offset_s, expected)
 def test_quaternion_conversions_match_scipy():
     rng = np.random.default_rng(1)
     for quaternion in Rotation.random(200, random_state=rng).as_quat():
-        np.testing.assert_allclose(kinematics.quaternion_to_matrix(2.0 * quaternion),
-                                   Rotation.from_quat(quaternion).as_matrix(), atol=1e-12)
+        np.testing.assert_allclose(
+            kinematics.quaternion_to_matrix(2.0 * quaternion),
+            Rotation.from_quat(quaternion).as_matrix(),
+            atol=1e-12,
+        )
         back = kinematics.matrix_to_quaternion(Rotation.from_quat(quaternion).as_matrix())
         assert back[3] >= 0
         np.testing.assert_allclose(np.abs(back @ quaternion), 1.0, atol=1e-12)
@@ -119,8 +161,13 @@ def test_rejections_are_counted_and_keep_the_previous_target():
     assert send_target(core, T_good, t) is None
     position, _ = pose_arrays(T_good)
     assert core.on_target(position, np.zeros(4), "iiwa_link_0", t, t) is Rejection.BAD_QUATERNION
-    assert core.on_target(position * np.nan, np.array([0, 0, 0, 1.0]), "iiwa_link_0", t, t) is Rejection.NON_FINITE
-    assert core.on_elbow_target(np.array([0, 0, np.inf]), "iiwa_link_0", t, t) is Rejection.NON_FINITE
+    assert (
+        core.on_target(position * np.nan, np.array([0, 0, 0, 1.0]), "iiwa_link_0", t, t)
+        is Rejection.NON_FINITE
+    )
+    assert (
+        core.on_elbow_target(np.array([0, 0, np.inf]), "iiwa_link_0", t, t) is Rejection.NON_FINITE
+    )
     assert core.on_measurement(np.full(7, np.nan), t) is Rejection.BAD_JOINT_STATE
     assert core.counters["inputs_rejected"] == 4
     assert core.counters["target_rejected_bad_quaternion"] == 1
@@ -143,7 +190,9 @@ def test_first_command_waits_for_joint_states_then_starts_at_them():
 def test_tracks_a_stream_of_targets_and_fk_matches():
     core, t = start_core()
     rng = np.random.default_rng(2)
-    q_path = Q_HOME + 0.002 * np.cumsum(rng.standard_normal((200, 7)), axis=0) * 0.1  # slow random walk
+    q_path = (
+        Q_HOME + 0.002 * np.cumsum(rng.standard_normal((200, 7)), axis=0) * 0.1
+    )  # slow random walk
     for q in q_path:
         t += PERIOD_NS
         T = forward_kinematics(q, core.config.model)
@@ -151,7 +200,9 @@ def test_tracks_a_stream_of_targets_and_fk_matches():
         command = core.step(t)
         assert command is not None and command.stamp_ns == t - 123 and command.reachable
         if not command.rate_limited:
-            position_error, rotation_error = pose_error(forward_kinematics(command.q, core.config.model), T)
+            position_error, rotation_error = pose_error(
+                forward_kinematics(command.q, core.config.model), T
+            )
             assert position_error < 1e-4 and rotation_error < 1e-3
     assert core.counters["solves"] == len(q_path)
 
@@ -163,7 +214,9 @@ def test_only_the_newest_of_a_burst_of_targets_is_solved():
     send_target(core, forward_kinematics(Q_HOME, model), t)
     core.step(t)
     solves = core.counters["solves"]
-    burst = [forward_kinematics(Q_HOME + 1e-5 * k, model) for k in range(1, 21)]  # within one rate-limited step
+    burst = [
+        forward_kinematics(Q_HOME + 1e-5 * k, model) for k in range(1, 21)
+    ]  # within one rate-limited step
     for k, T in enumerate(burst):
         send_target(core, T, t + k, stamp_ns=t + k)
     t += PERIOD_NS
@@ -220,7 +273,9 @@ def test_reseeds_from_measurement_when_the_robot_did_not_follow():
     T = forward_kinematics(Q_HOME, config.model)
     send_target(core, T, t)
     _, t = run_until_settled(core, t)
-    q_stopped = Q_HOME + np.array([0.0, 0.3, 0.0, 0.0, 0.0, 0.0, 0.0])  # robot moved away (e.g. pushed)
+    q_stopped = Q_HOME + np.array(
+        [0.0, 0.3, 0.0, 0.0, 0.0, 0.0, 0.0]
+    )  # robot moved away (e.g. pushed)
     for k in range(1, config.reseed_confirmations):  # not confirmed yet: hold
         t += PERIOD_NS
         core.on_measurement(q_stopped, t)
@@ -332,8 +387,12 @@ def test_targets_solved_ahead_give_the_same_commands_and_their_steps_do_not_solv
     """prepare_target + solve_ahead between steps, use_target at the step (the joint_state trigger)
     commands exactly what on_target + solving in the step does, seeds and rate limits included."""
     model = IKConfig().model
-    path = [forward_kinematics(Q_HOME + np.array([0.02, -0.01, 0.015, 0.02, -0.01, 0.02, 0.01]) * k, model)
-            for k in range(40)]  # 20 mrad per joint per target: the rate limit binds
+    path = [
+        forward_kinematics(
+            Q_HOME + np.array([0.02, -0.01, 0.015, 0.02, -0.01, 0.02, 0.01]) * k, model
+        )
+        for k in range(40)
+    ]  # 20 mrad per joint per target: the rate limit binds
     solve_lazily, solve_ahead = CountingSolve(), CountingSolve()
     lazy, t = start_core(solve=solve_lazily)
     ahead, _ = start_core(solve=solve_ahead)
@@ -346,10 +405,15 @@ def test_targets_solved_ahead_give_the_same_commands_and_their_steps_do_not_solv
         ahead.use_target(prepared)
         calls_before_step = len(solve_ahead.elbows)
         lazy_command, ahead_command = lazy.step(t), ahead.step(t)
-        assert len(solve_ahead.elbows) == calls_before_step + (k == 0)  # only the first step solved
+        assert len(solve_ahead.elbows) == calls_before_step + (
+            k == 0
+        )  # only the first step solved
         assert ahead_command.stamp_ns == lazy_command.stamp_ns == k
         np.testing.assert_array_equal(ahead_command.q, lazy_command.q)
-        assert (ahead_command.solved, ahead_command.rate_limited) == (lazy_command.solved, lazy_command.rate_limited)
+        assert (ahead_command.solved, ahead_command.rate_limited) == (
+            lazy_command.solved,
+            lazy_command.rate_limited,
+        )
         for core in (lazy, ahead):
             core.on_measurement(core.q_command, t)
         if k + 1 < len(path):  # the next target arrives between two steps and is solved there
@@ -366,7 +430,9 @@ def test_an_elbow_target_after_solving_ahead_is_solved_again_at_the_step():
     model = core.config.model
     send_target(core, forward_kinematics(Q_HOME, model), t)
     core.step(t)
-    prepared = core.prepare_target(*pose_arrays(forward_kinematics(Q_HOME + 0.001, model)), "iiwa_link_0", t, t)
+    prepared = core.prepare_target(
+        *pose_arrays(forward_kinematics(Q_HOME + 0.001, model)), "iiwa_link_0", t, t
+    )
     core.solve_ahead(prepared, t)
     assert solve.elbows[-1] is None
     elbow = kinematics.elbow_position(Q_HOME, model) + np.array([0.0, 0.05, 0.0])
@@ -381,8 +447,9 @@ def test_an_elbow_target_after_solving_ahead_is_solved_again_at_the_step():
 def test_solving_ahead_without_a_seed_leaves_the_solve_to_the_step():
     solve = CountingSolve()
     core = IKCore(IKConfig(), solve=solve)  # no joint state, no command yet
-    prepared = core.prepare_target(*pose_arrays(forward_kinematics(Q_HOME, core.config.model)), "iiwa_link_0",
-                                   T0_NS, T0_NS)
+    prepared = core.prepare_target(
+        *pose_arrays(forward_kinematics(Q_HOME, core.config.model)), "iiwa_link_0", T0_NS, T0_NS
+    )
     core.solve_ahead(prepared, T0_NS)
     assert prepared.goal is None and not solve.elbows
     core.use_target(prepared)
@@ -395,8 +462,13 @@ def test_prepare_target_validates_and_counts_like_on_target():
     core, t = start_core()
     position, quaternion = pose_arrays(forward_kinematics(Q_HOME, core.config.model))
     assert core.prepare_target(position, quaternion, "world", t, t) is Rejection.WRONG_FRAME
-    assert core.prepare_target(position * np.nan, quaternion, "iiwa_link_0", t, t) is Rejection.NON_FINITE
-    assert isinstance(core.prepare_target(position, quaternion, "iiwa_link_0", t, t), ik_core.PreparedTarget)
+    assert (
+        core.prepare_target(position * np.nan, quaternion, "iiwa_link_0", t, t)
+        is Rejection.NON_FINITE
+    )
+    assert isinstance(
+        core.prepare_target(position, quaternion, "iiwa_link_0", t, t), ik_core.PreparedTarget
+    )
     assert core.counters["targets_received"] == 3 and core.counters["inputs_rejected"] == 2
     assert core.step(t) is None  # prepared, not used: no target yet
 
@@ -424,6 +496,7 @@ def test_solver_exceptions_are_contained_and_the_next_target_served():
 
 def test_elbow_target_moves_the_elbow_and_keeps_the_pose():
     from iiwa_common.kinematics import elbow_position
+
     config = IKConfig(weight_elbow=1.0)
     core, t = start_core(config)
     T = forward_kinematics(Q_HOME, config.model)
@@ -434,7 +507,8 @@ def test_elbow_target_moves_the_elbow_and_keeps_the_pose():
     commands, _ = run_until_settled(core, t)
     q = commands[-1].q
     assert np.linalg.norm(elbow_position(q, config.model) - elbow_target) < 0.5 * np.linalg.norm(
-        elbow_home - elbow_target)
+        elbow_home - elbow_target
+    )
     position_error, rotation_error = pose_error(forward_kinematics(q, config.model), T)
     assert position_error < 1e-4 and rotation_error < 1e-3
 
@@ -465,7 +539,8 @@ def test_no_input_stream_produces_an_unsafe_command(seed):
     pending = []
     for _ in range(1500):
         t += int(rng.choice([0, 1, 1, 1, 3, 50]) * PERIOD_NS * rng.uniform(0.1, 1.5)) - (
-            PERIOD_NS if rng.random() < 0.01 else 0)  # zero, normal, late, stalled and backwards steps
+            PERIOD_NS if rng.random() < 0.01 else 0
+        )  # zero, normal, late, stalled and backwards steps
         kind = rng.random()
         q_random = rng.uniform(model.q_min - 0.5, model.q_max + 0.5)
         if kind < 0.4:
@@ -485,8 +560,13 @@ def test_no_input_stream_produces_an_unsafe_command(seed):
         elif kind < 0.6:  # garbage
             position = rng.choice([np.nan, np.inf, -np.inf, 1e300, 0.0], 3)
             quaternion = rng.choice([np.nan, 0.0, 1e-12, 1.0, 1e300], 4)
-            core.on_target(position, quaternion, str(rng.choice(["iiwa_link_0", "world"])),
-                           t + int(rng.choice([0, 10**10])), t)
+            core.on_target(
+                position,
+                quaternion,
+                str(rng.choice(["iiwa_link_0", "world"])),
+                t + int(rng.choice([0, 10**10])),
+                t,
+            )
         elif kind < 0.7:
             core.on_elbow_target(rng.uniform(-1, 1, 3), "iiwa_link_0", t, t)
         elif kind < 0.85:  # the robot follows, lags, or is somewhere else

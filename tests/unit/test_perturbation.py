@@ -6,6 +6,7 @@ in-band bins (at most 1.23 dB over 30 seeds), so +-1.5 dB is the flatness bound.
 from 2 bins (window leakage of the zeroed DC bin) to 0.8 x cutoff (the window's main lobe at the
 edge).
 """
+
 from __future__ import annotations
 
 import subprocess
@@ -16,17 +17,26 @@ import pytest
 import yaml
 from scipy import signal
 
-from stiffness_node import perturbation_node
 from iiwa_common.parameters import parameter_fields
+from stiffness_node import perturbation_node
 from stiffness_node.parameters import CONFIG_DIR
-from stiffness_node.perturbation import (PerturbationNodeConfig, PerturbationSchedule, PerturbationSpec, Phase,
-                                         full_amplitude_mask, perturbation_signal)
+from stiffness_node.perturbation import (
+    PerturbationNodeConfig,
+    PerturbationSchedule,
+    PerturbationSpec,
+    Phase,
+    full_amplitude_mask,
+    perturbation_signal,
+)
 
 FLATNESS_DB = 1.5
 STOP_BAND_DB = -20.0
 # (cutoff_hz, sample_rate_hz): the default, the thesis's example, a low cutoff at the FRI rate
-SPECS = [PerturbationSpec(), PerturbationSpec(cutoff_hz=5.0, sample_rate_hz=50.0),
-         PerturbationSpec(cutoff_hz=5.0, seed=7)]
+SPECS = [
+    PerturbationSpec(),
+    PerturbationSpec(cutoff_hz=5.0, sample_rate_hz=50.0),
+    PerturbationSpec(cutoff_hz=5.0, seed=7),
+]
 IDS = ["15Hz@500", "thesis_5Hz@50", "5Hz@500"]
 
 
@@ -46,7 +56,7 @@ def test_spectrum_is_flat_in_the_band_and_20_db_down_an_octave_above(spec):
     assert np.all(np.abs(psd_db[band] - level_db) <= FLATNESS_DB)
     assert np.all(psd_db[f >= 2 * spec.cutoff_hz] - level_db <= STOP_BAND_DB)
     # the in-band level is where the requested power is: rms^2 spread over the band [m^2/Hz]
-    expected_db = 10 * np.log10(spec.rms_m ** 2 / spec.cutoff_hz)
+    expected_db = 10 * np.log10(spec.rms_m**2 / spec.cutoff_hz)
     assert np.allclose(level_db, expected_db, atol=1.0)
 
 
@@ -98,38 +108,62 @@ def test_disabled_axes_are_zero_and_leave_the_others_unchanged():
     np.testing.assert_array_equal(x_and_z[:, [0, 2]], all_axes[:, [0, 2]])
 
 
-@pytest.mark.parametrize("changes, name", [
-    ({"cutoff_hz": 0.0}, "cutoff_hz"), ({"cutoff_hz": 250.0}, "Nyquist"), ({"cutoff_hz": float("nan")}, "cutoff_hz"),
-    ({"sample_rate_hz": 0.5}, "sample_rate_hz"), ({"rms_m": 0.0}, "rms_m"), ({"rms_m": 1.0}, "rms_m"),
-    ({"peak_m": -1e-3}, "peak_m"), ({"duration_s": 0.0}, "duration_s"), ({"fade_s": -1.0}, "fade_s"),
-    ({"fade_s": 22.5}, "fade_s"), ({"axes": ("x", "w")}, "axes"), ({"axes": ()}, "axes"),
-    ({"axes": ("x", "x")}, "axes"), ({"seed": -1}, "seed"), ({"seed": 1.5}, "seed"),
-    ({"cutoff_hz": 0.2, "duration_s": 45.0}, "bins in the band"),
-])
+@pytest.mark.parametrize(
+    "changes, name",
+    [
+        ({"cutoff_hz": 0.0}, "cutoff_hz"),
+        ({"cutoff_hz": 250.0}, "Nyquist"),
+        ({"cutoff_hz": float("nan")}, "cutoff_hz"),
+        ({"sample_rate_hz": 0.5}, "sample_rate_hz"),
+        ({"rms_m": 0.0}, "rms_m"),
+        ({"rms_m": 1.0}, "rms_m"),
+        ({"peak_m": -1e-3}, "peak_m"),
+        ({"duration_s": 0.0}, "duration_s"),
+        ({"fade_s": -1.0}, "fade_s"),
+        ({"fade_s": 22.5}, "fade_s"),
+        ({"axes": ("x", "w")}, "axes"),
+        ({"axes": ()}, "axes"),
+        ({"axes": ("x", "x")}, "axes"),
+        ({"seed": -1}, "seed"),
+        ({"seed": 1.5}, "seed"),
+        ({"cutoff_hz": 0.2, "duration_s": 45.0}, "bins in the band"),
+    ],
+)
 def test_invalid_specs_are_refused_with_the_parameter_name(changes, name):
     with pytest.raises(ValueError, match=name):
         PerturbationSpec(**changes)
 
 
-@pytest.mark.parametrize("changes, name", [
-    ({"nominal_source": "guess"}, "nominal_source"), ({"end_action": "explode"}, "end_action"),
-    ({"nominal_position": (0.0, 1.0)}, "nominal_position"), ({"nominal_orientation": (0.0, 0.0, 0.0, 0.0)},
-                                                              "nominal_orientation"),
-    ({"start_delay_s": -1.0}, "start_delay_s"), ({"hold_s": float("inf")}, "hold_s"), ({"qos_depth": 0}, "qos_depth"),
-    ({"start_timeout_s": 0.0}, "start_timeout_s"), ({"wait_for_subscribers": -1}, "wait_for_subscribers"),
-    ({"frame_id": ""}, "frame_id"), ({"diagnostics_rate_hz": 100.0}, "diagnostics_rate_hz"),
-    ({"cutoff_hz": -5.0}, "cutoff_hz"),
-])
+@pytest.mark.parametrize(
+    "changes, name",
+    [
+        ({"nominal_source": "guess"}, "nominal_source"),
+        ({"end_action": "explode"}, "end_action"),
+        ({"nominal_position": (0.0, 1.0)}, "nominal_position"),
+        ({"nominal_orientation": (0.0, 0.0, 0.0, 0.0)}, "nominal_orientation"),
+        ({"start_delay_s": -1.0}, "start_delay_s"),
+        ({"hold_s": float("inf")}, "hold_s"),
+        ({"qos_depth": 0}, "qos_depth"),
+        ({"start_timeout_s": 0.0}, "start_timeout_s"),
+        ({"wait_for_subscribers": -1}, "wait_for_subscribers"),
+        ({"frame_id": ""}, "frame_id"),
+        ({"diagnostics_rate_hz": 100.0}, "diagnostics_rate_hz"),
+        ({"cutoff_hz": -5.0}, "cutoff_hz"),
+    ],
+)
 def test_invalid_node_configs_are_refused_with_the_parameter_name(changes, name):
     with pytest.raises(ValueError, match=name):
         PerturbationNodeConfig(**changes)
 
 
 def test_node_config_holds_the_spec_and_the_nominal_pose():
-    config = PerturbationNodeConfig(cutoff_hz=5.0, nominal_position=(0.4, 0.1, 0.6),
-                                    nominal_orientation=(0.0, 0.0, 0.0, 2.0))
+    config = PerturbationNodeConfig(
+        cutoff_hz=5.0, nominal_position=(0.4, 0.1, 0.6), nominal_orientation=(0.0, 0.0, 0.0, 2.0)
+    )
     assert config.spec == PerturbationSpec(cutoff_hz=5.0)
-    np.testing.assert_allclose(config.T_nominal, [[1, 0, 0, 0.4], [0, 1, 0, 0.1], [0, 0, 1, 0.6], [0, 0, 0, 1]])
+    np.testing.assert_allclose(
+        config.T_nominal, [[1, 0, 0, 0.4], [0, 1, 0, 0.1], [0, 0, 1, 0.6], [0, 0, 0, 1]]
+    )
 
 
 def test_schedule_phases_and_sample_indices():
@@ -150,15 +184,25 @@ def test_schedule_phases_and_sample_indices():
 
 def test_node_config_yaml_matches_the_dataclass():
     on_disk = (CONFIG_DIR / "perturbation.yaml").read_text()
-    assert on_disk == perturbation_node.config_yaml(), "regenerate: .venv/bin/python -m stiffness_node.parameters"
+    assert on_disk == perturbation_node.config_yaml(), (
+        "regenerate: .venv/bin/python -m stiffness_node.parameters"
+    )
     values = yaml.safe_load(on_disk)["perturbation"]["ros__parameters"]
-    assert values == {f.name: list(f.default) if isinstance(f.default, tuple) else f.default
-                      for f in parameter_fields(PerturbationNodeConfig)}
-    assert PerturbationNodeConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}) \
+    assert values == {
+        f.name: list(f.default) if isinstance(f.default, tuple) else f.default
+        for f in parameter_fields(PerturbationNodeConfig)
+    }
+    assert (
+        PerturbationNodeConfig(
+            **{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
+        )
         == PerturbationNodeConfig()
+    )
 
 
-@pytest.mark.parametrize("module", ["stiffness_node.perturbation", "stiffness_node.recorder", "iiwa_common.parameters"])
+@pytest.mark.parametrize(
+    "module", ["stiffness_node.perturbation", "stiffness_node.recorder", "iiwa_common.parameters"]
+)
 def test_cores_import_no_rclpy(module):
     code = f"import sys, {module}; assert 'rclpy' not in sys.modules, sorted(m for m in sys.modules if 'rcl' in m)"
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)

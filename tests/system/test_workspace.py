@@ -21,6 +21,12 @@ EXECUTABLES = {
 }
 
 
+def read_setup_cfg(package: str) -> configparser.ConfigParser:
+    config = configparser.ConfigParser()
+    assert config.read(ROOT / package / "setup.cfg"), f"{package}/setup.cfg is missing"
+    return config
+
+
 @pytest.mark.parametrize("package", PACKAGES)
 def test_ament_python_layout(package):
     root = ROOT / package
@@ -29,8 +35,7 @@ def test_ament_python_layout(package):
     assert manifest.findtext("name") == package
     assert manifest.find("export/build_type").text == "ament_python"
     assert (root / "resource" / package).is_file()
-    config = configparser.ConfigParser()
-    config.read(root / "setup.cfg")
+    config = read_setup_cfg(package)
     assert config["develop"]["script_dir"] == f"$base/lib/{package}"
     assert config["install"]["install_scripts"] == f"$base/lib/{package}"
     link = ROOT / "ros2_ws" / "src" / package
@@ -40,7 +45,10 @@ def test_ament_python_layout(package):
 
 @pytest.mark.parametrize("package", PACKAGES)
 def test_every_console_script_is_checked(package):
-    scripts = re.findall(r'"(\w+) = [\w.]+:main"', (ROOT / package / "setup.py").read_text())
+    """The console scripts declared in setup.cfg are the executables the colcon build checks."""
+    config = read_setup_cfg(package)
+    declared = config.get("options.entry_points", "console_scripts", fallback="")
+    scripts = re.findall(r"^(\w+) = [\w.]+:main$", declared, re.MULTILINE)
     assert sorted(scripts) == sorted(EXECUTABLES[package])
 
 
@@ -82,7 +90,8 @@ def test_colcon_build(tmp_path):
         next((install / package / "lib").glob("python3*/site-packages")) for package in PACKAGES
     ]
     assert (sites[0] / "iiwa_common" / "kinematics.py").exists()
-    # what `ros2 run iiwa_ik_node iiwa_ik` runs; an invalid parameter makes it exit at once, with the reason
+    # what `ros2 run iiwa_ik_node iiwa_ik` runs; an invalid parameter makes it exit at once, with
+    # the reason
     executable = install / "iiwa_ik_node" / "lib" / "iiwa_ik_node" / "iiwa_ik"
     assert_refuses_bad_parameter(
         [str(executable)], dict(env, PYTHONPATH=os.pathsep.join(map(str, sites)))
@@ -107,7 +116,7 @@ def test_console_script_in_the_venv():
 
 @pytest.mark.parametrize("package", ["sim_bridge", "stiffness_node"])
 def test_the_simulator_and_the_analysis_import_nothing_of_the_ik_package(package):
-    """The shared layer is iiwa_common: the simulated robot and the analysis install without the solvers."""
+    """The shared layer is iiwa_common: the simulator and the analysis need none of the solvers."""
     pattern = re.compile(r"^\s*(from|import)\s+iiwa_ik_node\b", re.MULTILINE)
     offenders = [
         str(path.relative_to(ROOT))

@@ -370,31 +370,52 @@ def run_trial(options: TrialOptions, log: Callable[[str], None] = print) -> Tria
     analysis_dir = report_path = None
     if options.analysis:
         analysis_dir = trial_dir / "analysis"
-        report_path = run_analysis(trial_dir, analysis_dir, analysis_arguments(options), log)
+        report_path = run_analysis(trial_dir, analysis_dir, analysis_options(options), log)
     return TrialResult(trial_dir, codes, safety_stops, analysis_dir, report_path)
 
 
-def analysis_arguments(options: TrialOptions) -> list[str]:
-    """``stiffness`` options for a trial: the fit band is the perturbation's band; short trials
-    use 1 s segments (the analysis needs at least 11 averages).
+def analysis_options(options: TrialOptions) -> dict[str, Any]:
+    """Return the :func:`analysis.analyse` options for a trial.
+
+    The fit band is the perturbation's band; trials shorter than ``SHORT_TRIAL_S`` use 1 s
+    segments.
     """
     cutoff_hz = options.cutoff_hz if options.cutoff_hz is not None else DEFAULT_CUTOFF_HZ
-    arguments = ["--band", "1", f"{cutoff_hz:g}"]
+    values: dict[str, Any] = {"band_hz": (1.0, float(cutoff_hz))}
     if options.duration_s < SHORT_TRIAL_S:
-        arguments += ["--nperseg", str(int(options.rate_hz))]
-    return arguments
+        values["nperseg"] = int(options.rate_hz)
+    return values
 
 
 def run_analysis(
-    bag_dir: Path, out_dir: Path, arguments: list[str] = (), log: Callable[[str], None] = print
+    bag_dir: Path,
+    out_dir: Path,
+    options: Mapping[str, Any] | None = None,
+    log: Callable[[str], None] = print,
 ) -> Path:
-    """The stiffness analysis of a recorded trial; returns the report's path."""
-    from . import analysis_cli
+    """Analyse a recorded trial into ``out_dir`` and return the Markdown report's path.
 
-    code = analysis_cli.main([str(bag_dir), "--out", str(out_dir), *arguments])
-    if code not in (0, None):
-        raise TrialError(f"the stiffness analysis of {bag_dir} failed (exit code {code})")
-    return out_dir / "report.md"
+    ``options`` are keyword arguments of :func:`analysis.analyse`.
+
+    Raises
+    ------
+    TrialError
+        The analysis failed; the message says why.
+    """
+    from . import analysis, analysis_cli
+
+    try:
+        result = analysis.analyse(
+            bag_dir,
+            out_dir=out_dir,
+            progress=analysis_cli.ProgressBar("reading bag"),
+            **(options or {}),
+        )
+    except analysis.AnalysisError as err:
+        raise TrialError(f"the stiffness analysis of {bag_dir} failed: {err}") from err
+    for line in result.summary_lines():
+        log(line)
+    return Path(out_dir) / "report.md"
 
 
 def _move_into_trial(staging: Path, trial_dir: Path) -> None:

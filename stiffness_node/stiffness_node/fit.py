@@ -51,6 +51,7 @@ from __future__ import annotations
 
 import enum
 from dataclasses import dataclass, field
+from typing import Any, Mapping
 
 import numpy as np
 import scipy.optimize
@@ -472,6 +473,24 @@ def stiffness_ellipse(stiffness: NDArray[np.float64]) -> StiffnessEllipse:
     )
 
 
+def ground_truth_matrices(
+    ground_truth: Mapping[str, Any] | None,
+) -> dict[str, NDArray[np.float64]] | None:
+    """Return the 3x3 K, B and I of a ground-truth dict by :data:`MATRIX_NAMES`.
+
+    None when there is no ground truth or it lacks one of them as a 3x3 matrix.
+    """
+    if ground_truth is None:
+        return None
+    try:
+        matrices = {name: np.asarray(ground_truth[name], dtype=np.float64) for name in MATRIX_NAMES}
+    except (KeyError, TypeError, ValueError):
+        return None
+    if any(m.shape != (3, 3) for m in matrices.values()):
+        return None
+    return matrices
+
+
 def relative_frobenius_error(estimate: NDArray[np.float64], truth: NDArray[np.float64]) -> float:
     truth = np.asarray(truth, dtype=np.float64)
     return float(np.linalg.norm(np.asarray(estimate) - truth) / np.linalg.norm(truth))
@@ -486,6 +505,7 @@ __all__ = [
     "band_mask",
     "design_matrix",
     "fit_impedance",
+    "ground_truth_matrices",
     "lowpass_force",
     "predict_force",
     "relative_frobenius_error",

@@ -1,7 +1,8 @@
-"""Paper-quality figures of a stiffness analysis (matplotlib Figure API, Agg; no pyplot state).
+"""Figures of a stiffness analysis (matplotlib Figure API on Agg canvases; no pyplot state).
 
-Each ``*_figure`` function returns a :class:`matplotlib.figure.Figure`; :func:`save_figure`
-writes it as PNG and SVG.
+Each ``*_figure`` function returns a :class:`matplotlib.figure.Figure`;
+:func:`analysis_figures` makes all of them for one analysis and :func:`save_figure` writes one
+in several formats.
 """
 
 from __future__ import annotations
@@ -16,7 +17,14 @@ from matplotlib.ticker import NullLocator
 from numpy.typing import NDArray
 
 from .bag_io import Trial
-from .fit import ImpedanceFit, StiffnessEllipse, lowpass_force, predict_force
+from .fit import (
+    ImpedanceFit,
+    StiffnessEllipse,
+    ground_truth_matrices,
+    lowpass_force,
+    predict_force,
+    stiffness_ellipse,
+)
 from .spectral import ImpedanceEstimate
 
 AXES = "xyz"
@@ -76,10 +84,16 @@ def impedance_figure(
     fig.subplots_adjust(left=0.08, right=0.98, bottom=0.07, top=0.89, wspace=0.28, hspace=0.32)
     axes = fig.subplots(3, 3, sharex=True)
     model = fit.impedance(f) if fit is not None else None
-    truth_z = None
+    # (label, Z (nf, 3, 3), line style) of each curve, drawn in this order
+    curves: list[tuple[str, NDArray[np.complex128], dict[str, object]]] = [
+        ("estimate (Welch)", z, {"ls": "none", "marker": ".", "ms": 3, "color": MEASURED})
+    ]
+    if model is not None:
+        curves.append(("I-B-K fit", model, {"ls": "-", "color": MODEL, "lw": 1.5}))
     if truth is not None:
         w = 2 * np.pi * f[:, None, None]
         truth_z = truth["stiffness"] - w**2 * truth["inertia"] + 1j * w * truth["viscosity"]
+        curves.append(("ground truth", truth_z, {"ls": "--", "color": TRUTH, "lw": 1.0}))
     for i in range(3):
         for j in range(3):
             ax = axes[i, j]
@@ -95,61 +109,21 @@ def impedance_figure(
                     lw=0,
                     label="estimate ± 2σ",
                 )
-                ax.loglog(f, mag, ".", ms=3, color=MEASURED, label="estimate (Welch)")
-                if model is not None:
-                    ax.loglog(
-                        f, np.abs(model[:, i, j]), "-", color=MODEL, lw=1.5, label="I-B-K fit"
-                    )
-                if truth_z is not None:
-                    ax.loglog(
-                        f,
-                        np.abs(truth_z[:, i, j]),
-                        "--",
-                        color=TRUTH,
-                        lw=1.0,
-                        label="ground truth",
-                    )
-                shown_values = [mag[in_band]] + (
-                    [np.abs(model[:, i, j])] if model is not None else []
+                for label, values, style in curves:
+                    ax.loglog(f, np.abs(values[:, i, j]), label=label, **style)
+                shown_values = np.concatenate(
+                    [mag[in_band]] + ([np.abs(model[:, i, j])] if model is not None else [])
                 )
-                low, high = (
-                    np.min(np.concatenate(shown_values)),
-                    np.max(np.concatenate(shown_values)),
-                )
-                ax.set_ylim(low / 3, high * 3)
+                ax.set_ylim(np.min(shown_values) / 3, np.max(shown_values) * 3)
             else:
-                ax.semilogx(
-                    f,
-                    np.degrees(np.angle(z[:, i, j])),
-                    ".",
-                    ms=3,
-                    color=MEASURED,
-                    label="estimate (Welch)",
-                )
-                if model is not None:
-                    ax.semilogx(
-                        f,
-                        np.degrees(np.angle(model[:, i, j])),
-                        "-",
-                        color=MODEL,
-                        lw=1.5,
-                        label="I-B-K fit",
-                    )
-                if truth_z is not None:
-                    ax.semilogx(
-                        f,
-                        np.degrees(np.angle(truth_z[:, i, j])),
-                        "--",
-                        color=TRUTH,
-                        lw=1.0,
-                        label="ground truth",
-                    )
+                for label, values, style in curves:
+                    ax.semilogx(f, np.degrees(np.angle(values[:, i, j])), label=label, **style)
                 ax.set_ylim(-185, 185)
                 ax.set_yticks([-180, -90, 0, 90, 180])
             if fit is not None:
                 ax.axvspan(f[0], fit.band_hz[0], color="0.9", lw=0)
                 ax.axvspan(fit.band_hz[1], f[-1], color="0.9", lw=0)
-            # a fixed title position and no y minor ticks: automatic ones cost most of the draw time
+            # a fixed title position and no y minor ticks: automatic ones dominate the draw time
             ax.set_title(
                 f"$Z_{{{AXES[i]}{AXES[j]}}}$: force {AXES[i]}, displacement {AXES[j]}",
                 y=1.0,
@@ -267,7 +241,7 @@ def ellipse_figure(ellipse: StiffnessEllipse, truth: StiffnessEllipse | None = N
     ax = fig.add_subplot(1, 2, 1)
     outline = ellipse.planar_outline()
     ax.plot(outline[:, 0], outline[:, 1], color=MODEL, lw=1.8, label="estimate")
-    for value, axis in zip(ellipse.planar_principal_n_per_m, ellipse.planar_axes.T):
+    for value, axis in zip(ellipse.planar_principal_n_per_m, ellipse.planar_axes.T, strict=True):
         ax.plot(
             [-value * axis[0], value * axis[0]],
             [-value * axis[1], value * axis[1]],
@@ -297,7 +271,8 @@ def ellipse_figure(ellipse: StiffnessEllipse, truth: StiffnessEllipse | None = N
     k_sym = ellipse.axes @ np.diag(ellipse.principal_n_per_m) @ ellipse.axes.T
     surface = np.einsum("ij,jab->iab", k_sym, sphere)
     ax3.plot_wireframe(*surface, color=MODEL, lw=0.3, alpha=0.6)
-    for value, axis, color in zip(ellipse.principal_n_per_m, ellipse.axes.T, ("k", "0.35", "0.6")):
+    principal = zip(ellipse.principal_n_per_m, ellipse.axes.T, ("k", "0.35", "0.6"), strict=True)
+    for value, axis, color in principal:
         ax3.plot(
             *np.outer([-value, value], axis).T,
             color=color,
@@ -317,7 +292,36 @@ def ellipse_figure(ellipse: StiffnessEllipse, truth: StiffnessEllipse | None = N
     return fig
 
 
+FIGURE_NAMES = (
+    "impedance_magnitude",
+    "impedance_phase",
+    "coherence",
+    "time_series",
+    "stiffness_ellipse",
+)
+
+
+def analysis_figures(
+    trial: Trial, estimate: ImpedanceEstimate, fit: ImpedanceFit, ellipse: StiffnessEllipse
+) -> dict[str, Figure]:
+    """Return the figures of an analysis by name (:data:`FIGURE_NAMES`, in that order).
+
+    The impedance and ellipse figures show the ground truth when the trial carries one.
+    """
+    truth = ground_truth_matrices(trial.ground_truth)
+    truth_ellipse = None if truth is None else stiffness_ellipse(truth["stiffness"])
+    return {
+        "impedance_magnitude": impedance_figure(estimate, fit, truth=truth, kind="magnitude"),
+        "impedance_phase": impedance_figure(estimate, fit, truth=truth, kind="phase"),
+        "coherence": coherence_figure(estimate, fit),
+        "time_series": time_series_figure(trial, fit),
+        "stiffness_ellipse": ellipse_figure(ellipse, truth_ellipse),
+    }
+
+
 __all__ = [
+    "FIGURE_NAMES",
+    "analysis_figures",
     "coherence_figure",
     "ellipse_figure",
     "impedance_figure",

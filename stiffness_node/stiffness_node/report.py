@@ -17,6 +17,7 @@ from .fit import (
     ImpedanceFit,
     StiffnessEllipse,
     VarianceAccountedFor,
+    ground_truth_matrices,
     relative_frobenius_error,
     stiffness_ellipse,
 )
@@ -47,11 +48,8 @@ def _jsonable(value: Any) -> Any:
 
 def ground_truth_comparison(fit: ImpedanceFit, truth: dict[str, Any]) -> dict[str, Any] | None:
     """Relative Frobenius errors, error-bar coverage and PD checks against a ground-truth dict."""
-    try:
-        matrices = {name: np.asarray(truth[name], dtype=np.float64) for name in MATRIX_UNITS}
-    except (KeyError, TypeError, ValueError):
-        return None
-    if any(m.shape != (3, 3) for m in matrices.values()):
+    matrices = ground_truth_matrices(truth)
+    if matrices is None:
         return None
     estimates, errors = fit.matrices(), fit.standard_errors()
     out: dict[str, Any] = {}
@@ -146,10 +144,10 @@ def build_report(
 
 def _matrix_md(value: Any, std: Any) -> str:
     rows = ["| | x | y | z |", "|---|---|---|---|"]
-    for axis, row_v, row_s in zip("xyz", value, std):
+    for axis, row_v, row_s in zip("xyz", value, std, strict=True):
         rows.append(
             f"| **{axis}** | "
-            + " | ".join(f"{v:.4g} ± {2 * s:.2g}" for v, s in zip(row_v, row_s))
+            + " | ".join(f"{v:.4g} ± {2 * s:.2g}" for v, s in zip(row_v, row_s, strict=True))
             + " |"
         )
     return "\n".join(rows)

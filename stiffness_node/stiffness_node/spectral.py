@@ -247,7 +247,7 @@ def _solve(a: NDArray[np.complex128], b: NDArray[np.complex128]) -> NDArray[np.c
     try:
         return np.linalg.solve(a, b)
     except np.linalg.LinAlgError:
-        return np.stack([np.linalg.lstsq(ak, bk, rcond=None)[0] for ak, bk in zip(a, b)])
+        return np.stack([np.linalg.lstsq(ak, bk, rcond=None)[0] for ak, bk in zip(a, b, strict=True)])
 
 
 def window_derivatives(

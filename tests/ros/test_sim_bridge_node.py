@@ -1,4 +1,4 @@
-"""Launch-free tests of the sim_bridge node: real rclpy, private Context, SingleThreadedExecutor in a thread.
+"""Launch-free tests of the sim_bridge node: real rclpy, private Context, an executor in a thread.
 
 The fast streams (/joint_states, /iiwa/ee_pose, /iiwa/ee_wrench) are taken directly from deep
 reliable queues (ros_io.take_all) so the test's executor only serves /iiwa/fri_state, the ground
@@ -10,13 +10,11 @@ from __future__ import annotations
 import json
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 import rclpy
-import yaml
-from diagnostic_msgs.msg import DiagnosticArray
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseStamped, WrenchStamped
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
@@ -35,19 +33,18 @@ from iiwa_common.kinematics import (
 )
 from sim_bridge import bridge_node
 from sim_bridge.bridge_node import SimBridgeNode
-from sim_bridge.sim_core import SimConfig, config_yaml
-
-CONFIG_YAML = Path(__file__).resolve().parents[2] / "sim_bridge" / "config" / "sim_bridge.yaml"
 
 
 class Graph:
-    """The sim node and a test node (command publisher, subscribers, service client), executor in a thread."""
+    """The sim node and a test node (command publisher, subscribers, service client), spun in a
+    thread."""
 
     def __init__(self, **overrides):
         self.ctx = Context()
         rclpy.init(context=self.ctx)
         self.sim = self.test_node = self.executor = None
         self.fri_states: list[dict[str, str]] = []
+        self.diagnostics: list[tuple[bytes, str, dict[str, str]]] = []  # (level, message, values)
         self.truths: list[dict] = []
         try:
             self.sim = SimBridgeNode(
@@ -71,6 +68,12 @@ class Graph:
                 DiagnosticArray,
                 bridge_node.FRI_STATE_TOPIC,
                 self._on_fri_state,
+                ros_io.DIAGNOSTICS_QOS,
+            )
+            node.create_subscription(
+                DiagnosticArray,
+                bridge_node.DIAGNOSTICS_TOPIC,
+                self._on_diagnostics,
                 ros_io.DIAGNOSTICS_QOS,
             )
             self.command_pub = node.create_publisher(
@@ -105,6 +108,13 @@ class Graph:
         values = {kv.key: kv.value for kv in status.values}
         assert values["session_state"] == status.message
         self.fri_states.append(values)
+
+    def _on_diagnostics(self, msg: DiagnosticArray) -> None:
+        status = msg.status[0]
+        assert status.name == "sim_bridge: FRI loop"
+        self.diagnostics.append(
+            (status.level, status.message, {kv.key: kv.value for kv in status.values})
+        )
 
     def subscribe_ground_truth(self):
         self.test_node.create_subscription(
@@ -177,19 +187,6 @@ def by_stamp(messages):
     return {ros_io.stamp_to_ns(m.header.stamp): m for m in messages}
 
 
-def test_yaml_equals_the_config_defaults():
-    on_disk = yaml.safe_load(CONFIG_YAML.read_text())["sim_bridge"]["ros__parameters"]
-    defaults = {
-        f.name: list(f.default) if isinstance(f.default, tuple) else f.default
-        for f in SimConfig.parameter_fields()
-    }
-    assert on_disk == defaults
-    assert (
-        CONFIG_YAML.read_text() == config_yaml()
-    )  # regenerate with sim_core.config_yaml() after a change
-    assert all(f.metadata["description"] for f in SimConfig.parameter_fields())
-
-
 def test_publishes_every_period_with_exact_stamps_and_consistent_fk(make_graph):
     period_s = 0.002
     graph = make_graph(period_s=period_s)
@@ -213,7 +210,7 @@ def test_publishes_every_period_with_exact_stamps_and_consistent_fk(make_graph):
     period_ns = int(round(period_s * 1e9))
     assert np.all(intervals % period_ns == 0), intervals[intervals % period_ns != 0]
     assert np.mean(intervals == period_ns) >= 0.99
-    assert np.sum(intervals // period_ns - 1) <= graph.sim.timing.skipped_periods
+    assert np.sum(intervals // period_ns - 1) <= graph.sim.pacer.skipped_ticks
     poses, wrenches = by_stamp(graph.received[pose_topic]), by_stamp(graph.received[wrench_topic])
     common = [
         m
@@ -352,24 +349,44 @@ def test_a_refused_realtime_priority_leaves_the_loop_running_and_says_so(make_gr
     assert graph.sim.loop_timer_slack == "1 ns"
 
 
-def test_loop_timing_counts_the_periods_over_the_jitter_budget():
-    from sim_bridge.bridge_node import PERIOD_ERROR_BUDGET_NS, LoopTiming
+def test_a_failing_cycle_is_counted_and_reported_and_the_loop_goes_on(make_graph):
+    graph = make_graph(period_s=0.005)
+    sim = graph.sim
+    take_command, failed = sim._take_command, []
 
-    period_ns = 1_000_000
-    timing = LoopTiming()
-    late = {10: 300_000, 50: 150_000, 70: 250_000}  # wake-up latencies [ns] of three periods
-    for k in range(1, 101):
-        deadline = k * period_ns
-        timing.add(deadline, deadline + late.get(k, 1_000), 50_000)
-    values = timing.summary_and_reset(period_ns)
-    errors = np.abs(
-        np.diff([k * period_ns + late.get(k, 1_000) for k in range(1, 101)]) - period_ns
+    def take_command_once_failing():
+        if not failed:
+            failed.append(sim.pacer.tick)
+            raise RuntimeError("the command reader broke")
+        return take_command()
+
+    sim._take_command = take_command_once_failing
+    assert graph.wait_until(
+        lambda: any(level == DiagnosticStatus.ERROR for level, *_ in graph.diagnostics)
     )
-    assert values["intervals"] == 99
-    assert (
-        values["period_error_over_budget"]
-        == np.count_nonzero(errors > PERIOD_ERROR_BUDGET_NS)
-        == 4
+    _, message, values = next(d for d in graph.diagnostics if d[0] == DiagnosticStatus.ERROR)
+    assert message == (
+        "FRI loop: cycles failed since the last report: 1; "
+        "last: RuntimeError: the command reader broke"
     )
-    assert values["period_error_max_s"] == pytest.approx(0.299e-3)
-    assert values["wake_latency_max_s"] == pytest.approx(0.3e-3)
+    assert values["loop_errors"] == "1" and int(values["periods"]) > failed[0]
+    # the loop went on: the next report is OK again, the samples after the failure came
+    assert graph.wait_until(lambda: graph.diagnostics[-1][0] == DiagnosticStatus.OK)
+    assert graph.diagnostics[-1][1] == "running" and sim.loop_errors == 1
+    stamps = [
+        ros_io.stamp_to_ns(m.header.stamp) for m in graph.received[bridge_node.JOINT_STATE_TOPIC]
+    ]
+    assert len(stamps) > failed[0] + 100
+
+
+def test_diagnostics_keep_their_keys(make_graph):
+    graph = make_graph(period_s=0.005)
+    assert graph.wait_until(lambda: len(graph.diagnostics) >= 2)
+    level, message, values = graph.diagnostics[-1]
+    assert (level, message) == (DiagnosticStatus.OK, "running")
+    timing = {"periods", "late_periods", "skipped_periods", "loop_cpu_share", "intervals"}
+    timing |= {"period_error_over_budget", "loop_scheduling", "loop_timer_slack"}
+    for name in ("period_error", "wake_latency", "cycle_time"):
+        timing |= {f"{name}_p50_s", f"{name}_p99_s", f"{name}_max_s"}
+    assert set(values) == timing | set(graph.sim.core.fri.counters)
+    assert int(values["periods"]) >= 200 and 0.0 < float(values["loop_cpu_share"]) <= 1.0

@@ -1,31 +1,118 @@
-"""Regenerate this package's parameter files, ``config/<node>.yaml``, from the nodes' config dataclasses::
+"""The parameter files of this package's nodes, ``config/<node>.yaml``: where they are installed.
 
-    .venv/bin/python -m stiffness_node.parameters
+:func:`config_dir` finds the folder through the installed package, never beside this source
+file, in this order:
+
+1. the ament index (``colcon build``, a sourced workspace):
+   ``get_package_share_directory(PACKAGE) / "config"``;
+2. the data files of the installed distribution (``pip install``): the folder of the
+   ``share/<PACKAGE>/config/*.yaml`` files listed in its ``RECORD``;
+3. an editable install (``pip install -e``): ``config/`` of the project folder its
+   ``direct_url.json`` names.
+
+Regenerate the files from the nodes' config dataclasses with::
+
+    .venv/bin/python -m stiffness_node.parameters [FOLDER]
 
 The declaration and YAML machinery is :mod:`iiwa_common.parameters`.
 """
 
 from __future__ import annotations
 
+import json
+import sys
+from importlib import metadata
 from pathlib import Path
+from urllib.parse import unquote, urlparse
 
-#: stiffness_node/config, where the generated parameter files live (installed by setup.py).
-CONFIG_DIR = Path(__file__).resolve().parents[1] / "config"
+__all__ = ["PACKAGE", "config_dir", "config_file"]
+
+PACKAGE = "stiffness_node"
+NODE_MODULES = ("perturbation_node", "recorder_node")
 
 
-def _write_config_files() -> None:
-    """Regenerate config/*.yaml of the nodes of this package from their config dataclasses."""
+def _ament_share_config(package: str) -> Path | None:
+    """``config`` in the package's share directory of the ament index, if indexed."""
+    try:
+        from ament_index_python.packages import (
+            PackageNotFoundError,
+            get_package_share_directory,
+        )
+    except ImportError:  # not a ROS environment
+        return None
+    try:
+        return Path(get_package_share_directory(package, print_warning=False)) / "config"
+    except (PackageNotFoundError, OSError):  # not indexed, or AMENT_PREFIX_PATH unset
+        return None
+
+
+def _distribution_config(package: str) -> Path | None:
+    """``config`` of the installed distribution: its data files, or its editable project."""
+    try:
+        distribution = metadata.distribution(package)
+    except metadata.PackageNotFoundError:
+        return None
+    data_folder = ("share", package, "config")
+    for file in distribution.files or ():
+        if tuple(file.parts[-4:-1]) == data_folder and file.suffix == ".yaml":
+            return Path(str(distribution.locate_file(file))).resolve().parent
+    direct_url = json.loads(distribution.read_text("direct_url.json") or "{}")
+    url = urlparse(direct_url.get("url", ""))
+    if direct_url.get("dir_info", {}).get("editable") and url.scheme == "file":
+        return Path(unquote(url.path)) / "config"
+    return None
+
+
+def config_dir(package: str = PACKAGE) -> Path:
+    """Return the installed folder of ``package``'s parameter files (module docstring).
+
+    Raises
+    ------
+    FileNotFoundError
+        No installed folder holds them; the message lists the places looked in.
+    """
+    candidates = {
+        "ament index": _ament_share_config(package),
+        "installed distribution": _distribution_config(package),
+    }
+    for candidate in candidates.values():
+        if candidate is not None and candidate.is_dir():
+            return candidate
+    looked = ", ".join(f"{where} ({path or 'none'})" for where, path in candidates.items())
+    raise FileNotFoundError(f"no config folder of {package} is installed; looked in: {looked}")
+
+
+def config_file(node_name: str, package: str = PACKAGE) -> Path:
+    """Return the installed parameter file ``<node_name>.yaml`` of ``package``.
+
+    Raises
+    ------
+    FileNotFoundError
+        The folder or the file is not installed.
+    """
+    path = config_dir(package) / f"{node_name}.yaml"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} is not installed")
+    return path
+
+
+def __getattr__(name: str) -> Path:
+    # CONFIG_DIR stays a module attribute, looked up when first asked for (not on import)
+    if name == "CONFIG_DIR":
+        return config_dir()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def _write_config_files(folder: Path) -> None:
+    """Regenerate ``<node>.yaml`` in ``folder`` from the nodes' config dataclasses."""
     import importlib
 
-    # by name: the nodes import rclpy, and the type check of this core should not follow them
-    for module in (
-        importlib.import_module(f"{__package__}.{name}")
-        for name in ("perturbation_node", "recorder_node")
-    ):
-        path = CONFIG_DIR / f"{module.NODE_NAME}.yaml"
+    # by name: the nodes import rclpy, and the type check of this module should not follow them
+    for module in (importlib.import_module(f"{__package__}.{name}") for name in NODE_MODULES):
+        path = folder / f"{module.NODE_NAME}.yaml"
         path.write_text(module.config_yaml())
         print(f"wrote {path}")
 
 
 if __name__ == "__main__":
-    _write_config_files()
+    _write_config_files(Path(sys.argv[1]) if len(sys.argv) > 1 else config_dir())

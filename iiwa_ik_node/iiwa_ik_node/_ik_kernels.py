@@ -1,10 +1,23 @@
-"""Compiled inner loops of the IK solvers (numba, no Python objects): residual, Jacobian, steps.
+"""Compiled inner loops of the IK solvers: residual, Jacobian, steps and whole local searches.
 
+The kernels are numba functions (``cache=True``) on plain float64 arrays; no Python objects.
+
+Notes
+-----
 Residual convention (thesis eq. 3.2 and 3.5): the 12 entries of the top three rows of
 ``T_target - T(q)`` (row-major: ``R[r, 0], R[r, 1], R[r, 2], p[r]`` for r = 0, 1, 2), followed by
 the 3 entries of ``elbow_target - elbow(q)``. Every row is multiplied by the square root of its
 weight, so that ``phi = 1/2 r^T r = 1/2 e^T W e`` and the Gauss-Newton system is
 ``(J^T J) delta = J^T r`` with ``J = sqrt(W) dT/dq`` (the derivative of the model, not of e).
+
+Joint angles are in the DH convention of :mod:`iiwa_common.kinematics` [rad], poses and the elbow
+in the base frame [m]. A ``model`` argument is the (6, 7) stack ``a, cos(alpha), sin(alpha), d,
+q_min, q_max`` of a :class:`iiwa_common.kinematics.RobotModel`.
+
+:func:`nr_search`, :func:`lm_search` and :func:`bfgs_search` are one local search each,
+generated from one loop (:func:`_make_local_search`) that owns the iteration budget, the stop
+rules, the elbow trade-off and the bookkeeping; only the step (:func:`_nr_step`,
+:func:`_lm_step`, :func:`_bfgs_step`) differs.
 """
 
 from __future__ import annotations
@@ -37,9 +50,25 @@ def evaluate(
     jacobian,
     errors,
 ):
-    """Weighted residual (15,) and model Jacobian (15, 7) at ``q``; returns phi.
+    """Evaluate the weighted residual and the model Jacobian at ``q``; return phi.
 
-    ``errors`` receives (position error [m], rotation error [rad], elbow error [m]).
+    Parameters
+    ----------
+    q : (7,) joint angles [rad].
+    a, cos_alpha, sin_alpha, d : (7,) DH parameters of the model.
+    T_target : (4, 4) target pose of frame 7, base frame.
+    elbow_target : (3,) elbow target [m], base frame (any value with ``sqrt_w_elbow = 0``).
+    sqrt_w_position, sqrt_w_orientation, sqrt_w_elbow : square roots of the weights.
+    frames : (8, 4, 4) scratch, left holding the frames of ``q``.
+    residual : (15,) output, ``r = sqrt(W) (target - model)`` (module notes).
+    jacobian : (15, 7) output, ``sqrt(W) d model / dq``.
+    errors : (3,) output, unweighted position error [m], rotation error [rad] (geodesic angle of
+        ``R_target^T R``) and elbow distance [m].
+
+    Returns
+    -------
+    float
+        ``phi = 1/2 r^T r``.
     """
     frames_kernel(q, a, cos_alpha, sin_alpha, d, frames)
     ee = N_JOINTS
@@ -111,7 +140,10 @@ def evaluate(
 
 @numba.njit(cache=True)
 def _cholesky_solve(A, b, n, out):
-    """Solve A x = b for symmetric positive definite A (n x n, overwritten); False if not PD."""
+    """Solve ``A x = b`` into ``out`` for symmetric positive definite A (n x n, overwritten).
+
+    Returns False if A is not positive definite.
+    """
     for j in range(n):
         s = A[j, j]
         for k in range(j):
@@ -139,16 +171,19 @@ def _cholesky_solve(A, b, n, out):
 
 
 @numba.njit(cache=True)
-def damped_step(jacobian, residual, damping, free, delta):
-    """Delta = (J^T J + damping I)^-1 J^T r over the free joints (the others get 0); False if not PD."""
+def damped_step(jacobian, residual, damping, free, delta, normal, rhs):
+    """Solve the damped Gauss-Newton step over the free joints.
+
+    ``delta = (J^T J + damping I)^-1 J^T r`` on the joints where ``free`` is True; the others
+    get 0. ``normal`` (7, 7) and ``rhs`` (7,) are scratch. Returns False if the system is not
+    positive definite (``delta`` is then undefined).
+    """
     n = N_JOINTS
-    A = np.empty((n, n))
-    g = np.empty(n)
     for i in range(n):
         s = 0.0
         for row in range(N_ROWS):
             s += jacobian[row, i] * residual[row]
-        g[i] = s if free[i] else 0.0
+        rhs[i] = s if free[i] else 0.0
         for j in range(i + 1):
             if free[i] and free[j]:
                 s = 0.0
@@ -156,44 +191,18 @@ def damped_step(jacobian, residual, damping, free, delta):
                     s += jacobian[row, i] * jacobian[row, j]
             else:
                 s = 0.0
-            A[i, j] = s
-            A[j, i] = s
-        A[i, i] += damping if free[i] else 1.0
-    return _cholesky_solve(A, g, n, delta)
-
-
-@numba.njit(cache=True)
-def bounded_damped_step(jacobian, residual, damping, q, q_min, q_max, q_new):
-    """Damped Gauss-Newton step that respects the joint limits ("clamping" active set).
-
-    Joints that sit on a limit and whose step points outwards are frozen and the step is solved
-    again for the others (their least-squares step then compensates); a remaining overshoot is
-    clamped. Writes ``q_new`` and returns False if the system is not positive definite.
-    """
-    n = N_JOINTS
-    free = np.ones(n, dtype=np.bool_)
-    delta = np.empty(n)
-    for _ in range(n):
-        if not damped_step(jacobian, residual, damping, free, delta):
-            return False
-        changed = False
-        for i in range(n):
-            if free[i] and (
-                (q[i] >= q_max[i] and delta[i] > 0.0) or (q[i] <= q_min[i] and delta[i] < 0.0)
-            ):
-                free[i] = False
-                changed = True
-        if not changed:
-            break
-    for i in range(n):
-        x = q[i] + delta[i]
-        q_new[i] = q_max[i] if x > q_max[i] else (q_min[i] if x < q_min[i] else x)
-    return True
+            normal[i, j] = s
+            normal[j, i] = s
+        normal[i, i] += damping if free[i] else 1.0
+    return _cholesky_solve(normal, rhs, n, delta)
 
 
 @numba.njit(cache=True)
 def gradient(jacobian, residual, out):
-    """Gradient of phi = 1/2 |r|^2 with respect to q: -J^T r (r = target - model)."""
+    """Write the gradient ``-J^T r`` of ``phi = 1/2 |r|^2`` with respect to q into ``out``.
+
+    ``r`` is target minus model, so the gradient has the opposite sign of ``J^T r``.
+    """
     for i in range(N_JOINTS):
         s = 0.0
         for row in range(N_ROWS):
@@ -206,8 +215,10 @@ MAX_POSITION_M = 1e6  # a target position beyond this is not a pose of this robo
 
 @numba.njit(cache=True)
 def pose_defect(T):
-    """Max |R^T R - I| of a 4x4 pose; +inf if an entry is not finite, det(R) < 0, the bottom row
-    is not [0, 0, 0, 1] or a coordinate exceeds MAX_POSITION_M.
+    """Return ``max |R^T R - I|`` of a 4x4 pose, or +inf if it is not a pose of this world.
+
+    +inf if an entry is not finite, ``det(R) <= 0``, the bottom row is not ``[0, 0, 0, 1]`` or a
+    coordinate exceeds ``MAX_POSITION_M``.
     """
     for r in range(4):
         for c in range(4):
@@ -235,7 +246,15 @@ def pose_defect(T):
 # ----------------------------------------------------------------------------------------------
 # Whole local searches. One compiled call per search keeps a warm solve at a few microseconds;
 # the Python layer (solvers.py) owns restarts, time budgets, the elbow polish and the results.
+#
+# Tuples carry the search's arrays between the kernels (numba passes them at no cost):
+# problem = (model, T_target, elbow_target, sqrt_w, frames): what is solved, and FK scratch;
+# point = (q, r, J, errors, g): an iterate, its residual, Jacobian, errors and (BFGS) gradient;
+# work = (direction, vector, matrix, J_free, joint_flags, scalars, last): the step's buffers.
 # ----------------------------------------------------------------------------------------------
+# method codes: the constant that specialises a generated kernel
+M_NR, M_LM, M_BFGS = range(3)
+
 # settings vector (float64), built once per solver by solvers.IKSolver
 (
     S_MAX_ITERATIONS,
@@ -272,16 +291,44 @@ def pose_defect(T):
     R_NON_FINITE,
 ) = range(6)
 
+# entries of the work tuple's scalars: state a method carries from one iteration to the next
+W_LM_LAMBDA = 0  # LM's damping lambda (eq. 3.9)
+W_BFGS_SCALE = 0  # BFGS's scale of H_0 = scale I
+W_BFGS_UPDATES = 1  # BFGS's inverse-Hessian updates since H was last reset
+
 GAUSS_NEWTON_REGULARISATION = 1e-6  # mu / trace(J^T W J) for BFGS's H_0: J^T W J has rank 6 of 7
 LM_LAMBDA_MIN = 1e-100  # floor of the LM damping: lambda^2 must not underflow to 0
-ACTIVE_TOLERANCE = (
-    1e-12  # rad: a joint this close to a limit counts as on it (BFGS steps land 1 ulp short)
-)
+# rad: a joint this close to a limit counts as on it (BFGS steps land 1 ulp short)
+ACTIVE_TOLERANCE = 1e-12
 NR_BACKTRACKS = 30  # halvings of an NR step that increases phi while an elbow target is traded
 
 
 @numba.njit(cache=True)
-def _evaluate_into(q, model, T_target, elbow_target, sqrt_w, frames, residual, jacobian, errors):
+def _search_buffers():
+    """Allocate the current and trial points and the work buffers of one search (module notes)."""
+    vectors = np.empty((6, N_JOINTS))
+    residuals = np.empty((2, N_ROWS))
+    jacobians = np.empty((2, N_ROWS, N_JOINTS))
+    errors = np.empty((2, 3))
+    current = (vectors[0], residuals[0], jacobians[0], errors[0], vectors[1])
+    trial = (vectors[2], residuals[1], jacobians[1], errors[1], vectors[3])
+    work = (
+        vectors[4],  # direction: the step of NR and LM, the search direction of BFGS
+        vectors[5],  # vector: LM's J^T r, BFGS's gradient change y
+        np.empty((N_JOINTS, N_JOINTS)),  # matrix: LM's normal matrix, BFGS's inverse Hessian
+        np.empty((N_ROWS, N_JOINTS)),  # J_free: NR's Jacobian without the frozen joints
+        np.zeros((4, N_JOINTS), dtype=np.bool_),  # free (NR, LM) or held (BFGS), held_new, ...
+        np.zeros(2),  # scalars (W_*)
+        np.zeros(2),  # last: alpha and phi of the last line-search trial (BFGS)
+    )
+    return current, trial, work
+
+
+@numba.njit(cache=True)
+def _evaluate_point(problem, point):
+    """Evaluate ``point`` (its residual, Jacobian and errors at its q); return phi."""
+    model, T_target, elbow_target, sqrt_w, frames = problem
+    q, r, J, errors, _ = point
     return evaluate(
         q,
         model[0],
@@ -294,21 +341,44 @@ def _evaluate_into(q, model, T_target, elbow_target, sqrt_w, frames, residual, j
         sqrt_w[1],
         sqrt_w[2],
         frames,
-        residual,
-        jacobian,
+        r,
+        J,
         errors,
     )
 
 
 @numba.njit(cache=True)
 def _clip_into(x, q_min, q_max, out):
+    """Write ``x`` clamped into ``[q_min, q_max]`` into ``out``."""
     for i in range(N_JOINTS):
         out[i] = q_max[i] if x[i] > q_max[i] else (q_min[i] if x[i] < q_min[i] else x[i])
 
 
 @numba.njit(cache=True)
+def _clipped_step(q, alpha, direction, q_min, q_max, out):
+    """Write ``q + alpha direction`` clamped into ``[q_min, q_max]`` into ``out``."""
+    for i in range(N_JOINTS):
+        x = q[i] + alpha * direction[i]
+        out[i] = q_max[i] if x > q_max[i] else (q_min[i] if x < q_min[i] else x)
+
+
+@numba.njit(cache=True)
+def _within_tolerance(errors, settings):
+    """Tell whether the pose is within tolerance and the search may stop on it.
+
+    Not while an elbow trade-off runs: the pose is restored by the polish afterwards.
+    """
+    return (
+        settings[S_STOP_AT_TOLERANCE] != 0.0
+        and settings[S_HAS_ELBOW] == 0.0
+        and errors[0] < settings[S_POSITION_TOLERANCE]
+        and errors[1] < settings[S_ROTATION_TOLERANCE]
+    )
+
+
+@numba.njit(cache=True)
 def _early_stop(iteration, phi, errors, phi_history, settings):
-    """Checks before a step: non-finite, within tolerance, stalled. -1 to go on."""
+    """Check before a step for non-finite, within tolerance or stalled; -1 to go on."""
     if not math.isfinite(phi):
         return R_NON_FINITE
     has_elbow = settings[S_HAS_ELBOW] != 0.0
@@ -325,23 +395,8 @@ def _early_stop(iteration, phi, errors, phi_history, settings):
 
 
 @numba.njit(cache=True)
-def _within_tolerance(errors, settings):
-    """Pose within tolerance and allowed to stop on it (not while an elbow trade-off runs)."""
-    return (
-        settings[S_STOP_AT_TOLERANCE] != 0.0
-        and settings[S_HAS_ELBOW] == 0.0
-        and errors[0] < settings[S_POSITION_TOLERANCE]
-        and errors[1] < settings[S_ROTATION_TOLERANCE]
-    )
-
-
-@numba.njit(cache=True)
-def _accept_step(phi, phi_t, method_done, settings, q, r, J, err, q_t, r_t, J_t, err_t):
-    """Make the trial point the current one; the stop reason after the step, or -1 to go on."""
-    q[:] = q_t
-    r[:] = r_t
-    J[:, :] = J_t
-    err[:] = err_t
+def _stop_after_step(phi, phi_t, method_done, settings):
+    """Return the stop reason once a step from phi to phi_t was taken, or -1 to go on."""
     if method_done:
         return R_METHOD_CRITERION
     if settings[S_HAS_ELBOW] != 0.0 and 0.0 <= phi - phi_t <= settings[S_ELBOW_FTOL] * phi:
@@ -350,173 +405,128 @@ def _accept_step(phi, phi_t, method_done, settings, q, r, J, err, q_t, r_t, J_t,
 
 
 @numba.njit(cache=True)
-def _budget_reason(errors, settings):
-    """Stop reason when the iteration budget ran out."""
-    return R_CONVERGED if _within_tolerance(errors, settings) else R_MAX_ITERATIONS
+def _freeze_outward(q, q_min, q_max, delta, free):
+    """Freeze the free joints on a limit whose step points outwards; True if any was frozen."""
+    changed = False
+    for i in range(N_JOINTS):
+        if free[i] and (
+            (q[i] >= q_max[i] and delta[i] > 0.0) or (q[i] <= q_min[i] and delta[i] < 0.0)
+        ):
+            free[i] = False
+            changed = True
+    return changed
 
 
-@numba.njit(cache=True)
-def lm_search(q0, model, T_target, elbow_target, sqrt_w, settings, q_out, errors_out):
-    """Levenberg-Marquardt (eq. 3.6-3.10) with the damping rule of eq. 3.9, within the limits.
+def _make_active_set_step(method):
+    """Return the compiled active-set step of NR or LM (``M_NR`` or ``M_LM``).
 
-    ``model`` is the (6, 7) stack a, cos(alpha), sin(alpha), d, q_min, q_max. Writes the last
-    iterate to ``q_out`` and its errors to ``errors_out``; returns (iterations, reason, phi).
+    ``method`` is a constant of the compiled function: numba prunes the other method's branch
+    before typing, so LM does not compile NR's SVD.
     """
-    q_min, q_max = model[4], model[5]
-    frames = np.empty((N_JOINTS + 1, 4, 4))
-    q, q_trial = np.empty(N_JOINTS), np.empty(N_JOINTS)
-    _clip_into(q0, q_min, q_max, q)  # the seed, clamped into the limits
-    r, J, err = np.empty(N_ROWS), np.empty((N_ROWS, N_JOINTS)), np.empty(3)
-    r_t, J_t, err_t = np.empty(N_ROWS), np.empty((N_ROWS, N_JOINTS)), np.empty(3)
-    max_iterations = int(settings[S_MAX_ITERATIONS])
-    phi_history = np.empty(max_iterations + 1)
-    nu, lam, lam_max = settings[S_LM_NU], settings[S_LM_LAMBDA0], settings[S_LM_LAMBDA_MAX]
-    phi = _evaluate_into(q, model, T_target, elbow_target, sqrt_w, frames, r, J, err)
-    iterations, reason = max_iterations, R_MAX_ITERATIONS
-    for iteration in range(max_iterations):
-        stop = _early_stop(iteration, phi, err, phi_history, settings)
-        if stop >= 0:
-            iterations, reason = iteration, stop
-            break
-        # eq. 3.9: lambda / nu if it decreases phi, else lambda, else lambda nu^w (smallest w)
-        phi_t = math.inf
-        accepted = False
-        candidate = max(lam / nu, LM_LAMBDA_MIN)  # then lam, lam nu, lam nu^2, ...
-        while candidate <= lam_max:
-            if bounded_damped_step(J, r, candidate * candidate, q, q_min, q_max, q_trial):
-                phi_t = _evaluate_into(
-                    q_trial, model, T_target, elbow_target, sqrt_w, frames, r_t, J_t, err_t
-                )
-                if phi_t <= phi:
-                    accepted = True
-                    lam = candidate
-                    break
-            candidate *= nu
-        # eq. 3.9 accepts phi(lambda) <= phi_n; no decrease at all (a minimum of the clamped
-        # problem, or a zero step on a limit) ends the search instead of spending the budget
-        if not accepted or (phi_t == phi and settings[S_HAS_ELBOW] == 0.0):
-            iterations, reason = iteration, R_STALLED
-            break
-        stop = _accept_step(
-            phi,
-            phi_t,
-            phi_t <= settings[S_LM_PHI_MAX],  # eq. 3.10
-            settings,
-            q,
-            r,
-            J,
-            err,
-            q_trial,
-            r_t,
-            J_t,
-            err_t,
-        )
-        phi = phi_t
-        if stop >= 0:
-            iterations, reason = iteration + 1, stop
-            break
-    else:
-        reason = _budget_reason(err, settings)
-    q_out[:] = q
-    errors_out[:] = err
-    return iterations, reason, phi
 
+    @numba.njit(cache=True)
+    def active_set_step(J, r, damping, q, q_min, q_max, work):
+        """Solve the step into ``work[0]`` with the "clamping" active set of the limits.
 
-@numba.njit(cache=True)
-def nr_search(q0, model, T_target, elbow_target, sqrt_w, settings, q_out, errors_out):
-    """Newton-Raphson: full minimum-norm steps J^+ e (eq. 3.1-3.3), stop rule eq. 3.4.
-
-    The 15x7 Jacobian has rank 6 at most (7 joints, 6-D pose), so ``J^+`` is the SVD
-    pseudo-inverse. Joints on a limit whose step points outwards are frozen (their column
-    removed) and the step solved again. Same interface as :func:`lm_search`.
-    """
-    q_min, q_max = model[4], model[5]
-    frames = np.empty((N_JOINTS + 1, 4, 4))
-    q, q_trial = np.empty(N_JOINTS), np.empty(N_JOINTS)
-    _clip_into(q0, q_min, q_max, q)  # the seed, clamped into the limits
-    r, J, err = np.empty(N_ROWS), np.empty((N_ROWS, N_JOINTS)), np.empty(3)
-    r_t, J_t, err_t = np.empty(N_ROWS), np.empty((N_ROWS, N_JOINTS)), np.empty(3)
-    J_free, delta, x = np.empty((N_ROWS, N_JOINTS)), np.empty(N_JOINTS), np.empty(N_JOINTS)
-    free = np.empty(N_JOINTS, dtype=np.bool_)
-    max_iterations = int(settings[S_MAX_ITERATIONS])
-    phi_history = np.empty(max_iterations + 1)
-    phi = _evaluate_into(q, model, T_target, elbow_target, sqrt_w, frames, r, J, err)
-    iterations, reason = max_iterations, R_MAX_ITERATIONS
-    for iteration in range(max_iterations):
-        stop = _early_stop(iteration, phi, err, phi_history, settings)
-        if stop >= 0:
-            iterations, reason = iteration, stop
-            break
+        Joints that sit on a limit and whose step points outwards are frozen and the step is
+        solved again for the others (their least-squares step then compensates). NR's step is
+        the minimum-norm ``J_free^+ r`` (SVD; the 15x7 Jacobian has rank 6 at most; ``damping``
+        unused), LM's the damped :func:`damped_step`. Returns False if LM's system is not
+        positive definite.
+        """
+        delta, rhs, normal, J_free, joint_flags, _, _ = work
+        free = joint_flags[0]
         free[:] = True
         for _ in range(N_JOINTS):
-            for row in range(N_ROWS):
-                for i in range(N_JOINTS):
-                    J_free[row, i] = J[row, i] if free[i] else 0.0
-            delta[:] = np.linalg.lstsq(J_free, r, rcond=1e-12)[0]  # zero columns get 0
-            changed = False
-            for i in range(N_JOINTS):
-                if free[i] and (
-                    (q[i] >= q_max[i] and delta[i] > 0.0) or (q[i] <= q_min[i] and delta[i] < 0.0)
-                ):
-                    free[i] = False
-                    changed = True
-            if not changed:
+            if method == M_LM:
+                if not damped_step(J, r, damping, free, delta, normal, rhs):
+                    return False
+            else:
+                for row in range(N_ROWS):
+                    for i in range(N_JOINTS):
+                        J_free[row, i] = J[row, i] if free[i] else 0.0
+                delta[:] = np.linalg.lstsq(J_free, r, rcond=1e-12)[0]  # zero columns get 0
+            if not _freeze_outward(q, q_min, q_max, delta, free):
                 break
-        step = 1.0
-        for _ in range(NR_BACKTRACKS + 1):
-            for i in range(N_JOINTS):
-                x[i] = q[i] + step * delta[i]
-            _clip_into(x, q_min, q_max, q_trial)
-            phi_t = _evaluate_into(
-                q_trial, model, T_target, elbow_target, sqrt_w, frames, r_t, J_t, err_t
-            )
-            # the pose alone has a solution, so full steps; a traded elbow makes the system
-            # inconsistent, where a full step can overshoot: halve it until phi decreases
-            if settings[S_HAS_ELBOW] == 0.0 or phi_t <= phi:
-                break
-            step *= 0.5
-        # eq. 3.4: |T(q_k) - T(q_k+1)| / |T(q_k)| <= eps over the 12 pose entries (unweighted)
-        change = 0.0
-        scale = 0.0
-        for row in range(N_POSE_ROWS):
-            w = sqrt_w[0] if row % 4 == 3 else sqrt_w[1]
-            change += ((r[row] - r_t[row]) / w) ** 2
-            scale += (T_target[row // 4, row % 4] - r[row] / w) ** 2
-        stop = _accept_step(
-            phi,
-            phi_t,
-            math.sqrt(change) <= settings[S_NR_EPSILON] * math.sqrt(scale),
-            settings,
-            q,
-            r,
-            J,
-            err,
-            q_trial,
-            r_t,
-            J_t,
-            err_t,
-        )
-        phi = phi_t
-        if stop >= 0:
-            iterations, reason = iteration + 1, stop
-            break
-    else:
-        reason = _budget_reason(err, settings)
-    q_out[:] = q
-    errors_out[:] = err
-    return iterations, reason, phi
+        return True
+
+    return active_set_step
+
+
+_nr_active_set_step = _make_active_set_step(M_NR)
+_lm_active_set_step = _make_active_set_step(M_LM)
 
 
 @numba.njit(cache=True)
-def _bfgs_trial(
-    q, p, alpha, model, T_target, elbow_target, sqrt_w, frames, q_t, r_t, J_t, err_t, g_t, last
-):
-    """Evaluate phi and its gradient at clip(q + alpha p) into the trial buffers."""
-    for i in range(N_JOINTS):
-        x = q[i] + alpha * p[i]
-        q_t[i] = model[5, i] if x > model[5, i] else (model[4, i] if x < model[4, i] else x)
-    phi = _evaluate_into(q_t, model, T_target, elbow_target, sqrt_w, frames, r_t, J_t, err_t)
-    gradient(J_t, r_t, g_t)
+def _nr_step(settings, problem, current, phi, trial, work):
+    """Newton-Raphson: the full minimum-norm step ``J^+ e`` (eq. 3.1-3.3), stop rule eq. 3.4.
+
+    Evaluates the trial point into ``trial``; returns ``(phi_t, method_done, stop)`` with stop
+    -1 (take the step), as every step function.
+    """
+    model, T_target, _, sqrt_w, _ = problem
+    q, r, J, _, _ = current
+    q_t, r_t, _, _, _ = trial
+    q_min, q_max = model[4], model[5]
+    _nr_active_set_step(J, r, 0.0, q, q_min, q_max, work)
+    step = 1.0
+    phi_t = math.inf
+    for _ in range(NR_BACKTRACKS + 1):
+        _clipped_step(q, step, work[0], q_min, q_max, q_t)
+        phi_t = _evaluate_point(problem, trial)
+        # the pose alone has a solution, so full steps; a traded elbow makes the system
+        # inconsistent, where a full step can overshoot: halve it until phi decreases
+        if settings[S_HAS_ELBOW] == 0.0 or phi_t <= phi:
+            break
+        step *= 0.5
+    # eq. 3.4: |T(q_k) - T(q_k+1)| / |T(q_k)| <= eps over the 12 pose entries (unweighted)
+    change = 0.0
+    scale = 0.0
+    for row in range(N_POSE_ROWS):
+        w = sqrt_w[0] if row % 4 == 3 else sqrt_w[1]
+        change += ((r[row] - r_t[row]) / w) ** 2
+        scale += (T_target[row // 4, row % 4] - r[row] / w) ** 2
+    return phi_t, math.sqrt(change) <= settings[S_NR_EPSILON] * math.sqrt(scale), -1
+
+
+@numba.njit(cache=True)
+def _lm_step(settings, problem, current, phi, trial, work):
+    """Levenberg-Marquardt (eq. 3.6-3.8) with the damping rule of eq. 3.9, stop rule eq. 3.10.
+
+    Tries ``lambda / nu``, then ``lambda``, then ``lambda nu^w`` and takes the first damping that
+    does not increase phi (limits: :func:`_make_active_set_step`, overshoots clamped). Ends the
+    search as stalled when none does, or (without an elbow target) when phi does not decrease at
+    all: a minimum of the clamped problem, or a zero step on a limit.
+    """
+    model = problem[0]
+    q, r, J, _, _ = current
+    q_t = trial[0]
+    scalars = work[5]
+    nu, lam_max = settings[S_LM_NU], settings[S_LM_LAMBDA_MAX]
+    candidate = max(scalars[W_LM_LAMBDA] / nu, LM_LAMBDA_MIN)  # then lambda, lambda nu, ...
+    while candidate <= lam_max:
+        if _lm_active_set_step(J, r, candidate * candidate, q, model[4], model[5], work):
+            _clipped_step(q, 1.0, work[0], model[4], model[5], q_t)
+            phi_t = _evaluate_point(problem, trial)
+            if phi_t <= phi:
+                scalars[W_LM_LAMBDA] = candidate
+                if phi_t == phi and settings[S_HAS_ELBOW] == 0.0:
+                    return phi_t, False, R_STALLED
+                return phi_t, phi_t <= settings[S_LM_PHI_MAX], -1
+        candidate *= nu
+    return math.inf, False, R_STALLED
+
+
+@numba.njit(cache=True)
+def _bfgs_trial(q, p, alpha, problem, trial, last):
+    """Evaluate phi and its gradient at ``clip(q + alpha p)`` into ``trial``; return phi.
+
+    ``last`` receives ``(alpha, phi)``.
+    """
+    model = problem[0]
+    _clipped_step(q, alpha, p, model[4], model[5], trial[0])
+    phi = _evaluate_point(problem, trial)
+    gradient(trial[2], trial[1], trial[4])
     last[0] = alpha
     last[1] = phi
     return phi
@@ -524,6 +534,7 @@ def _bfgs_trial(
 
 @numba.njit(cache=True)
 def _dot(x, y):
+    """Return the dot product of two vectors."""
     s = 0.0
     for i in range(x.shape[0]):
         s += x[i] * y[i]
@@ -531,44 +542,14 @@ def _dot(x, y):
 
 
 @numba.njit(cache=True)
-def _armijo(
-    q,
-    p,
-    phi0,
-    slope,
-    alpha_max,
-    settings,
-    model,
-    T_target,
-    elbow_target,
-    sqrt_w,
-    frames,
-    q_t,
-    r_t,
-    J_t,
-    err_t,
-    g_t,
-    last,
-):
-    """Backtracking alpha <- beta alpha until eq. 3.19 holds; the accepted alpha, or -1."""
+def _armijo(q, p, phi0, slope, alpha_max, settings, problem, trial, last):
+    """Backtrack ``alpha <- beta alpha`` until eq. 3.19 holds; return alpha, or -1.
+
+    Starts at ``min(alpha0, alpha_max)``; ``trial`` and ``last`` as in :func:`_bfgs_trial`.
+    """
     alpha = min(settings[S_BFGS_ALPHA0], alpha_max)
     while alpha > 1e-16:
-        phi = _bfgs_trial(
-            q,
-            p,
-            alpha,
-            model,
-            T_target,
-            elbow_target,
-            sqrt_w,
-            frames,
-            q_t,
-            r_t,
-            J_t,
-            err_t,
-            g_t,
-            last,
-        )
+        phi = _bfgs_trial(q, p, alpha, problem, trial, last)
         if phi <= phi0 + settings[S_BFGS_C1] * alpha * slope:
             return alpha
         alpha *= settings[S_BFGS_BETA]
@@ -576,48 +557,22 @@ def _armijo(
 
 
 @numba.njit(cache=True)
-def _wolfe(
-    q,
-    p,
-    phi0,
-    slope,
-    alpha_max,
-    settings,
-    model,
-    T_target,
-    elbow_target,
-    sqrt_w,
-    frames,
-    q_t,
-    r_t,
-    J_t,
-    err_t,
-    g_t,
-    last,
-):
-    """Strong Wolfe conditions, eq. 3.19-3.20 (Nocedal and Wright alg. 3.5 and 3.6), alpha <= alpha_max."""
+def _wolfe(q, p, phi0, slope, alpha_max, settings, problem, trial, last):
+    """Find alpha <= alpha_max meeting the strong Wolfe conditions (eq. 3.19-3.20); -1 if none.
+
+    Nocedal and Wright, algorithms 3.5 (bracketing) and 3.6 (zoom, quadratic interpolation
+    safeguarded to the middle 80 % of the bracket). Returns ``alpha_max`` when phi still
+    decreases there (the minimum along ``p`` lies beyond the first joint limit). ``trial`` and
+    ``last`` as in :func:`_bfgs_trial`.
+    """
     c1, c2 = settings[S_BFGS_C1], settings[S_BFGS_C2]
+    g_t = trial[4]
     a_prev, phi_prev, dphi_prev = 0.0, phi0, slope
     alpha = min(settings[S_BFGS_ALPHA0], alpha_max)
     a_lo = a_hi = phi_lo = phi_hi = dphi_lo = 0.0
     bracketed = False
     for i in range(20):
-        phi = _bfgs_trial(
-            q,
-            p,
-            alpha,
-            model,
-            T_target,
-            elbow_target,
-            sqrt_w,
-            frames,
-            q_t,
-            r_t,
-            J_t,
-            err_t,
-            g_t,
-            last,
-        )
+        phi = _bfgs_trial(q, p, alpha, problem, trial, last)
         dphi = _dot(g_t, p)
         if phi > phi0 + c1 * alpha * slope or (i > 0 and phi >= phi_prev):
             a_lo, phi_lo, dphi_lo, a_hi, phi_hi = a_prev, phi_prev, dphi_prev, alpha, phi
@@ -644,22 +599,7 @@ def _wolfe(
         lo, hi = min(a_lo, a_hi), max(a_lo, a_hi)
         if not (lo + 0.1 * (hi - lo) <= alpha <= hi - 0.1 * (hi - lo)):
             alpha = 0.5 * (a_lo + a_hi)
-        phi = _bfgs_trial(
-            q,
-            p,
-            alpha,
-            model,
-            T_target,
-            elbow_target,
-            sqrt_w,
-            frames,
-            q_t,
-            r_t,
-            J_t,
-            err_t,
-            g_t,
-            last,
-        )
+        phi = _bfgs_trial(q, p, alpha, problem, trial, last)
         dphi = _dot(g_t, p)
         if phi > phi0 + c1 * alpha * slope or phi >= phi_lo:
             a_hi, phi_hi = alpha, phi
@@ -676,8 +616,9 @@ def _wolfe(
 
 @numba.njit(cache=True)
 def _reset_inverse_hessian(H, J, held, gauss_newton, scale):
-    """H_0: the scaled identity (thesis) or (J_f^T J_f + mu I)^-1 on the free joints; held joints
-    get an identity block, decoupled from the free ones.
+    """Set H to H_0: ``scale I`` (the thesis) or ``(J_f^T J_f + mu I)^-1`` on the free joints.
+
+    With ``gauss_newton`` the held joints get an identity block, decoupled from the free ones.
     """
     for i in range(N_JOINTS):
         for j in range(N_JOINTS):
@@ -711,201 +652,207 @@ def _reset_inverse_hessian(H, J, held, gauss_newton, scale):
 
 
 @numba.njit(cache=True)
-def bfgs_search(q0, model, T_target, elbow_target, sqrt_w, settings, q_out, errors_out):
+def _bfgs_start(settings, current, work):
+    """Prepare BFGS at the seed: its gradient, no joint held, H = H_0 with scale 1."""
+    _, r, J, _, g = current
+    H, joint_flags, scalars = work[2], work[4], work[5]
+    gradient(J, r, g)
+    joint_flags[0, :] = False
+    scalars[W_BFGS_SCALE] = 1.0
+    scalars[W_BFGS_UPDATES] = 0.0
+    _reset_inverse_hessian(H, J, joint_flags[0], settings[S_BFGS_GAUSS_NEWTON_H0] != 0.0, 1.0)
+
+
+@numba.njit(cache=True)
+def _bfgs_step(settings, problem, current, phi, trial, work):
     """Projected BFGS (eq. 3.13-3.18) with Armijo (eq. 3.19) or strong-Wolfe line searches.
 
     A joint is held when it sits on a limit and the gradient, or the direction, pushes it
     outwards; held joints do not move, the updates see only the free joints, and H restarts
     whenever the held set changes (the inverse Hessian of the full problem says nothing about
-    the reduced one). Steps are capped at the first limit. Same interface as :func:`lm_search`.
+    the reduced one). Steps are capped at the first limit. Stop rule eq. 3.12 on the free
+    joints; no descent direction ends the search (method criterion at a KKT point, else a
+    failed line search), and so does a failed line search.
     """
+    model = problem[0]
     q_min, q_max = model[4], model[5]
-    frames = np.empty((N_JOINTS + 1, 4, 4))
-    q, q_t = np.empty(N_JOINTS), np.empty(N_JOINTS)
-    _clip_into(q0, q_min, q_max, q)  # the seed, clamped into the limits
-    r, J, err, g = np.empty(N_ROWS), np.empty((N_ROWS, N_JOINTS)), np.empty(3), np.empty(N_JOINTS)
-    r_t, J_t, err_t, g_t = (
-        np.empty(N_ROWS),
-        np.empty((N_ROWS, N_JOINTS)),
-        np.empty(3),
-        np.empty(N_JOINTS),
+    q, _, J, _, g = current
+    q_t, _, _, _, g_t = trial
+    p, y, H, _, joint_flags, scalars, last = work
+    held, held_new, at_upper, at_lower = (
+        joint_flags[0],
+        joint_flags[1],
+        joint_flags[2],
+        joint_flags[3],
     )
-    H, p, y = np.empty((N_JOINTS, N_JOINTS)), np.empty(N_JOINTS), np.empty(N_JOINTS)
-    held, held_new = np.zeros(N_JOINTS, dtype=np.bool_), np.zeros(N_JOINTS, dtype=np.bool_)
-    at_upper, at_lower = np.zeros(N_JOINTS, dtype=np.bool_), np.zeros(N_JOINTS, dtype=np.bool_)
-    last = np.empty(2)
     gauss_newton = settings[S_BFGS_GAUSS_NEWTON_H0] != 0.0
-    wolfe = settings[S_BFGS_WOLFE] != 0.0
-    max_iterations = int(settings[S_MAX_ITERATIONS])
-    phi_history = np.empty(max_iterations + 1)
-    scale = 1.0
-    updates = 0
-    phi = _evaluate_into(q, model, T_target, elbow_target, sqrt_w, frames, r, J, err)
-    gradient(J, r, g)
-    _reset_inverse_hessian(H, J, held, gauss_newton, scale)
-    iterations, reason = max_iterations, R_MAX_ITERATIONS
-    for iteration in range(max_iterations):
-        stop = _early_stop(iteration, phi, err, phi_history, settings)
-        if stop >= 0:
-            iterations, reason = iteration, stop
-            break
-        # direction over the free joints
-        slope = 0.0
-        for attempt in range(2):
-            for i in range(N_JOINTS):
-                at_upper[i] = q[i] >= q_max[i] - ACTIVE_TOLERANCE
-                at_lower[i] = q[i] <= q_min[i] + ACTIVE_TOLERANCE
-                held_new[i] = (at_upper[i] and g[i] < 0.0) or (at_lower[i] and g[i] > 0.0)
-            for _ in range(N_JOINTS):
-                changed = False
-                for i in range(N_JOINTS):
-                    if held_new[i] != held[i]:
-                        changed = True
-                    held[i] = held_new[i]
-                if changed or attempt == 1:
-                    _reset_inverse_hessian(H, J, held, gauss_newton, scale)
-                    updates = 0
-                outwards = False
-                for i in range(N_JOINTS):
-                    s = 0.0
-                    for j in range(N_JOINTS):
-                        if not held[j]:
-                            s -= H[i, j] * g[j]
-                    p[i] = s
-                    if (at_upper[i] and s > 0.0) or (at_lower[i] and s < 0.0):
-                        held_new[i] = True
-                        outwards = True
-                if not outwards:
-                    break
-            slope = _dot(g, p)
-            if slope < 0.0:
-                break
-        if (
-            not slope < 0.0
-        ):  # no descent direction: a KKT point (eq. 3.12 on the free joints) or a failure
-            projected_gradient_sq = 0.0
-            for i in range(N_JOINTS):
-                if not held[i]:
-                    projected_gradient_sq += g[i] * g[i]
-            reached = math.sqrt(projected_gradient_sq) <= settings[S_BFGS_EPSILON]
-            iterations, reason = (
-                iteration,
-                (R_METHOD_CRITERION if reached else R_LINE_SEARCH_FAILED),
-            )
-            break
-        alpha_max = math.inf
+    # direction over the free joints
+    slope = 0.0
+    for attempt in range(2):
         for i in range(N_JOINTS):
-            if p[i] > 0.0:
-                alpha_max = min(alpha_max, (q_max[i] - q[i]) / p[i])
-            elif p[i] < 0.0:
-                alpha_max = min(alpha_max, (q_min[i] - q[i]) / p[i])
-        if wolfe:
-            alpha = _wolfe(
-                q,
-                p,
-                phi,
-                slope,
-                alpha_max,
-                settings,
-                model,
-                T_target,
-                elbow_target,
-                sqrt_w,
-                frames,
-                q_t,
-                r_t,
-                J_t,
-                err_t,
-                g_t,
-                last,
-            )
-        else:
-            alpha = _armijo(
-                q,
-                p,
-                phi,
-                slope,
-                alpha_max,
-                settings,
-                model,
-                T_target,
-                elbow_target,
-                sqrt_w,
-                frames,
-                q_t,
-                r_t,
-                J_t,
-                err_t,
-                g_t,
-                last,
-            )
-        if alpha <= 0.0:
-            iterations, reason = iteration, R_LINE_SEARCH_FAILED
-            break
-        if last[0] != alpha:
-            _bfgs_trial(
-                q,
-                p,
-                alpha,
-                model,
-                T_target,
-                elbow_target,
-                sqrt_w,
-                frames,
-                q_t,
-                r_t,
-                J_t,
-                err_t,
-                g_t,
-                last,
-            )
-        phi_t = last[1]
-        # inverse-Hessian update, eq. 3.15-3.18, on the free joints
-        ys = 0.0
-        yy = 0.0
-        for i in range(N_JOINTS):
-            y[i] = 0.0 if held[i] else g_t[i] - g[i]
-            ys += y[i] * (q_t[i] - q[i])
-            yy += y[i] * y[i]
-        if ys > 1e-300:  # the curvature condition (Armijo alone does not guarantee it)
-            if updates == 0 and not gauss_newton and settings[S_BFGS_SCALE_H0] != 0.0:
-                scale = ys / yy
-                _reset_inverse_hessian(H, J, held, gauss_newton, scale)
-            rho = 1.0 / ys
-            Hy = H @ y
-            yHy = _dot(y, Hy)
+            at_upper[i] = q[i] >= q_max[i] - ACTIVE_TOLERANCE
+            at_lower[i] = q[i] <= q_min[i] + ACTIVE_TOLERANCE
+            held_new[i] = (at_upper[i] and g[i] < 0.0) or (at_lower[i] and g[i] > 0.0)
+        for _ in range(N_JOINTS):
+            changed = False
             for i in range(N_JOINTS):
-                si = q_t[i] - q[i]
+                if held_new[i] != held[i]:
+                    changed = True
+                held[i] = held_new[i]
+            if changed or attempt == 1:
+                _reset_inverse_hessian(H, J, held, gauss_newton, scalars[W_BFGS_SCALE])
+                scalars[W_BFGS_UPDATES] = 0.0
+            outwards = False
+            for i in range(N_JOINTS):
+                s = 0.0
                 for j in range(N_JOINTS):
-                    sj = q_t[j] - q[j]
-                    # (I - rho s y^T) H (I - rho y s^T) + rho s s^T, expanded
-                    H[i, j] += (rho * rho * yHy + rho) * si * sj - rho * (Hy[i] * sj + si * Hy[j])
-            updates += 1
-        free_gradient_sq = 0.0
-        for i in range(N_JOINTS):
-            g[i] = g_t[i]
-            if not held[i]:
-                free_gradient_sq += g[i] * g[i]
-        stop = _accept_step(
-            phi,
-            phi_t,
-            math.sqrt(free_gradient_sq) <= settings[S_BFGS_EPSILON],  # eq. 3.12
-            settings,
-            q,
-            r,
-            J,
-            err,
-            q_t,
-            r_t,
-            J_t,
-            err_t,
-        )
-        phi = phi_t
-        if stop >= 0:
-            iterations, reason = iteration + 1, stop
+                    if not held[j]:
+                        s -= H[i, j] * g[j]
+                p[i] = s
+                if (at_upper[i] and s > 0.0) or (at_lower[i] and s < 0.0):
+                    held_new[i] = True
+                    outwards = True
+            if not outwards:
+                break
+        slope = _dot(g, p)
+        if slope < 0.0:
             break
+    if not slope < 0.0:  # no descent direction: a KKT point (eq. 3.12 on the free joints) or not
+        projected_gradient_sq = 0.0
+        for i in range(N_JOINTS):
+            if not held[i]:
+                projected_gradient_sq += g[i] * g[i]
+        reached = math.sqrt(projected_gradient_sq) <= settings[S_BFGS_EPSILON]
+        return phi, False, (R_METHOD_CRITERION if reached else R_LINE_SEARCH_FAILED)
+    alpha_max = math.inf
+    for i in range(N_JOINTS):
+        if p[i] > 0.0:
+            alpha_max = min(alpha_max, (q_max[i] - q[i]) / p[i])
+        elif p[i] < 0.0:
+            alpha_max = min(alpha_max, (q_min[i] - q[i]) / p[i])
+    if settings[S_BFGS_WOLFE] != 0.0:
+        alpha = _wolfe(q, p, phi, slope, alpha_max, settings, problem, trial, last)
     else:
-        reason = _budget_reason(err, settings)
-    q_out[:] = q
-    errors_out[:] = err
-    return iterations, reason, phi
+        alpha = _armijo(q, p, phi, slope, alpha_max, settings, problem, trial, last)
+    if alpha <= 0.0:
+        return phi, False, R_LINE_SEARCH_FAILED
+    if last[0] != alpha:
+        _bfgs_trial(q, p, alpha, problem, trial, last)
+    phi_t = last[1]
+    # inverse-Hessian update, eq. 3.15-3.18, on the free joints
+    ys = 0.0
+    yy = 0.0
+    for i in range(N_JOINTS):
+        y[i] = 0.0 if held[i] else g_t[i] - g[i]
+        ys += y[i] * (q_t[i] - q[i])
+        yy += y[i] * y[i]
+    if ys > 1e-300:  # the curvature condition (Armijo alone does not guarantee it)
+        if (
+            scalars[W_BFGS_UPDATES] == 0.0
+            and not gauss_newton
+            and settings[S_BFGS_SCALE_H0] != 0.0
+        ):
+            scalars[W_BFGS_SCALE] = ys / yy
+            _reset_inverse_hessian(H, J, held, gauss_newton, scalars[W_BFGS_SCALE])
+        rho = 1.0 / ys
+        Hy = H @ y
+        yHy = _dot(y, Hy)
+        for i in range(N_JOINTS):
+            si = q_t[i] - q[i]
+            for j in range(N_JOINTS):
+                sj = q_t[j] - q[j]
+                # (I - rho s y^T) H (I - rho y s^T) + rho s s^T, expanded
+                H[i, j] += (rho * rho * yHy + rho) * si * sj - rho * (Hy[i] * sj + si * Hy[j])
+        scalars[W_BFGS_UPDATES] += 1.0
+    free_gradient_sq = 0.0
+    for i in range(N_JOINTS):
+        if not held[i]:
+            free_gradient_sq += g_t[i] * g_t[i]
+    return phi_t, math.sqrt(free_gradient_sq) <= settings[S_BFGS_EPSILON], -1  # eq. 3.12
+
+
+def _make_local_search(method):
+    """Return the compiled local search of one method (``M_NR``, ``M_LM`` or ``M_BFGS``).
+
+    ``method`` is a constant of the compiled function: numba prunes the other methods' branches
+    before typing, so each search compiles only its own step.
+    """
+
+    @numba.njit(cache=True)
+    def local_search(q0, model, T_target, elbow_target, sqrt_w, settings, q_out, errors_out):
+        """Run one local search from ``q0``; every iterate stays within the joint limits.
+
+        Parameters
+        ----------
+        q0 : (7,) seed [rad], clamped into the limits first.
+        model : (6, 7) model stack (module notes).
+        T_target : (4, 4) target pose of frame 7, base frame.
+        elbow_target : (3,) elbow target [m], base frame.
+        sqrt_w : (3,) square roots of the position, orientation and elbow weights (elbow 0:
+            no elbow target).
+        settings : (N_SETTINGS,) options, indices ``S_*`` (``S_HAS_ELBOW``: an elbow trade-off).
+        q_out : (7,) output, the last iterate.
+        errors_out : (3,) output, the errors of the last iterate (as :func:`evaluate`).
+
+        Returns
+        -------
+        iterations : int
+            Steps taken.
+        reason : int
+            Stop reason, one of ``R_*``.
+        phi : float
+            Objective of the last iterate.
+
+        Notes
+        -----
+        Before a step the search stops on a non-finite phi, on the tolerances (when allowed,
+        see :func:`_within_tolerance`) and on a stall: phi above ``stall_ratio`` times its value
+        ``stall_window`` steps earlier (only without an elbow target). After a step it stops on
+        the method's own rule and, with an elbow target, once phi decreased by no more than the
+        fraction ``elbow_ftol``. The step itself may end the search (LM: no damping decreases
+        phi; BFGS: no descent direction or a failed line search). With ``max_iterations = 0``
+        it only evaluates the clamped seed.
+        """
+        problem = (model, T_target, elbow_target, sqrt_w, np.empty((N_JOINTS + 1, 4, 4)))
+        current, trial, work = _search_buffers()
+        _clip_into(q0, model[4], model[5], current[0])  # the seed, clamped into the limits
+        max_iterations = int(settings[S_MAX_ITERATIONS])
+        phi_history = np.empty(max_iterations + 1)
+        phi = _evaluate_point(problem, current)
+        if method == M_LM:
+            work[5][W_LM_LAMBDA] = settings[S_LM_LAMBDA0]
+        elif method == M_BFGS:
+            _bfgs_start(settings, current, work)
+        iterations, reason = max_iterations, R_MAX_ITERATIONS
+        for iteration in range(max_iterations):
+            stop = _early_stop(iteration, phi, current[3], phi_history, settings)
+            if stop >= 0:
+                iterations, reason = iteration, stop
+                break
+            if method == M_LM:
+                phi_t, method_done, stop = _lm_step(settings, problem, current, phi, trial, work)
+            elif method == M_NR:
+                phi_t, method_done, stop = _nr_step(settings, problem, current, phi, trial, work)
+            else:
+                phi_t, method_done, stop = _bfgs_step(settings, problem, current, phi, trial, work)
+            if stop >= 0:
+                iterations, reason = iteration, stop
+                break
+            current, trial = trial, current  # take the step
+            stop = _stop_after_step(phi, phi_t, method_done, settings)
+            phi = phi_t
+            if stop >= 0:
+                iterations, reason = iteration + 1, stop
+                break
+        else:
+            reason = R_CONVERGED if _within_tolerance(current[3], settings) else R_MAX_ITERATIONS
+        q_out[:] = current[0]
+        errors_out[:] = current[3]
+        return iterations, reason, phi
+
+    return local_search
+
+
+nr_search = _make_local_search(M_NR)
+lm_search = _make_local_search(M_LM)
+bfgs_search = _make_local_search(M_BFGS)

@@ -507,18 +507,9 @@ def test_wolfe_line_search_meets_the_strong_wolfe_conditions():
         phi0, g = phi_and_gradient(q, T)
         p = -g * rng.uniform(0.1, 50.0)
         slope = g @ p
-        buffers = [
-            np.empty((8, 4, 4)),
-            np.empty(7),
-            np.empty(15),
-            np.empty((15, 7)),
-            np.empty(3),
-            np.empty(7),
-            np.empty(2),
-        ]
-        alpha = kernels._wolfe(
-            q, p, phi0, slope, math.inf, settings, model, T, np.zeros(3), sqrt_w, *buffers
-        )
+        problem = (model, T, np.zeros(3), sqrt_w, np.empty((8, 4, 4)))
+        trial = (np.empty(7), np.empty(15), np.empty((15, 7)), np.empty(3), np.empty(7))
+        alpha = kernels._wolfe(q, p, phi0, slope, math.inf, settings, problem, trial, np.empty(2))
         assert alpha > 0.0
         phi_alpha, g_alpha = phi_and_gradient(q + alpha * p, T)
         assert phi_alpha <= phi0 + c1 * alpha * slope

@@ -1,4 +1,4 @@
-"""Unit tests of the rclpy-free IK node core: config, validation, and the safety of the command step."""
+"""Unit tests of the rclpy-free IK node core: config, validation, safety of the command step."""
 
 from __future__ import annotations
 
@@ -42,7 +42,7 @@ def send_target(
 
 
 def run_until_settled(core: IKCore, t_ns: int, steps: int = 5000) -> tuple[list[Command], int]:
-    """Step at the period until no command comes; the target is kept fresh and the robot follows."""
+    """Step at the period until no command comes; the target is kept fresh, the robot follows."""
     commands = []
     for _ in range(steps):
         t_ns += PERIOD_NS
@@ -101,7 +101,7 @@ def test_unknown_parameter_is_refused():
         ik_core.config_from_parameters({"not_a_parameter": 1})
 
 
-# ------------------------------------------------------------------------------------------ validation
+# -------------------------------------------------------------------------------------- validation
 @pytest.mark.parametrize(
     "position, quaternion, frame_id, stamp_offset_s, expected",
     [
@@ -174,7 +174,7 @@ def test_rejections_are_counted_and_keep_the_previous_target():
     assert core._target.value is not None and np.allclose(core._target.value, T_good)
 
 
-# ------------------------------------------------------------------------------------------ command step
+# ------------------------------------------------------------------------------------ command step
 def test_first_command_waits_for_joint_states_then_starts_at_them():
     core = IKCore(IKConfig())
     T = forward_kinematics(Q_HOME + 0.01, core.config.model)
@@ -273,10 +273,9 @@ def test_reseeds_from_measurement_when_the_robot_did_not_follow():
     T = forward_kinematics(Q_HOME, config.model)
     send_target(core, T, t)
     _, t = run_until_settled(core, t)
-    q_stopped = Q_HOME + np.array(
-        [0.0, 0.3, 0.0, 0.0, 0.0, 0.0, 0.0]
-    )  # robot moved away (e.g. pushed)
-    for k in range(1, config.reseed_confirmations):  # not confirmed yet: hold
+    # robot moved away (e.g. pushed)
+    q_stopped = Q_HOME + np.array([0.0, 0.3, 0.0, 0.0, 0.0, 0.0, 0.0])
+    for _ in range(1, config.reseed_confirmations):  # not confirmed yet: hold
         t += PERIOD_NS
         core.on_measurement(q_stopped, t)
         send_target(core, T, t)
@@ -524,12 +523,14 @@ def test_config_swap_applies_to_the_next_step():
     assert np.all(np.abs(second.q - first.q) <= 0.1 * core.config.model.v_max * 1e-3 + 1e-12)
 
 
-# ------------------------------------------------------------------------------------------ properties
+# -------------------------------------------------------------------------------------- properties
 @pytest.mark.parametrize("seed", range(4))
 def test_no_input_stream_produces_an_unsafe_command(seed):
-    """Random streams of good, jumping, unreachable and garbage inputs, random timing: every command
-    lies inside limits minus margin and within one rate-limited step of the previous command (or of
-    the measured joints when re-seeded)."""
+    """Random streams of good, jumping, unreachable and garbage inputs, random timing.
+
+    Every command lies inside limits minus margin and within one rate-limited step of the previous
+    command (or of the measured joints when re-seeded).
+    """
     rng = np.random.default_rng(seed)
     config = IKConfig(method=("lm", "nr", "bfgs", "lm")[seed], stale_timeout_s=0.02)
     model = config.model

@@ -1,4 +1,4 @@
-"""The perturbation signal: band, stop band, amplitude, seeding, independence, validation, schedule.
+"""The perturbation signal: band, stop band, amplitude, seeding, independence, checks, schedule.
 
 Spectral checks use scipy.signal.welch (Hann, 50 % overlap) with a resolution of about cutoff/8:
 one 45 s realisation of the flat-in-expectation signal then varies about +-0.5 dB between the
@@ -204,5 +204,8 @@ def test_node_config_yaml_matches_the_dataclass():
     "module", ["stiffness_node.perturbation", "stiffness_node.recorder", "iiwa_common.parameters"]
 )
 def test_cores_import_no_rclpy(module):
-    code = f"import sys, {module}; assert 'rclpy' not in sys.modules, sorted(m for m in sys.modules if 'rcl' in m)"
+    code = (
+        f"import sys, {module}; "
+        "assert 'rclpy' not in sys.modules, sorted(m for m in sys.modules if 'rcl' in m)"
+    )
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)

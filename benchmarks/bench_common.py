@@ -1,4 +1,4 @@
-"""What the ROS benchmarks share: the environment of their processes and a process's CPU time."""
+"""What the ROS benchmarks share: their processes' environment, CPU time and real-time mode."""
 
 from __future__ import annotations
 
@@ -10,7 +10,10 @@ CLOCK_TICK_S = 1.0 / os.sysconf("SC_CLK_TCK")
 
 
 def bench_env() -> dict[str, str]:
-    """Environment for benchmark processes: localhost discovery, their own domain and log dir, one BLAS thread."""
+    """Environment for benchmark processes.
+
+    Localhost discovery, their own domain and log dir, one BLAS thread.
+    """
     env = dict(os.environ)
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"  # never multicast out of the machine
     env.setdefault("ROS_DOMAIN_ID", str(100 + os.getpid() % 100))
@@ -18,6 +21,17 @@ def bench_env() -> dict[str, str]:
     env.setdefault("OMP_NUM_THREADS", "1")
     env.setdefault("OPENBLAS_NUM_THREADS", "1")
     return env
+
+
+def require_realtime_priority(priority: int) -> None:
+    """Put this process into real-time mode at ``priority`` (0: leave it); refusal is an error."""
+    if not priority:
+        return
+    from iiwa_common.realtime import set_process_realtime_priority
+
+    refused = set_process_realtime_priority(priority)
+    if refused:
+        raise RuntimeError(f"--realtime-priority {priority}: {refused}")
 
 
 def cpu_seconds(pid: int) -> float:

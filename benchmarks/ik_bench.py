@@ -58,10 +58,10 @@ except ImportError:  # not installed into the interpreter: use the source tree
 
 import ik_cases as cases_mod  # noqa: E402
 
-from iiwa_common.kinematics import (
+from iiwa_common.kinematics import (  # noqa: E402
     IIWA14,
     forward_kinematics,
-    geometric_jacobian,  # noqa: E402
+    geometric_jacobian,
     pose_error,
 )
 from iiwa_ik_node.solvers import IKOptions, IKSolver  # noqa: E402
@@ -77,7 +77,8 @@ FK_AGREEMENT_TOL = 1e-9  # max |T_peer - T_ours| element-wise; a peer that disag
 N_FK_CHECK = 200
 METHODS = ("nr", "lm", "bfgs")
 
-# Thesis Table 5.3 (MATLAB, 100 random targets within the limits, +-45 deg initial error): mean, stdev
+# Thesis Table 5.3 (MATLAB, 100 random targets within the limits, +-45 deg initial error): mean,
+# stdev
 THESIS_TABLE_5_3 = {
     "nr": dict(
         time_ms=(5.48, 4.11),
@@ -112,7 +113,7 @@ SOLVER_SOURCES = tuple(
 
 
 def git_revision():
-    """Short commit of the working tree (+ '-dirty' if the solver sources differ from it), or None."""
+    """Short commit of the working tree (+ '-dirty' if the solver sources differ), or None."""
     import subprocess
 
     try:
@@ -174,7 +175,7 @@ class Adapter(abc.ABC):
     settings: dict = {}
     budget_s: float | None = None  # wall-time budget of one solve, if the solver has one
 
-    def setup(self):
+    def setup(self):  # noqa: B027 - an optional hook: most adapters need no set-up
         pass
 
     def fk(self, q):
@@ -246,9 +247,9 @@ class Residual12:
         r = np.empty(12)
         r[:3] = p - self.pt
         r[3:] = (R - self.Rt).ravel()
-        Z, O = F[:7, :3, 2], F[:7, :3, 3]
+        Z, origins = F[:7, :3, 2], F[:7, :3, 3]
         J = np.empty((12, 7))
-        J[:3] = self.kin.cross_T(Z, p - O)
+        J[:3] = self.kin.cross_T(Z, p - origins)
         for c in range(3):  # d R / d q_i = [z_i]x R; row-major vec puts (r, c) at 3 r + c
             J[3 + c : 12 : 3] = self.kin.cross_T(Z, R[:, c])
         self._q, self._r, self._J = q.copy(), r, J
@@ -312,7 +313,7 @@ class _Rtb(Adapter):
                 warnings.simplefilter("ignore")
                 import roboticstoolbox as rtb
         except Exception as ex:
-            raise Unavailable(f"import roboticstoolbox failed: {ex!r}")
+            raise Unavailable(f"import roboticstoolbox failed: {ex!r}") from ex
         m = IIWA14
         self.robot = rtb.DHRobot(
             [
@@ -398,7 +399,10 @@ def quat_from_matrix(R):
 
 
 def dh_urdf(limit_margin: float = 0.0) -> str:
-    """URDF of the DH chain (joint i origin = Tz(d_{i-1}) Tx(a_{i-1}) Rx(alpha_{i-1})), limits shrunk."""
+    """URDF of the DH chain, limits shrunk.
+
+    Joint i's origin is Tz(d_{i-1}) Tx(a_{i-1}) Rx(alpha_{i-1}).
+    """
     m = IIWA14
     links = "".join(f'  <link name="link{i}"/>\n' for i in range(8)) + '  <link name="tool"/>\n'
     joints = []
@@ -410,7 +414,8 @@ def dh_urdf(limit_margin: float = 0.0) -> str:
             f'    <parent link="link{i}"/><child link="link{i + 1}"/>\n'
             f'    <origin xyz="{float(a)!r} 0 {float(d)!r}" rpy="{float(al)!r} 0 0"/>\n'
             f'    <axis xyz="0 0 1"/>\n'
-            f'    <limit lower="{float(m.q_min[i] + limit_margin)!r}" upper="{float(m.q_max[i] - limit_margin)!r}" '
+            f'    <limit lower="{float(m.q_min[i] + limit_margin)!r}" '
+            f'upper="{float(m.q_max[i] - limit_margin)!r}" '
             'effort="100" velocity="2"/>\n'
             f"  </joint>\n"
         )
@@ -445,7 +450,7 @@ class TracIK(Adapter):
         try:
             import pytracik
         except Exception as ex:
-            raise Unavailable(f"import pytracik failed: {ex!r}")
+            raise Unavailable(f"import pytracik failed: {ex!r}") from ex
         self.pt = pytracik
         s = self.settings
         self.solver = pytracik.TRAC_IK(
@@ -523,7 +528,7 @@ class Run:
     def failures(self, budget_s=None):
         """Case indices that failed (accuracy, limits, or over the budget)."""
         out = []
-        for i, (good, t) in enumerate(zip(self.ok, self.times)):
+        for i, (good, t) in enumerate(zip(self.ok, self.times, strict=True)):
             if not good or (budget_s is not None and t > budget_s):
                 out.append(i)
         return out
@@ -532,7 +537,7 @@ class Run:
         t = self.us()
         its = [i for i in self.iters if i is not None and i >= 0]
         fails = dict(accuracy=0, limits=0, over_budget=0)
-        for good, lim, tt in zip(self.ok, self.limits_ok, self.times):
+        for good, lim, tt in zip(self.ok, self.limits_ok, self.times, strict=True):
             if not good:
                 fails["limits" if not lim else "accuracy"] += 1
             elif budget_s is not None and tt > budget_s:
@@ -561,7 +566,7 @@ class Run:
             out["max_joint_step_rad"] = float(st.max())
         if any(r is not None for r in self.reasons):
             counts = {}
-            for r, good in zip(self.reasons, self.ok):
+            for r, good in zip(self.reasons, self.ok, strict=True):
                 if r is not None and not good:
                     counts[r[0]] = counts.get(r[0], 0) + 1
             out["failure_reasons"] = counts
@@ -593,7 +598,7 @@ def run_set(adapter, targets, seeds, with_rss=False):
     gc.collect()
     gc.disable()
     try:
-        for T, q0 in zip(targets, seeds):
+        for T, q0 in zip(targets, seeds, strict=True):
             q0 = np.array(q0, dtype=float)
             t0 = time.perf_counter()
             q, s, it = _call(adapter, T, q0)
@@ -749,8 +754,9 @@ def _mean_sd(values):
 
 def thesis_table(thesis_runs):
     head = (
-        "| method | options | success | time (ms) mean / sd | iterations mean / sd | position RSS mean / sd "
-        "| orientation RSS mean / sd |\n|---|---|---:|---:|---:|---:|---:|\n"
+        "| method | options | success | time (ms) mean / sd | iterations mean / sd "
+        "| position RSS mean / sd | orientation RSS mean / sd |\n"
+        "|---|---|---:|---:|---:|---:|---:|\n"
     )
     rows = []
     stats = {}
@@ -759,35 +765,38 @@ def thesis_table(thesis_runs):
             ok = np.asarray(run.ok, dtype=bool)
             t = _mean_sd(np.asarray(run.times) * 1e3)
             it = _mean_sd([float(i) for i in run.iters])
-            pr = _mean_sd([x for x, g in zip(run.pos_rss, ok) if g])
-            rr = _mean_sd([x for x, g in zip(run.rot_rss, ok) if g])
+            pr = _mean_sd([x for x, g in zip(run.pos_rss, ok, strict=True) if g])
+            rr = _mean_sd([x for x, g in zip(run.rot_rss, ok, strict=True) if g])
             stats[f"{method} {label}"] = dict(
                 success_rate=float(ok.mean()), time_ms=t, iterations=it, pos_rss=pr, rot_rss=rr
             )
             rows.append(
-                f"| {method.upper()} | {label} | {_pct(float(ok.mean()))} | {t[0]:.3f} / {t[1]:.3f} | "
-                f"{it[0]:.1f} / {it[1]:.1f} | {pr[0]:.1e} / {pr[1]:.1e} | {rr[0]:.1e} / {rr[1]:.1e} |"
+                f"| {method.upper()} | {label} | {_pct(float(ok.mean()))} | {t[0]:.3f} / "
+                f"{t[1]:.3f} | {it[0]:.1f} / {it[1]:.1f} | {pr[0]:.1e} / {pr[1]:.1e} | "
+                f"{rr[0]:.1e} / {rr[1]:.1e} |"
             )
         th = THESIS_TABLE_5_3[method]
         rows.append(
             f"| {method.upper()} | **thesis Table 5.3** (MATLAB, 100 targets) | n/a | "
-            f"{th['time_ms'][0]} / {th['time_ms'][1]} | {th['iterations'][0]} / {th['iterations'][1]} | "
-            f"{th['pos_rss'][0]:.1e} / {th['pos_rss'][1]:.1e} | {th['rot_rss'][0]:.1e} / {th['rot_rss'][1]:.1e} |"
+            f"{th['time_ms'][0]} / {th['time_ms'][1]} | {th['iterations'][0]} / "
+            f"{th['iterations'][1]} | {th['pos_rss'][0]:.1e} / {th['pos_rss'][1]:.1e} | "
+            f"{th['rot_rss'][0]:.1e} / {th['rot_rss'][1]:.1e} |"
         )
     return head + "\n".join(rows) + "\n", stats
 
 
 def warm_table(rows, base):
     head = (
-        "| solver | success | median µs | p99 µs | max µs | mean iters | jumps | max joint step rad "
-        f"| median / {base[0]} median | p99 / {base[0]} p99 |\n"
+        "| solver | success | median µs | p99 µs | max µs | mean iters | jumps "
+        f"| max joint step rad | median / {base[0]} median | p99 / {base[0]} p99 |\n"
         "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n"
     )
     out = []
     for name, s in rows:
         out.append(
             f"| {name} | {_pct(s['success_rate'])} | {_f(s['median_us'])} | {_f(s['p99_us'])} | "
-            f"{_f(s['max_us'])} | {_f(s['mean_iters'], 1)} | {s['jumps']} | {s['max_joint_step_rad']:.1e} | "
+            f"{_f(s['max_us'])} | {_f(s['mean_iters'], 1)} | {s['jumps']} | "
+            f"{s['max_joint_step_rad']:.1e} | "
             f"{_ratio(s['median_us'], base[1] and base[1]['median_us'])} | "
             f"{_ratio(s['p99_us'], base[1] and base[1]['p99_us'])} |"
         )
@@ -796,16 +805,18 @@ def warm_table(rows, base):
 
 def cold_table(rows, base):
     head = (
-        "| solver | restarts | success | failures (accuracy / limits) | median µs | p99 µs | max µs "
-        f"| mean iters | median / {base[0]} median |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|\n"
+        "| solver | restarts | success | failures (accuracy / limits) | median µs | p99 µs "
+        f"| max µs | mean iters | median / {base[0]} median |\n"
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|\n"
     )
     out = []
     for name, restarts, s in rows:
         f = s["failures"]
         out.append(
             f"| {name} | {restarts} | {_pct(s['success_rate'])} ({s['n_success']}/{s['n']}) | "
-            f"{f['accuracy']} / {f['limits']} | {_f(s['median_us'])} | {_f(s['p99_us'])} | {_f(s['max_us'])} | "
-            f"{_f(s['mean_iters'], 1)} | {_ratio(s['median_us'], base[1] and base[1]['median_us'])} |"
+            f"{f['accuracy']} / {f['limits']} | {_f(s['median_us'])} | {_f(s['p99_us'])} | "
+            f"{_f(s['max_us'])} | {_f(s['mean_iters'], 1)} | "
+            f"{_ratio(s['median_us'], base[1] and base[1]['median_us'])} |"
         )
     return head + "\n".join(out) + "\n"
 
@@ -813,16 +824,18 @@ def cold_table(rows, base):
 def arbitrary_table(rows, base, budget_s):
     ms = budget_s * 1e3
     head = (
-        f"| solver | restarts | success (any time) | success within {ms:g} ms | median µs | p99 µs | max µs "
-        f"| mean iters | median / {base[0]} median |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|\n"
+        f"| solver | restarts | success (any time) | success within {ms:g} ms | median µs "
+        f"| p99 µs | max µs | mean iters | median / {base[0]} median |\n"
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|\n"
     )
     out = []
     for name, restarts, s in rows:
         n_b = round(s["success_within_budget"] * s["n"])
         out.append(
-            f"| {name} | {restarts} | {_pct(s['success_rate'])} | {_pct(s['success_within_budget'])} "
-            f"({n_b}/{s['n']}) | {_f(s['median_us'])} | {_f(s['p99_us'])} | {_f(s['max_us'])} | "
-            f"{_f(s['mean_iters'], 1)} | {_ratio(s['median_us'], base[1] and base[1]['median_us'])} |"
+            f"| {name} | {restarts} | {_pct(s['success_rate'])} | "
+            f"{_pct(s['success_within_budget'])} ({n_b}/{s['n']}) | {_f(s['median_us'])} | "
+            f"{_f(s['p99_us'])} | {_f(s['max_us'])} | {_f(s['mean_iters'], 1)} | "
+            f"{_ratio(s['median_us'], base[1] and base[1]['median_us'])} |"
         )
     return head + "\n".join(out) + "\n"
 
@@ -849,6 +862,18 @@ def run_peers(peers, warm_cases, path, targets, seeds, budget_s, rows):
     return summaries
 
 
+def run_ours(adapter, restarts, warm_cases, path, targets, seeds, budget_s=None):
+    """Warm up one of our solvers and time it on (targets, seeds): its row of a table."""
+    warm_up(adapter, warm_cases, path)
+    return adapter.name, restarts, run_set(adapter, targets, seeds).summary(budget_s)
+
+
+def add_peer_rows(peers, warm_cases, path, targets, seeds, budget_s, rows):
+    """Append the peers' rows to ``rows`` (after ours); the ratios' base, summaries by name."""
+    base = _pick_base(run_peers(peers, warm_cases, path, targets, seeds, budget_s, rows))
+    return base, {name: s for name, _, s in rows}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(
         description="IK benchmark: our NR / LM / BFGS beside the thesis and peers",
@@ -869,7 +894,8 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--peers",
         default="all",
-        help="comma list of peer groups: scipy, rtb, tracik; 'all' (default, those installed) or 'none'",
+        help="comma list of peer groups: scipy, rtb, tracik; 'all' (default, those installed) "
+        "or 'none'",
     )
     ap.add_argument(
         "--restarts", type=int, default=50, help="random restarts of our LM / BFGS (default 50)"
@@ -910,20 +936,22 @@ def main(argv=None) -> int:
     rev = git_revision()
     print(f"# IK benchmark (seed {args.seed})\n")
     print(
-        f"{_dt.date.today().isoformat()}, commit {rev or 'unknown'}, Python {platform.python_version()}, "
-        f"numpy {pkg_version('numpy')}, scipy {pkg_version('scipy')}, numba {pkg_version('numba')}, "
-        f"{os.cpu_count()} CPUs.\n"
+        f"{_dt.date.today().isoformat()}, commit {rev or 'unknown'}, Python "
+        f"{platform.python_version()}, numpy {pkg_version('numpy')}, scipy "
+        f"{pkg_version('scipy')}, numba {pkg_version('numba')}, {os.cpu_count()} CPUs.\n"
     )
     print(
-        f"Cases: {n_cold} cold targets (q_true uniform in the limits, q0 = q_true + U(+-45 deg), clipped); "
-        f"{n_warm}-step teleoperation path at {p['rate_hz']:g} Hz ({p['band_hz'][0]}-{p['band_hz'][1]} Hz, "
-        f"{p['amp_mm']} mm / {p['rot_mrad']} mrad RMS offsets: step {p['step_mm_rms']:.3f} mm RMS, "
-        f"{p['step_mm_max']:.3f} mm max, excursion {p['excursion_mm_max']:.2f} mm max); {n_cold} arbitrary seeds "
-        f"(q0 uniform in the limits). Our FK vs the numpy reference FK: max |dT| = {numpy_fk_disc:.1e}.\n"
+        f"Cases: {n_cold} cold targets (q_true uniform in the limits, q0 = q_true + U(+-45 deg), "
+        f"clipped); {n_warm}-step teleoperation path at {p['rate_hz']:g} Hz "
+        f"({p['band_hz'][0]}-{p['band_hz'][1]} Hz, {p['amp_mm']} mm / {p['rot_mrad']} mrad RMS "
+        f"offsets: step {p['step_mm_rms']:.3f} mm RMS, {p['step_mm_max']:.3f} mm max, excursion "
+        f"{p['excursion_mm_max']:.2f} mm max); {n_cold} arbitrary seeds (q0 uniform in the "
+        f"limits). Our FK vs the numpy reference FK: max |dT| = {numpy_fk_disc:.1e}.\n"
     )
     print(
-        f"Success: position error < {POS_TOL:g} m, rotation error < {ROT_TOL:g} rad (geodesic), all joints "
-        f"within the limits (+{LIMIT_SLACK:g} rad), checked with our FK; the solver's own flag is not trusted.\n",
+        f"Success: position error < {POS_TOL:g} m, rotation error < {ROT_TOL:g} rad (geodesic), "
+        f"all joints within the limits (+{LIMIT_SLACK:g} rad), checked with our FK; the solver's "
+        "own flag is not trusted.\n",
         flush=True,
     )
 
@@ -972,7 +1000,7 @@ def main(argv=None) -> int:
 
     results = dict(thesis={}, warm={}, cold={}, arbitrary={})
 
-    # ---- 1. thesis experiment (cold cases, single search) ----------------------------------------
+    # ---- 1. thesis experiment (cold cases, single search) ---------------------------------------
     configs = [
         ("default", IKOptions()),
         ("thesis (Table 5.2)", IKOptions.thesis()),
@@ -996,16 +1024,18 @@ def main(argv=None) -> int:
         for label, run in thesis_runs[method]:
             results["thesis"][f"{method} {label}"]["summary"] = run.summary()
     print(
-        f"## 1. The thesis's experiment: {n_cold} random targets within the limits, +-45 deg initial error\n"
+        f"## 1. The thesis's experiment: {n_cold} random targets within the limits, +-45 deg "
+        "initial error\n"
     )
     print(
-        "Single search from q0. RSS (thesis eq. 3.2): e = T_target[:3, :] - T(q)[:3, :] at the solution; "
-        "position RSS = sum of its 3 squared position entries [m^2], orientation RSS = sum of its 9 squared "
-        "rotation-matrix entries. Time and iterations: mean / sample stdev over all solves; RSS over the "
-        "successful ones. *default*: our options (stop at the 1e-6 tolerance); *thesis (Table 5.2)*: "
-        "`IKOptions.thesis()` (also stops at the tolerance); *thesis stop rules only*: Table 5.2 with "
-        "`stop_at_tolerance=False`, i.e. NR eq. 3.4, LM phi <= 1e-20, BFGS |grad| <= 1e-12, which is what "
-        "the thesis's RSS values reflect. The thesis times are MATLAB on its hardware.\n"
+        "Single search from q0. RSS (thesis eq. 3.2): e = T_target[:3, :] - T(q)[:3, :] at the "
+        "solution; position RSS = sum of its 3 squared position entries [m^2], orientation RSS = "
+        "sum of its 9 squared rotation-matrix entries. Time and iterations: mean / sample stdev "
+        "over all solves; RSS over the successful ones. *default*: our options (stop at the 1e-6 "
+        "tolerance); *thesis (Table 5.2)*: `IKOptions.thesis()` (also stops at the tolerance); "
+        "*thesis stop rules only*: Table 5.2 with `stop_at_tolerance=False`, i.e. NR eq. 3.4, LM "
+        "phi <= 1e-20, BFGS |grad| <= 1e-12, which is what the thesis's RSS values reflect. The "
+        "thesis times are MATLAB on its hardware.\n"
     )
     print(table1, flush=True)
 
@@ -1024,10 +1054,10 @@ def main(argv=None) -> int:
     results["warm"] = warm_summaries
     print(f"## 2. Teleoperation: {n_warm}-step warm-started path at 1 kHz\n")
     print(
-        "Each solve starts from the previous solution (clipped to the limits). Default options unless "
-        f"noted. A jump is a step in which any joint moved more than {JUMP_RAD} rad (the reference tracker "
-        f"never moves a joint more than {p['ref_joint_step_max_rad']:.1e} rad per step). Times include "
-        "failed solves.\n"
+        "Each solve starts from the previous solution (clipped to the limits). Default options "
+        f"unless noted. A jump is a step in which any joint moved more than {JUMP_RAD} rad (the "
+        f"reference tracker never moves a joint more than {p['ref_joint_step_max_rad']:.1e} rad "
+        "per step). Times include failed solves.\n"
     )
     print(warm_table(list(warm_summaries.items()), wbase), flush=True)
 
@@ -1039,12 +1069,11 @@ def main(argv=None) -> int:
         if method == "nr":
             continue
         a = Ours(method, IKOptions(restarts=args.restarts), f"restarts={args.restarts}")
-        warm_up(a, warm_cases, path)
-        cold_rows.append((a.name, args.restarts, run_set(a, targets, cold_q0).summary()))
-    cold_peer = run_peers(peers, warm_cases, path, targets, cold_q0, None, cold_rows)
+        cold_rows.append(run_ours(a, args.restarts, warm_cases, path, targets, cold_q0))
+    cbase, results["cold"] = add_peer_rows(
+        peers, warm_cases, path, targets, cold_q0, None, cold_rows
+    )
     t_cold = time.perf_counter() - t0
-    cbase = _pick_base(cold_peer)
-    results["cold"] = {name: s for name, _, s in cold_rows}
     print(f"## 3. Cold targets: {n_cold} cases (q0 within +-45 deg of a solution)\n")
     print(
         "Single search (restarts 0) and with random restarts (uniform in the limits, reproducible "
@@ -1063,9 +1092,8 @@ def main(argv=None) -> int:
                 opts,
                 f"restarts={restarts}" + (f", time_budget_s={budget_s:g}" if restarts else ""),
             )
-            warm_up(a, warm_cases, path)
             arb_rows.append(
-                (a.name, restarts, run_set(a, targets, arbitrary_q0).summary(budget_s))
+                run_ours(a, restarts, warm_cases, path, targets, arbitrary_q0, budget_s)
             )
     # a tuning variant: shorter local searches, more of them within the same budget
     a = Ours(
@@ -1073,22 +1101,22 @@ def main(argv=None) -> int:
         IKOptions(restarts=200, max_iterations=30, time_budget_s=budget_s),
         f"restarts=200, max_iterations=30, time_budget_s={budget_s:g} (variant)",
     )
-    warm_up(a, warm_cases, path)
-    arb_rows.append((a.name, 200, run_set(a, targets, arbitrary_q0).summary(budget_s)))
-    arb_peer = run_peers(peers, warm_cases, path, targets, arbitrary_q0, budget_s, arb_rows)
+    arb_rows.append(run_ours(a, 200, warm_cases, path, targets, arbitrary_q0, budget_s))
+    abase, results["arbitrary"] = add_peer_rows(
+        peers, warm_cases, path, targets, arbitrary_q0, budget_s, arb_rows
+    )
     t_arb = time.perf_counter() - t0
-    abase = _pick_base(arb_peer)
-    results["arbitrary"] = {name: s for name, _, s in arb_rows}
     print(f"## 4. Arbitrary seeds: the {n_cold} cold targets from q0 uniform in the limits\n")
     print(
-        f"A solve counts within {args.budget_ms:g} ms only if it succeeded and its wall time was <= "
-        f"{args.budget_ms:g} ms. Our `time_budget_s` bounds the whole solve, restarts included (checked "
-        "between local searches, so a solve can overrun it by at most one search). TRAC-IK has its own 5 ms timeout. The *variant* row "
-        "is not a default: it shows the effect of shorter local searches (rtb uses 30 iterations per search).\n"
+        f"A solve counts within {args.budget_ms:g} ms only if it succeeded and its wall time was "
+        f"<= {args.budget_ms:g} ms. Our `time_budget_s` bounds the whole solve, restarts included "
+        "(checked between local searches, so a solve can overrun it by at most one search). "
+        "TRAC-IK has its own 5 ms timeout. The *variant* row is not a default: it shows the "
+        "effect of shorter local searches (rtb uses 30 iterations per search).\n"
     )
     print(arbitrary_table(arb_rows, abase, budget_s), flush=True)
 
-    # ---- 5. targets ------------------------------------------------------------------------------
+    # ---- 5. targets -----------------------------------------------------------------------------
     lm_w = warm_summaries["ours lm"]
     rtb_w = warm_summaries.get("rtb ik_LM")
     cold_r = results["cold"]
@@ -1102,7 +1130,8 @@ def main(argv=None) -> int:
     tgt = [
         (
             "warm LM median <= 1.0x rtb ik_LM median",
-            f"{lm_w['median_us']:.1f} µs vs {rtb_w['median_us']:.1f} µs = {lm_w['median_us'] / rtb_w['median_us']:.2f}x"
+            f"{lm_w['median_us']:.1f} µs vs {rtb_w['median_us']:.1f} µs = "
+            f"{lm_w['median_us'] / rtb_w['median_us']:.2f}x"
             if rtb_w
             else f"{lm_w['median_us']:.1f} µs (rtb not installed)",
             None if not rtb_w else lm_w["median_us"] <= TARGET_WARM_RATIO * rtb_w["median_us"],
@@ -1174,9 +1203,10 @@ def main(argv=None) -> int:
     print(f"| our warm LM solve, median (table 2) | {lm_w['median_us']:.1f} |")
     print()
 
-    # ---- failures (reproducers) ------------------------------------------------------------------
+    # ---- failures (reproducers) -----------------------------------------------------------------
     print(
-        "## Failures of our solvers (case indices; reproduce with ik_cases and the options shown)\n"
+        "## Failures of our solvers (case indices; reproduce with ik_cases and the options "
+        "shown)\n"
     )
     any_fail = False
     for section in ("cold", "arbitrary", "warm"):
@@ -1194,8 +1224,9 @@ def main(argv=None) -> int:
         print("- none")
     total = time.perf_counter() - t_all
     print(
-        f"\nWall time: total {total:.1f} s (thesis experiment {t_thesis:.1f} s, teleoperation {t_warm:.1f} s, "
-        f"cold {t_cold:.1f} s, arbitrary seeds {t_arb:.1f} s, kernels {t_kern:.1f} s)."
+        f"\nWall time: total {total:.1f} s (thesis experiment {t_thesis:.1f} s, teleoperation "
+        f"{t_warm:.1f} s, cold {t_cold:.1f} s, arbitrary seeds {t_arb:.1f} s, kernels "
+        f"{t_kern:.1f} s)."
     )
 
     if args.json:
@@ -1229,7 +1260,9 @@ def main(argv=None) -> int:
                 )
             },
             total_s=total,
-            timing="perf_counter around each solve call, gc disabled, warm-up first, 1 BLAS thread",
+            timing=(
+                "perf_counter around each solve call, gc disabled, warm-up first, 1 BLAS thread"
+            ),
         )
         out = dict(meta=meta, peers=peer_rows, thesis_table_5_3=THESIS_TABLE_5_3, results=results)
         Path(args.json).write_text(json.dumps(out, indent=1, default=_json_default) + "\n")

@@ -100,9 +100,9 @@ class NumpyKinematics:
         """(T, J): frame-7 pose and its 6x7 geometric Jacobian (rows v, w) in the base frame."""
         F = self.fk_frames(q)
         T = F[-1]
-        Z, O = F[:N_JOINTS, :3, 2], F[:N_JOINTS, :3, 3]
+        Z, origins = F[:N_JOINTS, :3, 2], F[:N_JOINTS, :3, 3]
         J = np.empty((6, N_JOINTS))
-        J[:3] = self.cross_T(Z, T[:3, 3] - O)
+        J[:3] = self.cross_T(Z, T[:3, 3] - origins)
         J[3:] = Z.T
         return T, J
 
@@ -194,7 +194,7 @@ def random_configurations(seed: int, n: int, kin: NumpyKinematics | None = None)
 
 
 def band_limited_noise(rng, n: int, dim: int, rate_hz: float, band_hz, pad: int = 4) -> np.ndarray:
-    """Gaussian noise (n, dim) band-limited to ``band_hz`` by zeroing FFT bins; unit RMS per axis."""
+    """Gaussian noise (n, dim) band-limited to ``band_hz`` (FFT bins zeroed); unit RMS per axis."""
     m = max(pad * n, int(math.ceil(8.0 * rate_hz / max(band_hz[0], 0.05))))
     x = rng.standard_normal((m, dim))
     X = np.fft.rfft(x, axis=0)

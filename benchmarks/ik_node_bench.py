@@ -10,13 +10,16 @@ Processes (each its own GIL):
 * an echo node (``--role echo``): subscribes to the targets, copies the stamp into a JointState,
   publishes it on ``/bench/echo``. ``--echo callback`` (default) is the bare rclpy way, a
   subscription callback on a SingleThreadedExecutor; ``--echo loop`` uses the IK node's
-  mechanism (a thread blocked in an rcl wait set, direct takes) so the difference is the IK work alone.
+  mechanism (a thread blocked in an rcl wait set, direct takes) so the difference is the IK work
+  alone.
 
 Latency = DDS reception timestamp of the first command carrying a target's stamp minus that stamp
 (both system clock, ns). Drop rate = share of the targets of a window with no command. CPU = user +
 system time of each process over the window, in % of one core.
 
-Run: ``.venv/bin/python benchmarks/ik_node_bench.py [--duration 10] [--rates 500 1000] [--echo loop]``.
+Run::
+
+    .venv/bin/python benchmarks/ik_node_bench.py [--duration 10] [--rates 500 1000] [--echo loop]
 """
 
 from __future__ import annotations
@@ -36,7 +39,7 @@ from bench_common import bench_env, cpu_seconds
 ECHO_TOPIC = "/bench/echo"
 
 
-# ------------------------------------------------------------------------------------------ echo role
+# --------------------------------------------------------------------------------------- echo role
 def run_echo(mode: str) -> None:
     import rclpy
     from geometry_msgs.msg import PoseStamped
@@ -91,7 +94,7 @@ def run_echo(mode: str) -> None:
         rclpy.try_shutdown()
 
 
-# ------------------------------------------------------------------------------------------ driver role
+# ------------------------------------------------------------------------------------- driver role
 class Driver:
     """Target/joint-state publisher and command receiver, in the benchmark's own process."""
 
@@ -171,7 +174,7 @@ class Driver:
         return False
 
     def publish(self, rate_hz: float, duration_s: float) -> list[int]:
-        """Publish targets and joint states at ``rate_hz`` for ``duration_s``; returns the stamps."""
+        """Publish targets and joint states at ``rate_hz`` for ``duration_s``; the stamps."""
         ros_io = self.ros_io
         period_s = 1.0 / rate_hz
         stamps = []
@@ -303,8 +306,8 @@ def main() -> int:
                 process.kill()
 
     print(
-        f"\necho node: {args.echo}; IK parameters {args.ik_param or 'default'}; {args.duration:.0f} s per rate; "
-        "latency = target stamp -> command received\n"
+        f"\necho node: {args.echo}; IK parameters {args.ik_param or 'default'}; "
+        f"{args.duration:.0f} s per rate; latency = target stamp -> command received\n"
     )
     print(
         "| rate Hz | targets | node | latency median us | p99 us | dropped % | CPU % of a core |"
@@ -313,18 +316,19 @@ def main() -> int:
     for row in results:
         for key, name in (("ik", "iiwa_ik"), ("echo", f"echo ({args.echo})")):
             print(
-                f"| {row['rate_hz']:.0f} | {row['targets']} | {name} | {row[f'{key}_latency_median_us']:.0f} | "
-                f"{row[f'{key}_latency_p99_us']:.0f} | {row[f'{key}_drop_percent']:.2f} | "
-                f"{row[f'cpu_{key}_percent']:.0f} |"
+                f"| {row['rate_hz']:.0f} | {row['targets']} | {name} | "
+                f"{row[f'{key}_latency_median_us']:.0f} | {row[f'{key}_latency_p99_us']:.0f} | "
+                f"{row[f'{key}_drop_percent']:.2f} | {row[f'cpu_{key}_percent']:.0f} |"
             )
         print(
-            f"| {row['rate_hz']:.0f} | | driver (publisher + receiver) | | | | {row['cpu_driver_percent']:.0f} |"
+            f"| {row['rate_hz']:.0f} | | driver (publisher + receiver) | | | | "
+            f"{row['cpu_driver_percent']:.0f} |"
         )
     for row in results:
         added = row["ik_latency_median_us"] - row["echo_latency_median_us"]
         print(
-            f"\n{row['rate_hz']:.0f} Hz: added median latency of iiwa_ik over echo {added:.0f} us; "
-            f"iiwa_ik median solve time {row['ik_solve_median_us']:.0f} us"
+            f"\n{row['rate_hz']:.0f} Hz: added median latency of iiwa_ik over echo {added:.0f} "
+            f"us; iiwa_ik median solve time {row['ik_solve_median_us']:.0f} us"
         )
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))

@@ -4,7 +4,8 @@ The harness (outside this repository) runs every peer on its own cases and re-ch
 its own numpy FK, an independent cross-check of ``ik_bench.py``::
 
     .venv/bin/python ../shared/ik_peers/peers_ik.py --only "rtb ik_LM,trac-ik" --json '' \\
-        --solver benchmarks/ik_peer_plugin.py:solve_lm --solver benchmarks/ik_peer_plugin.py:solve_lm_restarts
+        --solver benchmarks/ik_peer_plugin.py:solve_lm \\
+        --solver benchmarks/ik_peer_plugin.py:solve_lm_restarts
 
 Interface: ``f(T_target 4x4, q0 (7,) rad) -> (q, success, iterations)``.
 """

@@ -1,12 +1,12 @@
-"""Closed loop sim_bridge <-> iiwa_ik (+ perturbation) at FRI rates, in separate processes (or one).
+"""Closed loop sim_bridge <-> iiwa_ik (+ perturbation) at FRI rates, separate processes (or one).
 
 The graph is the experiment's (``stiffness_node.experiment.trial_node_specs``: console scripts, one
 process per node, Fast DDS on loopback, a private ROS_DOMAIN_ID), without the recorder. The robot
 publishes its state every period; the perturbation, clocked by the robot, answers each sample with
 the target for the next one (stamped with that sample's time); the IK node (command_trigger
-joint_state) answers each robot state once with the target of its time. So a command's header stamp
-is the robot sample it answers, unless the perturbation's target for that sample was not in yet (the
-IK node then answers with the previous target again: "held target").
+joint_state) answers each robot state once with the target of its time. So a command's header
+stamp is the robot sample it answers, unless the perturbation's target for that sample was not in
+yet (the IK node then answers with the previous target again: "held target").
 
 This process takes every ``/iiwa/joint_command`` and ``/joint_states`` directly (raw CDR, deep
 best-effort queues, batches every 20 ms, so the observer costs little) and measures, per command:
@@ -24,9 +24,13 @@ With ``--triggers target`` a command answers the target of its stamp, and the la
 stamp.
 
 CPU = user + system time of each process over the measurement window, in % of one core.
-``--one-process`` also runs the three nodes in one interpreter on one executor (one GIL) to compare.
+``--one-process`` also runs the three nodes in one interpreter on one executor (one GIL) to
+compare.
 
-Run: ``.venv/bin/python benchmarks/loop_bench.py [--duration 60] [--rates 500 1000] [--one-process] [--quick]``.
+Run::
+
+    .venv/bin/python benchmarks/loop_bench.py [--duration 60] [--rates 500 1000] [--one-process]
+        [--quick]
 """
 
 from __future__ import annotations
@@ -43,7 +47,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from bench_common import cpu_seconds
+from bench_common import cpu_seconds, require_realtime_priority
 
 ROOT = Path(__file__).resolve().parents[1]
 WARM_UP_S = 3.0
@@ -128,7 +132,6 @@ def run_rate(
     from sensor_msgs.msg import JointState
 
     from iiwa_common import ros_io
-    from iiwa_common.realtime import set_process_realtime_priority
     from stiffness_node.experiment import TrialOptions, trial_node_specs
     from stiffness_node.graph import ProcessGraph, graph_environment
 
@@ -177,7 +180,8 @@ def run_rate(
         else:
             for name in ("sim_bridge", "iiwa_ik", "perturbation"):
                 graph.start(name)
-        # wait until commands flow (the perturbation waits for the robot's pose, the IK node compiles)
+        # wait until commands flow (the perturbation waits for the robot's pose, the IK node
+        # compiles)
         deadline = time.monotonic() + 60.0
         while not ros_io.take_all(commands):
             if (
@@ -190,12 +194,8 @@ def run_rate(
                     + "\n".join(p.log_tail(5) for p in graph.processes.values())
                 )
             time.sleep(0.05)
-        if (
-            realtime_priority
-        ):  # the observer's DDS threads stamp the arrivals: they must not wait behind the graph
-            refused = set_process_realtime_priority(realtime_priority)
-            if refused:
-                raise RuntimeError(f"--realtime-priority {realtime_priority}: {refused}")
+        # the observer's DDS threads stamp the arrivals: they must not wait behind the graph
+        require_realtime_priority(realtime_priority)
         time.sleep(WARM_UP_S)
         ros_io.take_all(commands)
         ros_io.take_all(states)
@@ -242,7 +242,8 @@ def run_rate(
         context.try_shutdown()
     stamp, sent, received = np.asarray(command_rows, dtype=np.int64).T
     if trigger == "joint_state":
-        # the state a command answers: the newest one the robot published before the command was sent
+        # the state a command answers: the newest one the robot published before the command was
+        # sent
         state_stamp, state_sent = np.asarray(state_rows, dtype=np.int64).T
         order = np.argsort(state_sent)
         answered = np.searchsorted(state_sent[order], sent, side="right") - 1
@@ -333,13 +334,13 @@ def main() -> None:
         ]
     targets = {500.0: (0.1, None), 1000.0: (1.0, 1000.0)}  # late % limit, p99 latency limit [us]
     print(
-        f"\nclosed loop sim_bridge <-> iiwa_ik + perturbation, {args.duration:g} s per configuration, "
-        f"scheduling {results[0]['scheduling']}"
+        f"\nclosed loop sim_bridge <-> iiwa_ik + perturbation, {args.duration:g} s per "
+        f"configuration, scheduling {results[0]['scheduling']}"
     )
     print(
-        f"{'rate':>6} {'trigger':>11} {'processes':>9} {'commands':>9} {'late %':>7} {'held target %':>14} "
-        f"{'unanswered %':>13} "
-        f"{'median us':>10} {'p99 us':>8} {'max us':>8}  CPU % of a core  target"
+        f"{'rate':>6} {'trigger':>11} {'processes':>9} {'commands':>9} {'late %':>7} "
+        f"{'held target %':>14} {'unanswered %':>13} {'median us':>10} {'p99 us':>8} "
+        f"{'max us':>8}  CPU % of a core  target"
     )
     for r in results:
         cpu = r["cpu_percent"]
@@ -354,15 +355,16 @@ def main() -> None:
                 f"p99 < {p99_limit:g} us: {'pass' if r['latency_p99_us'] < p99_limit else 'FAIL'}"
             )
         print(
-            f"{r['rate_hz']:6.0f} {r['trigger']:>11} {r['processes']:>9} {r['commands']:9d} {r['late_percent']:7.2f} "
-            f"{r['held_target_percent']:14.2f} {r['unanswered_percent']:13.2f} "
-            f"{r['latency_median_us']:10.0f} {r['latency_p99_us']:8.0f} {r['latency_max_us']:8.0f}  "
-            f"{', '.join(f'{name} {value:.1f}' for name, value in cpu.items())} "
-            f"(total {sum(cpu.values()):.1f} of 200)  {'; '.join(verdict)}"
+            f"{r['rate_hz']:6.0f} {r['trigger']:>11} {r['processes']:>9} {r['commands']:9d} "
+            f"{r['late_percent']:7.2f} {r['held_target_percent']:14.2f} "
+            f"{r['unanswered_percent']:13.2f} {r['latency_median_us']:10.0f} "
+            f"{r['latency_p99_us']:8.0f} {r['latency_max_us']:8.0f}  "
+            f"{', '.join(f'{name} {value:.1f}' for name, value in cpu.items())} (total "
+            f"{sum(cpu.values()):.1f} of 200)  {'; '.join(verdict)}"
         )
     print(
-        "\nmachine floor, measured in the same windows (a bare sleep loop in the observer at the same period and "
-        "scheduling): "
+        "\nmachine floor, measured in the same windows (a bare sleep loop in the observer at the "
+        "same period and scheduling): "
         + "; ".join(
             f"{r['rate_hz']:.0f} Hz {r['processes']}: {r['floor_late_percent']:.2f} % of its "
             f"wake-ups more than one period late, p99 {r['floor_wake_p99_us']:.0f} us"

@@ -1,4 +1,4 @@
-"""Speed of the simulator core, and period jitter and CPU of the sim_bridge node at 500 Hz and 1 kHz.
+"""Speed of the simulator core; period jitter and CPU of the sim_bridge node at 500 Hz and 1 kHz.
 
 1. Core (no ROS): ``SimCore.step`` (robot + FRI session + hand) on a command stream, stiff and
    compliant servo: simulated seconds per wall second.
@@ -31,7 +31,7 @@ import threading
 import time
 
 import numpy as np
-from bench_common import bench_env, cpu_seconds
+from bench_common import bench_env, cpu_seconds, require_realtime_priority
 
 WARM_UP_S = 3.0  # after the first sample: commanding starts, the first windows settle
 QUICK_WARM_UP_S = 1.0
@@ -122,14 +122,8 @@ def bench_node(
         callback_group=direct,
     )
     command_pub = client.create_publisher(JointState, "/iiwa/joint_command", ros_io.REALTIME_QOS)
-    if (
-        realtime_priority
-    ):  # the client's DDS threads stamp the arrivals: they must not wait behind other work
-        from iiwa_common.realtime import set_process_realtime_priority
-
-        refused = set_process_realtime_priority(realtime_priority)
-        if refused:
-            raise RuntimeError(f"--realtime-priority {realtime_priority}: {refused}")
+    # the client's DDS threads stamp the arrivals: they must not wait behind other work
+    require_realtime_priority(realtime_priority)
     stop = threading.Event()
     try:
         deadline = time.monotonic() + 30.0
@@ -146,8 +140,9 @@ def bench_node(
             started = time.monotonic()
             k = 0
             while not stop.is_set():
-                # after a stall of this process, go on from the current sample: a burst of the missed
-                # ones would reach the robot within one of its periods (a velocity-limit stop, rightly)
+                # after a stall of this process, go on from the current sample: a burst of the
+                # missed ones would reach the robot within one of its periods (a velocity-limit
+                # stop, rightly)
                 k = max(k + 1, int((time.monotonic() - started) / period_s))
                 t = k * period_s
                 time.sleep(max(0.0, started + t - time.monotonic()))
@@ -276,13 +271,15 @@ def main(argv: list[str] | None = None) -> int:
         f"realtime_priority = {args.realtime_priority}\n"
     )
     print(
-        "Period errors in ms as p50 / p99 / max (the node's: p50 the median of its 1 s windows, p99 the worst "
-        "window's); over 0.2 ms = share of all the node's loop periods whose error exceeds 0.2 ms (p99 < 0.2 ms "
-        "if < 1 %); CPU in % of one core (loop thread, whole node process).\n"
+        "Period errors in ms as p50 / p99 / max (the node's: p50 the median of its 1 s windows, "
+        "p99 the worst window's); over 0.2 ms = share of all the node's loop periods whose error "
+        "exceeds 0.2 ms (p99 < 0.2 ms if < 1 %); CPU in % of one core (loop thread, whole node "
+        "process).\n"
     )
     print(
-        "| rate | received / expected | lost | arrival period error | loop period error | loop periods over 0.2 ms "
-        "| wake latency | cycle time | loop thread CPU | node CPU | FRI at the end |\n"
+        "| rate | received / expected | lost | arrival period error | loop period error "
+        "| loop periods over 0.2 ms | wake latency | cycle time | loop thread CPU | node CPU "
+        "| FRI at the end |\n"
         "|---|---|---|---|---|---|---|---|---|---|---|"
     )
     rows = []
@@ -296,17 +293,18 @@ def main(argv: list[str] | None = None) -> int:
         )
         rows.append((rate, row))
         print(
-            f"| {row['rate']} | {row['received']} | {row['lost']} | {row['arrival']} | {row['loop']} "
-            f"| {row['over_budget_percent']:.2f} % | {row['wake']} | {row['cycle']} | {row['loop_cpu']} | {row['cpu']} "
-            f"| {row['fri']} |",
+            f"| {row['rate']} | {row['received']} | {row['lost']} | {row['arrival']} | "
+            f"{row['loop']} | {row['over_budget_percent']:.2f} % | {row['wake']} | {row['cycle']} "
+            f"| {row['loop_cpu']} | {row['cpu']} | {row['fri']} |",
             flush=True,
         )
     for rate, row in rows:
         if rate == 1000.0:
             jitter_met = row["over_budget_percent"] < 1.0
             print(
-                f"\nTargets at 1 kHz: p99 loop period error < 0.2 ms: {'met' if jitter_met else 'NOT met'} "
-                f"({row['over_budget_percent']:.2f} % of periods over 0.2 ms); node CPU < 30 %: "
+                "\nTargets at 1 kHz: p99 loop period error < 0.2 ms: "
+                f"{'met' if jitter_met else 'NOT met'} ({row['over_budget_percent']:.2f} % of "
+                "periods over 0.2 ms); node CPU < 30 %: "
                 f"{'met' if row['cpu_percent'] < 30.0 else 'NOT met'} ({row['cpu_percent']:.1f} %)"
             )
     return 0

@@ -1,4 +1,4 @@
-"""Accuracy and speed of the stiffness analysis (stiffness_node.spectral + fit + the `stiffness` CLI).
+"""Accuracy and speed of the stiffness analysis (stiffness_node.spectral, fit, `stiffness` CLI).
 
 Recovery error (relative Frobenius) of K, B, I against the ground truth over seeds and conditions,
 the coverage of the reported error bars, and the end-to-end time of a 60 s, 1 kHz bag.
@@ -120,23 +120,14 @@ def evaluate(result):
     return out
 
 
+NOISY = dict(force_noise_n=0.5, drift_n=0.3)
+#: a compliant robot moved by the hand, plus displacement noise: analysed by H1 and the reference
+COMPLIANT = dict(NOISY, compliant_robot=True, voluntary_n=0.3, displacement_noise_m=5e-5)
 CONDITIONS = {
     "noise-free": dict(),
-    "noisy": dict(force_noise_n=0.5, drift_n=0.3),
-    "compliant robot + x noise, H1": dict(
-        force_noise_n=0.5,
-        drift_n=0.3,
-        compliant_robot=True,
-        voluntary_n=0.3,
-        displacement_noise_m=5e-5,
-    ),
-    "compliant robot + x noise, reference": dict(
-        force_noise_n=0.5,
-        drift_n=0.3,
-        compliant_robot=True,
-        voluntary_n=0.3,
-        displacement_noise_m=5e-5,
-    ),
+    "noisy": NOISY,
+    "compliant robot + x noise, H1": COMPLIANT,
+    "compliant robot + x noise, reference": COMPLIANT,
 }
 
 
@@ -155,11 +146,12 @@ def accuracy_table(n_seeds, duration_s):
 
 def format_accuracy(rows, duration_s):
     lines = [
-        f"## Recovery error over seeds ({duration_s:g} s at 500 Hz, 1.5 mm RMS {PERTURBATION_HZ[0]:g}-"
-        f"{PERTURBATION_HZ[1]:g} Hz, fit band {BAND_HZ[0]:g}-{BAND_HZ[1]:g} Hz)",
+        f"## Recovery error over seeds ({duration_s:g} s at 500 Hz, 1.5 mm RMS "
+        f"{PERTURBATION_HZ[0]:g}-{PERTURBATION_HZ[1]:g} Hz, fit band "
+        f"{BAND_HZ[0]:g}-{BAND_HZ[1]:g} Hz)",
         "",
-        "| condition | seeds | K error median / max | B error median / max | I error median / max | "
-        "K PD | elements in ±2σ | seeds with K, B, I all in Frobenius ±2σ |",
+        "| condition | seeds | K error median / max | B error median / max | I error median / max "
+        "| K PD | elements in ±2σ | seeds with K, B, I all in Frobenius ±2σ |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for name, results in rows.items():
@@ -188,9 +180,10 @@ def format_accuracy(rows, duration_s):
         )
     lines += [
         "",
-        "noisy = 0.5 N white sensor noise + 0.3 N RMS drift (< 0.5 Hz) per axis; compliant robot = "
-        f"{ROBOT['stiffness']:g} N/m, {ROBOT['damping']:g} N s/m, {ROBOT['mass']:g} kg per axis, moved by a 0.3 N "
-        "RMS voluntary force (0.2-10 Hz) of the hand, plus 0.05 mm white displacement noise.",
+        "noisy = 0.5 N white sensor noise + 0.3 N RMS drift (< 0.5 Hz) per axis; compliant robot "
+        f"= {ROBOT['stiffness']:g} N/m, {ROBOT['damping']:g} N s/m, {ROBOT['mass']:g} kg per "
+        "axis, moved by a 0.3 N RMS voluntary force (0.2-10 Hz) of the hand, plus 0.05 mm white "
+        "displacement noise.",
         "",
     ]
     return "\n".join(lines)
@@ -314,9 +307,11 @@ def main(argv=None):
     sp = speed(speed_duration_s, 1000.0)
     stages = ", ".join(f"{k} {v:.2f} s" for k, v in sp["stages_s"].items())
     print(
-        f"## End-to-end speed\n\n| bag | messages | wall time (fresh process) | stages | K error |\n|---|---|---|---|---|\n"
-        f"| {speed_duration_s:g} s at 1 kHz, rosbags MCAP | {sp['messages']} | {sp['wall_s']:.2f} s | {stages} | "
-        f"{100 * sp['stiffness_error']:.2f} % |\n"
+        "## End-to-end speed\n\n"
+        "| bag | messages | wall time (fresh process) | stages | K error |\n"
+        "|---|---|---|---|---|\n"
+        f"| {speed_duration_s:g} s at 1 kHz, rosbags MCAP | {sp['messages']} | "
+        f"{sp['wall_s']:.2f} s | {stages} | {100 * sp['stiffness_error']:.2f} % |\n"
     )
     if not args.quick and sp["wall_s"] > 5.0:
         failures.append(f"speed: {sp['wall_s']:.2f} s > 5 s")

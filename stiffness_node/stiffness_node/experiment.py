@@ -1,19 +1,21 @@
-"""``stiffness_experiment``: one simulated stiffness trial through the real ROS graph, then its analysis.
+"""``stiffness_experiment``: a simulated stiffness trial through the ROS graph, and its analysis.
 
 Brings up four node processes (``graph.ProcessGraph``), in this order:
 
 1. ``recorder``: records every experiment topic into ``<trial>/`` (rosbag2, MCAP storage);
-2. ``sim_bridge``: the simulated iiwa behind an FRI-like session, with a human arm of known impedance;
+2. ``sim_bridge``: the simulated iiwa behind an FRI-like session, with a human arm of known
+   impedance;
 3. ``iiwa_ik``: desired poses to joint commands;
 4. ``perturbation``: starts from the measured hand pose and imposes the band-limited path.
 
 It waits until the recorder records, the robot is ready to be commanded and the IK node reports,
 then starts the perturbation, prints progress every second (elapsed / remaining time, samples
 recorded, IK solve times, FRI state and safety stops), stops the nodes when the perturbation has
-ended (SIGINT: the recorder finalises the bag), and runs the stiffness analysis on the bag.
+ended (SIGINT: the recorder finalises the bag), and runs the stiffness analysis on the bag
+(:func:`stiffness_node.analysis.analyse`).
 
 Why processes and not one process: each node's loop runs at the FRI rate; in one interpreter they
-would share one GIL on a two-core machine (``benchmarks/README.md`` has the measurement).
+would share one GIL (``benchmarks/README.md`` has the measurement).
 
 Layout of a trial directory ``<trial>/``: ``metadata.yaml`` + ``<trial>_0.mcap`` (the bag),
 ``parameters.yaml`` (every node's parameters), ``logs/`` (each node's output), ``analysis/``
@@ -51,13 +53,15 @@ STATUS_TOPICS = (
     PERTURBATION_DIAGNOSTICS_TOPIC,
 )
 READY_STATES = ("COMMANDING_WAIT", "COMMANDING_ACTIVE")
-SHORT_TRIAL_S = (
-    24.0  # below this, 2 s Welch segments give fewer than the 11 averages the analysis needs
-)
+#: below this duration [s], 2 s Welch segments give fewer than the 11 averages the analysis needs
+SHORT_TRIAL_S = 24.0
 
 
 class TrialError(RuntimeError):
-    """The trial could not be run (a node did not start, died, or the robot stopped); the message says why."""
+    """The trial could not be run (a node did not start or died, the robot stopped, ...).
+
+    The message says why.
+    """
 
 
 @dataclass(frozen=True)
@@ -95,18 +99,19 @@ class TrialOptions:
 
     @property
     def period_s(self) -> float:
+        """The FRI period 1 / rate_hz [s]."""
         return 1.0 / self.rate_hz
 
 
 def trial_node_specs(options: TrialOptions) -> list[NodeSpec]:
-    """The four nodes of a trial, in start order, with their parameters."""
+    """Return the four nodes of a trial, in start order, with their parameters."""
     perturbation = {
         "sample_rate_hz": options.rate_hz,
         "duration_s": options.duration_s,
         "rms_m": options.rms_m,
         "seed": options.seed,
         "nominal_source": "measured",
-        # Discovery across processes takes up to ~3 s and volatile samples sent before a match are
+        # Discovery across processes takes seconds and volatile samples sent before a match are
         # lost: wait for the recorder's subscription and start with a pre-roll at the nominal pose.
         "wait_for_subscribers": 1,
         "start_delay_s": 2.0,
@@ -116,11 +121,11 @@ def trial_node_specs(options: TrialOptions) -> list[NodeSpec]:
     parameters: dict[str, dict[str, Any]] = {
         "recorder": {"output_path": str(options.trial_dir), "compression": options.compression},
         "sim_bridge": {"period_s": options.period_s, "seed": options.seed},
-        # The IK node answers each robot sample once (FRI style): at most one step per robot period.
-        # Its default velocity_limit_scale (0.5) leaves the robot's guard (v_max over the period) a
-        # factor 2 for two commands that a loaded machine delivers within one period; the
-        # perturbation's fastest joint needs more than 0.5 v_max in 0.2 % of its samples only
-        # (perturbation.py), which the rate limit then smooths (the analysis uses the measured motion).
+        # The IK node answers each robot sample once (FRI style): at most one step per robot
+        # period. Its default velocity_limit_scale (0.5) leaves the robot's guard (v_max over the
+        # period) a factor 2 for two commands that a loaded machine delivers within one period;
+        # the few perturbation samples that need more are smoothed by that rate limit (the
+        # analysis uses the measured motion).
         "iiwa_ik": {
             "command_period_s": options.period_s,
             "qos_reliability": "reliable",
@@ -142,10 +147,12 @@ def trial_node_specs(options: TrialOptions) -> list[NodeSpec]:
     ]
 
 
-# ------------------------------------------------------------------------------------------ monitor
+# ----------------------------------------------------------------------------------------- monitor
 class TrialMonitor:
-    """Listens (in the runner's process) to what the nodes report at 1-10 Hz: FRI state, IK
-    diagnostics, recorder counts. Low-rate topics only, so an executor is cheap here.
+    """What the nodes report at 1-10 Hz (FRI state, IK diagnostics, recorder counts), heard here.
+
+    Subscribes on a private rclpy context and spins it in a thread; low-rate topics only, so an
+    executor is cheap in the runner's process.
     """
 
     def __init__(self, domain_id: int | None) -> None:
@@ -165,9 +172,9 @@ class TrialMonitor:
         self.node = rclpy.create_node("stiffness_experiment", context=self.context)
         self.latest: dict[str, dict[str, str]] = {}
         self.fri_states_seen: set[str] = set()
-        # Safety stops of the trial. Once the perturbation's targets end, the IK node goes quiet and
-        # the robot drops out on its command timeout: that is the end of the trial, not a fault, so a
-        # timeout counts only while the perturbation is perturbing.
+        # Safety stops of the trial. Once the perturbation's targets end, the IK node goes quiet
+        # and the robot drops out on its command timeout: that is the end of the trial, not a
+        # fault, so a timeout counts only while the perturbation is perturbing.
         self.safety_stops_in_trial = 0
         self._fri_stops_seen = 0
         self.lock = threading.Lock()
@@ -240,23 +247,23 @@ class TrialMonitor:
 
 
 def progress_line(monitor: TrialMonitor) -> str:
-    """One line of progress from the nodes' latest reports."""
+    """Return one line of progress from the nodes' latest reports."""
     recorder, fri, ik, perturbation = (monitor.get(t) for t in STATUS_TOPICS)
     phase = perturbation.get("phase", "starting")
     if "elapsed_s" in perturbation:
-        parts = [
-            f"{phase} {float(perturbation['elapsed_s']):5.1f} s, remaining {float(perturbation['remaining_s']):5.1f} s"
-        ]
+        elapsed_s, remaining_s = (float(perturbation[k]) for k in ("elapsed_s", "remaining_s"))
+        parts = [f"{phase} {elapsed_s:5.1f} s, remaining {remaining_s:5.1f} s"]
     else:
         parts = [phase]
     parts.append(
-        f"recorded {recorder.get('messages', '?')} messages ({recorder.get('/iiwa/ee_wrench', '?')} force samples)"
+        f"recorded {recorder.get('messages', '?')} messages "
+        f"({recorder.get('/iiwa/ee_wrench', '?')} force samples)"
     )
     if "solve_time_median_s" in ik:
         parts.append(
             f"IK median {float(ik['solve_time_median_s']) * 1e6:.0f} us p99 "
-            f"{float(ik['solve_time_p99_s']) * 1e6:.0f} us, failures {ik.get('solve_failures', '0')}, "
-            f"rejected {ik.get('inputs_rejected', '0')}"
+            f"{float(ik['solve_time_p99_s']) * 1e6:.0f} us, "
+            f"failures {ik.get('solve_failures', '0')}, rejected {ik.get('inputs_rejected', '0')}"
         )
     parts.append(
         f"FRI {fri.get('session_state', '?')}, safety stops {fri.get('safety_stops', '?')}"
@@ -266,9 +273,11 @@ def progress_line(monitor: TrialMonitor) -> str:
     return " | ".join(parts)
 
 
-# ------------------------------------------------------------------------------------------ trial
+# ----------------------------------------------------------------------------------------- trial
 @dataclass
 class TrialResult:
+    """What :func:`run_trial` did: node exit codes, safety stops, where the analysis went."""
+
     trial_dir: Path
     node_exit_codes: dict[str, int]
     safety_stops: int
@@ -277,7 +286,13 @@ class TrialResult:
 
 
 def run_trial(options: TrialOptions, log: Callable[[str], None] = print) -> TrialResult:
-    """Run one trial end to end; raises TrialError (with the failing node's log tail) if it cannot."""
+    """Run one trial end to end: record it into ``options.trial_dir``, then analyse it.
+
+    Raises
+    ------
+    TrialError
+        The trial could not be run; the message has the failing node's log tail.
+    """
     trial_dir = Path(options.trial_dir)
     if trial_dir.exists():
         raise TrialError(
@@ -303,7 +318,8 @@ def run_trial(options: TrialOptions, log: Callable[[str], None] = print) -> Tria
                     )
 
         log(
-            f"trial {trial_dir}: {options.duration_s:g} s at {options.rate_hz:g} Hz, seed {options.seed}"
+            f"trial {trial_dir}: {options.duration_s:g} s at {options.rate_hz:g} Hz, "
+            f"seed {options.seed}"
         )
         for name in ("recorder", "sim_bridge", "iiwa_ik"):
             graph.start(name)
@@ -324,10 +340,13 @@ def run_trial(options: TrialOptions, log: Callable[[str], None] = print) -> Tria
         log("graph up: " + ", ".join(f"{p.name} (pid {p.pid})" for p in graph.processes.values()))
 
         perturbation = graph.start("perturbation")
-        recorder_matched = lambda: all(
-            int(monitor.get(RECORDER_STATUS_TOPIC).get(f"{topic} publishers", "0")) > 0
-            for topic in PERTURBATION_TOPICS
-        )
+
+        def recorder_matched() -> bool:
+            status = monitor.get(RECORDER_STATUS_TOPIC)
+            return all(
+                int(status.get(f"{topic} publishers", "0")) > 0 for topic in PERTURBATION_TOPICS
+            )
+
         if not monitor.wait_for(recorder_matched, options.start_timeout_s, check_alive):
             raise TrialError("the recorder did not connect to the perturbation's topics in time")
         if monitor.get(PERTURBATION_DIAGNOSTICS_TOPIC).get("phase") not in (
@@ -336,8 +355,8 @@ def run_trial(options: TrialOptions, log: Callable[[str], None] = print) -> Tria
             "pre_roll",
         ):
             log(
-                "warning: the recorder connected to the perturbation only after the perturbation had started; "
-                "the bag misses its first samples"
+                "warning: the recorder connected to the perturbation only after the perturbation "
+                "had started; the bag misses its first samples"
             )
         started = time.monotonic()
         next_report = started + 1.0
@@ -354,7 +373,8 @@ def run_trial(options: TrialOptions, log: Callable[[str], None] = print) -> Tria
             time.sleep(0.05)
         if perturbation.returncode() != 0:
             raise TrialError(
-                f"perturbation exited with code {perturbation.returncode()}:\n{perturbation.log_tail()}"
+                f"perturbation exited with code {perturbation.returncode()}:\n"
+                f"{perturbation.log_tail()}"
             )
         time.sleep(0.3)  # the last samples reach the recorder
         safety_stops = monitor.safety_stops_in_trial
@@ -419,7 +439,7 @@ def run_analysis(
 
 
 def _move_into_trial(staging: Path, trial_dir: Path) -> None:
-    """Logs and parameters into the trial directory (made by the recorder; made here if it never ran)."""
+    """Move logs and parameters into the trial directory (made here if the recorder did not)."""
     trial_dir.mkdir(parents=True, exist_ok=True)
     for item in staging.iterdir():
         shutil.move(str(item), trial_dir / item.name)
@@ -430,12 +450,12 @@ def _size_mb(path: Path) -> float:
     return sum(f.stat().st_size for f in path.rglob("*") if f.is_file()) / 1e6
 
 
-# ------------------------------------------------------------------------------------------ CLI
+# ----------------------------------------------------------------------------------------- CLI
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
         prog="stiffness_experiment",
-        description="Run a simulated arm-stiffness trial through the ROS graph (sim_bridge, iiwa_ik, "
-        "perturbation, recorder) and analyse the recorded bag.",
+        description="Run a simulated arm-stiffness trial through the ROS graph (sim_bridge, "
+        "iiwa_ik, perturbation, recorder) and analyse the recorded bag.",
     )
     parser.add_argument(
         "--duration",
@@ -490,6 +510,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the ``stiffness_experiment`` command; 0 done, 1 trial failed, 2 bad options, 130 ^C."""
     args = parse_args(sys.argv[1:] if argv is None else argv)
     trial_dir = args.out or Path("bags") / datetime.datetime.now(datetime.timezone.utc).strftime(
         "trial_%Y%m%d_%H%M%S"

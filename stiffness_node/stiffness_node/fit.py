@@ -8,8 +8,9 @@ Linear fit
 Z is linear in the 27 (or, symmetric, 18) parameters theta = (K, B, I):
 ``vec Z(w) = A(w) theta`` with ``A = [E, j w E, -w^2 E]`` (E: identity, or the map from the
 6 upper-triangular entries to the 9 entries of a symmetric matrix). The fit minimises over the
-bins of the band ``sum_k r_k^H W_k r_k``, r_k = vec(Z_hat_k) - A_k theta, as one real least-squares
-problem (normal equations ``N theta = b``, ``N = sum Re(A^H W A)``, ``b = sum Re(A^H W vec Z_hat)``).
+bins of the band ``sum_k r_k^H W_k r_k``, r_k = vec(Z_hat_k) - A_k theta, as one real
+least-squares problem (normal equations ``N theta = b``, ``N = sum Re(A^H W A)``,
+``b = sum Re(A^H W vec Z_hat)``).
 
 Weights ("coherence"): ``W_k = C_k^-1``, the inverse random-error covariance of the bin
 (:meth:`ImpedanceEstimate.row_covariance`, built from the residual spectrum, i.e. from the
@@ -22,12 +23,10 @@ Error bars
 Delete-a-group jackknife over groups of consecutive Welch segments (:func:`jackknife_covariance`,
 default 20 groups): every replicate reruns spectra -> Z -> weights -> fit without one group, so
 the correlation of neighbouring bins (a Hann window correlates adjacent FFT bins by 2/3), of
-overlapping segments and the randomness of the estimated weights are all in the bars. (Propagating
-the per-bin covariance as if bins were independent underestimates the variance by 35-50 % here;
-multiplying by the window's bin factor 1.94 overestimates it.) ``chi2_per_dof`` of the weighted
-residuals is reported as a model check: well above ~1.1 means the I-B-K model misses something
-(delay, resonance), which no error bar from noise can cover. ``benchmarks/stiffness_accuracy.py``
-checks the coverage over seeds.
+overlapping segments and the randomness of the estimated weights are all in the bars, rather
+than modelled. ``chi2_per_dof`` of the weighted residuals is reported as a model check: well
+above 1 means the I-B-K model misses something (delay, resonance), which no error bar from noise
+can cover. ``benchmarks/stiffness_accuracy.py`` checks the coverage over seeds.
 
 Refinement (optional)
 ---------------------
@@ -65,6 +64,8 @@ _UPPER = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]
 
 
 class Weighting(str, enum.Enum):
+    """Weights of the bins in the linear fit (module docstring)."""
+
     COHERENCE = "coherence"  # inverse random-error covariance per bin
     UNIFORM = "uniform"
 
@@ -80,7 +81,7 @@ def _basis(symmetric: bool) -> NDArray[np.float64]:
 
 
 def design_matrix(f_hz: NDArray[np.float64], symmetric: bool) -> NDArray[np.complex128]:
-    """A (nf, 9, 3p): vec Z(f) = A theta, theta = (K, B, I) free entries."""
+    """Return A (nf, 9, 3p) with vec Z(f) = A theta, theta the free entries of (K, B, I)."""
     basis = _basis(symmetric)
     w = 2.0 * np.pi * np.asarray(f_hz, dtype=np.float64)
     factors = np.stack([np.ones_like(w), 1j * w, -(w**2)], axis=1)  # (nf, 3) for K, B, I
@@ -95,6 +96,8 @@ def _unpack(theta: NDArray[np.float64], symmetric: bool) -> tuple[NDArray[np.flo
 
 @dataclass(frozen=True)
 class RefinementResult:
+    """Outcome of the Nelder-Mead refinement (scipy's ``OptimizeResult`` fields) and its costs."""
+
     success: bool
     message: str
     nit: int
@@ -105,16 +108,15 @@ class RefinementResult:
 
 @dataclass(frozen=True)
 class ImpedanceFit:
-    """K [N/m], B [N s/m], I [kg] (3x3, rows force axes) with standard errors."""
+    """Fitted I-B-K model: the parameters theta = (K, B, I) and their covariance.
 
-    stiffness: NDArray[np.float64]
-    viscosity: NDArray[np.float64]
-    inertia: NDArray[np.float64]
-    stiffness_std: NDArray[np.float64]
-    viscosity_std: NDArray[np.float64]
-    inertia_std: NDArray[np.float64]
-    theta: NDArray[np.float64]
-    covariance: NDArray[np.float64]  # of theta
+    The matrices (3x3, rows force axes, base frame) are derived from ``theta``: ``stiffness``
+    K [N/m], ``viscosity`` B [N s/m], ``inertia`` I [kg], and their standard errors
+    ``*_std`` from the diagonal of ``covariance``.
+    """
+
+    theta: NDArray[np.float64]  # free entries of K, B, I (9 each, or 6 each when symmetric)
+    covariance: NDArray[np.float64]  # of theta, by the jackknife
     band_hz: tuple[float, float]
     n_bins: int
     symmetric: bool
@@ -124,23 +126,32 @@ class ImpedanceFit:
     refinement: RefinementResult | None = None
     notes: tuple[str, ...] = field(default=())
 
+    stiffness = property(lambda self: self.matrices()["stiffness"], doc="K [N/m].")
+    viscosity = property(lambda self: self.matrices()["viscosity"], doc="B [N s/m].")
+    inertia = property(lambda self: self.matrices()["inertia"], doc="I [kg].")
+    stiffness_std = property(lambda self: self.standard_errors()["stiffness"], doc="Of K.")
+    viscosity_std = property(lambda self: self.standard_errors()["viscosity"], doc="Of B.")
+    inertia_std = property(lambda self: self.standard_errors()["inertia"], doc="Of I.")
+
     def impedance(self, f_hz: NDArray[np.float64]) -> NDArray[np.complex128]:
-        """Z(f) (nf, 3, 3) of the fitted model."""
+        """Return Z(f) (nf, 3, 3) of the fitted model."""
         w = 2.0 * np.pi * np.asarray(f_hz, dtype=np.float64)[:, None, None]
         return self.stiffness - w**2 * self.inertia + 1j * w * self.viscosity
 
     def matrices(self) -> dict[str, NDArray[np.float64]]:
-        return {"stiffness": self.stiffness, "viscosity": self.viscosity, "inertia": self.inertia}
+        """Return K, B and I by :data:`MATRIX_NAMES`."""
+        return dict(zip(MATRIX_NAMES, _unpack(self.theta, self.symmetric), strict=True))
 
     def standard_errors(self) -> dict[str, NDArray[np.float64]]:
+        """Return the standard errors of K, B and I by :data:`MATRIX_NAMES`."""
+        std = np.sqrt(np.clip(np.diag(self.covariance), 0.0, None))
         return {
-            "stiffness": self.stiffness_std,
-            "viscosity": self.viscosity_std,
-            "inertia": self.inertia_std,
+            name: np.abs(m)
+            for name, m in zip(MATRIX_NAMES, _unpack(std, self.symmetric), strict=True)
         }
 
     def theta_for(self, stiffness, viscosity, inertia) -> NDArray[np.float64]:
-        """The parameter vector of given matrices (for Mahalanobis tests against a truth)."""
+        """Return the theta of given K, B and I (e.g. to test a truth against ``covariance``)."""
         basis = _basis(self.symmetric)
         pinv = np.linalg.pinv(basis)
         return np.concatenate(
@@ -152,6 +163,13 @@ class ImpedanceFit:
 
 
 def band_mask(f_hz: NDArray[np.float64], band_hz: tuple[float, float]) -> NDArray[np.bool_]:
+    """Return the bins of ``f_hz`` within ``band_hz`` (inclusive), ``0 <= fmin < fmax``.
+
+    Raises
+    ------
+    ValueError
+        For a band that is empty or starts below 0.
+    """
     fmin, fmax = band_hz
     if not 0 <= fmin < fmax:
         raise ValueError(f"{band_hz=} must satisfy 0 <= fmin < fmax")
@@ -280,26 +298,18 @@ def fit_impedance(
         )
         notes.append("parameters refined by Nelder-Mead; error bars from the linear fit")
 
-    stiffness, viscosity, inertia = _unpack(theta, symmetric)
-    std = np.sqrt(np.clip(np.diag(covariance), 0.0, None))
-    stiffness_std, viscosity_std, inertia_std = (np.abs(m) for m in _unpack(std, symmetric))
+    band = (float(band_hz[0]), float(band_hz[1]))
     return ImpedanceFit(
-        stiffness=stiffness,
-        viscosity=viscosity,
-        inertia=inertia,
-        stiffness_std=stiffness_std,
-        viscosity_std=viscosity_std,
-        inertia_std=inertia_std,
-        theta=theta,
-        covariance=covariance,
-        band_hz=(float(band_hz[0]), float(band_hz[1])),
-        n_bins=n_bins,
-        symmetric=symmetric,
-        weighting=weighting,
-        chi2_per_dof=chi2_per_dof,
-        jackknife_groups=n_groups,
-        refinement=refinement,
-        notes=tuple(notes),
+        theta,
+        covariance,
+        band,
+        n_bins,
+        symmetric,
+        weighting,
+        chi2_per_dof,
+        n_groups,
+        refinement,
+        tuple(notes),
     )
 
 
@@ -368,7 +378,10 @@ def _lowpass_taper(f_hz: NDArray[np.float64], lowpass_hz: float) -> NDArray[np.f
 def predict_force(
     fit: ImpedanceFit, displacement_m: NDArray[np.float64], fs_hz: float, *, lowpass_hz: float
 ) -> NDArray[np.float64]:
-    """Force of the hand on the robot predicted from x (N, 3): F = -(I a + B v + K x), low-passed."""
+    """Return the force of the hand on the robot that the fit predicts from x (N, 3) [m].
+
+    ``F = -(I a + B v + K x)`` (module docstring), low-passed at ``lowpass_hz``.
+    """
     x = scipy.signal.detrend(np.asarray(displacement_m, dtype=np.float64), axis=0, type="linear")
     n = x.shape[0]
     f = np.fft.rfftfreq(n, 1.0 / fs_hz)
@@ -383,7 +396,7 @@ def predict_force(
 def lowpass_force(
     force_n: NDArray[np.float64], fs_hz: float, *, lowpass_hz: float
 ) -> NDArray[np.float64]:
-    """The measured force with the same detrend and low-pass as :func:`predict_force`."""
+    """Return the measured force with the detrend and low-pass of :func:`predict_force`."""
     force = scipy.signal.detrend(np.asarray(force_n, dtype=np.float64), axis=0, type="linear")
     n = force.shape[0]
     f = np.fft.rfftfreq(n, 1.0 / fs_hz)
@@ -394,6 +407,8 @@ def lowpass_force(
 
 @dataclass(frozen=True)
 class VarianceAccountedFor:
+    """VAF of the measured force by the fit's prediction (:func:`variance_accounted_for`)."""
+
     per_axis: NDArray[np.float64]  # (3,) VAF of each force axis, 1 = perfect
     total: float  # over all three axes together
     lowpass_hz: float
@@ -409,7 +424,11 @@ def variance_accounted_for(
     lowpass_hz: float | None = None,
     trim_s: float = 0.5,
 ) -> VarianceAccountedFor:
-    """VAF = 1 - var(F - F_pred) / var(F) of the measured force, both low-passed (module docstring)."""
+    """Return VAF = 1 - var(F - F_pred) / var(F), both forces low-passed (module docstring).
+
+    ``lowpass_hz`` defaults to the top of the fit band; ``trim_s`` is dropped at each end (less
+    for short records).
+    """
     lowpass_hz = fit.band_hz[1] if lowpass_hz is None else lowpass_hz
     measured = lowpass_force(force_n, fs_hz, lowpass_hz=lowpass_hz)
     predicted = predict_force(fit, displacement_m, fs_hz, lowpass_hz=lowpass_hz)
@@ -455,6 +474,7 @@ class StiffnessEllipse:
 
 
 def stiffness_ellipse(stiffness: NDArray[np.float64]) -> StiffnessEllipse:
+    """Return the principal stiffnesses and axes of the symmetric part of K (3x3) [N/m]."""
     k = np.asarray(stiffness, dtype=np.float64)
     sym = 0.5 * (k + k.T)
     values, vectors = np.linalg.eigh(sym)
@@ -483,7 +503,9 @@ def ground_truth_matrices(
     if ground_truth is None:
         return None
     try:
-        matrices = {name: np.asarray(ground_truth[name], dtype=np.float64) for name in MATRIX_NAMES}
+        matrices = {
+            name: np.asarray(ground_truth[name], dtype=np.float64) for name in MATRIX_NAMES
+        }
     except (KeyError, TypeError, ValueError):
         return None
     if any(m.shape != (3, 3) for m in matrices.values()):
@@ -492,6 +514,7 @@ def ground_truth_matrices(
 
 
 def relative_frobenius_error(estimate: NDArray[np.float64], truth: NDArray[np.float64]) -> float:
+    """Return ``||estimate - truth||_F / ||truth||_F``."""
     truth = np.asarray(truth, dtype=np.float64)
     return float(np.linalg.norm(np.asarray(estimate) - truth) / np.linalg.norm(truth))
 

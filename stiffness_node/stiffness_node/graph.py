@@ -4,7 +4,8 @@ Each node runs in its own process (its own GIL): the robot's FRI-period loop, th
 the perturbation loop and the recorder's batch loop would otherwise share one interpreter lock on
 a two-core machine. A process is the node's console script when one is installed beside this
 interpreter (what ``ros2 run`` would start), else the same entry point through ``python -c``; the
-parameters of all nodes go into one YAML file (``--ros-args --params-file``), which the trial keeps.
+parameters of all nodes go into one YAML file (``--ros-args --params-file``), which the trial
+keeps.
 
 Every child gets ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` unless the caller's environment sets
 a range: DDS discovery stays on this machine.
@@ -48,7 +49,11 @@ STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGKILL)
 def graph_environment(
     base: Mapping[str, str] | None = None, domain_id: int | None = None
 ) -> dict[str, str]:
-    """Environment for the node processes: localhost discovery, one thread for BLAS, the domain."""
+    """Return the environment of the node processes.
+
+    ``base`` (default: this process's environment) with localhost discovery and one BLAS thread
+    unless set, unbuffered output and ``ROS_DOMAIN_ID`` when ``domain_id`` is given (0..232).
+    """
     env = dict(os.environ if base is None else base)
     env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     env.setdefault("OMP_NUM_THREADS", "1")
@@ -62,7 +67,7 @@ def graph_environment(
 
 
 def node_command(executable: str) -> list[str]:
-    """Argv that starts the node ``executable`` (a key of NODE_ENTRY_POINTS)."""
+    """Return the argv that starts the node ``executable`` (a key of NODE_ENTRY_POINTS)."""
     if executable not in NODE_ENTRY_POINTS:
         raise ValueError(f"unknown node {executable!r}; known: {sorted(NODE_ENTRY_POINTS)}")
     script = Path(sys.executable).parent / executable
@@ -76,7 +81,10 @@ def node_command(executable: str) -> list[str]:
 
 
 def write_parameter_file(path: Path, parameters: Mapping[str, Mapping[str, Any]]) -> Path:
-    """One ROS 2 parameter file for all nodes: ``{node_name: {ros__parameters: {...}}}``."""
+    """Write one ROS 2 parameter file for all nodes and return its path.
+
+    The layout is ``{node_name: {ros__parameters: {...}}}``.
+    """
     document = {name: {"ros__parameters": dict(values)} for name, values in parameters.items()}
     path.write_text(yaml.safe_dump(document, sort_keys=False))
     return path
@@ -92,6 +100,7 @@ class NodeSpec:
     remappings: Mapping[str, str] = field(default_factory=dict)
 
     def argv(self, parameter_file: Path | None) -> list[str]:
+        """Return the command line of the node: its executable, name, parameters, remappings."""
         ros_args = ["--ros-args", "-r", f"__node:={self.node_name}"]
         if parameter_file is not None:
             ros_args += ["--params-file", str(parameter_file)]
@@ -124,23 +133,30 @@ class NodeProcess:
 
     @property
     def name(self) -> str:
+        """The node name."""
         return self.spec.node_name
 
     @property
     def pid(self) -> int:
+        """The process id."""
         return self.process.pid
 
     def returncode(self) -> int | None:
+        """Return the exit code, or None while the process runs."""
         return self.process.poll()
 
     def wait(self, timeout_s: float) -> int | None:
+        """Wait up to ``timeout_s`` for the exit; return the exit code, or None on timeout."""
         try:
             return self.process.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:
             return None
 
     def stop(self, grace_s: float = 10.0) -> int:
-        """SIGINT, then SIGTERM, then SIGKILL, each after ``grace_s`` without exit; the exit code."""
+        """Send SIGINT, then SIGTERM, then SIGKILL, each after ``grace_s`` without exit.
+
+        Returns the exit code; the log file is closed.
+        """
         for sig in STOP_SIGNALS:
             if self.process.poll() is not None:
                 break
@@ -152,13 +168,14 @@ class NodeProcess:
         return code
 
     def kill(self) -> int:
-        """SIGKILL at once (fault tests: a node that dies without finalising)."""
+        """Kill the process at once (SIGKILL: it cannot finalise); return the exit code."""
         self.process.kill()
         code = self.process.wait()
         self._log.close()
         return code
 
     def log_tail(self, lines: int = 20) -> str:
+        """Return the last ``lines`` lines of the node's log."""
         if not self._log.closed:  # closed once the node was stopped or killed
             self._log.flush()
         text = self.log_path.read_text(errors="replace").splitlines()
@@ -186,7 +203,13 @@ class ProcessGraph:
         self.processes: dict[str, NodeProcess] = {}
 
     def start(self, node_name: str) -> NodeProcess:
-        """Start one node of the graph (again, after it stopped: fault tests restart nodes)."""
+        """Start one node of the graph, also again after it stopped; return its process.
+
+        Raises
+        ------
+        RuntimeError
+            The node is running.
+        """
         spec = next(s for s in self.specs if s.node_name == node_name)
         running = self.processes.get(node_name)
         if running is not None and running.returncode() is None:
@@ -195,11 +218,12 @@ class ProcessGraph:
         return self.processes[node_name]
 
     def start_all(self) -> None:
+        """Start every node, in the order of the specs."""
         for spec in self.specs:
             self.start(spec.node_name)
 
     def exited(self) -> dict[str, int]:
-        """Nodes that have exited, with their exit codes."""
+        """Return the nodes that have exited, with their exit codes."""
         return {
             name: code
             for name, process in self.processes.items()
@@ -207,6 +231,10 @@ class ProcessGraph:
         }
 
     def stop_all(self, grace_s: float = 10.0) -> dict[str, int]:
+        """Stop the started nodes in reverse start order (:meth:`NodeProcess.stop`).
+
+        Returns the exit codes by node name.
+        """
         codes = {}
         for name in reversed(list(self.processes)):
             codes[name] = self.processes[name].stop(grace_s)

@@ -35,7 +35,7 @@ TRUTH = "#2ca02c"
 
 
 def _figure(width_in: float, height_in: float, layout: str | None = "constrained") -> Figure:
-    # grids of log axes take seconds per save under a layout engine: those are laid out by hand
+    # a layout engine makes grids of log axes slow to save: those are laid out by hand
     fig = Figure(figsize=(width_in, height_in), dpi=120, layout=layout)
     FigureCanvasAgg(fig)
     return fig
@@ -44,7 +44,7 @@ def _figure(width_in: float, height_in: float, layout: str | None = "constrained
 def save_figure(
     fig: Figure, stem: str | Path, formats: Sequence[str] = ("png", "svg")
 ) -> list[Path]:
-    """Write ``stem.<format>`` for each format; returns the paths."""
+    """Write ``stem.<format>`` for each format and return the paths."""
     paths = []
     for fmt in formats:
         path = Path(f"{stem}.{fmt}")
@@ -68,7 +68,11 @@ def impedance_figure(
     kind: str = "magnitude",
     f_max_hz: float | None = None,
 ) -> Figure:
-    """3x3 grid of |Z_ij(f)| (log-log, with the 2-sigma random-error band) or phase [deg]."""
+    """Return the 3x3 grid of |Z_ij(f)| or of its phase [deg] (``kind``).
+
+    The estimate (magnitude: with its 2-sigma random-error band), the fit and the truth (K, B, I
+    by name) when given, up to ``f_max_hz`` (default: a little above the fit band).
+    """
     if kind not in ("magnitude", "phase"):
         raise ValueError(f"{kind=} must be 'magnitude' or 'phase'")
     # past the perturbation band there is no input power and Z_hat is noise: show a little beyond
@@ -155,7 +159,7 @@ def impedance_figure(
 def coherence_figure(
     estimate: ImpedanceEstimate, fit: ImpedanceFit | None = None, f_max_hz: float | None = None
 ) -> Figure:
-    """Multiple coherence of each force axis with the displacement."""
+    """Return the multiple coherence of each force axis with the displacement."""
     f_max_hz = f_max_hz or (fit.band_hz[1] * 1.5 if fit else estimate.f_hz[-1])
     shown = estimate.f_hz <= f_max_hz
     fig = _figure(6.5, 3.5)
@@ -187,7 +191,10 @@ def time_series_figure(
     start_s: float | None = None,
     duration_s: float = 2.0,
 ) -> Figure:
-    """Excerpt of displacement [mm] and force [N] per axis, with the force predicted by the fit."""
+    """Return an excerpt of displacement [mm] and force [N] per axis, and the fit's force.
+
+    ``duration_s`` from ``start_s`` (default: centred in the trial).
+    """
     fs = trial.sample_rate_hz
     n = trial.t_s.size
     length = min(int(duration_s * fs), n)
@@ -236,7 +243,7 @@ def time_series_figure(
 
 
 def ellipse_figure(ellipse: StiffnessEllipse, truth: StiffnessEllipse | None = None) -> Figure:
-    """Stiffness ellipse in the horizontal xy plane and the 3-D ellipsoid's principal axes."""
+    """Return the stiffness ellipse in the xy plane and the 3-D ellipsoid's principal axes."""
     fig = _figure(10.0, 4.6)
     ax = fig.add_subplot(1, 2, 1)
     outline = ellipse.planar_outline()

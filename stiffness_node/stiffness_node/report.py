@@ -1,5 +1,7 @@
-"""JSON and Markdown report of a stiffness analysis (K, B, I with error bars, VAF, coherence,
-settings, data quality, comparison with the ground truth when the bag carries one).
+"""JSON and Markdown report of a stiffness analysis.
+
+The report holds K, B, I with error bars, VAF, coherence, settings, data quality and, when the
+bag carries one, the comparison with the ground truth.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import numpy as np
 
 from .bag_io import Trial
 from .fit import (
+    MATRIX_NAMES,
     ImpedanceFit,
     StiffnessEllipse,
     VarianceAccountedFor,
@@ -47,7 +50,12 @@ def _jsonable(value: Any) -> Any:
 
 
 def ground_truth_comparison(fit: ImpedanceFit, truth: dict[str, Any]) -> dict[str, Any] | None:
-    """Relative Frobenius errors, error-bar coverage and PD checks against a ground-truth dict."""
+    """Compare the fit with a ground-truth dict; None when it has no 3x3 K, B and I.
+
+    Returns, per matrix, the relative Frobenius error and the 2-sigma coverage of the error
+    bars (per element, and of the matrix as a whole), and whether the true K is positive
+    definite with its principal stiffnesses.
+    """
     matrices = ground_truth_matrices(truth)
     if matrices is None:
         return None
@@ -78,13 +86,17 @@ def build_report(
     ellipse: StiffnessEllipse,
     settings: dict[str, Any],
 ) -> dict[str, Any]:
-    """Everything of an analysis as a JSON-able dict."""
+    """Return everything of an analysis as a JSON-able dict (non-finite floats become None).
+
+    ``settings`` are the options of the run, stored as given.
+    """
     band = (estimate.f_hz >= fit.band_hz[0]) & (estimate.f_hz <= fit.band_hz[1])
     coherence_band = estimate.coherence[band]
     report: dict[str, Any] = {
         "bag": trial.path,
-        "convention": "F_hand_on_robot = -(I a + B v + K x); -F(f) = Z(f) X(f), Z(s) = I s^2 + B s + K, "
-        "s = j 2 pi f; rows: force axes, columns: displacement axes; base frame",
+        "convention": "F_hand_on_robot = -(I a + B v + K x); -F(f) = Z(f) X(f), "
+        "Z(s) = I s^2 + B s + K, s = j 2 pi f; rows: force axes, columns: displacement axes; "
+        "base frame",
         "fit": {
             **{
                 name: {"value": m, "std": fit.standard_errors()[name], "unit": MATRIX_UNITS[name]}
@@ -95,8 +107,8 @@ def build_report(
             "symmetric": fit.symmetric,
             "weighting": fit.weighting,
             "chi2_per_dof": fit.chi2_per_dof,
-            "error_bars": f"standard errors by a delete-a-group jackknife over {fit.jackknife_groups} "
-            "groups of Welch segments",
+            "error_bars": "standard errors by a delete-a-group jackknife over "
+            f"{fit.jackknife_groups} groups of Welch segments",
             "refinement": fit.refinement,
             "notes": fit.notes,
         },
@@ -154,6 +166,7 @@ def _matrix_md(value: Any, std: Any) -> str:
 
 
 def markdown_report(report: dict[str, Any]) -> str:
+    """Return the report (a :func:`build_report` dict) as a Markdown document."""
     fit = report["fit"]
     lines = [
         f"# Stiffness analysis of `{report['bag']}`",
@@ -165,7 +178,7 @@ def markdown_report(report: dict[str, Any]) -> str:
         f"chi2/dof {fit['chi2_per_dof']:.2f}. Values ± 2 standard errors ({fit['error_bars']}).",
         "",
     ]
-    for name in ("stiffness", "viscosity", "inertia"):
+    for name in MATRIX_NAMES:
         lines += [
             f"## {name.capitalize()} [{fit[name]['unit']}]",
             "",
@@ -176,8 +189,8 @@ def markdown_report(report: dict[str, Any]) -> str:
     lines += [
         "## Summary",
         "",
-        f"- VAF of the force (< {vaf['lowpass_hz']:g} Hz): total {100 * vaf['total']:.1f} %, per axis "
-        + ", ".join(f"{100 * v:.1f} %" for v in vaf["per_axis"]),
+        f"- VAF of the force (< {vaf['lowpass_hz']:g} Hz): total {100 * vaf['total']:.1f} %, "
+        "per axis " + ", ".join(f"{100 * v:.1f} %" for v in vaf["per_axis"]),
         "- principal stiffnesses: "
         + ", ".join(f"{v:.0f}" for v in ell["principal_stiffness_n_per_m"])
         + f" N/m; K {'is' if ell['positive_definite'] else 'is NOT'} positive definite; "
@@ -187,16 +200,18 @@ def markdown_report(report: dict[str, Any]) -> str:
         "",
     ]
     dq = report["data_quality"]
+    recovered = ", RECOVERED from an incomplete file" if dq["recovered"] else ""
     lines += [
         "## Data quality",
         "",
         f"- source: {dq['source']}, {dq['n_samples']} samples at {dq['sample_rate_hz']:.4g} Hz "
-        f"({dq['duration_s']:.1f} s){', RECOVERED from an incomplete file' if dq['recovered'] else ''}",
+        f"({dq['duration_s']:.1f} s){recovered}",
     ]
     for role, q in dq["topics"].items():
         lines.append(
-            f"- {role} `{q['topic']}`: {q['n_messages']} messages, {q['rate_hz']:.4g} Hz, jitter RMS "
-            f"{1e6 * q['jitter_rms_s']:.0f} µs, {q['n_gaps']} gaps (longest {1e3 * q['longest_gap_s']:.1f} ms)"
+            f"- {role} `{q['topic']}`: {q['n_messages']} messages, {q['rate_hz']:.4g} Hz, "
+            f"jitter RMS {1e6 * q['jitter_rms_s']:.0f} µs, {q['n_gaps']} gaps "
+            f"(longest {1e3 * q['longest_gap_s']:.1f} ms)"
         )
     lines += [f"- note: {note}" for note in dq["notes"]]
     gt = report.get("ground_truth")
@@ -208,16 +223,18 @@ def markdown_report(report: dict[str, Any]) -> str:
             "| matrix | relative Frobenius error | elements within 2σ | within Frobenius 2σ |",
             "|---|---|---|---|",
         ]
-        for name in ("stiffness", "viscosity", "inertia"):
+        for name in MATRIX_NAMES:
             g = gt[name]
+            within = "yes" if g["within_frobenius_2_sigma"] else "no"
             lines.append(
                 f"| {name} | {100 * g['relative_frobenius_error']:.2f} % | "
-                f"{100 * g['elements_within_2_sigma']:.0f} % | {'yes' if g['within_frobenius_2_sigma'] else 'no'} |"
+                f"{100 * g['elements_within_2_sigma']:.0f} % | {within} |"
             )
     return "\n".join(lines) + "\n"
 
 
 def write_report(report: dict[str, Any], out_dir: str | Path) -> tuple[Path, Path]:
+    """Write ``report.json`` and ``report.md`` into the folder ``out_dir``; return their paths."""
     out_dir = Path(out_dir)
     json_path, md_path = out_dir / "report.json", out_dir / "report.md"
     json_path.write_text(json.dumps(report, indent=2) + "\n")

@@ -1,4 +1,4 @@
-"""Welch cross-spectral matrices and the 3x3 endpoint impedance Z(f) of a limb.
+r"""Welch cross-spectral matrices and the 3x3 endpoint impedance Z(f) of a limb.
 
 Imports no rclpy.
 
@@ -11,7 +11,7 @@ Conventions
   i.e. ``G = E[conj(u) u^T]``, Hermitian in (i, j). This is ``scipy.signal.csd(u_i, u_j)``
   for the same window / nperseg / noverlap / detrend (one-sided density, [unit^2 / Hz]).
   MATLAB's ``cpsd(x, y)`` is the complex conjugate of this (it conjugates the second
-  argument): its ``Gxx \\ Gxy`` gives conj(Z), the viscous part with the wrong sign.
+  argument): its ``Gxx \ Gxy`` gives conj(Z), the viscous part with the wrong sign.
 * Limb model (the sim_bridge ground truth): the force of the hand on the robot is
   ``F = -(I a + B v + K x)``. Here the output is ``y = -F`` and the impedance is defined by
   ``Y(f) = Z(f) X(f)``, ``Z(s) = I s^2 + B s + K``, ``s = j 2 pi f`` (time factor e^{+j 2 pi f t},
@@ -37,7 +37,7 @@ so the per-bin regression of Y_w on the 9 inputs [X_w, FFT(w' x), FFT(w'' x)], w
 coefficients for the two transient blocks, returns Z without leakage error (error-free for
 noise-free data; approximately for any impedance smooth in f). This is still an H1 (least-squares,
 x noise-free) estimate; with ``leakage_correction=False`` it is the textbook Gxx^-1 Gxy that
-``tests/test_spectral.py`` checks against scipy.signal.csd. The reference estimator uses
+``tests/unit/test_spectral.py`` checks against scipy.signal.csd. The reference estimator uses
 [R_w, FFT(w' r), FFT(w'' r)] as the 9 instruments. The correction needs a window that vanishes
 smoothly at the segment ends (hann, blackman, ...), more than 9 segments, and a detrend that
 leaves ``y_d - Z x_d`` a constant ("constant" or "none"; a constant only touches bins 0 and 1 of
@@ -54,11 +54,11 @@ number of segments divided by Welch's overlap factor ``1 + 2 sum_k (1 - k/n_d) r
 (``rho_k``: window overlap correlation at lag k segments; 1.056 for Hann at 50 %).
 The full covariance of a row of Z is ``Cov(Z_j., Z_l.) = Gnn[l, j] P / n`` with
 ``P = Gxx^-1`` (H1) or ``P = G_rx^-1 G_rr G_rx^-H`` (reference; with the correction the
-leading 3x3 block of the same expression in the 9 regressors / instruments); ``Gnn`` is then the residual
-spectrum of y - Z x for the estimate used. Neighbouring bins of a tapered window are correlated
-(Hann: FFT coefficients of adjacent bins correlate by 2/3), so a fit that pools many bins must
-multiply the variance it computes as if bins were independent by a bin factor (1.94 for Hann);
-see :func:`window_correlation_factors`.
+leading 3x3 block of the same expression in the 9 regressors / instruments); ``Gnn`` is then the
+residual spectrum of y - Z x for the estimate used. Neighbouring bins of a tapered window are
+correlated (Hann: FFT coefficients of adjacent bins correlate by 2/3), so a fit that pools many
+bins must multiply the variance it computes as if bins were independent by a bin factor (1.94
+for Hann); see :func:`window_correlation_factors`.
 """
 
 from __future__ import annotations
@@ -102,11 +102,13 @@ class WelchSettings:
     def from_overlap(
         cls, nperseg: int, overlap: float = 0.5, window: str = "hann", detrend: str = "constant"
     ) -> "WelchSettings":
+        """Return the settings whose ``noverlap`` is the fraction ``overlap`` of ``nperseg``."""
         if not 0.0 <= overlap < 1.0:
             raise ValueError(f"{overlap=} must be in [0, 1)")
         return cls(int(nperseg), int(round(overlap * nperseg)), window, detrend)
 
     def n_segments(self, n_samples: int) -> int:
+        """Return how many whole segments ``n_samples`` samples hold."""
         return (
             0
             if n_samples < self.nperseg
@@ -132,11 +134,17 @@ def segment_spectra(
     window = scipy.signal.get_window(settings.window, settings.nperseg)
     spectra = np.fft.rfft(segments * window, axis=-1)  # (n_seg, C, nf)
     f_hz = np.fft.rfftfreq(settings.nperseg, 1.0 / fs_hz)
-    scale = np.full(f_hz.size, 2.0 / (fs_hz * np.sum(window**2)))
+    return f_hz, np.swapaxes(spectra, 1, 2) * np.sqrt(_density_scale(window, fs_hz))[:, None]
+
+
+def _density_scale(window: NDArray[np.float64], fs_hz: float) -> NDArray[np.float64]:
+    """Per-bin factor of |FFT|^2 to a one-sided density (not doubled at DC and even Nyquist)."""
+    n_bins = window.size // 2 + 1
+    scale = np.full(n_bins, 2.0 / (fs_hz * np.sum(window**2)))
     scale[0] /= 2.0
-    if settings.nperseg % 2 == 0:
+    if window.size % 2 == 0:
         scale[-1] /= 2.0
-    return f_hz, np.swapaxes(spectra, 1, 2) * np.sqrt(scale)[:, None]
+    return scale
 
 
 def cross_spectral_matrix(
@@ -214,7 +222,6 @@ class ImpedanceEstimate:
     segment_spectra: NDArray[np.complex128]  # (n_seg, nf, C) scaled segment FFTs of those channels
     n_regressors: int
     n_averages: int
-    n_effective: float  # n_averages / overlap_factor
     overlap_factor: float
     bin_factor: float
     estimator: Estimator
@@ -223,7 +230,13 @@ class ImpedanceEstimate:
     fs_hz: float
 
     @property
+    def n_effective(self) -> float:
+        """Effective number of averages, ``n_averages / overlap_factor``."""
+        return self.n_averages / self.overlap_factor
+
+    @property
     def frequency_resolution_hz(self) -> float:
+        """Bin spacing fs / nperseg [Hz]."""
         return self.fs_hz / self.settings.nperseg
 
     def row_covariance(self) -> NDArray[np.complex128]:
@@ -247,13 +260,17 @@ def _solve(a: NDArray[np.complex128], b: NDArray[np.complex128]) -> NDArray[np.c
     try:
         return np.linalg.solve(a, b)
     except np.linalg.LinAlgError:
-        return np.stack([np.linalg.lstsq(ak, bk, rcond=None)[0] for ak, bk in zip(a, b, strict=True)])
+        pairs = zip(a, b, strict=True)
+        return np.stack([np.linalg.lstsq(ak, bk, rcond=None)[0] for ak, bk in pairs])
 
 
 def window_derivatives(
     window: NDArray[np.float64],
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """W' and w'' [per sample] of a periodic window by spectral differentiation (exact for hann)."""
+    """Return w' and w'' [per sample] of a periodic window by spectral differentiation.
+
+    Exact for windows that are sums of cosines (hann, blackman).
+    """
     n = window.size
     jk = 2j * np.pi * np.fft.rfftfreq(n)
     spectrum = np.fft.rfft(window)
@@ -284,8 +301,10 @@ def impedance_from_spectra(
 ) -> tuple[
     NDArray[np.complex128], NDArray[np.complex128], NDArray[np.complex128], NDArray[np.float64]
 ]:
-    """Z (nf, 3, 3), residual spectrum, P and multiple coherence from the averaged spectra ``g``
-    of the channels [regressors (p), y (3), instruments (p, reference only)].
+    """Return Z (nf, 3, 3), the residual spectrum, P and the multiple coherence.
+
+    ``g`` are the averaged spectra of the channels [regressors (p), y (3), instruments (p,
+    reference only)] of ``n_seg`` segments.
     """
     a_idx, y_blk = slice(0, p), slice(p, p + 3)
     gaa, gay, gyy, gya = (
@@ -363,10 +382,7 @@ def estimate_impedance(
             f"{n_regressors + 2} (use a shorter nperseg or a longer trial)"
         )
     f_all = np.fft.rfftfreq(settings.nperseg, 1.0 / fs_hz)
-    scale = np.full(f_all.size, 2.0 / (fs_hz * np.sum(window**2)))
-    scale[0] /= 2.0
-    if settings.nperseg % 2 == 0:
-        scale[-1] /= 2.0
+    scale = _density_scale(window, fs_hz)
 
     def tapered(idx: slice, taper: NDArray[np.float64]) -> NDArray[np.complex128]:
         return np.swapaxes(np.fft.rfft(segments[:, idx] * taper, axis=-1), 1, 2)
@@ -403,7 +419,6 @@ def estimate_impedance(
         segment_spectra=spectra_segments,
         n_regressors=p,
         n_averages=n_seg,
-        n_effective=n_eff,
         overlap_factor=overlap_factor,
         bin_factor=bin_factor,
         estimator=estimator,

@@ -46,7 +46,7 @@ def test_noisy_limb_within_targets_and_error_bars_hold_the_truth():
 
 
 def test_error_bars_are_calibrated_over_seeds():
-    """z-scores (estimate - truth) / std over seeds: standard deviation about 1 (not 0.5, not 2)."""
+    """z-scores (estimate - truth) / std over seeds: their std is about 1 (not 0.5, not 2)."""
     z = []
     for seed in range(8):
         estimate, _, _ = estimate_of(seed=10 + seed, duration_s=30, force_noise_n=0.5)

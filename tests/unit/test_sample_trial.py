@@ -1,5 +1,5 @@
-"""The sample trial in bags/ (made by stiffness_experiment) is analysed offline on a fresh clone, and
-the analysis finds the simulated arm it carries as ground truth."""
+"""The sample trial in bags/ (made by stiffness_experiment) is analysed offline on a fresh clone,
+and the analysis finds the simulated arm it carries as ground truth."""
 
 import json
 import subprocess

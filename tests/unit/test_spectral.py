@@ -112,9 +112,11 @@ def test_reference_estimate_removes_displacement_noise_bias():
     )
     band = (h1.f_hz >= 2) & (h1.f_hz <= 19)
     z_true = true_impedance(h1.f_hz[band])
-    diag_bias = lambda est: np.median(
-        np.abs(np.einsum("kii->ki", est.impedance[band]) / np.einsum("kii->ki", z_true))
-    )
+
+    def diag_bias(est):
+        diagonal = np.einsum("kii->ki", est.impedance[band])
+        return np.median(np.abs(diagonal / np.einsum("kii->ki", z_true)))
+
     assert diag_bias(h1) < 0.95  # H1 is attenuated by the input noise
     assert abs(diag_bias(iv) - 1) < 0.03  # the reference estimate is not
 

@@ -1,28 +1,28 @@
 """Kinematics of the KUKA LBR iiwa 14 R820: DH model, forward kinematics, Jacobians, elbow point.
 
-Conventions
------------
-* Standard Denavit-Hartenberg as in the thesis (Table 2.1): ``T_i = Rz(q_i) Tz(d_i) Tx(a_i) Rx(alpha_i)``,
-  ``T_base_ee = T_1 ... T_7``. Joint ``i`` turns about the z axis of frame ``i - 1``.
+The hot functions are numba kernels (``cache=True``) on the model's arrays, so that a Python node
+can solve IK every FRI cycle; the public functions wrap them. The module imports no rclpy.
+
+Notes
+-----
+* Standard Denavit-Hartenberg as in the thesis (Table 2.1):
+  ``T_i = Rz(q_i) Tz(d_i) Tx(a_i) Rx(alpha_i)``, ``T_base_ee = T_1 ... T_7``. Joint ``i`` turns
+  about the z axis of frame ``i - 1``.
 * Frame 0 is the robot base ``iiwa_link_0``; frame 7 is the flange plus the tool length ``L_EE``
   along its z axis (``iiwa_link_ee``). ``q = 0`` is the arm straight up.
-* Angles in radians, lengths in metres (REP 103). The numerical core imports no rclpy.
-* Joint angles here are in the *DH convention of the thesis table*. KUKA's controller, its URDF and
-  every joint topic of this project use *KUKA's convention*; :func:`kuka_from_dh` and
+* Angles in radians, lengths in metres (REP 103).
+* Joint angles here are in the *DH convention of the thesis table*. KUKA's controller, its URDF
+  and every joint topic of this project use *KUKA's convention*; :func:`kuka_from_dh` and
   :func:`dh_from_kuka` convert. ``q_dh = KUKA_JOINT_SIGN * q_kuka`` with signs
-  ``[1, -1, 1, -1, 1, -1, 1]`` and no offsets: with the thesis's alpha signs joints 2, 4 and 6 turn
-  the other way than on the robot (positive A2 and A6 tilt the arm towards base +x, positive A4
-  towards -x). The base ``iiwa_link_0`` is DH frame 0. KUKA's flange ``iiwa_link_ee`` lies
-  0.126 m past the wrist centre, the thesis's frame 7 0.1199 m:
+  ``[1, -1, 1, -1, 1, -1, 1]`` and no offsets: with the thesis's alpha signs joints 2, 4 and 6
+  turn the other way than on the robot (positive A2 and A6 tilt the arm towards base +x,
+  positive A4 towards -x). The base ``iiwa_link_0`` is DH frame 0. KUKA's flange
+  ``iiwa_link_ee`` lies 0.126 m past the wrist centre, the thesis's frame 7 0.1199 m:
   ``T_base_ee(URDF, q_kuka) = forward_kinematics(dh_from_kuka(q_kuka)) @ T_FLANGE_DH_TO_URDF``
-  with ``T_FLANGE_DH_TO_URDF = Tz(0.0061 m)`` (a tool length of 0.0061 m puts frame 7 on KUKA's
-  flange). Checked against an iiwa 14 URDF in ``tests/test_kuka_convention.py``. The thesis's
-  elbow formula (eq. 3.21) holds for KUKA's q1, q2; with DH angles the elbow is
+  with ``T_FLANGE_DH_TO_URDF = Tz(0.0061 m)`` (a tool length of 0.0061 m puts frame 7 on
+  KUKA's flange). Checked against an iiwa 14 URDF in ``tests/unit/test_kuka_convention.py``.
+  The thesis's elbow formula (eq. 3.21) holds for KUKA's q1, q2; with DH angles the elbow is
   ``[-l2 s2 c1, -l2 s2 s1, l1 + l2 c2]``.
-
-The hot functions are compiled with numba (``cache=True``): a pure-numpy FK + Jacobian costs about
-35 us here, the compiled one about 1 us, which is what lets a Python node solve IK every FRI cycle
-(see ``benchmarks/README.md``).
 """
 
 from __future__ import annotations
@@ -39,9 +39,8 @@ JOINT_NAMES: tuple[str, ...] = tuple(f"iiwa_joint_{i + 1}" for i in range(N_JOIN
 BASE_FRAME = "iiwa_link_0"
 EE_FRAME = "iiwa_link_ee"
 ELBOW_FRAME_INDEX = 3  # the elbow point is the origin of DH frame 3 (on the axis of joint 4)
-ELBOW_MOVING_JOINTS = (
-    2  # only q1, q2 move it: joint 3 turns about the upper arm, through the elbow
-)
+# only q1, q2 move the elbow: joint 3 turns about the upper arm, which passes through it
+ELBOW_MOVING_JOINTS = 2
 
 # One row per joint: a [m], alpha [deg], d [m], joint limit +- [deg] (Table 5.1),
 # velocity limit [deg/s] (KUKA LBR iiwa 14 R820 data sheet).
@@ -61,14 +60,18 @@ IIWA14_DH_TABLE = np.array(
 # A quaternion whose norm is below this cannot be normalised meaningfully.
 MIN_QUATERNION_NORM = 1e-6
 
-# Sign s_i with q_dh_i = s_i * q_kuka_i (no offsets: both conventions have the arm straight up at 0).
+# Sign s_i with q_dh_i = s_i * q_kuka_i (no offsets: in both conventions q = 0 is straight up).
 KUKA_JOINT_SIGN = np.array([1.0, -1.0, 1.0, -1.0, 1.0, -1.0, 1.0])
 KUKA_JOINT_SIGN.flags.writeable = False
-# Pose of KUKA's flange link iiwa_link_ee in DH frame 7 (tool length 0): 0.126 m - 0.1199 m along z.
+# Pose of KUKA's flange link iiwa_link_ee in DH frame 7 (tool length 0): 0.126 - 0.1199 m along z.
 T_FLANGE_DH_TO_URDF = np.array(
     [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0061], [0.0, 0.0, 0.0, 1.0]]
 )
 T_FLANGE_DH_TO_URDF.flags.writeable = False
+
+
+#: A (7,) float64 array, one entry per joint.
+JointVector = NDArray[np.float64]
 
 
 def _frozen(values) -> NDArray[np.float64]:
@@ -79,8 +82,7 @@ def _frozen(values) -> NDArray[np.float64]:
 
 @dataclass(frozen=True, eq=False)  # identity hash: models are shared, never compared by value
 class RobotModel:
-    """Immutable DH model of a 7-joint zero-offset serial arm (all a = 0, like the iiwa) with joint
-    position and velocity limits.
+    """Immutable DH model of a 7-joint zero-offset serial arm (all a = 0, like the iiwa).
 
     Attributes
     ----------
@@ -91,19 +93,29 @@ class RobotModel:
     v_max : (7,) array
         Joint velocity limits [rad/s].
     tool_length_m : float
-        Tool length ``L_EE`` added to ``d[6]``.
+        Tool length ``L_EE`` [m] added to ``d[6]``.
+    name : str
+        Name of the model.
+    cos_alpha, sin_alpha : (7,) arrays
+        ``cos(alpha)``, ``sin(alpha)`` rounded to 15 digits, so that the +-90 deg twists give
+        exact zeros (derived, not arguments).
+
+    Raises
+    ------
+    ValueError
+        If an array is not (7,), an ``a`` is not 0, ``q_min >= q_max`` or ``v_max <= 0``.
     """
 
-    a: NDArray[np.float64]
-    alpha: NDArray[np.float64]
-    d: NDArray[np.float64]
-    q_min: NDArray[np.float64]
-    q_max: NDArray[np.float64]
-    v_max: NDArray[np.float64]
+    a: JointVector
+    alpha: JointVector
+    d: JointVector
+    q_min: JointVector
+    q_max: JointVector
+    v_max: JointVector
     tool_length_m: float = 0.0
     name: str = "iiwa14"
-    cos_alpha: NDArray[np.float64] = field(init=False, repr=False)
-    sin_alpha: NDArray[np.float64] = field(init=False, repr=False)
+    cos_alpha: JointVector = field(init=False, repr=False)
+    sin_alpha: JointVector = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         for name in ("a", "alpha", "d", "q_min", "q_max", "v_max"):
@@ -125,17 +137,24 @@ class RobotModel:
         object.__setattr__(self, "sin_alpha", _frozen(np.round(np.sin(self.alpha), 15)))
 
     def within_limits(self, q: NDArray[np.float64], slack: float = 0.0) -> bool:
-        """True if every joint of ``q`` lies within the limits (plus ``slack`` rad)."""
+        """Tell whether every joint of ``q`` lies within the limits (plus ``slack`` [rad])."""
         q = np.asarray(q, dtype=np.float64)
         return bool(np.all(q >= self.q_min - slack) and np.all(q <= self.q_max + slack))
 
     def clip(self, q: NDArray[np.float64]) -> NDArray[np.float64]:
-        """``q`` clamped into the joint limits."""
+        """Return ``q`` clamped into the joint limits."""
         return np.clip(np.asarray(q, dtype=np.float64), self.q_min, self.q_max)
 
 
 def iiwa14_model(tool_length_m: float = 0.0, limit_margin_rad: float = 0.0) -> RobotModel:
-    """The iiwa 14 R820 of the thesis with a tool of ``tool_length_m`` and limits shrunk by a margin."""
+    """Build the iiwa 14 R820 of the thesis with a tool and joint limits shrunk by a margin.
+
+    Parameters
+    ----------
+    tool_length_m : tool length ``L_EE`` [m] added to ``d[6]``, >= 0.
+    limit_margin_rad : margin [rad] taken off both ends of every joint's range, >= 0 and less
+        than the smallest limit.
+    """
     if not math.isfinite(tool_length_m) or tool_length_m < 0.0:
         raise ValueError(f"{tool_length_m=} must be finite and >= 0")
     table = IIWA14_DH_TABLE
@@ -159,12 +178,12 @@ IIWA14 = iiwa14_model()
 
 
 def kuka_from_dh(q_dh: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Joint angles in KUKA's convention (topics, controller, URDF) from the thesis DH convention."""
+    """Convert joint angles from the thesis DH convention to KUKA's (topics, controller, URDF)."""
     return np.asarray(q_dh, dtype=np.float64) * KUKA_JOINT_SIGN
 
 
 def dh_from_kuka(q_kuka: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Joint angles in the thesis DH convention from KUKA's convention."""
+    """Convert joint angles from KUKA's convention to the thesis DH convention."""
     return np.asarray(q_kuka, dtype=np.float64) * KUKA_JOINT_SIGN
 
 
@@ -202,7 +221,10 @@ def frames_kernel(q, a, cos_alpha, sin_alpha, d, frames):
 
 @numba.njit(cache=True)
 def _point_jacobian_kernel(frames, point, n_moving, out):
-    """Columns ``z_{i} x (point - o_{i})`` for joints 0..n_moving-1 (linear velocity), zero after."""
+    """Write the linear-velocity Jacobian (3, 7) of ``point`` into ``out``.
+
+    Columns ``z_i x (point - o_i)`` for joints 0..n_moving-1, zero for the others.
+    """
     for i in range(N_JOINTS):
         if i < n_moving:
             zx, zy, zz = frames[i, 0, 2], frames[i, 1, 2], frames[i, 2, 2]
@@ -220,7 +242,7 @@ def _point_jacobian_kernel(frames, point, n_moving, out):
 
 @numba.njit(cache=True)
 def geometric_jacobian_kernel(frames, out):
-    """6x7 geometric Jacobian of frame 7 in the base frame, rows (linear, angular)."""
+    """Write the 6x7 geometric Jacobian of frame 7 (base frame, rows linear, angular) into out."""
     p = frames[N_JOINTS, :3, 3]
     _point_jacobian_kernel(frames, p, N_JOINTS, out[:3])
     for i in range(N_JOINTS):
@@ -229,35 +251,33 @@ def geometric_jacobian_kernel(frames, out):
 
 
 def _as_joint_vector(q) -> NDArray[np.float64]:
-    q = np.array(
-        q, dtype=np.float64, order="C"
-    )  # a writable C copy: numba compiles per array layout
+    q = np.array(q, dtype=np.float64, order="C")  # writable C copy: numba compiles per layout
     if q.shape != (N_JOINTS,):
         raise ValueError(f"q must have shape ({N_JOINTS},), got {q.shape}")
     return q
 
 
 def frame_transforms(q: NDArray[np.float64], model: RobotModel = IIWA14) -> NDArray[np.float64]:
-    """(8, 4, 4) poses of DH frames 0..7 in the base frame for DH joint angles ``q`` [rad]."""
+    """Return the (8, 4, 4) poses of DH frames 0..7, base frame, at DH joint angles ``q`` [rad]."""
     frames = np.empty((N_JOINTS + 1, 4, 4))
     frames_kernel(_as_joint_vector(q), model.a, model.cos_alpha, model.sin_alpha, model.d, frames)
     return frames
 
 
 def forward_kinematics(q: NDArray[np.float64], model: RobotModel = IIWA14) -> NDArray[np.float64]:
-    """4x4 pose ``T_base_ee`` of frame 7 (flange + tool) for DH joint angles ``q`` [rad]."""
+    """Return the 4x4 pose ``T_base_ee`` of frame 7 (flange + tool) at DH joint angles ``q``."""
     return frame_transforms(q, model)[N_JOINTS]
 
 
 def geometric_jacobian(q: NDArray[np.float64], model: RobotModel = IIWA14) -> NDArray[np.float64]:
-    """6x7 geometric Jacobian of the end effector in the base frame: rows (v [m/rad], w [rad/rad])."""
+    """Return the 6x7 geometric Jacobian of frame 7, base frame: rows v [m/rad], w [rad/rad]."""
     jacobian = np.empty((6, N_JOINTS))
     geometric_jacobian_kernel(frame_transforms(q, model), jacobian)
     return jacobian
 
 
 def elbow_position(q: NDArray[np.float64], model: RobotModel = IIWA14) -> NDArray[np.float64]:
-    """Elbow point [m] in the base frame: the origin of frame 3, on the axis of joint 4.
+    """Return the elbow point [m], base frame: the origin of frame 3, on the axis of joint 4.
 
     For this zero-offset arm it depends on q1 and q2 only (thesis eq. 3.21).
     """
@@ -265,8 +285,10 @@ def elbow_position(q: NDArray[np.float64], model: RobotModel = IIWA14) -> NDArra
 
 
 def elbow_jacobian(q: NDArray[np.float64], model: RobotModel = IIWA14) -> NDArray[np.float64]:
-    """3x7 Jacobian of :func:`elbow_position`; only the columns of joints 1-2 are non-zero
-    (joint 3 turns about the upper-arm axis, which passes through the elbow).
+    """Return the 3x7 Jacobian of :func:`elbow_position` [m/rad].
+
+    Only the columns of joints 1 and 2 are non-zero (joint 3 turns about the upper-arm axis,
+    which passes through the elbow).
     """
     frames = frame_transforms(q, model)
     jacobian = np.empty((3, N_JOINTS))
@@ -277,7 +299,7 @@ def elbow_jacobian(q: NDArray[np.float64], model: RobotModel = IIWA14) -> NDArra
 
 
 def rotation_angle(R: NDArray[np.float64]) -> float:
-    """Angle [rad] of a rotation matrix, accurate near 0 and pi (atan2 of sin and cos)."""
+    """Return the angle [rad] of a rotation matrix, accurate near 0 and pi (atan2 of sin, cos)."""
     sin_2 = math.sqrt(
         (R[2, 1] - R[1, 2]) ** 2 + (R[0, 2] - R[2, 0]) ** 2 + (R[1, 0] - R[0, 1]) ** 2
     )
@@ -286,7 +308,7 @@ def rotation_angle(R: NDArray[np.float64]) -> float:
 
 
 def quaternion_to_matrix(quaternion_xyzw: NDArray[np.float64]) -> NDArray[np.float64]:
-    """3x3 rotation matrix of a unit quaternion ``(x, y, z, w)``; normalises first.
+    """Return the 3x3 rotation matrix of a quaternion ``(x, y, z, w)``, normalised first.
 
     Raises
     ------
@@ -309,10 +331,13 @@ def quaternion_to_matrix(quaternion_xyzw: NDArray[np.float64]) -> NDArray[np.flo
 
 
 def matrix_to_quaternion(R: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Unit quaternion ``(x, y, z, w)`` with ``w >= 0`` of a 3x3 rotation matrix (Shepperd's method)."""
+    """Return the unit quaternion ``(x, y, z, w)``, ``w >= 0``, of a 3x3 rotation matrix.
+
+    Shepperd's method: the branch on the largest diagonal term keeps the square root away from
+    small numbers.
+    """
     R = np.asarray(R, dtype=np.float64)
     trace = R[0, 0] + R[1, 1] + R[2, 2]
-    # branch on the largest diagonal term so the square root is never of a small number
     if trace > max(R[0, 0], R[1, 1], R[2, 2]):
         s = 2.0 * math.sqrt(1.0 + trace)
         q = [(R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, 0.25 * s]
@@ -331,7 +356,7 @@ def matrix_to_quaternion(R: NDArray[np.float64]) -> NDArray[np.float64]:
 
 
 def pose_error(T: NDArray[np.float64], T_target: NDArray[np.float64]) -> tuple[float, float]:
-    """(position error [m], rotation error [rad]) between two 4x4 poses.
+    """Return (position error [m], rotation error [rad]) between two 4x4 poses.
 
     The rotation error is the geodesic angle of ``R_target^T R``.
     """

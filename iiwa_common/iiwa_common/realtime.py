@@ -1,25 +1,26 @@
-"""Scheduling of the cyclic loop threads (sim_bridge's FRI loop, the IK command loop, the perturbation)
-and of the processes that run them.
+"""Scheduling of the cyclic loop threads and of the processes that run them.
 
-Both settings are per thread on Linux: call the loop ones from the loop thread itself.
+The loop threads are sim_bridge's FRI loop, the IK command loop and the perturbation. Timer slack
+and scheduling policy are per thread on Linux: call the loop functions from the loop thread.
 
+Notes
+-----
 * Timer slack: Linux may end a sleep up to the thread's slack late (50 us by default) to batch
-  wake-ups; a loop with a 1 ms deadline wants 1 ns (measured here: p99 wake-up latency 362 us with
-  the default, 192 us with 1 ns).
+  wake-ups; a loop with a 1 ms deadline wants 1 ns.
 * SCHED_FIFO (``realtime_priority`` 1-99, default off): what real FRI deployments run with; needs
   CAP_SYS_NICE or an rtprio limit, and is refused (with the reason) otherwise.
 * The whole process SCHED_FIFO (:func:`prepare_process`, what ``chrt -f -a`` does): a loop's
   messages go through DDS's threads (the shared-memory listener that receives a sample, the
   thread that wakes the wait set), so a real-time loop whose DDS threads wait behind normal work
-  still answers late (measured: benchmarks/README.md, closed loop).
+  still answers late.
 * A CPU wake-up latency request of 0 (Linux PM QoS, ``/dev/cpu_dma_latency``, held while the
   process runs; what ``cyclictest`` and tuned's latency profiles do): idle CPUs then poll instead
-  of halting, and a timer or a message wakes a thread within microseconds instead of the 0.1-0.2
-  ms a halted (virtual) CPU takes (measured here: p99 wake-up of a 1 ms sleep loop 167 us -> 3 us).
-  It costs power (idle CPUs spin), not CPU time of the process; with ``realtime_priority`` only.
+  of halting, so a timer or a message wakes a thread without the exit latency of a halted
+  (virtual) CPU. It costs power (idle CPUs spin), not CPU time of the process; with
+  ``realtime_priority`` only.
 * The objects that exist once a node is up (modules, compiled kernels, the node) are moved out of
   the garbage collector's generations (``gc.freeze``): a full collection then does not walk them
-  (several ms in a loop thread otherwise).
+  in a loop thread.
 """
 
 from __future__ import annotations
@@ -47,7 +48,8 @@ __all__ = [
 #: prctl option of linux/prctl.h; the slack is per thread.
 PR_SET_TIMERSLACK = 29
 LOOP_TIMER_SLACK_NS = 1
-#: The PM QoS device of Linux: an int32 written to it is a CPU wake-up latency bound [us] while the file is open.
+#: The PM QoS device of Linux: an int32 written to it bounds the CPU wake-up latency [us] while
+#: the file is open.
 CPU_DMA_LATENCY_DEVICE = "/dev/cpu_dma_latency"
 _cpu_latency_requests: list[int] = []  # open descriptors: a request lasts until its file is closed
 #: GIL switch interval of a process with a cyclic loop thread [s] (Python's default: 5 ms).
@@ -55,7 +57,7 @@ GIL_SWITCH_INTERVAL_S = 2e-4
 
 
 def set_thread_timer_slack(slack_ns: int) -> bool:
-    """Set the calling thread's timer slack [ns] (Linux); False where that is not possible.
+    """Set the calling thread's timer slack [ns] (Linux); return False where that is impossible.
 
     Linux may end a sleep up to the slack late (50 us by default) to batch wake-ups; a cyclic
     loop wants its deadline.
@@ -79,7 +81,7 @@ def set_thread_timer_slack(slack_ns: int) -> bool:
 
 
 def set_thread_realtime_priority(priority: int) -> str:
-    """Run the calling thread SCHED_FIFO at ``priority`` (1-99); '' on success, else why not.
+    """Run the calling thread SCHED_FIFO at ``priority`` (1-99); return '' or why not.
 
     On Linux ``sched_setscheduler(0, ...)`` applies to the calling thread only.
     """
@@ -93,7 +95,7 @@ def set_thread_realtime_priority(priority: int) -> str:
 
 
 def set_process_realtime_priority(priority: int) -> str:
-    """Run every thread of this process SCHED_FIFO at ``priority`` (1-99); '' on success, else why not.
+    """Run every thread of this process SCHED_FIFO at ``priority`` (1-99); return '' or why not.
 
     Threads created afterwards inherit it from their creator (Linux, default thread attributes).
     """
@@ -114,8 +116,10 @@ def set_process_realtime_priority(priority: int) -> str:
 
 
 def request_cpu_wakeup_latency(latency_us: int = 0, device: str = CPU_DMA_LATENCY_DEVICE) -> str:
-    """Ask Linux to keep every CPU able to wake within ``latency_us`` for the rest of this process's
-    life (PM QoS); '' on success, else why not. The request is released when the process exits.
+    """Ask Linux to keep every CPU able to wake within ``latency_us``; return '' or why not.
+
+    Linux PM QoS through ``device``. The request holds for the rest of this process's life: it is
+    released when the process exits.
     """
     try:
         descriptor = os.open(device, os.O_WRONLY)
@@ -133,15 +137,21 @@ def request_cpu_wakeup_latency(latency_us: int = 0, device: str = CPU_DMA_LATENC
 class LoopScheduling(NamedTuple):
     """How a loop thread runs, for its diagnostics."""
 
-    scheduling: (
-        str  # "SCHED_OTHER", "SCHED_FIFO <p>" or "SCHED_OTHER (SCHED_FIFO <p> refused: <why>)"
-    )
-    timer_slack: str  # "1 ns", or "default" where it could not be set
+    #: "SCHED_OTHER", "SCHED_FIFO <p>" or "SCHED_OTHER (SCHED_FIFO <p> refused: <why>)"
+    scheduling: str
+    #: "1 ns", or "default" where it could not be set
+    timer_slack: str
 
 
 def prepare_loop_thread(realtime_priority: int, logger: Any) -> LoopScheduling:
-    """Timer slack 1 ns and, if ``realtime_priority`` > 0, SCHED_FIFO for the calling thread; a
-    refusal is logged as a warning (the loop runs on).
+    """Set timer slack 1 ns and, if ``realtime_priority`` > 0, SCHED_FIFO for the calling thread.
+
+    A refusal is logged as a warning on ``logger`` (the loop runs on).
+
+    Returns
+    -------
+    LoopScheduling
+        What the thread got, for the diagnostics.
     """
     if set_thread_timer_slack(LOOP_TIMER_SLACK_NS):
         timer_slack = f"{LOOP_TIMER_SLACK_NS} ns"
@@ -155,7 +165,8 @@ def prepare_loop_thread(realtime_priority: int, logger: Any) -> LoopScheduling:
     refused = set_thread_realtime_priority(realtime_priority)
     if refused:
         logger.warning(
-            f"realtime_priority {realtime_priority}: {refused}; the loop runs with normal scheduling"
+            f"realtime_priority {realtime_priority}: {refused}; "
+            "the loop runs with normal scheduling"
         )
         return LoopScheduling(
             f"SCHED_OTHER (SCHED_FIFO {realtime_priority} refused: {refused})", timer_slack
@@ -164,17 +175,21 @@ def prepare_loop_thread(realtime_priority: int, logger: Any) -> LoopScheduling:
 
 
 def prepare_process(realtime_priority: int, logger: Any) -> str:
-    """Settings of a process whose loop thread shares the interpreter with an executor (a node's
-    ``main`` calls it once the node, and with it DDS, is up).
+    """Prepare a process whose loop thread shares the interpreter with an executor.
+
+    A node's ``main`` calls it once the node, and with it DDS, is up.
 
     * The GIL is handed over within :data:`GIL_SWITCH_INTERVAL_S` instead of 5 ms: an executor
       callback (parameters, a service, a diagnostics report) must not hold the loop off for a
       whole default switch interval.
     * The objects alive now are frozen out of the garbage collector's generations.
     * If ``realtime_priority`` > 0: SCHED_FIFO for every thread of the process and a CPU wake-up
-      latency request of 0. A refusal is logged as a warning (the node runs on).
+      latency request of 0. A refusal is logged as a warning on ``logger`` (the node runs on).
 
-    Returns the scheduling, for the diagnostics.
+    Returns
+    -------
+    str
+        The scheduling, for the diagnostics.
     """
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
     gc.collect()
@@ -184,7 +199,8 @@ def prepare_process(realtime_priority: int, logger: Any) -> str:
     refused = set_process_realtime_priority(realtime_priority)
     if refused:
         logger.warning(
-            f"realtime_priority {realtime_priority}: {refused}; the process runs with normal scheduling"
+            f"realtime_priority {realtime_priority}: {refused}; "
+            "the process runs with normal scheduling"
         )
         return f"SCHED_OTHER (SCHED_FIFO {realtime_priority} refused: {refused})"
     refused = request_cpu_wakeup_latency(0)

@@ -244,8 +244,8 @@ def pose_defect(T):
 
 
 # ----------------------------------------------------------------------------------------------
-# Whole local searches. One compiled call per search keeps a warm solve at a few microseconds;
-# the Python layer (solvers.py) owns restarts, time budgets, the elbow polish and the results.
+# Whole local searches: one compiled call per search, no Python between its iterations; the
+# Python layer (solvers.py) owns restarts, time budgets, the elbow polish and the results.
 #
 # Tuples carry the search's arrays between the kernels (numba passes them at no cost):
 # problem = (model, T_target, elbow_target, sqrt_w, frames): what is solved, and FK scratch;

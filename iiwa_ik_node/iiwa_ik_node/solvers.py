@@ -83,9 +83,8 @@ class Reason(str, Enum):
     CONVERGED = "converged"  # pose within tolerance (and the elbow trade-off settled)
     METHOD_CRITERION = "method_criterion"  # the method's own rule (eq. 3.4, 3.10, 3.12) fired
     MAX_ITERATIONS = "max_iterations"
-    STALLED = (
-        "stalled"  # no decrease possible (LM damping ran away) or too slow (see stall_window)
-    )
+    # no decrease possible (LM damping ran away) or too slow (see stall_window)
+    STALLED = "stalled"
     LINE_SEARCH_FAILED = "line_search_failed"
     TIME_BUDGET = "time_budget"
     NON_FINITE = "non_finite"
@@ -236,8 +235,10 @@ class IKOptions:
 
     @classmethod
     def thesis(cls, **overrides: Any) -> "IKOptions":
-        """Table 5.2: NR eps 1e-12; LM phi_max 1e-20, nu 1.1, lambda_0 5e-5; BFGS eps 1e-12,
-        alpha_0 1, beta 0.5, c1 1e-4 with Armijo backtracking and H_0 = I.
+        """Return the options of the thesis's Table 5.2, with ``overrides`` applied.
+
+        NR eps 1e-12; LM phi_max 1e-20, nu 1.1, lambda_0 5e-5; BFGS eps 1e-12, alpha_0 1,
+        beta 0.5, c1 1e-4 with Armijo backtracking and H_0 = I.
         """
         values: dict[str, Any] = dict(
             nr_epsilon=1e-12,
@@ -257,13 +258,24 @@ class IKOptions:
 
 
 class IKResult(NamedTuple):
-    """Outcome of a solve (immutable; ``q`` is a read-only array). ``q`` [rad, DH convention] is
-    always within the model's joint limits.
+    """Outcome of a solve (immutable; ``q`` is a read-only array).
 
-    ``position_error`` [m] and ``rotation_error`` [rad] are those of ``q``; ``elbow_error`` [m] is
-    the distance of the elbow to its target (nan without one). ``iterations`` counts the steps of
-    all local searches; ``restarts`` the random restarts used. A named tuple rather than a frozen
-    dataclass: it is built for every sample of a 1 kHz loop, about 1.5 us faster.
+    Attributes
+    ----------
+    q : (7,) joint angles [rad], DH convention, always within the model's joint limits.
+    success : pose within ``position_tolerance`` and ``rotation_tolerance``.
+    iterations : steps of all local searches.
+    position_error, rotation_error : errors of ``q`` [m], [rad] (geodesic angle).
+    reason : why the solve stopped.
+    method : the method that solved.
+    elbow_error : distance [m] of the elbow to its target (nan without one).
+    restarts : random restarts used.
+    objective : phi of ``q`` (against the elbow target, if any).
+
+    Notes
+    -----
+    A named tuple rather than a frozen dataclass: it is built for every sample of a 1 kHz loop,
+    and a named tuple is the cheaper to build.
     """
 
     q: NDArray[np.float64]
@@ -297,7 +309,7 @@ _POLISH_LAMBDA0 = 1e-6
 
 
 def _settings_vector(options: IKOptions, has_elbow: bool) -> NDArray[np.float64]:
-    """The options as the kernels' settings vector (indices ``kernels.S_*``)."""
+    """Pack the options into the kernels' settings vector (indices ``kernels.S_*``)."""
     settings = np.zeros(kernels.N_SETTINGS)
     settings[kernels.S_MAX_ITERATIONS] = options.max_iterations
     settings[kernels.S_POSITION_TOLERANCE] = options.position_tolerance
@@ -372,13 +384,10 @@ class IKSolver:
             )
         )
         w = self.weights
-        scale = max(
-            w.position, w.orientation
-        )  # only the ratios matter; the thresholds keep their meaning
+        # only the ratios matter; the thresholds keep their meaning
+        scale = max(w.position, w.orientation)
         self._sqrt_w = np.sqrt(np.array([w.position, w.orientation, w.elbow]) / scale)
-        self._sqrt_w_pose = np.sqrt(
-            np.array([w.position, w.orientation, 0.0]) / scale
-        )  # no elbow rows
+        self._sqrt_w_pose = np.sqrt(np.array([w.position, w.orientation, 0.0]) / scale)
         self._settings = _settings_vector(self.options, has_elbow=False)
         self._settings_elbow = _settings_vector(self.options, has_elbow=True)
         # minimum-norm pose-only LM steps that restore the pose after an elbow trade-off
@@ -401,9 +410,7 @@ class IKSolver:
         deadline = (
             None if options.time_budget_s is None else time.perf_counter() + options.time_budget_s
         )
-        best = self._local_search(
-            T_target, elbow, q_seed
-        )  # the kernels clamp the seed into the limits
+        best = self._local_search(T_target, elbow, q_seed)  # the kernels clamp the seed
         iterations = best.iterations
         restarts = 0
         rng = None  # made on the first restart, from the seed: every solve restarts the same way
@@ -430,7 +437,7 @@ class IKSolver:
                 self._sqrt_w_pose,
                 self._settings,
             )
-        # a far elbow target pulls at most elbow_max_pull_m: the trade-off never gives the pose away
+        # a far elbow target pulls at most elbow_max_pull_m: the trade-off never costs the pose
         elbow_seed = elbow_position(self.model.clip(q0), self.model)
         pull = elbow - elbow_seed
         distance = float(np.linalg.norm(pull))
@@ -520,9 +527,8 @@ def _validate(T_target, q_seed, elbow):
             f"a bottom row [0, 0, 0, 1] and a position within {kernels.MAX_POSITION_M:g} m"
         )
     q_seed = np.array(q_seed, dtype=np.float64, order="C")
-    if q_seed.shape != (N_JOINTS,) or not all(
-        map(math.isfinite, q_seed.tolist())
-    ):  # cheaper than np.isfinite
+    # all(map(math.isfinite, ...)) is cheaper than np.isfinite on 7 values
+    if q_seed.shape != (N_JOINTS,) or not all(map(math.isfinite, q_seed.tolist())):
         raise ValueError(f"q_seed must be 7 finite joint angles, got {q_seed!r}")
     if elbow is not None:
         elbow = np.array(elbow, dtype=np.float64, order="C")
@@ -578,10 +584,15 @@ def solve(
 
 
 def warm_up(model: RobotModel = IIWA14) -> list[IKResult]:
-    """Compile, or load from numba's cache, every kernel now, so that no later solve pays for it
-    (about 14 s after an install, well under a second afterwards). Call it before a real-time loop.
+    """Compile, or load from numba's cache, every kernel now, so that no later solve pays for it.
 
-    Returns the results of the warm-up solves (one per method, with and without an elbow target).
+    Call it before a real-time loop: compiling takes seconds on a fresh cache, loading it a
+    fraction of one.
+
+    Returns
+    -------
+    list of IKResult
+        The warm-up solves, one per method with and one without an elbow target.
     """
     q_true = np.array([0.3, 0.5, -0.2, -1.1, 0.4, 0.9, 0.1])
     T = forward_kinematics(q_true, model)

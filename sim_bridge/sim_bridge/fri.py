@@ -1,43 +1,48 @@
-"""FRI-like session of the simulated iiwa: session states, connection quality and the command guard.
+"""FRI-like session of the simulated iiwa: session states, connection quality, command guard.
 
 No rclpy. Names follow KUKA's Fast Robot Interface (``ESessionState``, ``EConnectionQuality``).
 One :meth:`FriSession.cycle` per period decides the servo reference from the newest command.
 
 Transitions
 -----------
-=====================  ====================================================  =====================  ==========================================
-from                   event                                                 to                     effect
-=====================  ====================================================  =====================  ==========================================
-IDLE                   ``open(q_measured)``                                  MONITORING_WAIT        reference = measured position (hold)
-MONITORING_WAIT        ``cycle``: ``MONITORING_WAIT_PERIODS`` periods since  MONITORING_READY
-                       open and quality >= GOOD
-MONITORING_READY       ``request_commanding()`` (service                     COMMANDING_WAIT        returns (True, message)
-                       ``/iiwa/start_commanding`` or ``auto_start``)
-COMMANDING_WAIT        ``cycle`` with a finite command inside the limits     COMMANDING_ACTIVE      command applied; idle count reset
-                       and within ``start_tolerance_rad`` of the measured
-                       position (every joint)
-COMMANDING_WAIT        ``cycle`` with any other command                      COMMANDING_WAIT        ignored, counted (``start_rejections``)
-COMMANDING_ACTIVE      ``cycle`` with a valid command                        COMMANDING_ACTIVE      command applied
-COMMANDING_ACTIVE      command not 7 finite values                           MONITORING_READY       safety stop ``non_finite``
-COMMANDING_ACTIVE      command outside the joint limits                      MONITORING_READY       safety stop ``joint_limit``
-COMMANDING_ACTIVE      command further than ``max_command_deviation_rad``    MONITORING_READY       safety stop ``jump``
-                       from the measured position (any joint)
-COMMANDING_ACTIVE      ``|command - previous reference| > v_max * elapsed``  MONITORING_READY       safety stop ``velocity_limit``
-                       (any joint; elapsed = time since the previous
-                       applied command)
-COMMANDING_ACTIVE      no command for ``command_timeout_periods`` periods    MONITORING_READY       safety stop ``command_timeout``
-                       (and, with a clock, for that long)
-COMMANDING_WAIT/ACTIVE ``request_commanding()``                              unchanged              returns (True, "already commanding")
-IDLE/MONITORING_WAIT   ``request_commanding()``                              unchanged              returns (False, reason)
-any                    ``close()``                                           IDLE                   reference = measured position
-=====================  ====================================================  =====================  ==========================================
+From each state, on an event, to the next state (unchanged if none is named), and the effect:
+
+IDLE
+    ``open(q_measured)`` -> MONITORING_WAIT; the reference is the measured position (hold).
+MONITORING_WAIT
+    ``cycle``, ``MONITORING_WAIT_PERIODS`` periods since open and quality >= GOOD ->
+    MONITORING_READY.
+MONITORING_READY
+    ``request_commanding()`` (service ``/iiwa/start_commanding`` or ``auto_start``) ->
+    COMMANDING_WAIT; returns (True, message).
+COMMANDING_WAIT
+    ``cycle`` with a finite command inside the limits and within ``start_tolerance_rad`` of the
+    measured position (every joint) -> COMMANDING_ACTIVE; the command is applied and the idle
+    count reset. ``cycle`` with any other command: ignored, counted (``start_rejections``).
+COMMANDING_ACTIVE
+    ``cycle`` with a valid command: applied. Safety stops -> MONITORING_READY, by reason:
+
+    * ``non_finite``: the command is not 7 finite values;
+    * ``joint_limit``: the command is outside the joint limits;
+    * ``jump``: the command is further than ``max_command_deviation_rad`` from the measured
+      position (any joint);
+    * ``velocity_limit``: ``|command - previous reference| > v_max * elapsed`` (any joint;
+      elapsed = time since the previous applied command);
+    * ``command_timeout``: no command for ``command_timeout_periods`` periods (and, with a
+      clock, for that long).
+COMMANDING_WAIT, COMMANDING_ACTIVE
+    ``request_commanding()``: unchanged; returns (True, "already commanding").
+IDLE, MONITORING_WAIT
+    ``request_commanding()``: unchanged; returns (False, reason).
+any state
+    ``close()`` -> IDLE; the reference is the measured position.
 
 A safety stop holds the measured position at the stop (the reference jumps to it, the servo
 brakes), counts ``safety_stops`` and reports ``last_stop_reason``; commands are then ignored until
 a restart request, which goes through COMMANDING_WAIT. There the session waits for a command close
 to where the robot is, so a commanding client must first re-seed from the measured joints: an IK
-node restarts without a jump. The checks of a command run in the order of the table (the first
-failing one is the reason). Commands in other states are ignored and counted.
+node restarts without a jump. The checks of a command run in the order of the list above (the
+first failing one is the reason). Commands in other states are ignored and counted.
 
 Connection quality is the share of "good" periods over the last ``QUALITY_WINDOW_PERIODS``: a
 period is good if the loop ran on time and, while COMMANDING_ACTIVE, a new command arrived in it
@@ -71,7 +76,7 @@ _VELOCITY_SLACK = 1e-9
 
 @numba.njit(cache=True)
 def _guard_kernel(q_command, q_measured, reference, q_min, q_max, v_max, elapsed_s, max_deviation):
-    """Index into ``_GUARD_REASONS`` of the first failing check, -1 if the command passes."""
+    """Return the index into ``_GUARD_REASONS`` of the first failing check, -1 if none fails."""
     n = q_command.shape[0]
     for i in range(n):
         if not math.isfinite(q_command[i]):
@@ -140,8 +145,10 @@ class FriConfig:
     ----------
     period_s : FRI period [s].
     command_timeout_periods : periods without a command after which commanding stops (>= 1).
-    start_tolerance_rad : in COMMANDING_WAIT, the first command must be this close to the measured joints.
-    max_command_deviation_rad : in COMMANDING_ACTIVE, a command this far from the measured joints is a jump.
+    start_tolerance_rad : in COMMANDING_WAIT, the first command must be this close [rad] to the
+        measured joints.
+    max_command_deviation_rad : in COMMANDING_ACTIVE, a command this far [rad] from the measured
+        joints is a jump.
     model : joint and velocity limits.
     """
 
@@ -178,10 +185,16 @@ class Transition(NamedTuple):
 class FriSession:
     """The session and command guard; one :meth:`cycle` per period, single-threaded (lock outside).
 
-    Attributes (read-only to callers)
-    ---------------------------------
-    state, quality, safety_stops, last_stop_reason, counters, version (incremented on every
-    change of state or quality, so a publisher can send on change), history (recent transitions).
+    Attributes
+    ----------
+    state, quality : the session state and the connection quality.
+    safety_stops, last_stop_reason, last_stop_detail : how many safety stops, the reason of the
+        last one and what its command did.
+    counters : commands applied and ignored, start rejections, late periods.
+    version : incremented on every change of state or quality, so a publisher can send on change.
+    history : the recent transitions.
+
+    All are read-only to callers.
     """
 
     def __init__(self, config: FriConfig = FriConfig()) -> None:
@@ -224,31 +237,38 @@ class FriSession:
         self.version += 1
 
     def open(self, q_measured: NDArray[np.float64]) -> None:
-        """IDLE -> MONITORING_WAIT, holding ``q_measured``."""
+        """Open the session: IDLE -> MONITORING_WAIT, holding ``q_measured``.
+
+        Raises
+        ------
+        RuntimeError
+            If the session is not IDLE.
+        """
         if self.state is not SessionState.IDLE:
             raise RuntimeError(f"open() in {self.state.name}: the session is already open")
         self._reference = np.array(q_measured, dtype=np.float64)
         self._go(SessionState.MONITORING_WAIT)
 
     def close(self, q_measured: NDArray[np.float64]) -> None:
-        """Any state -> IDLE, holding ``q_measured``."""
+        """Close the session: any state -> IDLE, holding ``q_measured``."""
         self._reference = np.array(q_measured, dtype=np.float64)
         if self.state is not SessionState.IDLE:
             self._go(SessionState.IDLE)
 
     def request_commanding(self) -> tuple[bool, str]:
-        """(Re)start commanding: MONITORING_READY -> COMMANDING_WAIT. Returns ``(success, message)``."""
+        """(Re)start commanding: MONITORING_READY -> COMMANDING_WAIT; return (success, message)."""
         if self.state in (SessionState.COMMANDING_WAIT, SessionState.COMMANDING_ACTIVE):
             return True, f"already commanding ({self.state.name})"
         if self.state is not SessionState.MONITORING_READY:
             return (
                 False,
-                f"cannot start commanding in {self.state.name}: the session is not MONITORING_READY",
+                f"cannot start commanding in {self.state.name}: "
+                "the session is not MONITORING_READY",
             )
         self._go(SessionState.COMMANDING_WAIT)
         return True, (
-            f"COMMANDING_WAIT: waiting for a command within {self.config.start_tolerance_rad:g} rad "
-            "of the measured joints"
+            "COMMANDING_WAIT: waiting for a command within "
+            f"{self.config.start_tolerance_rad:g} rad of the measured joints"
         )
 
     def _stop_detail(
@@ -258,17 +278,19 @@ class FriSession:
         q_measured: NDArray[np.float64],
         elapsed_s: float,
     ) -> str:
-        """What the stopping command did, for the report (a stop is rare: plain numpy)."""
+        """Describe what the stopping command did, for the report (a stop is rare: plain numpy)."""
         if reason is StopReason.VELOCITY_LIMIT:
             ratio = np.abs(command - self._reference) / (self.config.model.v_max * elapsed_s)
             joint = int(np.argmax(ratio))
+            step = abs(command[joint] - self._reference[joint])
             return (
-                f"joint {joint + 1}: {abs(command[joint] - self._reference[joint]):.4f} rad in {elapsed_s * 1e3:.2f} ms "
+                f"joint {joint + 1}: {step:.4f} rad in {elapsed_s * 1e3:.2f} ms "
                 f"({ratio[joint]:.2f} x v_max)"
             )
         if reason is StopReason.JUMP:
             deviation = np.abs(command - np.asarray(q_measured))
-            return f"joint {int(np.argmax(deviation)) + 1}: {float(deviation.max()):.4f} rad from the measured joints"
+            joint = int(np.argmax(deviation))
+            return f"joint {joint + 1}: {float(deviation.max()):.4f} rad from the measured joints"
         return ""
 
     def _stop(self, reason: StopReason, q_measured: NDArray[np.float64]) -> None:
@@ -280,7 +302,7 @@ class FriSession:
     def check_command(
         self, q_command: NDArray[np.float64], q_measured: NDArray[np.float64], elapsed_s: float
     ) -> StopReason | None:
-        """The first guard check ``q_command`` fails in COMMANDING_ACTIVE (None: acceptable)."""
+        """Return the first guard check ``q_command`` fails in COMMANDING_ACTIVE (None: none)."""
         if q_command.shape != (N_JOINTS,):
             return StopReason.NON_FINITE
         model = self.config.model
@@ -390,7 +412,7 @@ class FriSession:
             self.version += 1
 
     def status(self) -> dict[str, str]:
-        """The contract's values of ``/iiwa/fri_state`` (strings)."""
+        """Return the contract's values of ``/iiwa/fri_state`` (strings)."""
         return {
             "session_state": self.state.name,
             "connection_quality": self.quality.name,

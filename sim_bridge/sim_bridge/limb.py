@@ -1,7 +1,7 @@
-"""Human-limb model on the robot's handle: endpoint impedance, voluntary drift and force-sensor noise.
+"""Human-limb model on the robot's handle: endpoint impedance, voluntary drift, force noise.
 
-Conventions
------------
+Notes
+-----
 * Base frame of the robot (``iiwa_link_0``), SI units.
 * ``F`` is the force of the HAND ON THE ROBOT: ``F = -(I a + B v + K x)`` with ``x`` the
   end-effector position minus the rest position, ``v``, ``a`` its velocity and acceleration.
@@ -34,7 +34,7 @@ _ZERO3 = np.zeros(3)  # stands in for a vector that is absent (no rest position,
 
 @numba.njit(cache=True)
 def _force_kernel(inertia, viscosity, stiffness, x, v, a, out):
-    """``out = -(I a + B v + K x)`` for one sample (3,): the per-period path, without numpy overhead."""
+    """Write ``out = -(I a + B v + K x)`` for one sample (3,): the per-period path, no numpy."""
     for r in range(3):
         total = 0.0
         for c in range(3):
@@ -57,7 +57,7 @@ def _limb_forces_kernel(
     noise_std,
     forces,
 ):
-    """One sample of :class:`LimbForces` into ``forces`` (3, 3), rows impedance, true, measured.
+    """Write one sample of :class:`LimbForces` into ``forces`` (3, 3): impedance, true, measured.
 
     The impedance force is zero until the hand is ``engaged`` (a rest position is set);
     ``noise`` (3,) standard normal samples are scaled by ``noise_std``.
@@ -108,17 +108,17 @@ class LimbImpedance:
             object.__setattr__(self, name, _matrix3(name, getattr(self, name)))
 
     def force(self, x: ArrayLike, v: ArrayLike, a: ArrayLike) -> NDArray[np.float64]:
-        """``F = -(I a + B v + K x)`` [N] for displacements, velocities, accelerations of shape (..., 3)."""
+        """Return ``F = -(I a + B v + K x)`` [N] for x, v, a of shape (..., 3) [m, m/s, m/s^2]."""
         x, v, a = (np.asarray(value, dtype=np.float64) for value in (x, v, a))
         return -(a @ self.inertia.T + v @ self.viscosity.T + x @ self.stiffness.T)
 
     def dynamic_stiffness(self, frequency_hz: ArrayLike) -> NDArray[np.complex128]:
-        """``Z(w) = K - w^2 I + j w B`` [N/m], shape (..., 3, 3) for frequencies of shape (...)."""
+        """Return ``Z(w) = K - w^2 I + j w B`` [N/m], (..., 3, 3), at frequencies [Hz] (...)."""
         w = 2.0 * np.pi * np.asarray(frequency_hz, dtype=np.float64)[..., None, None]
         return self.stiffness - w**2 * self.inertia + 1j * w * self.viscosity
 
     def to_dict(self) -> dict[str, list[list[float]]]:
-        """``{'inertia': I, 'viscosity': B, 'stiffness': K}`` as nested lists (JSON)."""
+        """Return ``{'inertia': I, 'viscosity': B, 'stiffness': K}`` as nested lists (JSON)."""
         return {
             name: getattr(self, name).tolist() for name in ("inertia", "viscosity", "stiffness")
         }
@@ -150,6 +150,7 @@ class _BlockNoise:
         self._index = 0
 
     def next(self) -> NDArray[np.float64]:
+        """Return the next (3,) sample (a view into the block)."""
         if self._index == len(self._block):
             self._block = self._rng.standard_normal((_NOISE_BLOCK, 3))
             self._index = 0
@@ -211,7 +212,7 @@ class HumanLimb:
             self._sos, np.r_[1.0, np.zeros(int(20.0 / (drift_bandwidth_hz * period_s)))]
         )
         self._drift_input_std = self.force_drift_rms_n / math.sqrt(float(impulse @ impulse))
-        # start stationary: the filter state after a run-in of ten time constants of the same process
+        # start stationary: the filter state after a run-in of ten time constants of the process
         self._drift_state = np.zeros((self._sos.shape[0], 2, 3))
         self._filtered_noise(int(10.0 / (drift_bandwidth_hz * period_s)))
         self._drift_block = np.zeros((0, 3))
@@ -219,7 +220,7 @@ class HumanLimb:
         self.drift = np.zeros(3)
 
     def _filtered_noise(self, n: int) -> NDArray[np.float64]:
-        """The next ``n`` drift samples (n, 3), continuing the filter state."""
+        """Return the next ``n`` drift samples (n, 3), continuing the filter state."""
         white = self._drift_rng.standard_normal((n, 3)) * self._drift_input_std
         drift, self._drift_state = scipy.signal.sosfilt(
             self._sos, white, axis=0, zi=self._drift_state
@@ -227,14 +228,14 @@ class HumanLimb:
         return drift
 
     def start(self, rest_position: ArrayLike) -> None:
-        """Set the rest position [m, base frame] (the end-effector position when commanding starts)."""
+        """Set the rest position [m, base frame]: the end effector's as commanding starts."""
         rest = np.array(rest_position, dtype=np.float64)
         if rest.shape != (3,) or not np.all(np.isfinite(rest)):
             raise ValueError(f"rest_position={rest_position!r} must be 3 finite values")
         self.rest_position = rest
 
     def _next_drift(self) -> NDArray[np.float64]:
-        """One sample of the drift [N] (filtered in blocks: one scipy call per block, not per period)."""
+        """Return one sample of the drift [N] (filtered in blocks: one scipy call per block)."""
         if self.force_drift_rms_n == 0.0:
             return self.drift
         if self._drift_index == len(self._drift_block):
@@ -247,7 +248,10 @@ class HumanLimb:
     def step(
         self, position: ArrayLike, velocity: ArrayLike, acceleration: ArrayLike
     ) -> LimbForces:
-        """Forces at one sample for the end-effector position [m], velocity [m/s], acceleration [m/s^2]."""
+        """Return the forces of one sample at the end-effector motion, base frame.
+
+        ``position`` [m], ``velocity`` [m/s] and ``acceleration`` [m/s^2] are (3,) each.
+        """
         drift = self._next_drift()
         # without sensor noise no sample is drawn (as before the kernel: the same streams)
         noise = self._noise.next() if self.force_noise_std_n else _ZERO3
@@ -274,7 +278,10 @@ class HumanLimb:
 def ground_truth(
     limb: HumanLimb, position_noise_std_rad: float, seed: int, period_s: float, **extra: Any
 ) -> dict[str, Any]:
-    """The contract's ground-truth dict (JSON on ``/sim_bridge/ground_truth``); ``extra`` keys are added."""
+    """Return the contract's ground-truth dict (JSON on ``/sim_bridge/ground_truth``).
+
+    ``extra`` keys are added to it.
+    """
     truth: dict[str, Any] = {"convention": CONVENTION}
     truth.update(limb.impedance.to_dict())
     truth.update(

@@ -43,8 +43,8 @@ acceleration at the end of the period (from the dynamics above, not a finite dif
 ``Jdot qdot = d^2/ds^2 p(q + s qdot)`` at s = 0, a central second difference of the FK along
 ``qdot`` (accurate to about 1e-6 relative). The FK and Jacobian are the project's compiled
 kernels (``iiwa_common.kinematics``). A period of the stiff servo is two compiled calls (servo
-step with limits and acceleration; end-effector motion): at 1 kHz every numpy call costs about
-1 us of the loop's budget, so the per-period path avoids them (the compliant servo keeps numpy).
+step with limits and acceleration; end-effector motion) and no numpy call, which at 1 kHz would
+each take a share of the loop's budget (the compliant servo keeps numpy).
 
 Every step makes new state arrays (``q``, ``qdot``, ``T_base_ee``, ...): a caller may keep them.
 
@@ -102,11 +102,11 @@ EE_POSITION, EE_VELOCITY, EE_ACCELERATION, EE_JDOT_QDOT = range(4)
 def _ee_motion_kernel(
     q, qdot, qddot, a, cos_alpha, sin_alpha, d, frames, jacobian6, T, jacobian, motion
 ):
-    """FK ``T`` (4, 4), linear Jacobian (3, 7) and ``motion`` (4, 3) of frame 7 at ``(q, qdot, qddot)``.
+    """Write FK ``T`` (4, 4), linear Jacobian (3, 7) and ``motion`` (4, 3) of frame 7.
 
-    ``motion`` rows: position, velocity ``J qdot``, acceleration ``J qddot + Jdot qdot``,
-    ``Jdot qdot`` (the second difference of the FK along ``qdot``). ``frames`` (8, 4, 4) and
-    ``jacobian6`` (6, 7) are scratch.
+    At the state ``(q, qdot, qddot)``. ``motion`` rows: position, velocity ``J qdot``,
+    acceleration ``J qddot + Jdot qdot``, ``Jdot qdot`` (the second difference of the FK along
+    ``qdot``). ``frames`` (8, 4, 4) and ``jacobian6`` (6, 7) are scratch.
     """
     frames_kernel(q, a, cos_alpha, sin_alpha, d, frames)
     geometric_jacobian_kernel(frames, jacobian6)
@@ -139,7 +139,10 @@ def _ee_motion_kernel(
 
 
 class EndEffectorKinematics:
-    """FK, 3x7 linear Jacobian, ``Jdot qdot`` and end-effector motion of frame 7 (scratch buffers: one thread)."""
+    """FK, 3x7 linear Jacobian, ``Jdot qdot`` and end-effector motion of frame 7.
+
+    It keeps scratch buffers: one instance per thread.
+    """
 
     def __init__(self, model: RobotModel = IIWA14) -> None:
         self._model = model
@@ -148,7 +151,7 @@ class EndEffectorKinematics:
         self._q = np.empty(N_JOINTS)
 
     def pose(self, q: NDArray[np.float64]) -> NDArray[np.float64]:
-        """4x4 ``T_base_ee`` for DH joints ``q``."""
+        """Return the 4x4 ``T_base_ee`` (a new array) at DH joints ``q``."""
         m = self._model
         self._q[:] = q
         frames_kernel(self._q, m.a, m.cos_alpha, m.sin_alpha, m.d, self._frames)
@@ -157,10 +160,11 @@ class EndEffectorKinematics:
     def motion(
         self, q: NDArray[np.float64], qdot: NDArray[np.float64], qddot: NDArray[np.float64]
     ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-        """New arrays ``(T_base_ee (4, 4), J_linear (3, 7), motion (4, 3))`` at ``(q, qdot, qddot)``.
+        """Return new arrays ``(T_base_ee (4, 4), J_linear (3, 7), motion (4, 3))``.
 
-        ``motion`` rows (:data:`EE_POSITION`, ...): position [m], velocity [m/s], acceleration
-        [m/s^2] of the end effector, and ``Jdot qdot`` [m/s^2], base frame. One compiled call.
+        At the state ``(q, qdot, qddot)``, DH joints. ``motion`` rows (:data:`EE_POSITION`, ...):
+        position [m], velocity [m/s], acceleration [m/s^2] of the end effector, and ``Jdot qdot``
+        [m/s^2], base frame. One compiled call.
         """
         m = self._model
         T, jacobian, motion = np.empty((4, 4)), np.empty((3, N_JOINTS)), np.empty((4, 3))
@@ -183,7 +187,7 @@ class EndEffectorKinematics:
     def evaluate(
         self, q: NDArray[np.float64], qdot: NDArray[np.float64]
     ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-        """``(T_base_ee (4, 4), J_linear (3, 7), Jdot qdot (3,))`` at ``(q, qdot)``."""
+        """Return ``(T_base_ee (4, 4), J_linear (3, 7), Jdot qdot (3,))`` at ``(q, qdot)``."""
         q, qdot = (np.ascontiguousarray(v, dtype=np.float64) for v in (q, qdot))
         T, jacobian, motion = self.motion(q, qdot, np.zeros(N_JOINTS))
         return T, jacobian, motion[EE_JDOT_QDOT]
@@ -191,7 +195,7 @@ class EndEffectorKinematics:
 
 @numba.njit(cache=True)
 def _limit_step_kernel(q, q_new, qdot_new, max_step, v_max, q_min, q_max, limited):
-    """Velocity saturation and hard position stops, in place on ``q_new``, ``qdot_new``.
+    """Apply velocity saturation and hard position stops in place on ``q_new``, ``qdot_new``.
 
     ``limited[i]`` is set where joint i saturated or stopped (its acceleration is then zero).
     """
@@ -216,7 +220,7 @@ def _limit_step_kernel(q, q_new, qdot_new, max_step, v_max, q_min, q_max, limite
 
 @numba.njit(cache=True)
 def _servo_step_kernel(q, qdot, r_start, r, phi, gamma, zeta_wn, period_s, q_new, qdot_new):
-    """Exact step of every joint with the reference ramping from ``r_start`` to ``r`` (module notes)."""
+    """Step every joint exactly, the reference ramping from ``r_start`` to ``r`` (module notes)."""
     for i in range(q.shape[0]):
         slope = (r[i] - r_start[i]) / period_s
         error = q[i] - r_start[i]
@@ -244,8 +248,10 @@ def _stiff_step_kernel(
     limited,
     state,
 ):
-    """One period of the stiff servo into ``state`` (3, 7) = new q, qdot, qddot: the exact step,
-    the limits, and the servo acceleration at the end of the period (zero where limited).
+    """Step the stiff servo one period into ``state`` (3, 7) = new q, qdot, qddot.
+
+    The exact step, the limits, and the servo acceleration at the end of the period (zero where
+    limited).
     """
     q_new, qdot_new, qddot_new = state[0], state[1], state[2]
     _servo_step_kernel(q, qdot, r_start, r, phi, gamma, zeta * wn, period_s, q_new, qdot_new)
@@ -260,7 +266,9 @@ def _stiff_step_kernel(
 def servo_transition(
     bandwidth_hz: float, damping_ratio: float, period_s: float
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """``(Phi, gamma)``: ``Phi = expm(A dt)`` of ``[e, edot]' = [[0, 1], [-wn^2, -2 zeta wn]] [e, edot]``
+    """Return ``(Phi, gamma)``, the exact one-period transition of the servo error.
+
+    ``Phi = expm(A dt)`` of ``[e, edot]' = A [e, edot]``, ``A = [[0, 1], [-wn^2, -2 zeta wn]]``,
     and ``gamma = A^-1 (Phi - I) [0, 1]``, the response to a constant unit forcing of ``edot'``.
     """
     wn = 2.0 * math.pi * bandwidth_hz
@@ -338,14 +346,16 @@ class SimulatedRobot:
         return self.joint_stiffness_nm_per_rad > 0.0
 
     def _update_kinematics(self) -> None:
-        """End-effector pose, Jacobian and motion of the current ``q``, ``qdot``, ``qddot`` (new arrays)."""
+        """Update the end-effector pose, Jacobian and motion (new arrays) from the joint state."""
         self.T_base_ee, self.jacobian, motion = self._kinematics.motion(
             self.q, self.qdot, self.qddot
         )
         self.ee_position, self.ee_velocity, self.ee_acceleration, self._jdot_qdot = motion
 
     def step(self, q_reference: NDArray[np.float64], hand: HandCoupling | None = None) -> None:
-        """Advance one period; the reference ramps from the previous ``q_reference`` to this one (DH, rad).
+        """Advance one period; the reference ramps from the previous ``q_reference`` to this one.
+
+        ``q_reference`` in DH joints [rad].
 
         ``hand`` acts only on a compliant servo (ignored by a stiff one).
         """
@@ -375,9 +385,8 @@ class SimulatedRobot:
             self.q, self.qdot, self.qddot = state
             self._update_kinematics()
             return
-        q_new, qdot_new = self._trapezoidal_step(
-            0.5 * (r_start + r), hand
-        )  # the ramp's mean: trapezoidal FOH
+        # the ramp's mean: the trapezoidal rule of the first-order hold
+        q_new, qdot_new = self._trapezoidal_step(0.5 * (r_start + r), hand)
         _limit_step_kernel(
             self.q, q_new, qdot_new, self._max_step, m.v_max, m.q_min, m.q_max, limited
         )
@@ -390,7 +399,7 @@ class SimulatedRobot:
     def _acceleration(
         self, r: NDArray[np.float64], hand: HandCoupling | None
     ) -> NDArray[np.float64]:
-        """Servo acceleration at the current state (end of the period) for the reference ``r``."""
+        """Return the servo acceleration at the current state (end of the period) for ``r``."""
         wn, zeta = self._wn, self.damping_ratio
         servo = wn * wn * (r - self.q) - 2.0 * zeta * wn * self.qdot
         if not (self.compliant and hand is not None):
@@ -406,7 +415,7 @@ class SimulatedRobot:
         return qddot
 
     def _hand_force_without_inertia(self, hand: HandCoupling) -> NDArray[np.float64]:
-        """``-(I Jdot qdot + B v + K x) + f_exo`` at the current state [N]."""
+        """Return ``-(I Jdot qdot + B v + K x) + f_exo`` [N] at the current state."""
         x = self.ee_position - hand.rest_position
         return (
             -(
@@ -420,8 +429,11 @@ class SimulatedRobot:
     def _trapezoidal_step(
         self, r: NDArray[np.float64], hand: HandCoupling
     ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """Trapezoidal step of ``M qddot + C qdot + k (q - r) = J^T g`` with J, M, C, g frozen; ``r`` is
-        the mean of the reference at the period's two ends (the rule evaluates ``k (r - q)`` at both).
+        """Return ``(q, qdot)`` after one trapezoidal step of the compliant servo.
+
+        The step integrates ``M qddot + C qdot + k (q - r) = J^T g`` with J, M, C, g frozen over
+        the period; ``r`` is the mean of the reference at the period's
+        two ends (the rule evaluates ``k (r - q)`` at both).
         """
         dt = self.period_s
         k = self.joint_stiffness_nm_per_rad
@@ -436,7 +448,8 @@ class SimulatedRobot:
             hand.exogenous_force - hand.inertia @ self._jdot_qdot - hand.stiffness @ x
         )
         qdot = self.qdot
-        # qdot_{k+1}: M (qdot' - qdot) = dt/2 [f(q, qdot) + f(q', qdot')], q' = q + dt/2 (qdot + qdot')
+        # qdot_{k+1}: M (qdot' - qdot) = dt/2 [f(q, qdot) + f(q', qdot')],
+        # q' = q + dt/2 (qdot + qdot')
         lhs = mass + 0.5 * dt * damping + 0.25 * dt * dt * k * np.eye(N_JOINTS)
         rhs = (
             mass @ qdot
@@ -448,15 +461,18 @@ class SimulatedRobot:
         return self.q + 0.5 * dt * (qdot + qdot_new), qdot_new
 
     def measured_positions(self) -> NDArray[np.float64]:
-        """Joint positions as the encoders report them: true positions plus seeded white noise."""
+        """Return the joint positions as the encoders report them: true plus seeded white noise."""
         if self.position_noise_std_rad == 0.0:
             return self.q.copy()
         return self.q + self._rng.normal(0.0, self.position_noise_std_rad, N_JOINTS)
 
     def external_torque(self, force_n: NDArray[np.float64]) -> NDArray[np.float64]:
-        """Joint torques ``J^T F`` [Nm] (DH convention) of a force [N] on the end effector, base frame."""
+        """Return the joint torques ``J^T F`` [Nm] (DH) of a force [N] on the end effector.
+
+        ``force_n`` in the base frame.
+        """
         return self.jacobian.T @ np.asarray(force_n, dtype=np.float64)
 
     def pose_of(self, q: NDArray[np.float64]) -> NDArray[np.float64]:
-        """4x4 ``T_base_ee`` of DH joints ``q`` (e.g. the measured positions)."""
+        """Return the 4x4 ``T_base_ee`` at DH joints ``q`` (e.g. the measured positions)."""
         return self._kinematics.pose(q)

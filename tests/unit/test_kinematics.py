@@ -1,4 +1,4 @@
-"""Kinematics core: hand-computed poses, Jacobians against finite differences, the elbow, the model."""
+"""Kinematics core: hand-computed poses, Jacobians against finite differences, elbow, model."""
 
 import math
 

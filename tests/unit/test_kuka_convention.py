@@ -8,7 +8,8 @@ straight up, positive A2 / A6 tilt the arm towards +x of the base, positive A4 t
 The oracle below parses the URDF with ``xml.etree`` and chains joint origins (xyz, rpy) and axis
 rotations itself; it shares no code with ``iiwa_common.kinematics``. Found (and pinned here):
 
-* ``q_dh = KUKA_JOINT_SIGN * q_kuka`` with ``KUKA_JOINT_SIGN = [1, -1, 1, -1, 1, -1, 1]``, no offsets;
+* ``q_dh = KUKA_JOINT_SIGN * q_kuka`` with ``KUKA_JOINT_SIGN = [1, -1, 1, -1, 1, -1, 1]``, no
+  offsets;
 * base ``iiwa_link_0`` = DH frame 0 (identity);
 * ``iiwa_link_ee`` (the flange) in DH frame 7 = pure translation of 0.126 - 0.1199 = 0.0061 m
   along z (no rotation): ``T_FLANGE_DH_TO_URDF``.
@@ -113,7 +114,7 @@ FLANGE_DX_SIGN = {1: 0, 2: +1, 3: 0, 4: -1, 5: 0, 6: +1, 7: 0}
 
 @pytest.mark.parametrize("joint", range(1, 8), ids=[f"A{i}" for i in range(1, 8)])
 def test_single_joint_turns_the_same_way(joint):
-    """Only joint ``joint`` moves (others at 0), so a failure here names the joint with a wrong sign."""
+    """Only joint ``joint`` moves (others at 0): a failure names the joint with a wrong sign."""
     i = joint - 1
     for angle in (-1.0, 0.3, 0.9 * Q_MAX_URDF[i]):
         qk = np.zeros(7)

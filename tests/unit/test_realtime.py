@@ -80,15 +80,20 @@ PROCESS_PRIORITY_PROBE = """
 import json, os, sys, threading, time
 from iiwa_common import realtime
 stop = threading.Event()
-before = threading.Thread(target=stop.wait); before.start()  # a thread that exists already (as DDS's do)
+before = threading.Thread(target=stop.wait)  # a thread that exists already (as DDS's do)
+before.start()
 class Logger:
     def warning(self, text): print(text, file=sys.stderr)
 scheduling = realtime.prepare_process(1, Logger())
 policies = {}
-after = threading.Thread(target=lambda: policies.update(after=os.sched_getscheduler(0))); after.start(); after.join()
+after = threading.Thread(target=lambda: policies.update(after=os.sched_getscheduler(0)))
+after.start()
+after.join()
 policies.update({tid: os.sched_getscheduler(int(tid)) for tid in os.listdir("/proc/self/task")})
 stop.set(); before.join()
-print(json.dumps({"scheduling": scheduling, "policies": policies, "switch_interval": sys.getswitchinterval()}))
+result = {"scheduling": scheduling, "policies": policies}
+result["switch_interval"] = sys.getswitchinterval()
+print(json.dumps(result))
 """
 
 

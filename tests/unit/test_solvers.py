@@ -40,14 +40,14 @@ def assert_solution(result, T_target, tol=1e-6):
 @pytest.mark.parametrize("method", METHODS)
 def test_fk_ik_fk_round_trips(method):
     solver = S.IKSolver(method, S.IKOptions(restarts=20))
-    for q_true, q_seed, T in cold_cases(40, seed=11):
+    for _, q_seed, T in cold_cases(40, seed=11):
         assert_solution(solver.solve(T, q_seed), T)
 
 
 @pytest.mark.parametrize("method", METHODS)
 def test_round_trips_from_small_errors_need_few_iterations(method):
     """Within a degree, every method converges in one local search, fast."""
-    for q_true, q_seed, T in cold_cases(30, seed=12, perturb_deg=1.0):
+    for _, q_seed, T in cold_cases(30, seed=12, perturb_deg=1.0):
         result = S.solve(T, q_seed, method)
         assert_solution(result, T)
         assert result.restarts == 0 and result.iterations <= {"nr": 8, "lm": 8, "bfgs": 15}[method]
@@ -57,7 +57,7 @@ def test_success_flag_agrees_with_an_independent_check():
     """Single local searches from +-45 deg: some fail, and the flag must say which."""
     successes = 0
     for method in METHODS:
-        for q_true, q_seed, T in cold_cases(30, seed=13):
+        for _, q_seed, T in cold_cases(30, seed=13):
             result = S.solve(T, q_seed, method)
             position_error, rotation_error = K.pose_error(K.forward_kinematics(result.q), T)
             assert result.success == (position_error < 1e-6 and rotation_error < 1e-6)
@@ -144,7 +144,7 @@ def test_warm_started_path_tracks_without_jumps():
     T0 = K.forward_kinematics(q)
     solver = S.IKSolver("lm")
     t = np.arange(200) * 1e-3
-    for k, tk in enumerate(t):
+    for tk in t:
         T = T0.copy()
         T[:3, 3] += 0.02 * np.array(
             [math.sin(2 * math.pi * tk), math.cos(2 * math.pi * tk) - 1.0, 0.0]
@@ -302,7 +302,7 @@ def test_bfgs_variants_converge(line_search, initial_hessian):
         max_iterations=500,
         restarts=5,
     )
-    for q_true, q_seed, T in cold_cases(8, seed=16, perturb_deg=20.0):
+    for _, q_seed, T in cold_cases(8, seed=16, perturb_deg=20.0):
         assert_solution(S.IKSolver("bfgs", options).solve(T, q_seed), T)
 
 
@@ -375,9 +375,9 @@ def test_warm_up_solves_with_every_method():
     assert sum(not math.isnan(r.elbow_error) for r in results) == len(S.Method)
 
 
-# --------------------------------------------------------------------------------------------------
+# -------------------------------------------------------------------------------------------------
 # Edge cases: far elbow targets, options at their bounds, weights, inputs, line searches, kernels
-# --------------------------------------------------------------------------------------------------
+# -------------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("method", METHODS)
 @pytest.mark.parametrize("distance_m", [1.0, 50.0])
 def test_a_far_elbow_target_never_costs_a_reachable_pose(method, distance_m):
@@ -600,7 +600,7 @@ def test_result_arrays_are_read_only():
 
 @pytest.mark.parametrize("method", METHODS)
 def test_a_stall_window_ends_searches_for_unreachable_targets(method):
-    """What a warm-started loop wants: a target out of reach costs a few iterations, not the budget."""
+    """What a warm-started loop wants: an unreachable target costs a few iterations only."""
     q = np.deg2rad([10, 30, -20, -60, 15, 40, 5])
     T = K.forward_kinematics(q)
     T[:3, 3] *= 1.5

@@ -167,8 +167,8 @@ def _check_formats(formats: Sequence[str]) -> None:
 
     supported = FigureCanvasBase.get_supported_filetypes()
     unknown = [fmt for fmt in formats if fmt not in supported]
-    if unknown or not formats:
-        raise AnalysisError(f"formats={tuple(formats)}: need one or more of {sorted(supported)}")
+    if unknown:
+        raise AnalysisError(f"formats={tuple(formats)}: {unknown} not in {sorted(supported)}")
 
 
 def _welch_settings(

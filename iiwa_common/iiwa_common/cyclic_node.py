@@ -14,7 +14,8 @@ One policy for loops that fail, in every node:
   :meth:`CyclicNode.loop_end`, or one that is no ``Exception``) logs an ERROR saying so, shows as
   ERROR in the diagnostics, and ends the node: :func:`run_node` returns 1.
 * Only a stop (:meth:`CyclicNode.destroy_node`, :meth:`CyclicNode.finish`) or a shutdown of the
-  context ends a loop quietly.
+  context ends a loop quietly: a cycle that raises then is not counted (the node is going away
+  under it). :meth:`CyclicNode.loop_end` runs in every case; if it raises, the loop died.
 """
 
 from __future__ import annotations
@@ -235,7 +236,7 @@ class CyclicNode(Node):
             finally:
                 self.loop_end()
         except BaseException as err:  # noqa: BLE001 - a dying loop must say why, whatever it is
-            if not self._stop.is_set() and self.context.ok():
+            if self.context.ok():  # else the context shut down under the loop
                 self._death = f"{type(err).__name__}: {err}"
                 self.exit_code = 1
                 self.get_logger().error(f"{self._loop_name} died: {self._death}")

@@ -1,7 +1,8 @@
-"""Tests of ros_io.CdrTemplate: pre-serialized messages whose numbers are patched in place.
+"""iiwa_common.cdr against rclpy: templates, in-place readers and decoding of rclpy's messages.
 
-Oracles: rosbags' CDR serializer (independent of Fast CDR; writes zero padding, exact sizes),
-rclpy's and rosbags' (strict) deserializers, and a subscriber in another process.
+Oracles: rclpy's serialize_message / deserialize_message (Fast CDR from the rosidl definitions,
+independent of the typestore cdr takes its layouts from), rosbags' CDR serializer (writes zero
+padding, exact sizes) and strict deserializer, and a subscriber in another process.
 """
 
 from __future__ import annotations
@@ -19,12 +20,12 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import Point32, Polygon, PolygonStamped, PoseStamped, WrenchStamped
 from rclpy.context import Context
-from rclpy.serialization import serialize_message
+from rclpy.serialization import deserialize_message, serialize_message
 from rosbags.typesys import Stores, get_typestore
-from sensor_msgs.msg import BatteryState, ChannelFloat32, Imu, JointState, PointCloud
-from std_msgs.msg import Empty, String
+from sensor_msgs.msg import BatteryState, ChannelFloat32, Image, Imu, JointState, PointCloud
+from std_msgs.msg import ByteMultiArray, Char, Empty, String
 
-from iiwa_common import ros_io
+from iiwa_common import cdr, direct_take, ros_io
 from iiwa_common.kinematics import JOINT_NAMES
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
@@ -32,6 +33,32 @@ TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 
 def ros_type_name(msg) -> str:
     return f"{type(msg).__module__.split('.')[0]}/msg/{type(msg).__name__}"
+
+
+def to_message(template: cdr.CdrTemplate, msg_type):
+    """The template's bytes as rclpy decodes them."""
+    return deserialize_message(template.to_bytes(), msg_type)
+
+
+def as_plain(value):
+    """A rclpy message or a cdr.deserialize result as nested dicts of plain Python values."""
+    if hasattr(value, "get_fields_and_field_types"):
+        return {
+            name: as_plain(getattr(value, name)) for name in value.get_fields_and_field_types()
+        }
+    if isinstance(value, dict):
+        return {
+            name: as_plain(item)
+            for name, item in value.items()
+            if name != "structure_needs_at_least_one_member"
+        }
+    if isinstance(value, bytes):  # rclpy's byte fields
+        return list(value) if len(value) != 1 else value[0]
+    if isinstance(value, (list, tuple, np.ndarray)) or type(value).__name__ == "array":
+        return [as_plain(item) for item in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
 
 
 def rosbags_bytes(msg) -> bytes:
@@ -96,30 +123,50 @@ MESSAGES = {
     "PolygonStamped": lambda: PolygonStamped(
         polygon=Polygon(points=[Point32(x=1.0), Point32(y=2.0)])
     ),
+    "ByteMultiArray": lambda: ByteMultiArray(data=[b"\x01", b"\xff", b"\x80"]),  # byte[]
+    "Char": lambda: Char(data=200),
+    "Image": lambda: Image(height=1, width=3, encoding="mono8", data=b"\x00\x7f\xff"),
 }
 
 
 @pytest.mark.parametrize("make", MESSAGES.values(), ids=MESSAGES.keys())
 def test_template_bytes_equal_what_rosbags_writes(make):
     msg = make()
-    template = ros_io.CdrTemplate(msg)
+    template = cdr.CdrTemplate(msg)
     expected = rosbags_bytes(msg)
     assert len(template) == len(expected)  # true size, no junk at the end
     assert template.to_bytes() == expected  # same layout, padding zeroed
-    assert template.to_message() == msg
+    assert to_message(template, type(msg)) == msg
+    assert cdr.serialize(msg) == expected and template.msgtype == ros_type_name(msg)
+
+
+@pytest.mark.parametrize("make", MESSAGES.values(), ids=MESSAGES.keys())
+def test_what_rclpy_serializes_is_decoded_to_its_values(make):
+    msg = make()
+    decoded = cdr.deserialize(serialize_message(msg), ros_type_name(msg))
+    assert as_plain(decoded) == as_plain(msg)
 
 
 def test_the_junk_case_is_real():
     """rclpy's own bytes are longer than the message for this type: the template must cut them."""
     msg = joint_state_position_only()
-    assert len(serialize_message(msg)) > len(ros_io.CdrTemplate(msg))
+    assert len(serialize_message(msg)) > len(cdr.CdrTemplate(msg))
+
+
+def test_ros_io_re_exports_the_moved_names():
+    for name in ("CdrTemplate", "joint_state_template", "JointStateCdrReader", "cdr_layout"):
+        assert getattr(ros_io, name) is getattr(cdr, name)
+    for name in ("pose_stamped_of_cdr", "stamp_ns_of_cdr", "CdrField", "CDR_HEADER"):
+        assert getattr(ros_io, name) is getattr(cdr, name)
+    for name in ("take_all", "take_newest", "SubscriptionWaiter", "DirectTakeCallbackGroup"):
+        assert getattr(ros_io, name) is getattr(direct_take, name)
 
 
 def patched_messages(rng):
-    """(template, expected message) pairs after writing random values through the views and the stamp."""
+    """(template, expected message) pairs, random values and stamps written through the views."""
     stamp_ns = 1_700_000_123_456_789
     cases = []
-    template = ros_io.joint_state_template(JOINT_NAMES, frame_id="base")
+    template = cdr.joint_state_template(JOINT_NAMES, frame_id="base")
     expected = JointState(name=list(JOINT_NAMES))
     expected.header.frame_id = "base"
     for name in ("position", "velocity", "effort"):
@@ -128,7 +175,7 @@ def patched_messages(rng):
         setattr(expected, name, array.array("d", values.tobytes()))
     cases.append((template, expected))
 
-    template = ros_io.CdrTemplate(PoseStamped())
+    template = cdr.CdrTemplate(PoseStamped())
     pose = rng.normal(size=7)
     template.view("pose")[:] = pose
     expected = PoseStamped()
@@ -136,7 +183,7 @@ def patched_messages(rng):
     p.x, p.y, p.z, o.x, o.y, o.z, o.w = pose.tolist()
     cases.append((template, expected))
 
-    template = ros_io.CdrTemplate(WrenchStamped())
+    template = cdr.CdrTemplate(WrenchStamped())
     force, torque = rng.normal(size=3), rng.normal(size=3)
     template.view("wrench.force")[:] = force
     template.view("wrench.torque")[:] = torque
@@ -155,7 +202,7 @@ def patched_messages(rng):
 def test_patched_bytes_deserialize_to_the_intended_messages():
     for template, expected in patched_messages(np.random.default_rng(1)):
         raw = template.to_bytes()
-        assert rclpy.serialization.deserialize_message(raw, template.msg_type) == expected
+        assert deserialize_message(raw, type(expected)) == expected
         # rosbags (strict: the size must match) decodes the same values
         decoded = TYPESTORE.deserialize_cdr(raw, ros_type_name(expected))
         assert bytes(TYPESTORE.serialize_cdr(decoded, ros_type_name(expected))) == raw
@@ -164,37 +211,37 @@ def test_patched_bytes_deserialize_to_the_intended_messages():
 
 
 def test_views_write_into_the_bytes_and_later_writes_show():
-    template = ros_io.joint_state_template(["j1", "j2"], arrays=("position",))
+    template = cdr.joint_state_template(["j1", "j2"], arrays=("position",))
     assert template.view("velocity").size == 0 and template.view("position").size == 2
     template.view("position")[:] = [1.5, -2.5]
     first = template.to_bytes()
     template.view("position")[1] = 7.0  # a fresh view of the same bytes
-    assert list(template.to_message().position) == [1.5, 7.0]
-    assert list(rclpy.serialization.deserialize_message(first, JointState).position) == [
+    assert list(to_message(template, JointState).position) == [1.5, 7.0]
+    assert list(deserialize_message(first, JointState).position) == [
         1.5,
         -2.5,
     ]  # a copy
 
 
 def test_a_sequence_of_messages_of_one_type_is_one_view():
-    template = ros_io.CdrTemplate(
+    template = cdr.CdrTemplate(
         PolygonStamped(polygon=Polygon(points=[Point32(x=1.0), Point32(y=2.0)]))
     )
     points = template.view("polygon.points")
     assert points.dtype == np.float32 and points.tolist() == [1.0, 0.0, 0.0, 0.0, 2.0, 0.0]
     points[5] = 3.0
-    assert template.to_message().polygon.points[1].z == 3.0
+    assert to_message(template, PolygonStamped).polygon.points[1].z == 3.0
 
 
 def test_stamp_round_trips_at_the_edges():
-    template = ros_io.CdrTemplate(PoseStamped())
+    template = cdr.CdrTemplate(PoseStamped())
     for t_ns in (0, 999_999_999, 1_000_000_000, 2**31 * 1_000_000_000 - 1):
         template.set_stamp(t_ns)
-        assert ros_io.stamp_to_ns(template.to_message().header.stamp) == t_ns
+        assert ros_io.stamp_to_ns(to_message(template, PoseStamped).header.stamp) == t_ns
 
 
 def test_misuse_is_refused():
-    template = ros_io.CdrTemplate(PoseStamped())
+    template = cdr.CdrTemplate(PoseStamped())
     with pytest.raises(KeyError, match="no numeric field 'pose.velocity'"):
         template.view("pose.velocity")
     with pytest.raises(ValueError, match="contiguous"):
@@ -203,11 +250,11 @@ def test_misuse_is_refused():
         channels=[ChannelFloat32(name="a", values=[1.0]), ChannelFloat32(name="b", values=[2.0])]
     )
     with pytest.raises(ValueError, match="contiguous"):
-        ros_io.CdrTemplate(channels).view("channels")  # float32 runs with the names between them
+        cdr.CdrTemplate(channels).view("channels")  # float32 runs with the names between them
     with pytest.raises(ValueError, match="no header.stamp"):
-        ros_io.CdrTemplate(String()).set_stamp(5)
+        cdr.CdrTemplate(String()).set_stamp(5)
     with pytest.raises(ValueError, match="not JointState arrays"):
-        ros_io.joint_state_template(JOINT_NAMES, arrays=("positions",))
+        cdr.joint_state_template(JOINT_NAMES, arrays=("positions",))
 
 
 SUBSCRIBER = r"""
@@ -215,18 +262,19 @@ import json, sys, time
 import rclpy
 from rclpy.context import Context
 from sensor_msgs.msg import JointState
-from iiwa_common import ros_io
+from iiwa_common import direct_take, ros_io
 topic, count = sys.argv[1], int(sys.argv[2])
 ctx = Context(); rclpy.init(context=ctx)
 node = rclpy.create_node("cdr_subscriber", context=ctx)
 sub = node.create_subscription(JointState, topic, lambda m: None, ros_io.RECORDER_QOS,
-                               callback_group=ros_io.DirectTakeCallbackGroup())
+                               callback_group=direct_take.DirectTakeCallbackGroup())
 print("ready", flush=True)
 received, deadline = [], time.monotonic() + 20.0
 while len(received) < count and time.monotonic() < deadline:
     time.sleep(0.005)
-    received += [{"stamp": ros_io.stamp_to_ns(m.header.stamp), "name": list(m.name), "position": list(m.position),
-                  "velocity": list(m.velocity), "effort": list(m.effort)} for m, _ in ros_io.take_all(sub)]
+    received += [{"stamp": ros_io.stamp_to_ns(m.header.stamp), "name": list(m.name),
+                  "position": list(m.position), "velocity": list(m.velocity),
+                  "effort": list(m.effort)} for m, _ in direct_take.take_all(sub)]
 print(json.dumps(received), flush=True)
 node.destroy_node(); ctx.try_shutdown()
 """
@@ -250,7 +298,7 @@ def test_a_subscriber_in_another_process_receives_the_raw_messages():
         while pub.get_subscription_count() < 1:
             assert time.monotonic() < deadline, "the subscriber never matched"
             time.sleep(0.01)
-        template = ros_io.joint_state_template(JOINT_NAMES)
+        template = cdr.joint_state_template(JOINT_NAMES)
         sent = []
         for k in range(count):
             values = {
@@ -278,7 +326,7 @@ def test_a_subscriber_in_another_process_receives_the_raw_messages():
     assert json.loads(out) == sent
 
 
-# ------------------------------------------------------------------------------------------ JointStateCdrReader
+# ----------------------------------------------------------------------------- JointStateCdrReader
 def serialized_joint_state(names, positions, frame_id="", velocity=()) -> bytes:
     msg = JointState(
         name=list(names), position=list(map(float, positions)), velocity=list(map(float, velocity))
@@ -295,9 +343,9 @@ def serialized_joint_state(names, positions, frame_id="", velocity=()) -> bytes:
 def test_reader_reads_the_positions_in_place(frame_id, names, monkeypatch):
     positions = np.linspace(-1.0, 1.0, len(names))
     raw = serialized_joint_state(names, positions, frame_id, velocity=positions * 2)
-    reader = ros_io.JointStateCdrReader(names)
+    reader = cdr.JointStateCdrReader(names)
     # the fast path must not need the deserializer
-    monkeypatch.setattr(ros_io, "deserialize_message", lambda *a: pytest.fail("deserialized"))
+    monkeypatch.setattr(cdr, "deserialize", lambda *a: pytest.fail("deserialized"))
     result = reader.positions(raw)
     np.testing.assert_array_equal(result, positions)
     assert result.dtype == np.float64 and result.flags.writeable
@@ -329,7 +377,7 @@ def test_reader_falls_back_to_joint_positions_with_its_errors(
         message_names,
         range(len(message_names)) if message_positions is None else message_positions,
     )
-    reader = ros_io.JointStateCdrReader(JOINT_NAMES)
+    reader = cdr.JointStateCdrReader(JOINT_NAMES)
     if isinstance(expected, str):
         with pytest.raises(ValueError, match=expected):
             reader.positions(raw)
@@ -341,20 +389,20 @@ def test_reader_ignores_whatever_is_in_the_padding(monkeypatch):
     """Fast CDR leaves the padding uninitialised: the fast path must not depend on it."""
     msg = JointState(name=list(JOINT_NAMES), position=np.arange(7.0).tolist())
     msg.header.frame_id = "ab"
-    size, _, padding = ros_io.cdr_layout(msg)
+    size, _, padding = cdr.cdr_layout(msg)
     raw = bytearray(serialize_message(msg)[:size])
     assert len(padding) >= len(
         JOINT_NAMES
     )  # "iiwa_joint_k" + NUL is 13 bytes: padding after every name
     for start, stop in padding:
         raw[start:stop] = b"\xaa" * (stop - start)
-    monkeypatch.setattr(ros_io, "deserialize_message", lambda *a: pytest.fail("deserialized"))
+    monkeypatch.setattr(cdr, "deserialize", lambda *a: pytest.fail("deserialized"))
     np.testing.assert_array_equal(
-        ros_io.JointStateCdrReader(JOINT_NAMES).positions(bytes(raw)), np.arange(7.0)
+        cdr.JointStateCdrReader(JOINT_NAMES).positions(bytes(raw)), np.arange(7.0)
     )
 
 
-# ------------------------------------------------------------------------------------------ PoseStamped read in place
+# ----------------------------------------------------------------------- PoseStamped read in place
 @pytest.mark.parametrize(
     "frame_id", ["", "a", "ab", "abc", "abcd", "iiwa_link_0", "world_frame_12", "bâse_ø"]
 )
@@ -366,7 +414,7 @@ def test_pose_stamped_read_in_place_equals_the_deserialized_message(frame_id):
     values = [*rng.standard_normal(6), np.nan]
     p, o = msg.pose.position, msg.pose.orientation
     p.x, p.y, p.z, o.x, o.y, o.z, o.w = (float(v) for v in values)
-    stamp_ns, read_frame, position, quaternion = ros_io.pose_stamped_of_cdr(serialize_message(msg))
+    stamp_ns, read_frame, position, quaternion = cdr.pose_stamped_of_cdr(serialize_message(msg))
     assert stamp_ns == 1_765_000_000_123_456_789 and read_frame == frame_id
     np.testing.assert_array_equal(
         [*position, *quaternion], values
@@ -383,8 +431,8 @@ def test_pose_stamped_in_big_endian_cdr_is_deserialized():
         serialize_message(msg)[4:], 0, TYPESTORE.get_msgdef(name).cls, TYPESTORE
     )
     big_endian = bytes(TYPESTORE.serialize_cdr(decoded, name, little_endian=False))
-    assert big_endian[:4] != ros_io.CDR_HEADER
-    assert ros_io.pose_stamped_of_cdr(big_endian) == (
+    assert big_endian[:4] != cdr.CDR_HEADER
+    assert cdr.pose_stamped_of_cdr(big_endian) == (
         7_000_000_000,
         "iiwa_link_0",
         (0.25, 0.0, 0.0),
@@ -397,4 +445,15 @@ def test_pose_stamped_in_big_endian_cdr_is_deserialized():
 )
 def test_bytes_that_are_no_pose_stamped_are_refused(raw):
     with pytest.raises(ValueError):
-        ros_io.pose_stamped_of_cdr(raw)
+        cdr.pose_stamped_of_cdr(raw)
+
+
+def test_stamp_of_serialized_messages_with_a_header():
+    for msg in (
+        ros_io.pose_stamped(np.eye(4), "iiwa_link_0", 1_234_567_890_123_456_789),
+        ros_io.joint_state(["a", "b"], np.zeros(2), 42),
+    ):
+        stamp_ns = cdr.stamp_ns_of_cdr(serialize_message(msg))
+        assert stamp_ns == ros_io.stamp_to_ns(msg.header.stamp)
+    with pytest.raises(ValueError, match="CDR"):
+        cdr.stamp_ns_of_cdr(b"\x00\x00\x00\x00" + bytes(8))

@@ -1,6 +1,6 @@
 """Read a stiffness trial (displacement, force, optional reference, ground truth) from a bag.
 
-Imports no rclpy: it runs offline on any machine with rosbags and mcap.
+Imports no rclpy: it runs offline on any machine with rosbags, mcap and iiwa_common.
 
 Inputs
 ------
@@ -22,11 +22,9 @@ interval of the displacement topic, over the time span that every signal covers.
 
 Decoding
 --------
-For speed, these four types are decoded from the little-endian CDR bytes with numpy (layout:
-4-byte encapsulation header, int32 sec, uint32 nanosec, uint32 frame_id length incl. NUL,
-frame_id bytes, padding to 8 relative to the body, then 3 float64). Messages that do not match
-this layout exactly (big-endian, other sizes) are decoded with the rosbags typestore instead.
-``tests/test_bag_io.py`` checks the fast path against the rosbags deserializer.
+The messages are decoded by :mod:`iiwa_common.cdr` from the layouts of the reader's rosbags
+typestore (with the types a bag defines): the stamps and 3-vectors of all messages of a topic at
+once with numpy (:func:`iiwa_common.cdr.stamped_values`), the ground truth in full.
 """
 
 from __future__ import annotations
@@ -35,19 +33,23 @@ import json
 import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Iterable, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
 
+from iiwa_common import cdr
+
+if TYPE_CHECKING:
+    from rosbags.typesys.store import Typestore
+
 MCAP_MAGIC = b"\x89MCAP0\r\n"
-# 3-vector field after the header, per message type (for the deserializer fallback) and the
-# number of bytes the message has after that vector's start (for the fast path's size check).
-VECTOR_FIELDS: dict[str, tuple[tuple[str, ...], int]] = {
-    "geometry_msgs/msg/PoseStamped": (("pose", "position"), 7 * 8),
-    "geometry_msgs/msg/WrenchStamped": (("wrench", "force"), 6 * 8),
-    "geometry_msgs/msg/Vector3Stamped": (("vector",), 3 * 8),
-    "geometry_msgs/msg/PointStamped": (("point",), 3 * 8),
+#: The 3-vector after the header, per message type: the signal a topic of that type gives.
+VECTOR_FIELDS: dict[str, str] = {
+    "geometry_msgs/msg/PoseStamped": "pose.position",
+    "geometry_msgs/msg/WrenchStamped": "wrench.force",
+    "geometry_msgs/msg/Vector3Stamped": "vector",
+    "geometry_msgs/msg/PointStamped": "point",
 }
 GROUND_TRUTH_TYPE = "std_msgs/msg/String"
 # An interval longer than this many median intervals counts as a gap.
@@ -137,6 +139,7 @@ class DataQuality:
     notes: tuple[str, ...] = ()
 
     def to_dict(self) -> dict[str, Any]:
+        """Return the fields as nested dicts (for JSON)."""
         return asdict(self)
 
 
@@ -176,56 +179,18 @@ class _TopicData:
 def decode_vector_stamped(
     raw: Sequence[bytes | memoryview],
     msgtype: str,
-    deserialize: Callable[[bytes, str], Any] | None = None,
+    typestore: Typestore | None = None,
 ) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
     """Header stamps [ns] (n,) and the 3-vector after the header (n, 3) of CDR messages.
 
-    Fast path: numpy on the little-endian CDR layout (see the module docstring). If any message
-    does not match the layout, all are decoded with ``deserialize(raw, msgtype)`` (a rosbags
-    typestore's ``deserialize_cdr``); without it a ``ValueError`` is raised.
+    ``msgtype`` is one of :data:`VECTOR_FIELDS`; ``typestore`` defines it (default: ROS 2
+    Jazzy's). Raises ``ValueError`` for another type or bytes that are no such message.
     """
     if msgtype not in VECTOR_FIELDS:
         raise ValueError(
             f"{msgtype=} has no known 3-vector field; use one of {sorted(VECTOR_FIELDS)}"
         )
-    n = len(raw)
-    if n == 0:
-        return np.zeros(0, np.int64), np.zeros((0, 3))
-    fields_path, tail_bytes = VECTOR_FIELDS[msgtype]
-    lengths = np.fromiter((len(m) for m in raw), dtype=np.int64, count=n)
-    if lengths.min() >= 16:
-        buf = np.frombuffer(b"".join(raw), dtype=np.uint8)
-        starts = np.concatenate(([0], np.cumsum(lengths)[:-1]))
-
-        def gather(offset: NDArray[np.int64] | int, nbytes: int, dtype: str) -> NDArray[Any]:
-            index = (starts + offset)[:, None] + np.arange(nbytes)
-            return np.ascontiguousarray(buf[index]).view(dtype)
-
-        little_endian_cdr = (buf[starts] == 0) & (buf[starts + 1] == 1)
-        string_len = gather(12, 4, "<u4")[:, 0].astype(np.int64)
-        # body offsets are relative to the end of the 4-byte encapsulation header
-        vector_offset = 4 + (12 + string_len + 7) // 8 * 8
-        if (
-            little_endian_cdr.all()
-            and (string_len >= 1).all()
-            and (vector_offset + tail_bytes == lengths).all()
-        ):
-            sec = gather(4, 4, "<i4")[:, 0].astype(np.int64)
-            nanosec = gather(8, 4, "<u4")[:, 0].astype(np.int64)
-            values = gather(vector_offset, 24, "<f8").reshape(n, 3)
-            return sec * 1_000_000_000 + nanosec, values
-    if deserialize is None:
-        raise ValueError(f"{msgtype} messages do not have the expected little-endian CDR layout")
-    stamps = np.empty(n, np.int64)
-    values = np.empty((n, 3))
-    for i, message_bytes in enumerate(raw):
-        msg = deserialize(bytes(message_bytes), msgtype)
-        stamps[i] = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
-        vec = msg
-        for name in fields_path:
-            vec = getattr(vec, name)
-        values[i] = (vec.x, vec.y, vec.z)
-    return stamps, values
+    return cdr.stamped_values(raw, msgtype, VECTOR_FIELDS[msgtype], typestore)
 
 
 # --------------------------------------------------------------------------------------------
@@ -260,7 +225,7 @@ def _read_with_anyreader(
     path: Path,
     wanted: Iterable[str],
     progress: ProgressCallback | None,
-) -> tuple[dict[str, _TopicData], set[str], Callable[[bytes, str], Any]]:
+) -> tuple[dict[str, _TopicData], set[str], Typestore]:
     """Raw messages of the wanted topics via rosbags AnyReader (complete bags)."""
     from rosbags.highlevel import AnyReader
     from rosbags.typesys import Stores, get_typestore
@@ -280,15 +245,14 @@ def _read_with_anyreader(
                 progress(i, total)
         if progress is not None:
             progress(total, total)
-        typestore = reader.typestore
-        return data, available, typestore.deserialize_cdr
+        return data, available, reader.typestore
 
 
 def _read_sequentially(
     files: Sequence[Path],
     wanted: Iterable[str],
     progress: ProgressCallback | None,
-) -> tuple[dict[str, _TopicData], set[str], Callable[[bytes, str], Any], RecoveryInfo]:
+) -> tuple[dict[str, _TopicData], set[str], Typestore, RecoveryInfo]:
     """Raw messages of the wanted topics by a sequential read up to the last complete chunk."""
     import struct
 
@@ -305,39 +269,40 @@ def _read_sequentially(
     bytes_recovered = 0
     complete_chunks = 0
     reasons: list[str] = []
+
+    def handle(record: Any, schemas: dict[int, Schema], channels: dict[int, Channel]) -> None:
+        """Keep what ``record`` tells, with the schemas and channels of its file."""
+        if isinstance(record, Schema):
+            schemas[record.id] = record
+            if (
+                record.encoding == "ros2msg"
+                and record.name not in typestore.fielddefs
+                and record.data
+            ):
+                typestore.register(get_types_from_msg(record.data.decode(), record.name))
+        elif isinstance(record, Channel):
+            channels[record.id] = record
+            available.add(record.topic)
+        elif isinstance(record, Message):
+            channel = channels.get(record.channel_id)
+            if channel is not None and channel.topic in wanted:
+                schema = schemas.get(channel.schema_id)
+                msgtype = schema.name if schema is not None else ""
+                data.setdefault(channel.topic, _TopicData(msgtype)).raw.append(record.data)
+
     for file in files:
         schemas: dict[int, Schema] = {}
         channels: dict[int, Channel] = {}
         with file.open("rb") as f:
             last_good = 0
-
-            def handle(record: Any) -> None:
-                if isinstance(record, Schema):
-                    schemas[record.id] = record
-                    if (
-                        record.encoding == "ros2msg"
-                        and record.name not in typestore.fielddefs
-                        and record.data
-                    ):
-                        typestore.register(get_types_from_msg(record.data.decode(), record.name))
-                elif isinstance(record, Channel):
-                    channels[record.id] = record
-                    available.add(record.topic)
-                elif isinstance(record, Message):
-                    channel = channels.get(record.channel_id)
-                    if channel is not None and channel.topic in wanted:
-                        schema = schemas.get(channel.schema_id)
-                        msgtype = schema.name if schema is not None else ""
-                        data.setdefault(channel.topic, _TopicData(msgtype)).raw.append(record.data)
-
             try:
                 for record in StreamReader(f, emit_chunks=True, validate_crcs=True).records:
                     if isinstance(record, Chunk):
                         for inner in breakup_chunk(record, validate_crc=True):
-                            handle(inner)
+                            handle(inner, schemas, channels)
                         complete_chunks += 1
                     else:
-                        handle(record)
+                        handle(record, schemas, channels)
                     last_good = f.tell()
                     if progress is not None:
                         progress(bytes_recovered + last_good, bytes_total)
@@ -361,7 +326,7 @@ def _read_sequentially(
         complete_chunks,
         "; ".join(reasons),
     )
-    return data, available, typestore.deserialize_cdr, recovery
+    return data, available, typestore, recovery
 
 
 def _read_messages(
@@ -370,7 +335,7 @@ def _read_messages(
     *,
     recover: bool,
     progress: ProgressCallback | None,
-) -> tuple[dict[str, _TopicData], set[str], Callable[[bytes, str], Any], str, RecoveryInfo | None]:
+) -> tuple[dict[str, _TopicData], set[str], Typestore, str, RecoveryInfo | None]:
     """Dispatch on the kind of input; translate reader errors into :class:`BagError`."""
     from rosbags.highlevel import AnyReaderError
 
@@ -396,19 +361,19 @@ def _read_messages(
                 f"{truncated[0]}: file ends early (no MCAP footer); "
                 "pass recover=True to read it up to its last complete chunk"
             )
-        data, available, deserialize, recovery = _read_sequentially(mcap_files, wanted, progress)
+        data, available, typestore, recovery = _read_sequentially(mcap_files, wanted, progress)
         if not available:
             raise TruncatedBagError(f"{path}: no complete chunk to recover ({recovery.reason})")
-        return data, available, deserialize, "recovered", recovery
+        return data, available, typestore, "recovered", recovery
     try:
-        data, available, deserialize = _read_with_anyreader(path, wanted, progress)
+        data, available, typestore = _read_with_anyreader(path, wanted, progress)
     except (AnyReaderError, OSError, ValueError, KeyError) as err:
         raise CorruptBagError(f"{path}: cannot read the bag: {err}") from err
     except Exception as err:  # noqa: BLE001  storage plugins raise their own error types
         raise CorruptBagError(
             f"{path}: cannot read the bag ({type(err).__name__}: {err})"
         ) from err
-    return data, available, deserialize, ("rosbag2" if path.is_dir() else "mcap"), None
+    return data, available, typestore, ("rosbag2" if path.is_dir() else "mcap"), None
 
 
 # --------------------------------------------------------------------------------------------
@@ -459,7 +424,7 @@ def _interpolate(
 
 
 def _parse_ground_truth(
-    raw: list[bytes], deserialize: Callable[[bytes, str], Any], msgtype: str
+    raw: list[bytes], typestore: Typestore, msgtype: str
 ) -> tuple[dict[str, Any] | None, list[str]]:
     notes: list[str] = []
     if not raw:
@@ -468,7 +433,7 @@ def _parse_ground_truth(
         return None, [
             f"ground truth topic has type {msgtype}, expected {GROUND_TRUTH_TYPE}: ignored"
         ]
-    texts = [deserialize(bytes(m), msgtype).data for m in raw]
+    texts = [cdr.deserialize(m, msgtype, typestore)["data"] for m in raw]
     try:
         truths = [json.loads(text) for text in texts]
     except json.JSONDecodeError as err:
@@ -503,7 +468,8 @@ def read_trial(
         spectral resolution needs); fewer raise :class:`InsufficientDataError`.
     recover : read files without footer (recorder killed) up to the last complete chunk; if
         False they raise :class:`TruncatedBagError`.
-    progress : called as ``progress(done, total)`` while reading (messages, or bytes when recovering).
+    progress : called as ``progress(done, total)`` while reading (messages; bytes when
+        recovering).
 
     Raises
     ------
@@ -511,7 +477,7 @@ def read_trial(
     """
     path = Path(path)
     wanted = _wanted_topics(topics)
-    data, available, deserialize, source, recovery = _read_messages(
+    data, available, typestore, source, recovery = _read_messages(
         path, wanted.values(), recover=recover, progress=progress
     )
 
@@ -538,7 +504,7 @@ def read_trial(
         topic_data = data[topic]
         try:
             stamps[role], values[role] = decode_vector_stamped(
-                topic_data.raw, topic_data.msgtype, deserialize
+                topic_data.raw, topic_data.msgtype, typestore
             )
         except ValueError as err:
             raise CorruptBagError(f"{path}: topic {topic}: {err}") from err
@@ -555,7 +521,7 @@ def read_trial(
     ground_truth, notes = None, []
     if "ground_truth" in wanted and wanted["ground_truth"] in data:
         gt_data = data[wanted["ground_truth"]]
-        ground_truth, notes = _parse_ground_truth(gt_data.raw, deserialize, gt_data.msgtype)
+        ground_truth, notes = _parse_ground_truth(gt_data.raw, typestore, gt_data.msgtype)
 
     dt_ns = int(round(np.median(np.diff(stamps["displacement"]))))
     t_start = max(int(s[0]) for s in stamps.values())
@@ -580,7 +546,7 @@ def read_trial(
             rest = None
     if rest is None:
         rest = resampled["displacement"].mean(axis=0)
-    for role, q in quality.items():
+    for q in quality.values():
         if q.missing_fraction > 0.01:
             notes.append(
                 f"{q.topic}: {100 * q.missing_fraction:.1f} % of the time is in gaps "
@@ -619,7 +585,7 @@ def read_trial(
 
 
 def required_samples(nperseg: int, noverlap: int, min_averages: int) -> int:
-    """Samples that give ``min_averages`` Welch segments of ``nperseg`` with ``noverlap``."""
+    """Count the samples that give ``min_averages`` Welch segments of ``nperseg``, ``noverlap``."""
     if min_averages < 1:
         raise ValueError(f"{min_averages=} must be >= 1")
     return nperseg + (min_averages - 1) * (nperseg - noverlap)

@@ -1,6 +1,7 @@
-"""stiffness_node.bag_io: bags from rosbags and mcap-ros2-support, the numpy CDR fast path against
-the rosbags deserializer, uniform resampling and data quality, every bad-input error, and the
-recovery of a bag whose recorder was killed (no metadata.yaml, .mcap cut at several offsets)."""
+"""stiffness_node.bag_io: bags from rosbags and mcap-ros2-support, the decoding of the signals
+against the rosbags deserializer, uniform resampling and data quality, every bad-input error, and
+the recovery of a bag whose recorder was killed (no metadata.yaml, .mcap cut at several offsets).
+"""
 
 import shutil
 
@@ -37,7 +38,7 @@ def rosbags_bag(tmp_path_factory):
 
 @pytest.mark.parametrize("frame_id", ["", "a", "iiwa_link_0", "abcdefgh", "abcdefghijklm"])
 @pytest.mark.parametrize("msgtype", sorted(bag_io.VECTOR_FIELDS))
-def test_fast_cdr_decoding_equals_rosbags(msgtype, frame_id):
+def test_cdr_decoding_equals_rosbags(msgtype, frame_id):
     rng = np.random.default_rng(len(frame_id))
     cls = TS.types[msgtype]
     T = TS.types
@@ -73,20 +74,25 @@ def test_fast_cdr_decoding_equals_rosbags(msgtype, frame_id):
     np.testing.assert_array_equal(values, [e[1] for e in expected])
 
 
-def test_fast_path_falls_back_to_the_deserializer_for_big_endian():
+def test_big_endian_and_other_layouts_are_decoded_too():
     msgtype = "geometry_msgs/msg/Vector3Stamped"
     T = TS.types
-    msg = T[msgtype](
-        header=T["std_msgs/msg/Header"](
-            stamp=T["builtin_interfaces/msg/Time"](sec=3, nanosec=4), frame_id="f"
-        ),
-        vector=T["geometry_msgs/msg/Vector3"](x=1.0, y=2.0, z=3.0),
-    )
-    big = bytes(TS.serialize_cdr(msg, msgtype, little_endian=False))
-    with pytest.raises(ValueError, match="little-endian"):
-        bag_io.decode_vector_stamped([big], msgtype)
-    stamps, values = bag_io.decode_vector_stamped([big], msgtype, TS.deserialize_cdr)
-    assert stamps[0] == 3_000_000_004 and values.tolist() == [[1.0, 2.0, 3.0]]
+    raws = []
+    for k, frame_id in enumerate(["f", "frame", ""]):
+        msg = T[msgtype](
+            header=T["std_msgs/msg/Header"](
+                stamp=T["builtin_interfaces/msg/Time"](sec=3, nanosec=k), frame_id=frame_id
+            ),
+            vector=T["geometry_msgs/msg/Vector3"](x=1.0, y=2.0, z=float(k)),
+        )
+        raws.append(bytes(TS.serialize_cdr(msg, msgtype, little_endian=k != 1)))
+    stamps, values = bag_io.decode_vector_stamped(raws, msgtype, TS)
+    assert stamps.tolist() == [3_000_000_000, 3_000_000_001, 3_000_000_002]
+    assert values.tolist() == [[1.0, 2.0, 0.0], [1.0, 2.0, 1.0], [1.0, 2.0, 2.0]]
+    with pytest.raises(ValueError, match="no known 3-vector"):
+        bag_io.decode_vector_stamped(raws, "sensor_msgs/msg/JointState")
+    with pytest.raises(ValueError, match="not a serialized"):
+        bag_io.decode_vector_stamped([raws[0][:-3]], msgtype)
 
 
 def test_reads_a_rosbags_bag(rosbags_bag):
@@ -201,7 +207,7 @@ def test_corrupt_files(tmp_path, rosbags_bag):
 
 @pytest.fixture
 def killed_bag(tmp_path):
-    """A 5000-sample bag (3 chunks of 1 MiB) as a SIGKILLed recorder leaves it: no metadata.yaml."""
+    """A 5000-sample bag (3 chunks of 1 MiB) as a killed recorder leaves it: no metadata.yaml."""
     t_ns, pos, force, offset = arrays(n=5000)
     bag = tmp_path / "killed"
     write_rosbags_bag(bag, t_ns, pos, force, offset, ground_truth_json(tuple(REST)))

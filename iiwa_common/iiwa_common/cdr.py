@@ -512,9 +512,11 @@ class CdrTemplate:
 
     Parameters
     ----------
-    msg : a rosidl or rosbags message with the final layout: strings and the lengths of
-        sequences are fixed from here on, only numbers (and the stamp) change.
+    msg : a rosidl or rosbags message, or a mapping as :func:`serialize` takes, with the final
+        layout: strings and the lengths of sequences are fixed from here on, only numbers (and
+        the stamp) change.
     typestore : the rosbags typestore that defines its type (default: :func:`default_typestore`).
+    msgtype : its ROS type name; by default that of ``msg`` (required for a mapping).
 
     Notes
     -----
@@ -523,8 +525,10 @@ class CdrTemplate:
     writes the views and publishes.
     """
 
-    def __init__(self, msg: Any, typestore: Typestore | None = None) -> None:
-        self.msgtype = msgtype_of(msg)
+    def __init__(
+        self, msg: Any, typestore: Typestore | None = None, *, msgtype: str | None = None
+    ) -> None:
+        self.msgtype = msgtype or msgtype_of(msg)
         encoder = _encode(msg, self.msgtype, typestore)
         self._buffer = encoder.buffer
         self._fields = encoder.fields
@@ -581,21 +585,12 @@ def joint_state_template(
     unknown = set(arrays) - {"position", "velocity", "effort"}
     if unknown:
         raise ValueError(f"arrays={arrays!r}: {sorted(unknown)} are not JointState arrays")
-    msg = _Message(
-        _JOINT_STATE,
-        header={"frame_id": frame_id},
-        name=list(names),
+    msg = {
+        "header": {"frame_id": frame_id},
+        "name": list(names),
         **{name: np.zeros(len(names)) for name in arrays},
-    )
-    return CdrTemplate(msg, typestore)
-
-
-class _Message(dict):
-    """A message as a mapping of field names, with its type name (for :func:`msgtype_of`)."""
-
-    def __init__(self, msgtype: str, **fields: Any) -> None:
-        super().__init__(fields)
-        self.__msgtype__ = msgtype
+    }
+    return CdrTemplate(msg, typestore, msgtype=_JOINT_STATE)
 
 
 # ---------------------------------------------------------------------------------------- in place

@@ -1,10 +1,12 @@
-# Parameters of the iiwa_ik node (iiwa_ik_node/ik_node.py); the defaults of IKConfig (ik_core.py).
-# Angles in rad, lengths in m, times in s. Read-only parameters take effect at start only.
+# Parameters of the iiwa_ik node (iiwa_ik_node/ik_node.py); the defaults of
+# IKConfig (ik_core.py). Angles in rad, lengths in m, times in s.
+# Read-only parameters take effect at start only; the others may change at run time.
 # Run: iiwa_ik --ros-args --params-file iiwa_ik_node/config/iiwa_ik.yaml
+# Generated from iiwa_ik_node.ik_core.IKConfig: python -m iiwa_common.parameters --write
 iiwa_ik:
   ros__parameters:
     # IK solver: lm (Levenberg-Marquardt), nr (Newton-Raphson) or bfgs.
-    method: lm
+    method: "lm"
     # Solver convergence tolerance on position [m].
     position_tolerance_m: 1.0e-06
     # Solver convergence tolerance on orientation [rad].
@@ -26,11 +28,11 @@ iiwa_ik:
     # Command loop period [s]: longest wait for a target, and the dt cap of the rate limit.
     command_period_s: 0.001
     # What a command answers: target (each new target, and every command_period_s while the arm is on its way) or joint_state (each measured joint state, once, as an FRI client answers each robot cycle: at most one command per robot period, never a burst after a stall). (read-only)
-    command_trigger: target
+    command_trigger: "target"
     # A target (or elbow target, joint state) older than this is stale: hold the last command [s].
     stale_timeout_s: 0.2
     # Expected frame_id of targets; others are rejected.
-    frame_id: iiwa_link_0
+    frame_id: "iiwa_link_0"
     # Targets stamped further than this in the future are rejected [s].
     max_future_stamp_s: 0.1
     # A joint state older than this (by arrival) is not used to seed or to check divergence [s].
@@ -42,10 +44,10 @@ iiwa_ik:
     # History depth of the real-time topics. (read-only)
     qos_depth: 1
     # Reliability of the real-time topics: best_effort or reliable. (read-only)
-    qos_reliability: best_effort
+    qos_reliability: "best_effort"
     # Also publish std_msgs/Float64MultiArray for a ros2_control forward command controller. (read-only)
     publish_forward_commands: false
     # Rate of /iiwa_ik/diagnostics [Hz], 1 to 10. (read-only)
     diagnostics_rate_hz: 2.0
-    # SCHED_FIFO priority (1-99) of the command loop thread and, when the node runs as its own process, of all its threads (DDS's too); 0: normal scheduling (needs CAP_SYS_NICE or an rtprio limit). (read-only)
+    # SCHED_FIFO priority (1-99) of the loop thread and, when the node runs as its own process, of all its threads (DDS's too); 0: normal scheduling. Needs CAP_SYS_NICE or an rtprio limit; if refused, the node warns and runs with normal scheduling. (read-only)
     realtime_priority: 0

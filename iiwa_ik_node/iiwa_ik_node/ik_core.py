@@ -1,8 +1,8 @@
 """rclpy-free core of the IK node: configuration, input validation and the safe command step.
 
 The node (:mod:`iiwa_ik_node.ik_node`) is a thin shell over :class:`IKCore`: it converts messages
-into arrays, hands them to ``on_target`` / ``on_elbow_target`` / ``on_measurement`` and
-publishes what :meth:`IKCore.step` returns.
+into arrays, hands them to ``prepare_target`` / ``use_target``, ``on_elbow_target`` and
+``on_measurement``, and publishes what :meth:`IKCore.step` returns.
 
 Conventions
 -----------
@@ -28,8 +28,8 @@ import math
 import threading
 import time
 from collections import Counter
-from dataclasses import dataclass, field, fields, replace
-from typing import Any, Callable, Mapping
+from dataclasses import dataclass, field, replace
+from typing import Any, Callable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -41,6 +41,7 @@ from iiwa_common.kinematics import (
     iiwa14_model,
     quaternion_to_matrix,
 )
+from iiwa_common.parameters import check_parameters, param, realtime_priority_param
 
 from . import solvers
 
@@ -49,11 +50,6 @@ METHODS = ("lm", "nr", "bfgs")
 MAX_TARGET_DISTANCE_M = 10.0
 RELIABILITIES = ("best_effort", "reliable")
 COMMAND_TRIGGERS = ("target", "joint_state")
-
-
-def _param(default: Any, description: str, *, read_only: bool = False) -> Any:
-    """Dataclass field that doubles as a ROS parameter declaration (description, read-only)."""
-    return field(default=default, metadata={"description": description, "read_only": read_only})
 
 
 @dataclass(frozen=True)
@@ -65,146 +61,121 @@ class IKConfig:
     ``weights`` and ``solver`` (a :class:`solvers.IKSolver` with these options).
     """
 
-    method: str = _param("lm", "IK solver: lm (Levenberg-Marquardt), nr (Newton-Raphson) or bfgs.")
-    position_tolerance_m: float = _param(1e-6, "Solver convergence tolerance on position [m].")
-    rotation_tolerance_rad: float = _param(
-        1e-6, "Solver convergence tolerance on orientation [rad]."
+    method: str = param(
+        "lm",
+        "IK solver: lm (Levenberg-Marquardt), nr (Newton-Raphson) or bfgs.",
+        read_only=False,
+        choices=METHODS,
     )
-    max_iterations: int = _param(50, "Solver iteration budget per target.")
-    weight_position: float = _param(1.0, "Cost weight of the position error.")
-    weight_orientation: float = _param(1.0, "Cost weight of the orientation error.")
-    weight_elbow: float = _param(
-        0.1, "Cost weight of the elbow error (used only with a fresh elbow target)."
+    position_tolerance_m: float = param(
+        1e-6, "Solver convergence tolerance on position [m].", read_only=False, gt=0.0
     )
-    tool_length_m: float = _param(0.0, "Tool length L_EE along the flange z axis [m].")
-    joint_limit_margin_rad: float = _param(
+    rotation_tolerance_rad: float = param(
+        1e-6, "Solver convergence tolerance on orientation [rad].", read_only=False, gt=0.0
+    )
+    max_iterations: int = param(50, "Solver iteration budget per target.", read_only=False, ge=1)
+    weight_position: float = param(
+        1.0, "Cost weight of the position error.", read_only=False, gt=0.0
+    )
+    weight_orientation: float = param(
+        1.0, "Cost weight of the orientation error.", read_only=False, gt=0.0
+    )
+    weight_elbow: float = param(
+        0.1,
+        "Cost weight of the elbow error (used only with a fresh elbow target).",
+        read_only=False,
+        ge=0.0,
+    )
+    tool_length_m: float = param(
+        0.0, "Tool length L_EE along the flange z axis [m].", read_only=False, ge=0.0
+    )
+    joint_limit_margin_rad: float = param(
         0.05,
-        "Commands stay this far inside every joint limit [rad] (read-only: a change could not be met "
-        "without a jump).",
-        read_only=True,
+        "Commands stay this far inside every joint limit [rad] (read-only: a change could not be "
+        "met without a jump).",
+        ge=0.0,
     )
-    velocity_limit_scale: float = _param(
-        0.5, "Fraction (0, 1] of the joint velocity limits that commands may use."
+    velocity_limit_scale: float = param(
+        0.5,
+        "Fraction (0, 1] of the joint velocity limits that commands may use.",
+        read_only=False,
+        gt=0.0,
+        le=1.0,
     )
-    command_period_s: float = _param(
+    command_period_s: float = param(
         0.001,
         "Command loop period [s]: longest wait for a target, and the dt cap of the rate limit.",
+        read_only=False,
+        ge=1e-4,
+        le=0.1,
     )
-    command_trigger: str = _param(
+    command_trigger: str = param(
         "target",
-        "What a command answers: target (each new target, and every command_period_s while the arm "
-        "is on its way) or joint_state (each measured joint state, once, as an FRI client answers each robot "
-        "cycle: at most one command per robot period, never a burst after a stall).",
-        read_only=True,
+        "What a command answers: target (each new target, and every command_period_s while the "
+        "arm is on its way) or joint_state (each measured joint state, once, as an FRI client "
+        "answers each robot cycle: at most one command per robot period, never a burst after a "
+        "stall).",
+        choices=COMMAND_TRIGGERS,
     )
-    stale_timeout_s: float = _param(
+    stale_timeout_s: float = param(
         0.2,
-        "A target (or elbow target, joint state) older than this is stale: hold the last command [s].",
+        "A target (or elbow target, joint state) older than this is stale: hold the last command "
+        "[s].",
+        read_only=False,
+        gt=0.0,
     )
-    frame_id: str = _param(BASE_FRAME, "Expected frame_id of targets; others are rejected.")
-    max_future_stamp_s: float = _param(
-        0.1, "Targets stamped further than this in the future are rejected [s]."
+    frame_id: str = param(
+        BASE_FRAME, "Expected frame_id of targets; others are rejected.", read_only=False
     )
-    measurement_timeout_s: float = _param(
+    max_future_stamp_s: float = param(
+        0.1,
+        "Targets stamped further than this in the future are rejected [s].",
+        read_only=False,
+        ge=0.0,
+    )
+    measurement_timeout_s: float = param(
         0.05,
-        "A joint state older than this (by arrival) is not used to seed or to check divergence [s].",
+        "A joint state older than this (by arrival) is not used to seed or to check divergence "
+        "[s].",
+        read_only=False,
+        gt=0.0,
     )
-    reseed_confirmations: int = _param(
+    reseed_confirmations: int = param(
         3,
-        "Consecutive fresh joint states that must diverge from the command before a re-seed; until then "
-        "the node holds (publishes nothing).",
+        "Consecutive fresh joint states that must diverge from the command before a re-seed; "
+        "until then the node holds (publishes nothing).",
+        read_only=False,
+        ge=1,
+        le=1000,
     )
-    reseed_threshold_rad: float = _param(
+    reseed_threshold_rad: float = param(
         0.05,
-        "Re-seed from the measured joints when any differs from the command by more [rad]: the robot "
-        "did not follow (stopped, or moved by something else).",
+        "Re-seed from the measured joints when any differs from the command by more [rad]: the "
+        "robot did not follow (stopped, or moved by something else).",
+        read_only=False,
+        gt=0.0,
     )
-    qos_depth: int = _param(1, "History depth of the real-time topics.", read_only=True)
-    qos_reliability: str = _param(
+    qos_depth: int = param(1, "History depth of the real-time topics.", ge=1, le=10_000)
+    qos_reliability: str = param(
         "best_effort",
         "Reliability of the real-time topics: best_effort or reliable.",
-        read_only=True,
+        choices=RELIABILITIES,
     )
-    publish_forward_commands: bool = _param(
+    publish_forward_commands: bool = param(
         False,
         "Also publish std_msgs/Float64MultiArray for a ros2_control forward command controller.",
-        read_only=True,
     )
-    diagnostics_rate_hz: float = _param(
-        2.0, "Rate of /iiwa_ik/diagnostics [Hz], 1 to 10.", read_only=True
+    diagnostics_rate_hz: float = param(
+        2.0, "Rate of /iiwa_ik/diagnostics [Hz], 1 to 10.", ge=1.0, le=10.0
     )
-    realtime_priority: int = _param(
-        0,
-        "SCHED_FIFO priority (1-99) of the command loop thread and, when the node "
-        "runs as its own process, of all its threads (DDS's too); 0: normal "
-        "scheduling (needs CAP_SYS_NICE or an rtprio limit).",
-        read_only=True,
-    )
+    realtime_priority: int = realtime_priority_param()
 
     model: RobotModel = field(init=False, repr=False, compare=False)
     weights: solvers.IKWeights = field(init=False, repr=False, compare=False)
     solver: solvers.IKSolver = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        def positive(name: str) -> None:
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise ValueError(f"{name}={value!r} must be a finite number > 0")
-
-        def non_negative(name: str) -> None:
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
-                raise ValueError(f"{name}={value!r} must be a finite number >= 0")
-
-        if self.method not in METHODS:
-            raise ValueError(f"method={self.method!r} must be one of {METHODS}")
-        if self.command_trigger not in COMMAND_TRIGGERS:
-            raise ValueError(
-                f"command_trigger={self.command_trigger!r} must be one of {COMMAND_TRIGGERS}"
-            )
-        if self.qos_reliability not in RELIABILITIES:
-            raise ValueError(
-                f"qos_reliability={self.qos_reliability!r} must be one of {RELIABILITIES}"
-            )
-        for name in (
-            "position_tolerance_m",
-            "rotation_tolerance_rad",
-            "weight_position",
-            "weight_orientation",
-            "command_period_s",
-            "stale_timeout_s",
-            "reseed_threshold_rad",
-            "measurement_timeout_s",
-        ):
-            positive(name)
-        for name in ("weight_elbow", "tool_length_m", "max_future_stamp_s"):
-            non_negative(name)
-        if not (
-            isinstance(self.reseed_confirmations, int) and 1 <= self.reseed_confirmations <= 1000
-        ):
-            raise ValueError(
-                f"reseed_confirmations={self.reseed_confirmations!r} must be an integer in [1, 1000]"
-            )
-        if not (isinstance(self.max_iterations, int) and self.max_iterations >= 1):
-            raise ValueError(f"max_iterations={self.max_iterations!r} must be an integer >= 1")
-        if not (isinstance(self.qos_depth, int) and 1 <= self.qos_depth <= 10_000):
-            raise ValueError(f"qos_depth={self.qos_depth!r} must be an integer in [1, 10000]")
-        if not (0.0 < self.velocity_limit_scale <= 1.0):
-            raise ValueError(
-                f"velocity_limit_scale={self.velocity_limit_scale!r} must be in (0, 1]"
-            )
-        if not (1e-4 <= self.command_period_s <= 0.1):
-            raise ValueError(
-                f"command_period_s={self.command_period_s!r} must be in [0.0001, 0.1] s"
-            )
-        if not (isinstance(self.realtime_priority, int) and 0 <= self.realtime_priority <= 99):
-            raise ValueError(
-                f"realtime_priority={self.realtime_priority!r} must be an integer in [0, 99]"
-            )
-        if not (1.0 <= self.diagnostics_rate_hz <= 10.0):
-            raise ValueError(
-                f"diagnostics_rate_hz={self.diagnostics_rate_hz!r} must be in [1, 10] Hz"
-            )
+        check_parameters(self)
         if not self.frame_id:
             raise ValueError("frame_id must not be empty")
         try:
@@ -224,25 +195,20 @@ class IKConfig:
             ),
         )
         # warm-started samples either converge in a few iterations or chase an unreachable target:
-        # end stalled searches early, so that the loop keeps its period (NR: 1.4 ms -> 0.3 ms)
+        # end stalled searches early, so that the loop keeps its period
         options = solvers.IKOptions(
             max_iterations=self.max_iterations,
             position_tolerance=self.position_tolerance_m,
             rotation_tolerance=self.rotation_tolerance_rad,
             stall_window=solvers.DEFAULT_STALL_WINDOW,
         )
-        # A reusable solver validates its options once (about 10 us cheaper per call than solve()).
+        # a reusable solver validates its options once, not at every solve
         object.__setattr__(
             self, "solver", solvers.IKSolver(self.method, options, self.weights, self.model)
         )
 
-    @classmethod
-    def parameter_fields(cls) -> tuple[Any, ...]:
-        """The dataclass fields that are ROS parameters (name, default, metadata)."""
-        return tuple(f for f in fields(cls) if f.init)
-
-    def replace(self, **changes: Any) -> "IKConfig":
-        """A validated copy with ``changes`` applied (``ValueError`` if one is invalid)."""
+    def replace(self, **changes: Any) -> IKConfig:
+        """Return a validated copy with ``changes`` applied (``ValueError`` if one is invalid)."""
         return replace(self, **changes)
 
     @property
@@ -276,7 +242,10 @@ class Status(enum.Enum):
 def validate_header(
     frame_id: str, stamp_ns: int, now_ns: int, config: IKConfig
 ) -> Rejection | None:
-    """Rejection for a wrong ``frame_id`` or a stamp more than ``max_future_stamp_s`` ahead, else None."""
+    """Return the rejection of a wrong ``frame_id`` or of a stamp ``max_future_stamp_s`` ahead.
+
+    None if the header is acceptable.
+    """
     if frame_id != config.frame_id:
         return Rejection.WRONG_FRAME
     if stamp_ns - now_ns > config.max_future_stamp_s * 1e9:
@@ -292,7 +261,7 @@ def validate_pose(
     now_ns: int,
     config: IKConfig,
 ) -> tuple[NDArray[np.float64] | None, Rejection | None]:
-    """Checked target pose: ``(T_base_ee, None)`` if acceptable, else ``(None, rejection)``.
+    """Check a target pose: ``(T_base_ee, None)`` if acceptable, else ``(None, rejection)``.
 
     Parameters
     ----------
@@ -302,9 +271,8 @@ def validate_pose(
     """
     position = np.asarray(position_m, dtype=np.float64)
     quaternion = np.asarray(quaternion_xyzw, dtype=np.float64)
-    if not all(
-        map(math.isfinite, position.tolist() + quaternion.tolist())
-    ):  # cheaper than np.isfinite here
+    # cheaper than np.isfinite for 7 values
+    if not all(map(math.isfinite, position.tolist() + quaternion.tolist())):
         return None, Rejection.NON_FINITE
     rejection = validate_header(frame_id, stamp_ns, now_ns, config)
     if rejection is not None:
@@ -323,7 +291,7 @@ def validate_pose(
 
 @dataclass(frozen=True)
 class Sample:
-    """An accepted input: ``value`` (4x4 pose, (3,) point or (7,) joints), sender stamp, arrival time."""
+    """An accepted input: ``value`` (4x4 pose, (3,) point, (7,) joints), sender stamp, arrival."""
 
     value: NDArray[np.float64]
     stamp_ns: int
@@ -334,8 +302,9 @@ class Sample:
 class PreparedTarget:
     """A validated target (:meth:`IKCore.prepare_target`), solved ahead of its use or not yet.
 
-    ``goal`` is the clamped solution once :meth:`IKCore.solve_ahead` has run (None before, or if the
-    solve failed); ``elbow_version`` counts the elbow targets the core had received when it was solved.
+    ``goal`` is the clamped solution once :meth:`IKCore.solve_ahead` has run (None before, or if
+    the solve failed); ``elbow_version`` counts the elbow targets the core had received when it
+    was solved.
     """
 
     sample: Sample
@@ -376,6 +345,7 @@ class RunningStats:
         self._lock = threading.Lock()
 
     def add(self, solve_time_s: float, iterations: int) -> None:
+        """Add one solve to the window (the oldest is overwritten when it is full)."""
         with self._lock:
             index = self._count % self._times.size
             self._times[index] = solve_time_s
@@ -383,7 +353,7 @@ class RunningStats:
             self._count += 1
 
     def summary_and_reset(self) -> dict[str, float]:
-        """Count, median / p99 / max solve time [s] and mean / max iterations; then empty the window."""
+        """Return the count, median / p99 / max solve time [s] and mean / max iterations; empty."""
         with self._lock:
             n = min(self._count, self._times.size)
             times = self._times[:n].copy()
@@ -429,8 +399,8 @@ class IKCore:
     Parameters
     ----------
     config : IKConfig
-    solve : ``solve(config, T_target, q_seed, elbow) -> IKResult``; :func:`solve_with_config` by default
-        (injectable, e.g. to test that solver exceptions are contained).
+    solve : ``solve(config, T_target, q_seed, elbow) -> IKResult``; :func:`solve_with_config` by
+        default (injectable, e.g. to test that solver exceptions are contained).
     """
 
     def __init__(self, config: IKConfig, solve: SolveFunction = solve_with_config) -> None:
@@ -446,44 +416,18 @@ class IKCore:
         self._new_target = False
         self._q_command: NDArray[np.float64] | None = None
         self._command_ns = 0
-        self._q_goal: NDArray[np.float64] | None = (
-            None  # the goal of the current target (clamped solution)
-        )
-        self._last_solution: NDArray[np.float64] | None = (
-            None  # the newest solution (clamped): the next seed
-        )
-        self._solved_ahead: PreparedTarget | None = (
-            None  # the current target's solution, made before its use
-        )
+        # the goal of the current target (clamped solution)
+        self._q_goal: NDArray[np.float64] | None = None
+        # the newest solution (clamped): the next seed
+        self._last_solution: NDArray[np.float64] | None = None
+        # the current target's solution, made before its use
+        self._solved_ahead: PreparedTarget | None = None
         self._elbow_version = 0
         self._reachable = True
         self._divergent_samples = 0
         self._resume_from_measurement = False  # after a hold, start again from where the robot is
 
     # ---------------------------------------------------------------- inputs
-    def on_target(
-        self,
-        position_m: NDArray[np.float64],
-        quaternion_xyzw: NDArray[np.float64],
-        frame_id: str,
-        stamp_ns: int,
-        now_ns: int,
-        clock_ns: int | None = None,
-    ) -> Rejection | None:
-        """Validate and keep a desired end-effector pose as the newest target; returns a rejection or None.
-
-        ``now_ns`` is the arrival time on the core's monotonic clock (staleness, rate limit);
-        ``clock_ns`` the node clock the stamps are compared with (default ``now_ns``). The same as
-        :meth:`prepare_target` then :meth:`use_target`.
-        """
-        prepared = self.prepare_target(
-            position_m, quaternion_xyzw, frame_id, stamp_ns, now_ns, clock_ns
-        )
-        if isinstance(prepared, Rejection):
-            return prepared
-        self.use_target(prepared)
-        return None
-
     def prepare_target(
         self,
         position_m: NDArray[np.float64],
@@ -493,11 +437,12 @@ class IKCore:
         now_ns: int,
         clock_ns: int | None = None,
     ) -> PreparedTarget | Rejection:
-        """Validate a desired end-effector pose (arguments as :meth:`on_target`) without using it yet.
+        """Validate a desired end-effector pose: prepared for :meth:`use_target`, or the rejection.
 
-        For a node that answers robot cycles: a target for a later cycle is validated (and may be
-        solved ahead, :meth:`solve_ahead`) when it arrives and used (:meth:`use_target`) when that
-        cycle comes.
+        ``now_ns`` is the arrival time on the core's monotonic clock (staleness, rate limit);
+        ``clock_ns`` the node clock the stamps are compared with (default ``now_ns``). A node that
+        answers robot cycles validates a target for a later cycle when it arrives (and may solve it
+        ahead, :meth:`solve_ahead`) and uses it when that cycle comes.
         """
         self.counters["targets_received"] += 1
         T, rejection = validate_pose(
@@ -513,9 +458,10 @@ class IKCore:
         return PreparedTarget(Sample(T, int(stamp_ns), int(now_ns)))
 
     def solve_ahead(self, prepared: PreparedTarget, now_ns: int) -> None:
-        """Solve a prepared target now, warm-started from the newest solution, so that the step that
-        uses it does not solve. Nothing to start from yet (no solution, no command): the step solves.
-        A failed solve leaves it to the step too.
+        """Solve a prepared target now, warm-started from the newest solution.
+
+        The step that uses it then does not solve. With nothing to start from yet (no solution, no
+        command), or if the solve fails, the step solves.
         """
         if prepared.goal is not None:
             return
@@ -530,8 +476,9 @@ class IKCore:
             prepared.elbow_version = self._elbow_version
 
     def use_target(self, prepared: PreparedTarget) -> None:
-        """Make a prepared target the newest target; the next :meth:`step` moves toward it (with its
-        solution made ahead, unless the elbow target changed since).
+        """Make a prepared target the newest target; the next :meth:`step` moves toward it.
+
+        It uses the solution made ahead, unless the elbow target changed since.
         """
         self._target = prepared.sample
         if prepared.goal is not None and prepared.elbow_version == self._elbow_version:
@@ -561,9 +508,7 @@ class IKCore:
             return self._reject("elbow_target", Rejection.OUT_OF_WORKSPACE)
         self._elbow = Sample(point, int(stamp_ns), int(now_ns))
         self._elbow_version += 1  # targets solved ahead with the previous elbow are solved again
-        self._new_target = (
-            self._target is not None
-        )  # re-solve the current target for the new elbow
+        self._new_target = self._target is not None  # re-solve the current target for it
         self._solved_ahead = None
         return None
 
@@ -593,7 +538,7 @@ class IKCore:
 
     # ---------------------------------------------------------------- command step
     def step(self, now_ns: int, clock: Callable[[], int] | None = None) -> Command | None:
-        """The next command at time ``now_ns`` [ns, monotonic], or None if there is nothing to send.
+        """Return the next command at ``now_ns`` [ns, monotonic], or None if nothing is to be sent.
 
         Solves the newest target if one arrived since the last step (warm-started from the
         previous solution), clamps the solution into limits minus margin and moves the command
@@ -640,7 +585,7 @@ class IKCore:
             return None
         reseeded = False
         if self._q_command is None or self._resume_from_measurement or diverged:
-            # Start from where the robot is: the first command, after a hold, or the robot did not follow.
+            # Start from where the robot is: the first command, after a hold, or it did not follow.
             if not measured_fresh:
                 self.status = Status.WAITING_FOR_JOINT_STATE
                 return None
@@ -679,14 +624,14 @@ class IKCore:
         dt_s = min(max(now_ns - self._command_ns, 0) * 1e-9, config.command_period_s)
         max_step = model.v_max * (config.velocity_limit_scale * dt_s)
         wanted = self._q_goal - self._q_command
-        # Scale the whole step by the most limited joint: the arm keeps its direction in joint space
-        # (clipping joint by joint would bend the path, e.g. leave the pose during an elbow swing).
+        # Scale the whole step by the most limited joint: the arm keeps its direction in joint
+        # space (clipping joint by joint would bend the path: leave the pose in an elbow swing).
         if dt_s > 0.0:  # then every max_step > 0 (v_max > 0, scale > 0)
             ratio = float(np.max(np.abs(wanted) / max_step))
         else:  # no time has passed: no joint may move
             ratio = math.inf if wanted.any() else 0.0
         rate_limited = ratio > 1.0
-        # Land exactly on the goal when within reach (a + (b - a) need not equal b in floating point).
+        # Land exactly on the goal when within reach (a + (b - a) need not equal b in floats).
         q = self._q_command + wanted / ratio if rate_limited else self._q_goal.copy()
         # The clip is a safety net: command and goal both lie inside, so the segment does too.
         q = np.clip(q, model.q_min, model.q_max)
@@ -722,8 +667,9 @@ class IKCore:
         elbow: Sample | None,
         config: IKConfig,
     ) -> tuple[NDArray[np.float64], bool] | None:
-        """``(clamped solution, converged)`` of one warm-started solve (it becomes the next seed), or None
-        if the solver failed outright (counted, the error kept).
+        """Solve once, warm-started: ``(clamped solution, converged)``; it becomes the next seed.
+
+        None if the solver failed outright (counted, the error kept).
         """
         started = time.perf_counter()
         try:
@@ -738,9 +684,8 @@ class IKCore:
         self.solve_stats.add(time.perf_counter() - started, int(result.iterations))
         self.counters["solves"] += 1
         if not result.success:
-            self.counters["solve_failures"] += (
-                1  # best reachable pose: rate limiting prevents a jump
-            )
+            # moving to the best reachable pose: rate limiting prevents a jump
+            self.counters["solve_failures"] += 1
             self.last_error = f"not converged: {result.reason}"
         goal = np.clip(q, config.model.q_min, config.model.q_max)
         if not np.array_equal(goal, q):
@@ -749,8 +694,10 @@ class IKCore:
         return goal, bool(result.success)
 
     def repeat_last_command(self) -> Command | None:
-        """The last command again (same position and stamp) while tracking, else None: the answer of a
-        node that must answer every robot cycle (command_trigger joint_state) when nothing moved.
+        """Return the last command again (same position and stamp) while tracking, else None.
+
+        The answer of a node that must answer every robot cycle (command_trigger joint_state) when
+        nothing moved.
         """
         if self.status is not Status.TRACKING or self._q_command is None or self._target is None:
             return None
@@ -788,26 +735,3 @@ class IKCore:
         else:
             level = "OK"
         return level, self.status.value, values
-
-
-def config_from_parameters(values: Mapping[str, Any]) -> IKConfig:
-    """IKConfig from ROS parameter values by name (missing names keep their defaults)."""
-    return IKConfig(**coerce_parameter_values(values))
-
-
-def coerce_parameter_values(values: Mapping[str, Any]) -> dict[str, Any]:
-    """Parameter values by name, checked against IKConfig's names; a float parameter given as an
-    integer (``velocity_limit_scale:=1``) becomes that float.
-    """
-    fields_by_name = {f.name: f for f in IKConfig.parameter_fields()}
-    unknown = set(values) - set(fields_by_name)
-    if unknown:
-        raise ValueError(f"unknown parameters {sorted(unknown)}")
-    return {
-        name: float(value)
-        if isinstance(fields_by_name[name].default, float)
-        and isinstance(value, int)
-        and not isinstance(value, bool)
-        else value
-        for name, value in values.items()
-    }

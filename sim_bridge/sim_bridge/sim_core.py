@@ -1,9 +1,9 @@
 """rclpy-free core of the ``sim_bridge`` node: its configuration and one simulated FRI period.
 
-:class:`SimConfig` holds every ROS parameter of the node (field name = parameter name, metadata
-= description); ``config/sim_bridge.yaml`` is generated from it (:func:`config_yaml`) and a test
-checks that they agree. :class:`SimCore` composes the robot (:mod:`.robot`), the FRI session
-(:mod:`.fri`) and the hand (:mod:`.limb`); the node calls :meth:`SimCore.step` once per period.
+:class:`SimConfig` holds every ROS parameter of the node (:mod:`iiwa_common.parameters`: field
+name = parameter name; ``config/sim_bridge.yaml`` is generated from it). :class:`SimCore`
+composes the robot (:mod:`.robot`), the FRI session (:mod:`.fri`) and the hand (:mod:`.limb`);
+the node calls :meth:`SimCore.step` once per period.
 
 One period ``k`` (sample time ``t_k = t_0 + k * period_s``)
 -------------------------------------------------------
@@ -24,8 +24,8 @@ from __future__ import annotations
 
 import math
 import threading
-from dataclasses import dataclass, field, fields, replace
-from typing import Any, Mapping, NamedTuple
+from dataclasses import dataclass, field, replace
+from typing import Any, NamedTuple
 
 import numba
 import numpy as np
@@ -38,18 +38,15 @@ from iiwa_common.kinematics import (
     dh_from_kuka,
     iiwa14_model,
 )
+from iiwa_common.parameters import check_parameters, param, realtime_priority_param
 
 from .fri import FriConfig, FriSession, SessionState
 from .limb import DEFAULT_LIMB, HumanLimb, LimbForces, LimbImpedance, ground_truth
 from .robot import SUPPORTED_PERIODS_S, HandCoupling, SimulatedRobot
 
-#: A comfortable pose in front of the robot, KUKA convention: flange 0.62 m out, 0.46 m up, pointing down.
+#: A comfortable pose in front of the robot, KUKA convention: flange 0.62 m out, 0.46 m up,
+#: pointing down.
 DEFAULT_Q_INITIAL_KUKA = (0.0, 0.6, 0.0, -1.3, 0.0, 1.2, 0.0)
-
-
-def _param(default: Any, description: str) -> Any:
-    """Dataclass field that doubles as a ROS parameter declaration (description)."""
-    return field(default=default, metadata={"description": description})
 
 
 def _flat(matrix: NDArray[np.float64]) -> tuple[float, ...]:
@@ -58,151 +55,105 @@ def _flat(matrix: NDArray[np.float64]) -> tuple[float, ...]:
 
 @dataclass(frozen=True)
 class SimConfig:
-    """Validated, immutable configuration of the simulator; field names are the ROS parameter names.
+    """Validated, immutable configuration of the simulator; field names are its ROS parameters.
 
     All parameters are read at start (the node does not change them at run time). Lists are
     tuples here and lists on the parameter server; matrices are 9 values, row-major. Derived:
     ``model`` (iiwa 14 with the tool length), ``impedance`` (the limb) and ``q_initial_dh``.
     """
 
-    period_s: float = _param(0.002, "FRI period [s]: 0.001, 0.002, 0.005 or 0.01.")
-    servo_bandwidth_hz: float = _param(
-        20.0, "Natural frequency of the joint position servos [Hz]."
+    period_s: float = param(
+        0.002, "FRI period [s]: 0.001, 0.002, 0.005 or 0.01.", choices=SUPPORTED_PERIODS_S
     )
-    servo_damping_ratio: float = _param(0.7, "Damping ratio of the joint position servos.")
-    joint_stiffness_nm_per_rad: float = _param(
+    servo_bandwidth_hz: float = param(
+        20.0, "Natural frequency of the joint position servos [Hz].", gt=0.0
+    )
+    servo_damping_ratio: float = param(0.7, "Damping ratio of the joint position servos.", gt=0.0)
+    joint_stiffness_nm_per_rad: float = param(
         0.0,
-        "Servo stiffness of every joint [Nm/rad]: 0 = infinitely stiff (the hand cannot move the robot); "
-        "> 0 lets the hand force act back through J^T F.",
+        "Servo stiffness of every joint [Nm/rad]: 0 = infinitely stiff (the hand cannot move the "
+        "robot); > 0 lets the hand force act back through J^T F.",
+        ge=0.0,
     )
-    initial_joint_positions: tuple[float, ...] = _param(
+    initial_joint_positions: tuple[float, ...] = param(
         DEFAULT_Q_INITIAL_KUKA, "Joint positions at start [rad], KUKA convention, iiwa_joint_1..7."
     )
-    tool_length_m: float = _param(
-        0.0, "Tool length L_EE along the flange z axis [m] (as the IK node's)."
+    tool_length_m: float = param(
+        0.0, "Tool length L_EE along the flange z axis [m] (as the IK node's).", ge=0.0
     )
-    limb_inertia_kg: tuple[float, ...] = _param(
+    limb_inertia_kg: tuple[float, ...] = param(
         _flat(DEFAULT_LIMB.inertia), "Hand inertia I [kg], 3x3 row-major, base frame."
     )
-    limb_viscosity_n_s_per_m: tuple[float, ...] = _param(
+    limb_viscosity_n_s_per_m: tuple[float, ...] = param(
         _flat(DEFAULT_LIMB.viscosity), "Hand viscosity B [N s/m], 3x3 row-major, base frame."
     )
-    limb_stiffness_n_per_m: tuple[float, ...] = _param(
+    limb_stiffness_n_per_m: tuple[float, ...] = param(
         _flat(DEFAULT_LIMB.stiffness), "Hand stiffness K [N/m], 3x3 row-major, base frame."
     )
-    force_noise_std_n: float = _param(0.5, "White noise on the measured force, std per axis [N].")
-    force_drift_rms_n: float = _param(
-        0.3, "Slow voluntary force drift of the hand, RMS per axis [N]."
+    force_noise_std_n: float = param(
+        0.5, "White noise on the measured force, std per axis [N].", ge=0.0
     )
-    force_drift_bandwidth_hz: float = _param(
-        0.5, "Cut-off of the voluntary drift (2nd-order low-pass) [Hz]."
+    force_drift_rms_n: float = param(
+        0.3, "Slow voluntary force drift of the hand, RMS per axis [N].", ge=0.0
     )
-    position_noise_std_rad: float = _param(
-        0.0, "White noise on the measured joint positions, std [rad]."
+    force_drift_bandwidth_hz: float = param(
+        0.5, "Cut-off of the voluntary drift (2nd-order low-pass) [Hz].", gt=0.0
     )
-    seed: int = _param(0, "Seed of every random stream (drift, force noise, position noise).")
-    command_timeout_periods: int = _param(
+    position_noise_std_rad: float = param(
+        0.0, "White noise on the measured joint positions, std [rad].", ge=0.0
+    )
+    seed: int = param(0, "Seed of every random stream (drift, force noise, position noise).", ge=0)
+    command_timeout_periods: int = param(
         100,
         "Periods without a command after which commanding stops (safety stop command_timeout).",
+        ge=1,
     )
-    start_tolerance_rad: float = _param(
+    start_tolerance_rad: float = param(
         0.05,
         "COMMANDING_WAIT accepts a first command only this close to the measured joints [rad].",
+        gt=0.0,
     )
-    max_command_deviation_rad: float = _param(
-        0.2, "A command further than this from the measured joints is a jump: safety stop [rad]."
+    max_command_deviation_rad: float = param(
+        0.2,
+        "A command further than this from the measured joints is a jump: safety stop [rad].",
+        gt=0.0,
     )
-    auto_start_commanding: bool = _param(
+    auto_start_commanding: bool = param(
         True,
-        "Go to COMMANDING_WAIT by itself when the session is first MONITORING_READY (no service call).",
+        "Go to COMMANDING_WAIT by itself when the session is first MONITORING_READY (no service "
+        "call).",
     )
-    qos_depth: int = _param(
+    qos_depth: int = param(
         100,
         "History depth of the published topics (reliable, keep-last; covers the periods a "
         "late loop publishes back to back, so that a reliable recorder loses none).",
+        ge=1,
+        le=10_000,
     )
-    spin_wait_s: float = _param(
+    spin_wait_s: float = param(
         5e-5,
-        "Busy-wait this long before each deadline instead of sleeping [s] (less jitter, more CPU: at 1 kHz "
-        "0.05 ms costs about 4 % of a core, 0.1 ms about 8 %).",
+        "Busy-wait this long before each deadline instead of sleeping [s] (less jitter, more "
+        "CPU).",
+        ge=0.0,
     )
-    realtime_priority: int = _param(
-        0,
-        "SCHED_FIFO priority (1-99) of the cyclic loop thread and, when the node runs as its own process, of "
-        "all its threads (DDS's too); 0 = normal scheduling. Needs CAP_SYS_NICE or an rtprio limit; if refused, "
-        "the node warns and runs with normal scheduling.",
-    )
+    realtime_priority: int = realtime_priority_param()
 
     model: RobotModel = field(init=False, repr=False, compare=False)
     impedance: LimbImpedance = field(init=False, repr=False, compare=False)
     q_initial_dh: NDArray[np.float64] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        def finite(name: str, minimum: float = 0.0, strict: bool = False) -> None:
-            value = getattr(self, name)
-            ok = (
-                isinstance(value, (int, float))
-                and not isinstance(value, bool)
-                and math.isfinite(value)
-                and (value > minimum if strict else value >= minimum)
-            )
-            if not ok:
+        check_parameters(self)
+        nyquist_hz = 0.5 / self.period_s
+        for name in ("servo_bandwidth_hz", "force_drift_bandwidth_hz"):
+            if getattr(self, name) >= nyquist_hz:
                 raise ValueError(
-                    f"{name}={value!r} must be a finite number {'>' if strict else '>='} {minimum}"
+                    f"{name}={getattr(self, name)!r} must be below the Nyquist frequency "
+                    f"{nyquist_hz:g} Hz"
                 )
-
-        if self.period_s not in SUPPORTED_PERIODS_S:
-            raise ValueError(f"period_s={self.period_s!r} must be one of {SUPPORTED_PERIODS_S}")
-        for name in (
-            "servo_bandwidth_hz",
-            "servo_damping_ratio",
-            "force_drift_bandwidth_hz",
-            "start_tolerance_rad",
-            "max_command_deviation_rad",
-        ):
-            finite(name, strict=True)
-        for name in (
-            "joint_stiffness_nm_per_rad",
-            "tool_length_m",
-            "force_noise_std_n",
-            "force_drift_rms_n",
-            "position_noise_std_rad",
-            "spin_wait_s",
-        ):
-            finite(name)
-        if self.servo_bandwidth_hz >= 0.5 / self.period_s:
-            raise ValueError(
-                f"servo_bandwidth_hz={self.servo_bandwidth_hz!r} must be below the Nyquist "
-                f"frequency {0.5 / self.period_s:g} Hz"
-            )
-        if self.force_drift_bandwidth_hz >= 0.5 / self.period_s:
-            raise ValueError(
-                f"force_drift_bandwidth_hz={self.force_drift_bandwidth_hz!r} must be below "
-                f"{0.5 / self.period_s:g} Hz"
-            )
         if self.spin_wait_s >= self.period_s:
             raise ValueError(
                 f"spin_wait_s={self.spin_wait_s!r} must be below period_s={self.period_s!r}"
-            )
-        for name in ("seed", "command_timeout_periods", "qos_depth", "realtime_priority"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool):
-                raise ValueError(f"{name}={value!r} must be an integer")
-        if self.seed < 0:
-            raise ValueError(f"seed={self.seed!r} must be >= 0")
-        if self.command_timeout_periods < 1:
-            raise ValueError(
-                f"command_timeout_periods={self.command_timeout_periods!r} must be >= 1"
-            )
-        if not 1 <= self.qos_depth <= 10_000:
-            raise ValueError(f"qos_depth={self.qos_depth!r} must be in [1, 10000]")
-        if not 0 <= self.realtime_priority <= 99:
-            raise ValueError(
-                f"realtime_priority={self.realtime_priority!r} must be in [0, 99] (0: normal scheduling)"
-            )
-        if not isinstance(self.auto_start_commanding, bool):
-            raise ValueError(
-                f"auto_start_commanding={self.auto_start_commanding!r} must be a bool"
             )
         model = iiwa14_model(self.tool_length_m)
         q_initial = np.array(self.initial_joint_positions, dtype=np.float64)
@@ -228,16 +179,12 @@ class SimConfig:
         object.__setattr__(self, "impedance", impedance)
         object.__setattr__(self, "q_initial_dh", dh_from_kuka(q_initial))
 
-    @classmethod
-    def parameter_fields(cls) -> tuple[Any, ...]:
-        """The dataclass fields that are ROS parameters."""
-        return tuple(f for f in fields(cls) if f.init)
-
-    def replace(self, **changes: Any) -> "SimConfig":
-        """A validated copy with ``changes`` applied."""
+    def replace(self, **changes: Any) -> SimConfig:
+        """Return a validated copy with ``changes`` applied."""
         return replace(self, **changes)
 
     def fri_config(self) -> FriConfig:
+        """Return the FRI session's part of the configuration."""
         return FriConfig(
             period_s=self.period_s,
             command_timeout_periods=self.command_timeout_periods,
@@ -247,59 +194,8 @@ class SimConfig:
         )
 
 
-def config_from_parameters(values: Mapping[str, Any]) -> SimConfig:
-    """SimConfig from ROS parameter values by name: integers become floats where floats are expected,
-    sequences tuples of floats; unknown names raise ``ValueError``.
-    """
-    fields_by_name = {f.name: f for f in SimConfig.parameter_fields()}
-    unknown = set(values) - set(fields_by_name)
-    if unknown:
-        raise ValueError(f"unknown parameters {sorted(unknown)}; known: {sorted(fields_by_name)}")
-    coerced: dict[str, Any] = {}
-    for name, value in values.items():
-        default = fields_by_name[name].default
-        if isinstance(default, tuple):
-            try:
-                value = tuple(float(v) for v in value)
-            except (TypeError, ValueError) as err:
-                raise ValueError(f"{name}={value!r} must be a list of numbers") from err
-        elif isinstance(default, float) and isinstance(value, int) and not isinstance(value, bool):
-            value = float(value)
-        coerced[name] = value
-    return SimConfig(**coerced)
-
-
-def config_yaml(node_name: str = "sim_bridge") -> str:
-    """The parameter file of the defaults (``config/sim_bridge.yaml``), one comment per parameter."""
-    lines = [
-        "# Parameters of the sim_bridge node (sim_bridge/bridge_node.py); the defaults of SimConfig (sim_core.py).",
-        "# Generated by sim_bridge.sim_core.config_yaml(); tests/test_sim_bridge_node.py checks they agree.",
-        "# Angles in rad, lengths in m, times in s; matrices 3x3 row-major in the base frame iiwa_link_0.",
-        "# Run: sim_bridge --ros-args --params-file sim_bridge/config/sim_bridge.yaml",
-        f"{node_name}:",
-        "  ros__parameters:",
-    ]
-
-    def literal(value: Any) -> str:
-        if isinstance(value, bool):
-            return "true" if value else "false"
-        if isinstance(value, tuple):
-            return "[" + ", ".join(literal(v) for v in value) + "]"
-        if isinstance(value, float):
-            text = repr(value)
-            # YAML 1.1 (PyYAML) reads an exponent without a decimal point ("5e-05") as a string
-            mantissa, e, exponent = text.partition("e")
-            return f"{mantissa}.0e{exponent}" if e and "." not in mantissa else text
-        return str(value)
-
-    for f in SimConfig.parameter_fields():
-        lines.append(f"    # {f.metadata['description']}")
-        lines.append(f"    {f.name}: {literal(f.default)}")
-    return "\n".join(lines) + "\n"
-
-
 class SimSample(NamedTuple):
-    """The simulated state at sample ``period_index`` (time ``t_0 + period_index * period_s``), DH joint convention.
+    """The simulated state at sample ``period_index`` (``t_0 + period_index * period_s``), DH.
 
     q, qdot : (7,) true joint positions [rad] and velocities [rad/s].
     q_measured : (7,) joint positions as measured (with noise).
@@ -325,7 +221,7 @@ class SimSample(NamedTuple):
 def _topic_values_kernel(
     sign, q_measured, qdot, tau_external, T, force, position, velocity, effort, pose, wrench_force
 ):
-    """The body of :func:`write_topic_values`; the quaternion as ``kinematics.matrix_to_quaternion``."""
+    """Compute :func:`write_topic_values` (the quaternion as kinematics.matrix_to_quaternion)."""
     for i in range(q_measured.shape[0]):
         position[i] = q_measured[i] * sign[i]
         velocity[i] = qdot[i] * sign[i]
@@ -381,10 +277,10 @@ def write_topic_values(
     pose: NDArray[np.float64],
     force: NDArray[np.float64],
 ) -> None:
-    """Write what the node publishes of ``sample`` into the given arrays (e.g. views of serialized messages).
+    """Write what the node publishes of ``sample`` into the given arrays (views of messages).
 
-    ``joint_position``, ``joint_velocity``, ``joint_effort`` (7,): measured positions, velocities and
-    external torques ``J^T F_measured`` in KUKA's joint convention; ``pose`` (7,): position and
+    ``joint_position``, ``joint_velocity``, ``joint_effort`` (7,): measured positions, velocities
+    and external torques ``J^T F_measured`` in KUKA's joint convention; ``pose`` (7,): position and
     quaternion (x, y, z, w; w >= 0) of ``T_base_ee``; ``force`` (3,): the measured hand force,
     base frame. One compiled call.
     """
@@ -469,9 +365,7 @@ class SimCore:
                 self.ground_truth_version += 1
             hand = self._hand
             if hand is not None:
-                hand.exogenous_force[:] = (
-                    limb.drift
-                )  # the drift of the previous sample: it is slow
+                hand.exogenous_force[:] = limb.drift  # the previous sample's drift: it is slow
             robot.step(reference, hand)
             forces = limb.step(robot.ee_position, robot.ee_velocity, robot.ee_acceleration)
             q_measured = robot.measured_positions()
@@ -506,7 +400,7 @@ class SimCore:
             return self.fri.version, self.fri.state.name, self.fri.status()
 
     def ground_truth(self) -> dict[str, Any]:
-        """The contract's ground-truth dict."""
+        """Return the contract's ground-truth dict."""
         with self._lock:
             return ground_truth(
                 self.limb,

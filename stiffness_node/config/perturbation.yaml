@@ -1,7 +1,8 @@
-# Parameters of the perturbation node (stiffness_node/perturbation_node.py); the defaults of
-# PerturbationNodeConfig (perturbation.py). Generated: .venv/bin/python -m stiffness_node.parameters
+# Parameters of the perturbation node (stiffness_node/perturbation_node.py); the
+# defaults of PerturbationNodeConfig (perturbation.py).
 # Lengths in m, times in s, rates in Hz. All read-only (fixed for the trial).
 # Run: perturbation --ros-args --params-file stiffness_node/config/perturbation.yaml
+# Generated from stiffness_node.perturbation.PerturbationNodeConfig: python -m iiwa_common.parameters --write
 perturbation:
   ros__parameters:
     # Low-pass cutoff of the perturbation [Hz] (brick wall; the thesis example used 5).
@@ -46,7 +47,7 @@ perturbation:
     end_action: "exit"
     # History depth of the reliable target and offset publishers (covers a burst of caught-up ticks, so that a reliable recorder loses none).
     qos_depth: 100
-    # SCHED_FIFO priority (1-99) of the loop thread and, when the node runs as its own process, of all its threads (DDS's too); 0: normal scheduling (needs CAP_SYS_NICE or an rtprio limit).
+    # SCHED_FIFO priority (1-99) of the loop thread and, when the node runs as its own process, of all its threads (DDS's too); 0: normal scheduling. Needs CAP_SYS_NICE or an rtprio limit; if refused, the node warns and runs with normal scheduling.
     realtime_priority: 0
     # Rate of /perturbation/diagnostics (progress) [Hz], 0.1 to 10.
     diagnostics_rate_hz: 2.0

@@ -1,8 +1,8 @@
 """Band-limited stochastic 3-D displacement for endpoint-impedance measurement (rclpy-free).
 
-:func:`perturbation_signal` makes the offsets; :class:`PerturbationSchedule` says, for the node's
-cyclic loop, which sample (or which phase: pre-roll, perturbation, hold, done) belongs to an elapsed
-time.
+:func:`perturbation_signal` makes the offsets; :class:`PerturbationSchedule` says, for the
+node's cyclic loop, which sample (or which phase: pre-roll, perturbation, hold, done) belongs to
+an elapsed time.
 
 Signal
 ------
@@ -11,8 +11,7 @@ Gaussian white noise per axis, low-passed with a zero-phase FFT brick wall: the 
 ``sosfiltfilt`` of a Butterworth: the excitation is flat in expectation right up to the cutoff and
 nothing is spent above it (where the robot cannot follow and the fit gains nothing); a Butterworth
 run forwards and backwards is -6 dB at its cutoff and needs order >= 4 to be 20 dB down an octave
-above. Here the Welch PSD one octave above the cutoff is 60-100 dB below the band (window leakage
-only). The zeroed DC bin makes each axis zero-mean: the arm is perturbed about the nominal pose,
+above. The zeroed DC bin makes each axis zero-mean: the arm is perturbed about the nominal pose,
 not shifted. A raised-cosine fade of ``fade_s`` at both ends then starts and ends the signal at
 exactly zero with zero slope (no step to the robot).
 
@@ -20,17 +19,17 @@ Scaling: with ``peak_m = 0`` (default) each perturbed axis is scaled so that its
 full-amplitude part (between the fades) is exactly ``rms_m``; with ``peak_m > 0`` so that its
 largest ``|offset|`` is ``peak_m`` (``rms_m`` is then not used).
 
-Reproducibility: axis ``i`` (x, y, z) draws from child ``i`` of ``numpy.random.SeedSequence(seed)``,
-so the axes are independent streams and disabling one axis does not change the others.
+Reproducibility: axis ``i`` (x, y, z) draws from child ``i`` of
+``numpy.random.SeedSequence(seed)``, so the axes are independent streams and disabling one axis
+does not change the others.
 
 Default cutoff, 10 Hz (the thesis's example used 5 Hz at 50 Hz; ``cutoff_hz=5`` remains
 available): for the fit of H(f) = I s^2 + B s + K the band must reach well past where inertia
 takes over, |K| = (2 pi f)^2 |I|, about 2-2.8 Hz for K = 150-300 N/m and I ~ 1 kg; at 10 Hz the
 inertial term is ~13-25 x the elastic one. The ceiling is the robot: 1.5 mm RMS flat to f_c asks
-for x_rms 2 pi f_c / sqrt 3 of velocity per axis, and at the experiment's pose (sim_bridge's
-initial joints) the joint speeds q' = J^+ x' of the 45 s signal reach, at their maximum,
-0.67 x the iiwa 14's velocity limit (joint 4) at 10 Hz but 1.17 x at 15 Hz: a 15 Hz, 1.5 mm
-perturbation is not something the arm can follow (measured with the default seed).
+for x_rms 2 pi f_c / sqrt 3 of velocity per axis: at the experiment's pose (sim_bridge's initial
+joints) the joint speeds q' = J^+ x' of a 10 Hz signal stay within the iiwa 14's velocity limits,
+those of a 15 Hz, 1.5 mm one do not.
 """
 
 from __future__ import annotations
@@ -43,7 +42,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from iiwa_common.kinematics import BASE_FRAME, quaternion_to_matrix
-from iiwa_common.parameters import check_finite, param
+from iiwa_common.parameters import (
+    check_parameters,
+    check_range,
+    param,
+    realtime_priority_param,
+)
 
 __all__ = [
     "AXES",
@@ -75,57 +79,62 @@ class PerturbationSpec:
     cutoff_hz: float = param(
         DEFAULT_CUTOFF_HZ,
         "Low-pass cutoff of the perturbation [Hz] (brick wall; the thesis example used 5).",
+        gt=0.0,
     )
     sample_rate_hz: float = param(
-        500.0, "Sample (and publish) rate of the perturbation [Hz]; the FRI rate."
+        500.0,
+        "Sample (and publish) rate of the perturbation [Hz]; the FRI rate.",
+        ge=1.0,
+        le=100_000.0,
     )
     rms_m: float = param(
         1.5e-3,
         "RMS displacement per perturbed axis over the full-amplitude part [m] (used when "
         "peak_m is 0).",
+        gt=0.0,
+        le=0.1,
     )
     peak_m: float = param(
-        0.0, "If > 0: scale each perturbed axis to this largest |offset| [m] instead of rms_m."
+        0.0,
+        "If > 0: scale each perturbed axis to this largest |offset| [m] instead of rms_m.",
+        ge=0.0,
+        le=0.1,
     )
-    duration_s: float = param(45.0, "Length of the perturbation including both fades [s].")
-    fade_s: float = param(1.0, "Raised-cosine fade-in and fade-out time at each end [s].")
+    duration_s: float = param(
+        45.0, "Length of the perturbation including both fades [s].", gt=0.0, le=24 * 3600.0
+    )
+    fade_s: float = param(1.0, "Raised-cosine fade-in and fade-out time at each end [s].", ge=0.0)
     axes: tuple[str, ...] = param(
         AXES, "Perturbed axes of the base frame, any of x, y, z (the others stay at 0)."
     )
-    seed: int = param(0, "Seed of the random streams (one independent stream per axis).")
+    seed: int = param(0, "Seed of the random streams (one independent stream per axis).", ge=0)
 
     n_samples: int = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        check_finite("sample_rate_hz", self.sample_rate_hz, low=1.0, high=100_000.0)
-        check_finite("duration_s", self.duration_s, low=0.0, high=24 * 3600.0, low_open=True)
-        check_finite("cutoff_hz", self.cutoff_hz, low=0.0, low_open=True)
+        check_parameters(self)
         if self.cutoff_hz >= self.sample_rate_hz / 2:
             raise ValueError(
                 f"cutoff_hz={self.cutoff_hz!r} must be below the Nyquist frequency "
                 f"{self.sample_rate_hz / 2:g} Hz of sample_rate_hz={self.sample_rate_hz!r}"
             )
-        check_finite("rms_m", self.rms_m, low=0.0, high=0.1, low_open=True)
-        check_finite("peak_m", self.peak_m, low=0.0, high=0.1)
-        check_finite("fade_s", self.fade_s, low=0.0, high=self.duration_s)
-        if not (isinstance(self.seed, int) and not isinstance(self.seed, bool) and self.seed >= 0):
-            raise ValueError(f"seed={self.seed!r} must be an integer >= 0")
-        axes = tuple(self.axes)
+        check_range("fade_s", self.fade_s, ge=0.0, le=self.duration_s)
+        axes = self.axes
         if not axes or any(a not in AXES for a in axes) or len(set(axes)) != len(axes):
             raise ValueError(
                 f"axes={self.axes!r} must be distinct names out of {AXES}, at least one"
             )
-        object.__setattr__(self, "axes", axes)
         n_samples = round(self.duration_s * self.sample_rate_hz)
         object.__setattr__(self, "n_samples", n_samples)
         if 2 * self.fade_s * self.sample_rate_hz > n_samples - 2:
             raise ValueError(
-                f"fade_s={self.fade_s!r} leaves no full-amplitude part of duration_s={self.duration_s!r}"
+                f"fade_s={self.fade_s!r} leaves no full-amplitude part of "
+                f"duration_s={self.duration_s!r}"
             )
         if self.cutoff_hz * self.duration_s < MIN_BAND_BINS:
             raise ValueError(
-                f"cutoff_hz={self.cutoff_hz!r} x duration_s={self.duration_s!r} must be >= {MIN_BAND_BINS}"
-                " (frequency bins in the band)"
+                f"cutoff_hz={self.cutoff_hz!r} x duration_s={self.duration_s!r} must be "
+                f">= {MIN_BAND_BINS} (frequency bins in the band)"
             )
 
     @property
@@ -162,7 +171,7 @@ def full_amplitude_mask(spec: PerturbationSpec) -> NDArray[np.bool_]:
 
 
 def perturbation_signal(spec: PerturbationSpec) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """The perturbation of ``spec``: ``(t_s (N,), offset_m (N, 3))``.
+    """Compute the perturbation of ``spec``: ``(t_s (N,), offset_m (N, 3))``.
 
     ``t_s[k] = k / sample_rate_hz`` from 0; ``offset_m`` in the base frame [m], zero on the axes
     not perturbed, zero at the first and last sample when ``fade_s > 0``. See the module notes
@@ -212,8 +221,8 @@ class PerturbationSchedule:
     def __init__(
         self, spec: PerturbationSpec, start_delay_s: float = 0.0, hold_s: float = 0.0
     ) -> None:
-        check_finite("start_delay_s", start_delay_s, low=0.0)
-        check_finite("hold_s", hold_s, low=0.0)
+        check_range("start_delay_s", start_delay_s, ge=0.0)
+        check_range("hold_s", hold_s, ge=0.0)
         self.spec = spec
         self.t_s, self.offset_m = perturbation_signal(spec)
         self._period_ns = spec.period_ns
@@ -230,8 +239,9 @@ class PerturbationSchedule:
         return self._done_ns * 1e-9
 
     def at(self, elapsed_ns: int) -> tuple[Phase, int]:
-        """``(phase, sample index)`` at ``elapsed_ns`` since the start; the index is -1 outside the
-        perturbation (offset zero).
+        """Return ``(phase, sample index)`` at ``elapsed_ns`` since the start.
+
+        The index is -1 outside the perturbation (offset zero).
         """
         if elapsed_ns < self._start_ns:
             return Phase.PRE_ROLL, -1
@@ -246,7 +256,7 @@ class PerturbationSchedule:
         return self.offset_m[index] if index >= 0 else np.zeros(len(AXES))
 
     def tick_ns(self, elapsed_ns: int) -> int:
-        """Elapsed time [ns] of the next sample tick after ``elapsed_ns`` (the loop paces on these)."""
+        """Return the elapsed time [ns] of the next sample tick after ``elapsed_ns`` (the pace)."""
         return (elapsed_ns // self._period_ns + 1) * self._period_ns
 
 
@@ -273,7 +283,7 @@ class EndAction(enum.Enum):
 
 @dataclass(frozen=True)
 class PerturbationNodeConfig(PerturbationSpec):
-    """Parameters of the perturbation node: the spec's fields plus the nominal pose, timing and QoS.
+    """Parameters of the perturbation node: the spec's fields, the nominal pose, timing and QoS.
 
     ``spec`` is the :class:`PerturbationSpec` part; ``T_nominal`` the 4x4 pose of the parameters
     (used with ``nominal_source='parameter'``).
@@ -283,6 +293,7 @@ class PerturbationNodeConfig(PerturbationSpec):
         NominalSource.MEASURED.value,
         "Nominal pose: measured (the first /iiwa/ee_pose after the start) or parameter "
         "(nominal_position, nominal_orientation).",
+        choices=[e.value for e in NominalSource],
     )
     nominal_position: tuple[float, ...] = param(
         (0.5, 0.0, 0.5),
@@ -297,101 +308,79 @@ class PerturbationNodeConfig(PerturbationSpec):
         "What paces the samples: robot (one target per /iiwa/ee_pose sample, stamped with "
         "its stamp: locked to the robot's period, as an FRI client answers each state) or "
         "monotonic (its own loop at sample_rate_hz, stamped with the node clock).",
+        choices=[e.value for e in ClockSource],
     )
     robot_lead_periods: int = param(
         1,
         "With clock_source robot: the target answering a robot sample is for the "
         "sample this many periods (1 / sample_rate_hz) later, and stamped with its "
         "time, so it is at the IK node before that sample is (0: the same sample).",
+        ge=0,
+        le=100,
     )
     robot_timeout_s: float = param(
         2.0,
         "With clock_source robot: end the trial (exit 1) when no /iiwa/ee_pose came "
         "for this long [s].",
+        gt=0.0,
     )
     wait_for_subscribers: int = param(
         0,
         "Before starting, wait until the target and offset topics each have this "
         "many subscriptions (e.g. 2: iiwa_ik and the recorder).",
+        ge=0,
+        le=100,
     )
     start_timeout_s: float = param(
         15.0,
         "Give up (exit 1) if the subscribers or, with nominal_source measured, "
         "an /iiwa/ee_pose have not come within this time [s].",
+        gt=0.0,
     )
     frame_id: str = param(
         BASE_FRAME, "Frame of the targets and offsets (and of the measured pose)."
     )
     start_delay_s: float = param(
-        1.0, "Publish the nominal pose this long before the perturbation starts [s]."
+        1.0,
+        "Publish the nominal pose this long before the perturbation starts [s].",
+        ge=0.0,
+        le=3600.0,
     )
     hold_s: float = param(
-        1.0, "Publish the nominal pose this long after the perturbation ends [s]."
+        1.0,
+        "Publish the nominal pose this long after the perturbation ends [s].",
+        ge=0.0,
+        le=3600.0,
     )
     end_action: str = param(
         EndAction.EXIT.value,
         "After the hold: exit (stop, exit code 0) or hold (keep "
         "publishing the nominal pose until shut down).",
+        choices=[e.value for e in EndAction],
     )
     qos_depth: int = param(
         100,
         "History depth of the reliable target and offset publishers (covers a burst of "
         "caught-up ticks, so that a reliable recorder loses none).",
+        ge=1,
+        le=10_000,
     )
-    realtime_priority: int = param(
-        0,
-        "SCHED_FIFO priority (1-99) of the loop thread and, when the node runs as "
-        "its own process, of all its threads (DDS's too); 0: normal scheduling "
-        "(needs CAP_SYS_NICE or an rtprio limit).",
-    )
+    realtime_priority: int = realtime_priority_param()
     diagnostics_rate_hz: float = param(
-        2.0, "Rate of /perturbation/diagnostics (progress) [Hz], 0.1 to 10."
+        2.0, "Rate of /perturbation/diagnostics (progress) [Hz], 0.1 to 10.", ge=0.1, le=10.0
     )
 
     T_nominal: NDArray[np.float64] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        super().__post_init__()
-        check_finite("robot_timeout_s", self.robot_timeout_s, low=0.0, low_open=True)
-        if not (isinstance(self.robot_lead_periods, int) and 0 <= self.robot_lead_periods <= 100):
-            raise ValueError(
-                f"robot_lead_periods={self.robot_lead_periods!r} must be an integer in [0, 100]"
-            )
-        for name, enum_type in (
-            ("nominal_source", NominalSource),
-            ("end_action", EndAction),
-            ("clock_source", ClockSource),
-        ):
-            values = tuple(e.value for e in enum_type)
-            if getattr(self, name) not in values:
-                raise ValueError(f"{name}={getattr(self, name)!r} must be one of {values}")
+        super().__post_init__()  # checks every parameter, these too
         for name, size in (("nominal_position", 3), ("nominal_orientation", 4)):
-            value = tuple(getattr(self, name))
-            if len(value) != size or not all(
-                isinstance(v, (int, float)) and math.isfinite(v) for v in value
-            ):
+            if len(getattr(self, name)) != size:
                 raise ValueError(f"{name}={getattr(self, name)!r} must be {size} finite numbers")
-            object.__setattr__(self, name, tuple(float(v) for v in value))
         try:
             rotation = quaternion_to_matrix(np.array(self.nominal_orientation))
         except ValueError as err:
             raise ValueError(f"nominal_orientation={self.nominal_orientation!r}: {err}") from err
-        check_finite("start_timeout_s", self.start_timeout_s, low=0.0, low_open=True)
-        if not (
-            isinstance(self.wait_for_subscribers, int) and 0 <= self.wait_for_subscribers <= 100
-        ):
-            raise ValueError(
-                f"wait_for_subscribers={self.wait_for_subscribers!r} must be an integer in [0, 100]"
-            )
-        check_finite("start_delay_s", self.start_delay_s, low=0.0, high=3600.0)
-        check_finite("hold_s", self.hold_s, low=0.0, high=3600.0)
-        check_finite("diagnostics_rate_hz", self.diagnostics_rate_hz, low=0.1, high=10.0)
-        if not (isinstance(self.realtime_priority, int) and 0 <= self.realtime_priority <= 99):
-            raise ValueError(
-                f"realtime_priority={self.realtime_priority!r} must be an integer in [0, 99]"
-            )
-        if not (isinstance(self.qos_depth, int) and 1 <= self.qos_depth <= 10_000):
-            raise ValueError(f"qos_depth={self.qos_depth!r} must be an integer in [1, 10000]")
         if not self.frame_id:
             raise ValueError("frame_id must not be empty")
         T = np.eye(4)
@@ -407,5 +396,5 @@ class PerturbationNodeConfig(PerturbationSpec):
         )
 
     def schedule(self) -> PerturbationSchedule:
-        """The schedule of this trial (computes the signal)."""
+        """Return the schedule of this trial (computes the signal)."""
         return PerturbationSchedule(self.spec, self.start_delay_s, self.hold_s)

@@ -17,10 +17,6 @@ chunks a stream reader reads up to the truncation. Lost on SIGKILL: the pending 
 (< one take period). That relies on ``McapWriter`` internals (``chunk``, ``close_chunk``, ``bio``),
 checked at import; requirements.txt pins rosbags, and the SIGKILL test fails if they change.
 Small chunks cost little: per chunk ~100 B of records plus ~20 B per topic in the summary.
-
-Measured (2 topics x 500 Hz, SIGKILL mid-stream, defaults chunk_period_s 0.1, take_period_s 0.01;
-5 runs): the last surviving message was 16-98 ms older than the kill; everything before it was
-there, in order. With rosbags' own 1 MiB chunks the same kill after 2.5 s left an empty file.
 """
 
 from __future__ import annotations
@@ -45,7 +41,7 @@ from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, W
 from rosbags.rosbag2.storage_mcap import McapWriter
 from rosbags.typesys import Stores, get_typestore
 
-from iiwa_common.parameters import check_finite, param
+from iiwa_common.parameters import check_parameters, check_range, param
 
 __all__ = [
     "TopicSpec",
@@ -64,7 +60,7 @@ __all__ = [
     "Compression",
 ]
 
-#: Message definitions and RIHS01 hashes of the bag (they equal rclpy's on Jazzy: FEASIBILITY.md, section 6).
+#: Message definitions and RIHS01 hashes of the bag (they equal rclpy's on Jazzy).
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 
 if not callable(
@@ -99,7 +95,7 @@ class TopicSpec:
 
 _TOPIC_NAME = re.compile(r"(/[A-Za-z_][A-Za-z0-9_]*)+")
 
-#: The experiment's topics (the interface contract); ground truth is latched, so it is transient local.
+#: The experiment's topics (the interface contract); ground truth is latched: transient local.
 EXPERIMENT_TOPICS: tuple[TopicSpec, ...] = (
     TopicSpec("/teleop/ee_target", "geometry_msgs/msg/PoseStamped"),
     TopicSpec("/perturbation/offset", "geometry_msgs/msg/Vector3Stamped"),
@@ -114,7 +110,7 @@ EXPERIMENT_TOPICS: tuple[TopicSpec, ...] = (
 
 
 def parse_topic_spec(text: str) -> TopicSpec:
-    """TopicSpec of ``'topic:type'`` or ``'topic:type:transient_local'``; type ``pkg/msg/Name`` or ``pkg/Name``.
+    """Parse ``'topic:type'`` or ``'topic:type:transient_local'``; type pkg/msg/Name or pkg/Name.
 
     >>> parse_topic_spec('/chatter:std_msgs/String')
     TopicSpec(topic='/chatter', msgtype='std_msgs/msg/String', transient_local=False)
@@ -131,11 +127,15 @@ def parse_topic_spec(text: str) -> TopicSpec:
 
 # ------------------------------------------------------------------------------------------ QoS
 class Reliability(enum.Enum):
+    """Reliability of a recorder subscription."""
+
     RELIABLE = "reliable"
     BEST_EFFORT = "best_effort"
 
 
 class Durability(enum.Enum):
+    """Durability of a recorder subscription."""
+
     TRANSIENT_LOCAL = "transient_local"
     VOLATILE = "volatile"
 
@@ -149,7 +149,7 @@ class RequestedQos:
 
     @classmethod
     def initial(cls, spec: TopicSpec) -> "RequestedQos":
-        """Reliable, and transient local where the table says so: what the contract's publishers offer."""
+        """Return reliable, and transient local where the table says so (the contract's offers)."""
         return cls(
             Reliability.RELIABLE,
             Durability.TRANSIENT_LOCAL if spec.transient_local else Durability.VOLATILE,
@@ -157,7 +157,7 @@ class RequestedQos:
 
 
 def adapt_to_offers(requested: RequestedQos, offers: Iterable[Qos]) -> RequestedQos:
-    """The request downgraded just enough that every offering publisher matches, as rosbag2 does.
+    """Downgrade the request just enough that every offering publisher matches, as rosbag2 does.
 
     A reliable request does not match a best-effort publisher, nor a transient-local request a
     volatile one (DDS request/offer rules), so any such offer downgrades that policy. Nothing is
@@ -193,9 +193,7 @@ def qos_from_profile(profile: Any) -> Qos:
 
 # ------------------------------------------------------------------------------------------ config
 class Compression(enum.Enum):
-    """MCAP chunk compression. The experiment's ~0.6 MB/s become ~0.08 MB/s with zstd, at the same
-    recorder CPU (measured); rosbags, mcap and mcap_ros2 readers all decompress it.
-    """
+    """MCAP chunk compression; rosbags, mcap and mcap_ros2 readers all decompress zstd."""
 
     NONE = "none"  # as ros2 bag record
     ZSTD = "zstd"  # zstd per chunk, each chunk on its own (a truncated file stays readable)
@@ -227,36 +225,32 @@ class RecorderConfig:
         1000,
         "History depth of every recorder subscription (reliable unless a publisher "
         "offers only best effort).",
+        ge=1,
+        le=100_000,
     )
     take_period_s: float = param(
-        0.01, "Period of the loop that takes all queued messages in batches [s]."
+        0.01, "Period of the loop that takes all queued messages in batches [s].", ge=0.001, le=0.5
     )
     chunk_period_s: float = param(
         0.1,
-        "Close the pending MCAP chunk and flush at least this often [s]: the "
-        "data a SIGKILL can lose.",
+        "Close the pending MCAP chunk and flush at least this often [s], take_period_s to 60: "
+        "the data a SIGKILL can lose.",
+        ge=0.001,
+        le=60.0,
     )
     compression: str = param(
         Compression.ZSTD.value,
-        "MCAP chunk compression: zstd (8x smaller here, no measurable "
-        "CPU) or none (as ros2 bag record).",
+        "MCAP chunk compression: zstd (smaller, at no measurable CPU cost) or none (as ros2 bag "
+        "record).",
+        choices=[c.value for c in Compression],
     )
 
     topics: tuple[TopicSpec, ...] = field(init=False, repr=False, compare=False)
     bag_path: Path = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        if not (isinstance(self.qos_depth, int) and 1 <= self.qos_depth <= 100_000):
-            raise ValueError(f"qos_depth={self.qos_depth!r} must be an integer in [1, 100000]")
-        check_finite("take_period_s", self.take_period_s, low=0.001, high=0.5)
-        check_finite("chunk_period_s", self.chunk_period_s, low=self.take_period_s, high=60.0)
-        values = tuple(c.value for c in Compression)
-        if self.compression not in values:
-            raise ValueError(f"compression={self.compression!r} must be one of {values}")
-        if isinstance(self.extra_topics, str):
-            raise ValueError(
-                f"extra_topics={self.extra_topics!r} must be a list of 'topic:type' strings"
-            )
+        check_parameters(self)
+        check_range("chunk_period_s", self.chunk_period_s, ge=self.take_period_s, le=60.0)
         try:
             extra = tuple(parse_topic_spec(text) for text in self.extra_topics)
         except ValueError as err:
@@ -266,17 +260,16 @@ class RecorderConfig:
         twice = sorted({name for name in names if names.count(name) > 1})
         if twice:
             raise ValueError(f"extra_topics: {twice} recorded already")
-        object.__setattr__(self, "extra_topics", tuple(self.extra_topics))
         object.__setattr__(self, "topics", topics)
         object.__setattr__(self, "bag_path", Path(self.output_path or default_bag_name()))
 
 
 # ------------------------------------------------------------------------------------------ writer
 class _ChunkedMcapWriter(McapWriter):
-    """rosbags' MCAP storage that can also close its pending chunk on demand (see the module notes)."""
+    """rosbags' MCAP storage that can also close its pending chunk on demand (module notes)."""
 
     def close_chunk_and_flush(self) -> bool:
-        """Write the pending chunk (if it holds messages) and flush the file to the OS; True if written."""
+        """Write the pending chunk (if it holds messages), flush the file to the OS; True if so."""
         if not self.chunk.msgs:
             return False
         self.close_chunk()
@@ -289,7 +282,7 @@ class _Writer(Writer):
 
 
 class BagWriter:
-    """A rosbag2 MCAP bag of raw CDR messages whose chunks are closed at least every ``chunk_period_s``.
+    """A rosbag2 MCAP bag of raw CDR messages whose chunks close at least every ``chunk_period_s``.
 
     Use from one thread. Topics are added with :meth:`add_topic` (before their first message);
     :meth:`write` takes the raw bytes and the log time [ns]; :meth:`maybe_close_chunk` closes the
@@ -312,7 +305,8 @@ class BagWriter:
         self.path = Path(path)
         if self.path.exists():
             raise RecorderError(
-                f"{self.path} exists already: refusing to overwrite it (choose another output_path)"
+                f"{self.path} exists already: refusing to overwrite it "
+                "(choose another output_path)"
             )
         self._writer = _Writer(self.path, version=9, storage_plugin=StoragePlugin.MCAP)
         if compression is Compression.ZSTD:
@@ -336,10 +330,11 @@ class BagWriter:
         return self.path / f"{self.path.name}.mcap"
 
     def has_topic(self, topic: str) -> bool:
+        """Tell whether ``topic`` is registered."""
         return topic in self._connections
 
     def add_topic(self, topic: str, msgtype: str, offered_qos: Sequence[Qos] = ()) -> None:
-        """Register ``topic`` with its type and the QoS profiles its publishers offer (metadata only)."""
+        """Register ``topic``, its type and the QoS profiles its publishers offer (metadata)."""
         self._connections[topic] = self._writer.add_connection(
             topic, msgtype, typestore=TYPESTORE, offered_qos_profiles=list(offered_qos)
         )
@@ -353,7 +348,10 @@ class BagWriter:
         self.counts[topic] += 1
 
     def maybe_close_chunk(self, now_ns: int | None = None) -> bool:
-        """Close and flush the pending chunk if its first message is ``chunk_period_s`` old; True if closed."""
+        """Close and flush the pending chunk if its first message is ``chunk_period_s`` old.
+
+        True if it closed one.
+        """
         if self._chunk_opened_ns is None:
             return False
         now_ns = time.monotonic_ns() if now_ns is None else now_ns

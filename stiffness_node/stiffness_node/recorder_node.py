@@ -1,9 +1,9 @@
-"""The ``recorder`` node: the experiment topics into a rosbag2 MCAP bag, taken in batches, nothing dropped.
+"""The ``recorder`` node: the experiment topics into a rosbag2 MCAP bag, in batches, none dropped.
 
 Subscribes, with ``raw=True`` (the exact wire bytes, never deserialised), to the topics of
-:data:`stiffness_node.recorder.EXPERIMENT_TOPICS` plus ``extra_topics``; their types come from that
-table, so no discovery wait is needed. Subscriptions are reliable keep-last ``qos_depth`` (1000)
-and volatile, except ``/sim_bridge/ground_truth``, which is transient local so that the
+:data:`stiffness_node.recorder.EXPERIMENT_TOPICS` plus ``extra_topics``; their types come from
+that table, so no discovery wait is needed. Subscriptions are reliable keep-last ``qos_depth``
+(1000) and volatile, except ``/sim_bridge/ground_truth``, which is transient local so that the
 late-joining recorder still gets the latched message.
 
 QoS adaptation, like rosbag2: when the number of publishers of a topic changes, the loop reads
@@ -12,11 +12,13 @@ transient-local subscription, volatile), the request would not match it, so the
 subscription is recreated with that policy downgraded (queued messages taken first) and a
 warning says that this topic may lose messages. The offered profiles go into the bag's metadata.
 
-Threads: one loop thread takes ALL queued messages of every subscription every ``take_period_s``
-(``ros_io.take_all``; no executor wake-up per message), writes them in receive-time order within
-the batch with log time = ``received_timestamp`` (as ``ros2 bag record``), and closes the MCAP
-chunk at least every ``chunk_period_s`` (SIGKILL loses at most that, see
-:mod:`stiffness_node.recorder`).
+Threads: one loop thread (:class:`~iiwa_common.cyclic_node.CyclicNode`) takes ALL queued
+messages of every subscription every ``take_period_s`` (``ros_io.take_all``; no executor wake-up
+per message), writes them in receive-time order within the batch with log time =
+``received_timestamp`` (as ``ros2 bag record``), and closes the MCAP chunk at least every
+``chunk_period_s`` (SIGKILL loses at most that, see :mod:`stiffness_node.recorder`). A batch that
+fails is counted (key ``loop_errors``; WARN from then on, ERROR in the report after it) and the
+loop goes on.
 
 The executor serves only parameters and ``/recorder/status`` (diagnostic_msgs/DiagnosticArray,
 1 Hz): key ``messages`` the messages written in all, key ``<topic>`` those of a topic, key
@@ -25,29 +27,25 @@ recorded: a publisher can see the recorder's subscription before the recorder ha
 reliable volatile messages sent in between are lost.
 
 Stopping: SIGINT or SIGTERM (:func:`main`), or :meth:`RecorderNode.destroy_node` in-process,
-takes what is still queued, then writes the summary and ``metadata.yaml``.
+takes what is still queued, then writes the summary and ``metadata.yaml`` (also after a failure
+of the loop).
 """
 
 from __future__ import annotations
 
 import importlib
-import signal
 import sys
-import threading
 import time
 from dataclasses import dataclass
 from typing import Any
 
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
-from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.signals import SignalHandlerOptions
 from rclpy.subscription import Subscription
 
 from iiwa_common import ros_io
-from iiwa_common.parameters import declare_config, parameters_yaml
+from iiwa_common.cyclic_node import CyclicNode, run_node
+from iiwa_common.parameters import declare_config
 
 from .recorder import (
     BagWriter,
@@ -76,7 +74,7 @@ _DURABILITY = {
 
 
 def message_class(msgtype: str) -> type:
-    """The rclpy message class of ``pkg/msg/Name``."""
+    """Import the rclpy message class of ``pkg/msg/Name``."""
     package, _, name = msgtype.split("/")
     return getattr(importlib.import_module(f"{package}.msg"), name)
 
@@ -92,7 +90,7 @@ class _Recorded:
     publishers_seen: int = 0
 
 
-class RecorderNode(Node):
+class RecorderNode(CyclicNode):
     """Records the experiment topics into ``bag_path`` until destroyed; see the module notes.
 
     Parameters
@@ -117,7 +115,6 @@ class RecorderNode(Node):
             chunk_period_s=config.chunk_period_s,
             compression=Compression(config.compression),
         )
-        self._direct = ros_io.DirectTakeCallbackGroup()  # taken by the loop, never by the executor
         self._recorded = [
             self._subscribe(spec, RequestedQos.initial(spec)) for spec in config.topics
         ]
@@ -125,18 +122,22 @@ class RecorderNode(Node):
             DiagnosticArray, STATUS_TOPIC, ros_io.DIAGNOSTICS_QOS
         )
         self.create_timer(1.0, self._publish_diagnostics)
-        self.loop_errors = 0
         self._counts_snapshot: dict[str, int] = {spec.topic: 0 for spec in config.topics}
         self._matched_snapshot: dict[str, int] = {spec.topic: 0 for spec in config.topics}
-        self._stop = threading.Event()
-        self._loop_thread = threading.Thread(
-            target=self._run, name=f"{node_name}_loop", daemon=True
+        self._next_graph_check = 0.0  # monotonic [s]
+        # an ordinary thread (no real-time scheduling); finalising a bag may take long
+        self.start_loop(
+            self._cycle,
+            name="recorder loop",
+            realtime_priority=None,
+            error_pause_s=config.take_period_s,
+            join_timeout_s=30.0,
         )
-        self._loop_thread.start()
         self.get_logger().info(f"recording {len(config.topics)} topics into {config.bag_path}")
 
     @property
     def config(self) -> RecorderConfig:
+        """The configuration in force."""
         return self._config
 
     @property
@@ -155,19 +156,12 @@ class RecorderNode(Node):
         return dict(self._matched_snapshot)
 
     def requested_qos(self, topic: str) -> RequestedQos:
-        """What the subscription of ``topic`` asks for now (after any adaptation)."""
+        """Say what the subscription of ``topic`` asks for now (after any adaptation)."""
         return next(r.requested for r in self._recorded if r.spec.topic == topic)
 
     def stop(self) -> None:
-        """Take what is queued, finalise the bag (summary, metadata.yaml) and stop the loop; idempotent."""
-        self._stop.set()
-        if self._loop_thread.is_alive() and self._loop_thread is not threading.current_thread():
-            self._loop_thread.join(timeout=30.0)
-
-    def destroy_node(self) -> None:
-        """Finalise the bag (:meth:`stop`), then destroy the node."""
-        self.stop()
-        super().destroy_node()
+        """Take what is queued, finalise the bag (summary, metadata.yaml), stop; idempotent."""
+        self.stop_loop()
 
     # ------------------------------------------------------------------ subscriptions
     def _subscribe(self, spec: TopicSpec, requested: RequestedQos) -> _Recorded:
@@ -178,14 +172,14 @@ class RecorderNode(Node):
             durability=_DURABILITY[requested.durability],
         )
         msg_type = message_class(spec.msgtype)
-        subscription = self.create_subscription(
-            msg_type, spec.topic, _unused, qos, callback_group=self._direct, raw=True
-        )
+        subscription = self.create_direct_subscription(msg_type, spec.topic, qos, raw=True)
         return _Recorded(spec, msg_type, requested, subscription)
 
     def _check_graph(self) -> None:
-        """Adapt each subscription whose publisher count changed to what its publishers offer; note the
-        matched publishers (a publisher that sees the recorder may not be matched on this side yet).
+        """Adapt each subscription whose publisher count changed to what its publishers offer.
+
+        Also note the matched publishers (a publisher that sees the recorder may not be matched on
+        this side yet).
         """
         self._matched_snapshot = {
             r.spec.topic: r.subscription.get_publisher_count() for r in self._recorded
@@ -203,8 +197,8 @@ class RecorderNode(Node):
             if adapted == recorded.requested:
                 continue
             self.get_logger().warning(
-                f"a publisher of {recorded.spec.topic} offers {adapted.reliability.value} / {adapted.durability.value}: "
-                f"subscribing so (best effort may lose messages)"
+                f"a publisher of {recorded.spec.topic} offers {adapted.reliability.value} / "
+                f"{adapted.durability.value}: subscribing so (best effort may lose messages)"
             )
             self._write_batch([recorded])  # what the old subscription holds, before it goes
             self.destroy_subscription(recorded.subscription)
@@ -212,28 +206,21 @@ class RecorderNode(Node):
             self._recorded[i].publishers_seen = count
 
     # ------------------------------------------------------------------ loop (own thread)
-    def _run(self) -> None:
-        period_s = self._config.take_period_s
-        next_graph_check = 0.0
+    def _cycle(self) -> None:
+        """Write one batch, check the graph every ``GRAPH_CHECK_PERIOD_S``, close a due chunk."""
+        started = time.monotonic()
+        self._write_batch(self._recorded)
+        if started >= self._next_graph_check:
+            self._next_graph_check = started + GRAPH_CHECK_PERIOD_S
+            self._check_graph()
+        self._writer.maybe_close_chunk()
+        self.wait_or_stop(max(0.0, started + self._config.take_period_s - time.monotonic()))
+
+    def loop_end(self) -> None:
+        """Take what arrived since the last batch, then finalise the bag."""
         try:
-            while not self._stop.is_set():
-                started = time.monotonic()
-                try:
-                    self._write_batch(self._recorded)
-                    if started >= next_graph_check:
-                        next_graph_check = started + GRAPH_CHECK_PERIOD_S
-                        self._check_graph()
-                    self._writer.maybe_close_chunk()
-                except Exception as err:  # noqa: BLE001 - keep recording whatever one batch did
-                    if self._stop.is_set() or not self.context.ok():
-                        break
-                    self.loop_errors += 1
-                    self.get_logger().error(
-                        f"recorder loop: {type(err).__name__}: {err}", throttle_duration_sec=1.0
-                    )
-                self._stop.wait(max(0.0, started + period_s - time.monotonic()))
             if self.context.ok():
-                self._write_batch(self._recorded)  # what arrived since the last batch
+                self._write_batch(self._recorded)
         except Exception as err:  # noqa: BLE001 - the bag must be finalised anyway
             self.get_logger().error(f"recorder: final take failed: {type(err).__name__}: {err}")
         finally:
@@ -277,65 +264,26 @@ class RecorderNode(Node):
         values["messages"] = sum(counts.values())
         values["chunks_closed"] = self._writer.chunks_closed
         values["loop_errors"] = self.loop_errors
-        level = (
-            "ERROR"
-            if not self._loop_thread.is_alive() and not self._stop.is_set()
-            else ("WARN" if self.loop_errors else "OK")
+        level = "WARN" if self.loop_errors else "OK"  # a failed batch may have lost messages
+        self.publish_status(
+            self._diagnostics_pub,
+            "recorder",
+            "",
+            level,
+            f"recording into {self._config.bag_path}",
+            values,
         )
-        self._diagnostics_pub.publish(
-            ros_io.diagnostic_array(
-                self.get_clock().now().nanoseconds,
-                f"{self.get_name()}: recorder",
-                "",
-                level,
-                f"recording into {self._config.bag_path}",
-                values,
-            )
-        )
-
-
-def _unused(msg) -> None:
-    """Callback of the directly taken subscriptions; never called (their group never executes)."""
-
-
-def config_yaml() -> str:
-    """config/recorder.yaml as generated from :class:`RecorderConfig`."""
-    return parameters_yaml(
-        RecorderConfig,
-        NODE_NAME,
-        [
-            "Parameters of the recorder node (stiffness_node/recorder_node.py); the defaults of",
-            "RecorderConfig (recorder.py). Generated: .venv/bin/python -m stiffness_node.parameters",
-            "Times in s. All read-only. The recorded topics are the table EXPERIMENT_TOPICS plus extra_topics.",
-            "Run: recorder --ros-args --params-file stiffness_node/config/recorder.yaml -p output_path:=bags/trial_1",
-        ],
-    )
 
 
 def main(args=None) -> int:
-    """Record until SIGINT / SIGTERM, then finalise the bag; 1 on invalid parameters or an existing bag."""
-    # rclpy's own handlers would shut the context down first; ours let the loop take what is queued
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    stop_requested = threading.Event()
-    for signum in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(signum, lambda *_: stop_requested.set())
-    try:
-        node = RecorderNode()
-    except (ValueError, RecorderError) as err:
-        print(f"{NODE_NAME}: {err}", file=sys.stderr)
-        rclpy.try_shutdown()
-        return 1
-    try:
-        executor = SingleThreadedExecutor(context=node.context)
-        executor.add_node(node)
-        while node.context.ok() and not stop_requested.is_set():
-            executor.spin_once(timeout_sec=0.1)
-    except ExternalShutdownException:
-        pass
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    """Record until SIGINT / SIGTERM, then finalise the bag; return the exit code.
+
+    1 on invalid parameters, an existing bag or a loop that died.
+    """
+    # SIGINT / SIGTERM stop the node, and so finalise the bag, before the context shuts down
+    return run_node(
+        RecorderNode, NODE_NAME, args, stop_on_signals=True, startup_errors=(RecorderError,)
+    )
 
 
 if __name__ == "__main__":

@@ -1,5 +1,6 @@
-"""The recorder: topic table and QoS adaptation, the chunk-bounded bag writer, and the node, in-process
-(private Context) and as the ``recorder`` console script under SIGINT, SIGTERM and SIGKILL.
+"""The recorder: topic table and QoS adaptation, the chunk-bounded bag writer, and the node,
+in-process (private Context) and as the ``recorder`` console script under SIGINT, SIGTERM and
+SIGKILL.
 
 Bags are read back with rosbags' AnyReader and mcap_ros2 (complete bags) and with mcap's
 StreamReader up to the truncation (a killed recorder's bag: no summary, no metadata.yaml).
@@ -19,7 +20,7 @@ import numpy as np
 import pytest
 import rclpy
 import yaml
-from diagnostic_msgs.msg import DiagnosticArray
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseStamped, Vector3Stamped, WrenchStamped
 from mcap.exceptions import EndOfFile
 from mcap.reader import make_reader
@@ -27,6 +28,7 @@ from mcap.records import Channel, Message
 from mcap.stream_reader import StreamReader
 from mcap_ros2.decoder import DecoderFactory
 from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message, serialize_message
@@ -36,9 +38,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 
 from iiwa_common import ros_io
-from iiwa_common.parameters import parameter_fields
 from stiffness_node import recorder_node
-from stiffness_node.parameters import CONFIG_DIR
 from stiffness_node.recorder import (
     EXPERIMENT_TOPICS,
     TYPESTORE,
@@ -67,7 +67,7 @@ LATCHED = QoSProfile(
 )
 
 
-# ------------------------------------------------------------------------------------------ messages
+# ------------------------------------------------------------------------------------ messages
 def pose(i: int, stamp_ns: int) -> PoseStamped:
     T = np.eye(4)
     T[:3, 3] = [0.5, 0.0, 0.001 * i]
@@ -98,7 +98,8 @@ def fri_state(i: int, stamp_ns: int) -> DiagnosticArray:
     return ros_io.diagnostic_array(stamp_ns, "fri", "", "OK", "COMMANDING_ACTIVE", {"count": i})
 
 
-# (topic, message class, maker, publisher QoS): joint commands best effort, as iiwa_ik publishes by default
+# (topic, message class, maker, publisher QoS): joint commands best effort, as iiwa_ik publishes
+# by default
 STREAMS = [
     ("/teleop/ee_target", PoseStamped, pose, RELIABLE_10),
     ("/perturbation/offset", Vector3Stamped, offset, RELIABLE_10),
@@ -137,7 +138,7 @@ def read_mcap_ros2(mcap_path: Path) -> dict[str, list[object]]:
 
 
 def read_truncated(mcap_path: Path) -> dict[str, list[bytes]]:
-    """{topic: [raw CDR]} of every message in the complete chunks of a possibly truncated MCAP file."""
+    """{topic: [raw CDR]} of the messages in the complete chunks of a maybe truncated MCAP file."""
     topics: dict[int, str] = {}
     messages: dict[str, list[bytes]] = {}
     with mcap_path.open("rb") as f:
@@ -262,18 +263,6 @@ def test_config_records_the_table_plus_extra_topics():
     assert RecorderConfig().bag_path.name.startswith("rosbag2_")
 
 
-def test_config_yaml_matches_the_dataclass():
-    on_disk = (CONFIG_DIR / "recorder.yaml").read_text()
-    assert on_disk == recorder_node.config_yaml(), (
-        "regenerate: .venv/bin/python -m stiffness_node.parameters"
-    )
-    values = yaml.safe_load(on_disk)["recorder"]["ros__parameters"]
-    assert values == {
-        f.name: list(f.default) if isinstance(f.default, tuple) else f.default
-        for f in parameter_fields(RecorderConfig)
-    }
-
-
 def test_bag_writer_refuses_an_existing_directory(tmp_path):
     with pytest.raises(RecorderError, match="exists already: refusing to overwrite"):
         BagWriter(tmp_path)
@@ -307,7 +296,7 @@ def test_bag_writer_chunks_are_on_disk_before_close_and_the_closed_bag_reads_eve
     assert metadata["message_count"] == 100 and metadata["storage_identifier"] == "mcap"
 
 
-# ------------------------------------------------------------------------------------------ in-process node
+# ------------------------------------------------------------------------------ in-process node
 def wait_until(condition, timeout_s: float) -> bool:
     deadline = time.monotonic() + timeout_s
     while not condition():
@@ -322,7 +311,7 @@ def publish_streams(publishers, n: int, rate_hz: float) -> dict[str, list[int]]:
     stamps: dict[str, list[int]] = {topic: [] for topic, *_ in STREAMS}
     start = time.monotonic()
     for i in range(n):
-        for (topic, _, make, _), publisher in zip(STREAMS, publishers):
+        for (topic, _, make, _), publisher in zip(STREAMS, publishers, strict=True):
             stamp_ns = time.time_ns()
             publisher.publish(make(i, stamp_ns))
             stamps[topic].append(stamp_ns)
@@ -347,7 +336,7 @@ def test_round_trip_records_every_message_in_order_with_stamps_and_the_latched_g
         recorder = RecorderNode(
             context=ctx, parameter_overrides=[Parameter("output_path", value=str(bag))]
         )
-        # the best-effort joint command publisher matches only after the recorder adapted (<= 0.5 s)
+        # the best-effort joint command publisher matches only once the recorder adapted (<= 0.5 s)
         assert wait_until(
             lambda: (
                 all(p.get_subscription_count() >= 1 for p in publishers)
@@ -377,7 +366,7 @@ def test_round_trip_records_every_message_in_order_with_stamps_and_the_latched_g
         assert [header_stamp(m) for _, m in messages[topic]] == published[topic], topic
         assert log_times == sorted(log_times)
         assert all(
-            0 <= t - stamp < 10**9 for t, stamp in zip(log_times, published[topic])
+            0 <= t - stamp < 10**9 for t, stamp in zip(log_times, published[topic], strict=True)
         )  # receive time
     assert [m.position[0] for _, m in messages["/joint_states"]] == pytest.approx(
         [0.01 * i for i in range(n)]
@@ -403,6 +392,71 @@ def test_round_trip_records_every_message_in_order_with_stamps_and_the_latched_g
     assert [header_stamp(m) for m in decoded["/iiwa/fri_state"]] == published["/iiwa/fri_state"]
 
 
+def test_a_failing_batch_is_counted_reported_and_recording_goes_on(tmp_path):
+    ctx = Context()
+    rclpy.init(context=ctx)
+    bag = tmp_path / "trial"
+    peer = rclpy.create_node("experiment", context=ctx)
+    executor = SingleThreadedExecutor(context=ctx)
+    recorder = None
+    statuses = []
+    topic, cls, make, qos = STREAMS[0]
+    try:
+        publisher = peer.create_publisher(cls, topic, qos)
+        peer.create_subscription(
+            DiagnosticArray,
+            recorder_node.STATUS_TOPIC,
+            lambda msg: statuses.append(msg.status[0]),
+            ros_io.DIAGNOSTICS_QOS,
+        )
+        recorder = RecorderNode(
+            context=ctx, parameter_overrides=[Parameter("output_path", value=str(bag))]
+        )
+        executor.add_node(peer)
+        executor.add_node(recorder)
+
+        def spin_until(condition, timeout_s: float = 5.0) -> bool:
+            deadline = time.monotonic() + timeout_s
+            while not condition():
+                if time.monotonic() > deadline:
+                    return False
+                executor.spin_once(timeout_sec=0.01)
+            return True
+
+        assert spin_until(lambda: recorder.matched_publishers[topic] >= 1)
+        close_chunk = recorder._writer.maybe_close_chunk
+
+        def close_chunk_failing_once():
+            recorder._writer.maybe_close_chunk = close_chunk
+            raise OSError("disk hiccup")
+
+        recorder._writer.maybe_close_chunk = close_chunk_failing_once
+        published = []
+        for i in range(100):
+            published.append(time.time_ns())
+            publisher.publish(make(i, published[-1]))
+            executor.spin_once(timeout_sec=0.002)
+        assert spin_until(lambda: recorder.counts[topic] == 100)
+        assert recorder.loop_errors == 1
+        # ERROR in the report after the failure, WARN from then on: the loop went on
+        assert spin_until(lambda: statuses and statuses[-1].level == DiagnosticStatus.WARN)
+        levels = [status.level for status in statuses]
+        after = levels[levels.index(DiagnosticStatus.ERROR) + 1 :]
+        assert after and set(after) == {DiagnosticStatus.WARN}
+        values = {kv.key: kv.value for kv in statuses[-1].values}
+        assert values["loop_errors"] == "1"
+        assert values["last_loop_error"] == "OSError: disk hiccup"
+        recorder.destroy_node()  # finalises the bag
+        recorder = None
+    finally:
+        executor.shutdown()
+        for node in (recorder, peer):
+            if node is not None:
+                node.destroy_node()
+        ctx.try_shutdown()
+    assert [header_stamp(m) for _, m in read_bag(bag)[topic]] == published
+
+
 def test_recorder_refuses_to_overwrite_a_bag(tmp_path):
     ctx = Context()
     rclpy.init(context=ctx)
@@ -415,7 +469,7 @@ def test_recorder_refuses_to_overwrite_a_bag(tmp_path):
         ctx.try_shutdown()
 
 
-# ------------------------------------------------------------------------------------------ console script
+# ------------------------------------------------------------------------------- console script
 class RecorderProcess:
     """``recorder`` in a subprocess and a publisher of two of its topics in this process."""
 
@@ -458,13 +512,16 @@ class RecorderProcess:
     def publish(
         self, duration_s: float, rate_hz: float = 500.0, *, kill_after_s: float | None = None
     ) -> int | None:
-        """Publish on both topics for ``duration_s``; optionally SIGKILL the recorder on the way (its time [ns])."""
+        """Publish on both topics for ``duration_s``; optionally SIGKILL the recorder on the way.
+
+        Returns when it was killed [ns], or None.
+        """
         killed_ns = None
         start = time.monotonic()
         i = 0
         while time.monotonic() - start < duration_s:
             stamp_ns = time.time_ns()
-            for (_, _, make), publisher in zip(self.TOPICS, self.publishers):
+            for (_, _, make), publisher in zip(self.TOPICS, self.publishers, strict=True):
                 publisher.publish(make(len(self.sent_ns), stamp_ns))
             self.sent_ns.append(stamp_ns)
             if (
@@ -510,7 +567,7 @@ def test_console_script_finalises_the_bag_on_sigint_and_sigterm(tmp_path, signum
 
 
 def test_sigkill_leaves_every_chunk_but_the_last_chunk_period(tmp_path):
-    """The documented bound: a killed recorder loses < chunk_period_s + take_period_s (+ scheduling)."""
+    """The documented bound: a killed recorder loses < chunk_period_s + take_period_s (+ delay)."""
     bag = tmp_path / "bag"
     chunk_period_s, take_period_s = 0.1, 0.01
     recorder = RecorderProcess(

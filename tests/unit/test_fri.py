@@ -1,5 +1,6 @@
-"""The FRI-like session (sim_bridge.fri): every transition of the table, each safety stop, the restart,
-connection quality; and how SimCore drives it (auto start, rest position of the hand)."""
+"""The FRI-like session (sim_bridge.fri): every transition of the table, each safety stop, the
+restart, connection quality; and how SimCore drives it (auto start, rest position of the hand).
+"""
 
 from __future__ import annotations
 
@@ -180,7 +181,7 @@ def test_the_velocity_check_uses_the_longer_of_the_counted_and_the_clock_elapsed
         fast + 1.5 * IIWA14.v_max * PERIOD_S, fast, elapsed_s=0.5 * PERIOD_S
     )  # counted time wins
     assert session.last_stop_reason == StopReason.VELOCITY_LIMIT.value
-    # the report says which joint and how fast: 1.5 x v_max over the counted period, for every joint
+    # the report says which joint and how fast: 1.5 x v_max over the counted period, every joint
     assert (
         session.status()["last_stop_detail"].startswith("joint ")
         and "(1.50 x v_max)" in session.last_stop_detail
@@ -200,11 +201,14 @@ def test_no_command_for_the_timeout_stops_commanding():
 
 
 def test_periods_run_back_to_back_after_a_stall_are_not_a_timeout():
-    """A loop that catches up late periods finds no new command in them: with the time since the last
-    applied command on its clock (short), that is not the client's silence; with that time long, it is."""
+    """A loop that catches up late periods finds no new command in them.
+
+    With the time since the last applied command on its clock (short), that is not the client's
+    silence; with that time long, it is.
+    """
     session = session_in(SessionState.COMMANDING_ACTIVE)
     held = session.reference
-    for k in range(2 * CONFIG.command_timeout_periods):
+    for _ in range(2 * CONFIG.command_timeout_periods):
         session.cycle(None, held, elapsed_s=0.3 * CONFIG.command_timeout_periods * PERIOD_S)
     assert session.state is SessionState.COMMANDING_ACTIVE
     session.cycle(None, held, elapsed_s=CONFIG.command_timeout_periods * PERIOD_S)
@@ -280,7 +284,7 @@ def test_invalid_fri_config_is_refused(name, value):
         FriConfig(**{name: value})
 
 
-# ------------------------------------------------------------------------------------------ SimCore
+# ----------------------------------------------------------------------------------------- SimCore
 def test_sim_core_starts_commanding_by_itself_and_sets_the_rest_position():
     core = SimCore(SimConfig(period_s=0.002))
     for _ in range(fri.MONITORING_WAIT_PERIODS + 1):

@@ -2,19 +2,16 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
-import yaml
 from scipy.spatial.transform import Rotation
 
 from iiwa_common import kinematics
 from iiwa_common.kinematics import forward_kinematics, pose_error
+from iiwa_common.parameters import config_from_parameters, parameter_fields, parameter_spec
 from iiwa_ik_node import ik_core
 from iiwa_ik_node.ik_core import Command, IKConfig, IKCore, Rejection, Status
 
-CONFIG_YAML = Path(__file__).resolve().parents[2] / "iiwa_ik_node" / "config" / "iiwa_ik.yaml"
 Q_HOME = np.array([0.1, 0.5, -0.1, -1.2, 0.1, 0.8, 0.2])  # DH, well inside the limits
 PERIOD_NS = 1_000_000
 T0_NS = 1_000_000_000_000
@@ -32,12 +29,21 @@ def start_core(
     return core, T0_NS
 
 
+def offer_target(core: IKCore, position, quaternion, frame_id: str, stamp_ns: int, now_ns: int):
+    """Validate a target and make it the newest (prepare_target, use_target); the rejection."""
+    prepared = core.prepare_target(position, quaternion, frame_id, stamp_ns, now_ns)
+    if isinstance(prepared, Rejection):
+        return prepared
+    core.use_target(prepared)
+    return None
+
+
 def send_target(
     core: IKCore, T, t_ns: int, stamp_ns: int | None = None, frame_id: str = "iiwa_link_0"
 ):
     position, quaternion = pose_arrays(T)
-    return core.on_target(
-        position, quaternion, frame_id, t_ns if stamp_ns is None else stamp_ns, t_ns
+    return offer_target(
+        core, position, quaternion, frame_id, t_ns if stamp_ns is None else stamp_ns, t_ns
     )
 
 
@@ -56,13 +62,23 @@ def run_until_settled(core: IKCore, t_ns: int, steps: int = 5000) -> tuple[list[
     return commands, t_ns
 
 
+def settled_at_home(config: IKConfig) -> tuple[IKCore, int]:
+    """A core that has tracked the home pose until it settled, the robot following."""
+    core, t = start_core(config)
+    send_target(core, forward_kinematics(Q_HOME, config.model), t)
+    _, t = run_until_settled(core, t)
+    return core, t
+
+
 # ------------------------------------------------------------------------------------------ config
-def test_defaults_are_valid_and_match_the_yaml():
+def test_defaults_are_valid_and_described():
     config = IKConfig()
-    on_disk = yaml.safe_load(CONFIG_YAML.read_text())["iiwa_ik"]["ros__parameters"]
-    assert on_disk == {f.name: f.default for f in IKConfig.parameter_fields()}
     assert config.model.q_max[0] == pytest.approx(np.deg2rad(170) - 0.05)
-    assert all(f.metadata["description"] for f in IKConfig.parameter_fields())
+    assert all(parameter_spec(f).description for f in parameter_fields(IKConfig))
+    # the safety-relevant ones are fixed at start (a margin change could not be met without a jump)
+    fixed = {f.name for f in parameter_fields(IKConfig) if parameter_spec(f).read_only}
+    assert {"joint_limit_margin_rad", "command_trigger", "qos_depth"} <= fixed
+    assert {"method", "velocity_limit_scale", "command_period_s"}.isdisjoint(fixed)
 
 
 @pytest.mark.parametrize(
@@ -89,6 +105,10 @@ def test_defaults_are_valid_and_match_the_yaml():
         ("qos_depth", 0),
         ("qos_reliability", "sometimes"),
         ("diagnostics_rate_hz", 100.0),
+        ("max_iterations", 2.5),
+        ("max_iterations", True),
+        ("velocity_limit_scale", "fast"),
+        ("publish_forward_commands", 1),
     ],
 )
 def test_invalid_values_are_refused_with_the_parameter_name(name, value):
@@ -98,7 +118,7 @@ def test_invalid_values_are_refused_with_the_parameter_name(name, value):
 
 def test_unknown_parameter_is_refused():
     with pytest.raises(ValueError, match="unknown"):
-        ik_core.config_from_parameters({"not_a_parameter": 1})
+        config_from_parameters(IKConfig, {"not_a_parameter": 1})
 
 
 # -------------------------------------------------------------------------------------- validation
@@ -160,9 +180,11 @@ def test_rejections_are_counted_and_keep_the_previous_target():
     T_good = forward_kinematics(Q_HOME, core.config.model)
     assert send_target(core, T_good, t) is None
     position, _ = pose_arrays(T_good)
-    assert core.on_target(position, np.zeros(4), "iiwa_link_0", t, t) is Rejection.BAD_QUATERNION
     assert (
-        core.on_target(position * np.nan, np.array([0, 0, 0, 1.0]), "iiwa_link_0", t, t)
+        offer_target(core, position, np.zeros(4), "iiwa_link_0", t, t) is Rejection.BAD_QUATERNION
+    )
+    assert (
+        offer_target(core, position * np.nan, np.array([0, 0, 0, 1.0]), "iiwa_link_0", t, t)
         is Rejection.NON_FINITE
     )
     assert (
@@ -230,11 +252,9 @@ def test_only_the_newest_of_a_burst_of_targets_is_solved():
 
 def test_a_30_cm_jump_is_followed_within_the_velocity_limits():
     config = IKConfig()
-    core, t = start_core(config)
+    core, t = settled_at_home(config)
     model = config.model
     T_start = forward_kinematics(Q_HOME, model)
-    send_target(core, T_start, t)
-    _, t = run_until_settled(core, t)
     T_jump = T_start.copy()
     T_jump[:3, 3] += np.array([0.0, 0.3, 0.0])
     send_target(core, T_jump, t)
@@ -269,10 +289,8 @@ def test_stale_target_holds_the_last_command_then_resumes():
 
 def test_reseeds_from_measurement_when_the_robot_did_not_follow():
     config = IKConfig()
-    core, t = start_core(config)
+    core, t = settled_at_home(config)
     T = forward_kinematics(Q_HOME, config.model)
-    send_target(core, T, t)
-    _, t = run_until_settled(core, t)
     # robot moved away (e.g. pushed)
     q_stopped = Q_HOME + np.array([0.0, 0.3, 0.0, 0.0, 0.0, 0.0, 0.0])
     for _ in range(1, config.reseed_confirmations):  # not confirmed yet: hold
@@ -291,10 +309,7 @@ def test_reseeds_from_measurement_when_the_robot_did_not_follow():
 def test_one_odd_joint_state_holds_without_a_jump():
     """A single sample far from the command (e.g. a publisher in the wrong joint convention)."""
     config = IKConfig()
-    core, t = start_core(config)
-    T = forward_kinematics(Q_HOME, config.model)
-    send_target(core, T, t)
-    _, t = run_until_settled(core, t)
+    core, t = settled_at_home(config)
     q_before = core.q_command
     core.on_measurement(Q_HOME * [1, -1, 1, -1, 1, -1, 1], t + PERIOD_NS)
     send_target(core, forward_kinematics(Q_HOME + 1e-4, config.model), t + PERIOD_NS)
@@ -308,10 +323,8 @@ def test_one_odd_joint_state_holds_without_a_jump():
 def test_an_old_joint_state_does_not_reseed():
     """Joint states stop arriving while the arm moves: the last one is no reason to jump back."""
     config = IKConfig()
-    core, t = start_core(config)
+    core, t = settled_at_home(config)
     model = config.model
-    send_target(core, forward_kinematics(Q_HOME, model), t)
-    _, t = run_until_settled(core, t)
     core.on_measurement(core.q_command, t)  # the last joint state
     q_far = Q_HOME + np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.4])
     previous = core.q_command
@@ -329,10 +342,8 @@ def test_an_old_joint_state_does_not_reseed():
 def test_resuming_after_a_stale_hold_starts_from_the_robot():
     """The robot moved while the node held (e.g. hand guiding): no jump back to the old command."""
     config = IKConfig()
-    core, t = start_core(config)
+    core, t = settled_at_home(config)
     model = config.model
-    send_target(core, forward_kinematics(Q_HOME, model), t)
-    _, t = run_until_settled(core, t)
     t += int(2 * config.stale_timeout_s * 1e9)
     assert core.step(t) is None and core.status is Status.HOLDING_STALE
     q_moved = Q_HOME + 0.03  # below the divergence threshold, yet 25 steps away
@@ -383,8 +394,10 @@ class CountingSolve:
 
 
 def test_targets_solved_ahead_give_the_same_commands_and_their_steps_do_not_solve():
-    """prepare_target + solve_ahead between steps, use_target at the step (the joint_state trigger)
-    commands exactly what on_target + solving in the step does, seeds and rate limits included."""
+    """prepare_target + solve_ahead between steps, use_target at the step (joint_state trigger).
+
+    That commands exactly what solving in the step does, seeds and rate limits included.
+    """
     model = IKConfig().model
     path = [
         forward_kinematics(
@@ -457,7 +470,7 @@ def test_solving_ahead_without_a_seed_leaves_the_solve_to_the_step():
     assert command is not None and command.solved and len(solve.elbows) == 1
 
 
-def test_prepare_target_validates_and_counts_like_on_target():
+def test_prepare_target_validates_and_counts_without_using_the_target():
     core, t = start_core()
     position, quaternion = pose_arrays(forward_kinematics(Q_HOME, core.config.model))
     assert core.prepare_target(position, quaternion, "world", t, t) is Rejection.WRONG_FRAME
@@ -557,11 +570,12 @@ def test_no_input_stream_produces_an_unsafe_command(seed):
                 core.use_target(pending.pop(int(rng.integers(len(pending)))))
         elif kind < 0.5:  # unreachable
             position = rng.uniform(-3, 3, 3)
-            core.on_target(position, rng.standard_normal(4), "iiwa_link_0", t, t)
+            offer_target(core, position, rng.standard_normal(4), "iiwa_link_0", t, t)
         elif kind < 0.6:  # garbage
             position = rng.choice([np.nan, np.inf, -np.inf, 1e300, 0.0], 3)
             quaternion = rng.choice([np.nan, 0.0, 1e-12, 1.0, 1e300], 4)
-            core.on_target(
+            offer_target(
+                core,
                 position,
                 quaternion,
                 str(rng.choice(["iiwa_link_0", "world"])),

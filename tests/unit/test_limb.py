@@ -1,5 +1,7 @@
-"""The hand (sim_bridge.limb): the impedance force against its analytic frequency response
-K - w^2 I + j w B (all nine entries), defaults, drift and noise statistics, seeding, ground truth."""
+"""The hand (sim_bridge.limb): the impedance force against its analytic frequency response.
+
+K - w^2 I + j w B (all nine entries), defaults, drift and noise statistics, seeding, ground truth.
+"""
 
 from __future__ import annotations
 
@@ -82,8 +84,9 @@ def test_impedance_takes_flat_row_major_lists_and_refuses_bad_matrices():
             LimbImpedance(ISSUE_I, np.eye(3), bad)
 
 
-def run(limb: HumanLimb, n: int, position=np.zeros(3)):
+def run(limb: HumanLimb, n: int, position=None):
     zeros = np.zeros(3)
+    position = zeros if position is None else position
     forces = [limb.step(position, zeros, zeros) for _ in range(n)]
     return (
         np.array([getattr(f, name) for f in forces]) for name in ("impedance", "true", "measured")

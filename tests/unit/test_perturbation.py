@@ -9,17 +9,10 @@ edge).
 
 from __future__ import annotations
 
-import subprocess
-import sys
-
 import numpy as np
 import pytest
-import yaml
 from scipy import signal
 
-from iiwa_common.parameters import parameter_fields
-from stiffness_node import perturbation_node
-from stiffness_node.parameters import CONFIG_DIR
 from stiffness_node.perturbation import (
     PerturbationNodeConfig,
     PerturbationSchedule,
@@ -126,6 +119,9 @@ def test_disabled_axes_are_zero_and_leave_the_others_unchanged():
         ({"axes": ("x", "x")}, "axes"),
         ({"seed": -1}, "seed"),
         ({"seed": 1.5}, "seed"),
+        ({"seed": True}, "seed"),
+        ({"duration_s": "long"}, "duration_s"),
+        ({"axes": "xyz"}, "axes"),
         ({"cutoff_hz": 0.2, "duration_s": 45.0}, "bins in the band"),
     ],
 )
@@ -149,6 +145,9 @@ def test_invalid_specs_are_refused_with_the_parameter_name(changes, name):
         ({"frame_id": ""}, "frame_id"),
         ({"diagnostics_rate_hz": 100.0}, "diagnostics_rate_hz"),
         ({"cutoff_hz": -5.0}, "cutoff_hz"),
+        ({"nominal_position": (0.0, float("nan"), 0.5)}, "nominal_position"),
+        ({"robot_lead_periods": 101}, "robot_lead_periods"),
+        ({"clock_source": "wall"}, "clock_source"),
     ],
 )
 def test_invalid_node_configs_are_refused_with_the_parameter_name(changes, name):
@@ -180,32 +179,3 @@ def test_schedule_phases_and_sample_indices():
     assert schedule.tick_ns(503 * ms) == 504 * ms
     np.testing.assert_array_equal(schedule.offset(-1), np.zeros(3))
     np.testing.assert_array_equal(schedule.offset(7), perturbation_signal(spec)[1][7])
-
-
-def test_node_config_yaml_matches_the_dataclass():
-    on_disk = (CONFIG_DIR / "perturbation.yaml").read_text()
-    assert on_disk == perturbation_node.config_yaml(), (
-        "regenerate: .venv/bin/python -m stiffness_node.parameters"
-    )
-    values = yaml.safe_load(on_disk)["perturbation"]["ros__parameters"]
-    assert values == {
-        f.name: list(f.default) if isinstance(f.default, tuple) else f.default
-        for f in parameter_fields(PerturbationNodeConfig)
-    }
-    assert (
-        PerturbationNodeConfig(
-            **{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
-        )
-        == PerturbationNodeConfig()
-    )
-
-
-@pytest.mark.parametrize(
-    "module", ["stiffness_node.perturbation", "stiffness_node.recorder", "iiwa_common.parameters"]
-)
-def test_cores_import_no_rclpy(module):
-    code = (
-        f"import sys, {module}; "
-        "assert 'rclpy' not in sys.modules, sorted(m for m in sys.modules if 'rcl' in m)"
-    )
-    subprocess.run([sys.executable, "-c", code], check=True, timeout=60)

@@ -1,5 +1,8 @@
-"""The simulated joints (sim_bridge.robot): servo response against the analytic second-order response,
-velocity and position limits, measurement noise, end-effector kinematics and the compliant servo."""
+"""The simulated joints (sim_bridge.robot): servo response against the analytic second-order one.
+
+Also velocity and position limits, measurement noise, end-effector kinematics and the compliant
+servo.
+"""
 
 from __future__ import annotations
 
@@ -153,7 +156,7 @@ def test_jdot_qdot_matches_a_finite_difference_of_the_jacobian(seed):
     T, jacobian, jdot_qdot = EndEffectorKinematics().evaluate(q, qdot)
     np.testing.assert_allclose(T, forward_kinematics(q), atol=1e-15)
     np.testing.assert_allclose(jacobian, geometric_jacobian(q)[:3], atol=1e-15)
-    h = 1e-6  # central difference of J along the joint path q + t qdot (the public numpy-facing API)
+    h = 1e-6  # central difference of J along the joint path q + t qdot (the public numpy API)
     jdot = (geometric_jacobian(q + h * qdot)[:3] - geometric_jacobian(q - h * qdot)[:3]) / (2 * h)
     np.testing.assert_allclose(
         jdot_qdot, jdot @ qdot, atol=1e-6 * max(1.0, np.abs(jdot @ qdot).max())

@@ -37,21 +37,20 @@ __all__ = [
 
 #: The version of the ``ros-jazzy-rclpy`` distribution this module was written and tested for.
 WRITTEN_FOR_RCLPY = "7.1.6"
-#: What this module uses of rclpy beyond its public API: (object, attribute, what it must do).
-RCLPY_INTERNALS = (
-    ("rclpy.subscription.Subscription", "handle", "the _rclpy.Subscription, a context manager"),
-    ("rclpy.subscription.Subscription", "msg_type", "the message class of the subscription"),
-    ("rclpy.subscription.Subscription", "raw", "whether the take returns serialized bytes"),
-    ("_rclpy.Subscription", "take_message", "(msg_type, raw) -> (msg, info dict) or None"),
-    ("_rclpy.Subscription", "__enter__", "holds the handle: it cannot be destroyed meanwhile"),
-    ("_rclpy.WaitSet", "__init__", "(subs, guards, timers, clients, services, events, context)"),
-    ("_rclpy.WaitSet", "clear_entities", "empties the wait set"),
-    ("_rclpy.WaitSet", "add_subscription", "(_rclpy.Subscription) adds one"),
-    ("_rclpy.WaitSet", "wait", "(timeout [ns]) blocks without the GIL"),
-    ("rclpy.context.Context", "handle", "the _rclpy.Context a wait set is created on"),
-    ("rclpy.executors.Executor", "_take_subscription", "the executor's take, which this mirrors"),
-    ("rclpy.callback_groups.CallbackGroup", "can_execute", "executors skip entities it refuses"),
-)
+#: What this module uses of rclpy beyond its public API, by owner: a subscription's ``handle``
+#: (the ``_rclpy.Subscription``, a context manager that keeps it alive), ``msg_type`` and ``raw``;
+#: the handle's ``take_message(msg_type, raw)``, which gives ``(msg, info)`` or None; an rcl
+#: ``WaitSet(subscriptions, guards, timers, clients, services, events, context.handle)`` that
+#: waits without the GIL; the executor's ``_take_subscription``, which the takes mirror, and its
+#: ``can_execute``, which skips the entities whose callback group refuses them.
+RCLPY_INTERNALS: dict[str, tuple[str, ...]] = {
+    "rclpy.subscription.Subscription": ("handle", "msg_type", "raw"),
+    "_rclpy.Subscription": ("take_message", "__enter__", "__exit__"),
+    "_rclpy.WaitSet": ("__init__", "clear_entities", "add_subscription", "wait"),
+    "rclpy.context.Context": ("handle",),
+    "rclpy.executors.Executor": ("_take_subscription", "can_execute"),
+    "rclpy.callback_groups.CallbackGroup": ("can_execute", "beginning_execution"),
+}
 
 
 class DirectTakeCallbackGroup(CallbackGroup):

@@ -73,32 +73,6 @@ __all__ = [
 ]
 
 # --------------------------------------------------------------------------------------------- QoS
-#: Real-time streams (targets, commands, joint states): a stale sample is worthless.
-REALTIME_QOS = QoSProfile(
-    history=HistoryPolicy.KEEP_LAST,
-    depth=1,
-    reliability=ReliabilityPolicy.BEST_EFFORT,
-    durability=DurabilityPolicy.VOLATILE,
-)
-#: The same stream where every sample counts (e.g. a reliable driver link).
-RELIABLE_REALTIME_QOS = QoSProfile(
-    history=HistoryPolicy.KEEP_LAST,
-    depth=1,
-    reliability=ReliabilityPolicy.RELIABLE,
-    durability=DurabilityPolicy.VOLATILE,
-)
-#: Recorder: reliable with a deep queue, taken in batches; nothing may be dropped.
-RECORDER_QOS = QoSProfile(
-    history=HistoryPolicy.KEEP_LAST,
-    depth=1000,
-    reliability=ReliabilityPolicy.RELIABLE,
-    durability=DurabilityPolicy.VOLATILE,
-)
-#: Diagnostics at 1-10 Hz.
-DIAGNOSTICS_QOS = QoSProfile(
-    history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE
-)
-
 _RELIABILITY = {
     "best_effort": ReliabilityPolicy.BEST_EFFORT,
     "reliable": ReliabilityPolicy.RELIABLE,
@@ -117,6 +91,18 @@ def realtime_qos(reliability: str = "best_effort", depth: int = 1) -> QoSProfile
         reliability=_RELIABILITY[reliability],
         durability=DurabilityPolicy.VOLATILE,
     )
+
+
+#: Real-time streams (targets, commands, joint states): a stale sample is worthless.
+REALTIME_QOS = realtime_qos("best_effort")
+#: The same stream where every sample counts (e.g. a reliable driver link).
+RELIABLE_REALTIME_QOS = realtime_qos("reliable")
+#: Recorder: reliable with a deep queue, taken in batches; nothing may be dropped.
+RECORDER_QOS = realtime_qos("reliable", depth=1000)
+#: Diagnostics at 1-10 Hz.
+DIAGNOSTICS_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE
+)
 
 
 # -------------------------------------------------------------------------------------------- time

@@ -17,6 +17,13 @@ import time
 import numpy as np
 import pytest
 import rclpy
+from cdr_cases import (
+    FALLBACK_CASES,
+    FRAME_IDS,
+    NAME_SETS,
+    check_positions,
+    check_read_in_place,
+)
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import Point32, Polygon, PolygonStamped, PoseStamped, WrenchStamped
 from rclpy.context import Context
@@ -336,53 +343,16 @@ def serialized_joint_state(names, positions, frame_id="", velocity=()) -> bytes:
     return serialize_message(msg)
 
 
-@pytest.mark.parametrize(
-    "frame_id", ["", "a", "ab", "abc", "abcd", "abcde"]
-)  # every alignment of what follows
-@pytest.mark.parametrize("names", [JOINT_NAMES, ("j",), ("", "b", "cc"), ("gelenk_ä", "x")])
-def test_reader_reads_the_positions_in_place(frame_id, names, monkeypatch):
-    positions = np.linspace(-1.0, 1.0, len(names))
-    raw = serialized_joint_state(names, positions, frame_id, velocity=positions * 2)
-    reader = cdr.JointStateCdrReader(names)
-    # the fast path must not need the deserializer
-    monkeypatch.setattr(cdr, "deserialize", lambda *a: pytest.fail("deserialized"))
-    result = reader.positions(raw)
-    np.testing.assert_array_equal(result, positions)
-    assert result.dtype == np.float64 and result.flags.writeable
+@pytest.mark.parametrize("frame_id", FRAME_IDS)
+@pytest.mark.parametrize("names", NAME_SETS)
+def test_reader_reads_fast_cdr_in_place(frame_id, names, monkeypatch):
+    check_read_in_place(serialized_joint_state, frame_id, names, monkeypatch)
 
 
-@pytest.mark.parametrize(
-    "message_names, message_positions, expected",
-    [
-        (
-            [JOINT_NAMES[i] for i in (6, 0, 1, 2, 3, 4, 5)],
-            [6.0, 0, 1, 2, 3, 4, 5],
-            np.arange(7.0),
-        ),  # other order
-        ([*JOINT_NAMES, "gripper"], [*range(7), 9.0], np.arange(7.0)),  # an extra joint
-        (
-            ["iiwa_joint_1x", *JOINT_NAMES[1:]],
-            None,
-            "lacks",
-        ),  # a name that starts like the expected one
-        (JOINT_NAMES, range(6), "names but 6 positions"),  # one position missing
-        (JOINT_NAMES, range(8), "names but 8 positions"),
-        (JOINT_NAMES[:6], range(6), "lacks"),
-    ],
-)
-def test_reader_falls_back_to_joint_positions_with_its_errors(
-    message_names, message_positions, expected
-):
-    raw = serialized_joint_state(
-        message_names,
-        range(len(message_names)) if message_positions is None else message_positions,
-    )
-    reader = cdr.JointStateCdrReader(JOINT_NAMES)
-    if isinstance(expected, str):
-        with pytest.raises(ValueError, match=expected):
-            reader.positions(raw)
-    else:
-        np.testing.assert_array_equal(reader.positions(raw), expected)
+@pytest.mark.parametrize("names, positions, expected", FALLBACK_CASES)
+def test_reader_falls_back_to_joint_positions_with_its_errors(names, positions, expected):
+    raw = serialized_joint_state(names, positions)
+    check_positions(cdr.JointStateCdrReader(JOINT_NAMES).positions, raw, expected)
 
 
 def test_reader_ignores_whatever_is_in_the_padding(monkeypatch):

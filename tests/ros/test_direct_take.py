@@ -57,10 +57,9 @@ def test_every_rclpy_internal_it_uses_is_there(node):
         "rclpy.executors.Executor": Executor,
         "rclpy.callback_groups.CallbackGroup": CallbackGroup,
     }
-    for owner, attribute, role in direct_take.RCLPY_INTERNALS:
-        assert hasattr(owners[owner], attribute), (
-            f"{owner}.{attribute} ({role}) is gone: {RECHECK}"
-        )
+    for owner, attributes in direct_take.RCLPY_INTERNALS.items():
+        for attribute in attributes:
+            assert hasattr(owners[owner], attribute), f"{owner}.{attribute} is gone: {RECHECK}"
     assert isinstance(sub.handle, _rclpy.Subscription) and sub.msg_type is PoseStamped and sub.raw
     assert isinstance(node.context.handle, _rclpy.Context)
     # the wait set's constructor: six entity counts and the context

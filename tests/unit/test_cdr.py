@@ -16,6 +16,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cdr_cases import (
+    FALLBACK_CASES,
+    FRAME_IDS,
+    JOINT_NAMES,
+    NAME_SETS,
+    check_positions,
+    check_read_in_place,
+)
 from rosbags.highlevel import AnyReader
 from rosbags.interfaces import Nodetype
 from rosbags.typesys import Stores, get_typestore
@@ -24,7 +32,6 @@ from iiwa_common import cdr
 
 TS = get_typestore(Stores.ROS2_JAZZY)
 T = TS.types
-JOINT_NAMES = tuple(f"iiwa_joint_{i}" for i in range(1, 8))
 _INTEGER_RANGES = {
     "byte": (0, 127),  # rosbags reads a byte as int8, rosidl (and cdr) as an octet: same bytes
     "char": (0, 255),
@@ -254,45 +261,23 @@ def fill_padding(raw: bytes, msg_type: str) -> bytes:
     return bytes(filled)
 
 
-FRAME_IDS = ["", "a", "ab", "abc", "abcd", "abcde", "abcdef", "abcdefg", "bâse_ø"]
-
-
 @pytest.mark.parametrize("frame_id", FRAME_IDS)
-@pytest.mark.parametrize("names", [JOINT_NAMES, ("j",), ("", "b", "cc"), ("gelenk_ä", "x")])
+@pytest.mark.parametrize("names", NAME_SETS)
 def test_joint_state_reader_reads_in_place(frame_id, names, monkeypatch):
-    positions = np.linspace(-1.0, 1.0, len(names))
-    raw = joint_state_bytes(names, positions, frame_id, velocity=positions * 2)
-    raw = fill_padding(raw, "sensor_msgs/msg/JointState") + b"\xaa" * 8  # junk at the end too
-    reader = cdr.JointStateCdrReader(names)
-    monkeypatch.setattr(cdr, "deserialize", lambda *a: pytest.fail("decoded in full"))
-    result = reader.positions(raw)
-    np.testing.assert_array_equal(result, positions)
-    assert result.dtype == np.float64 and result.flags.writeable
+    def serialize(names, positions, frame_id, velocity):
+        raw = joint_state_bytes(names, positions, frame_id, velocity)
+        return fill_padding(raw, "sensor_msgs/msg/JointState") + b"\xaa" * 8  # and junk at the end
+
+    check_read_in_place(serialize, frame_id, names, monkeypatch)
 
 
-@pytest.mark.parametrize(
-    "names, positions, expected",
-    [
-        ([JOINT_NAMES[i] for i in (6, 0, 1, 2, 3, 4, 5)], [6.0, 0, 1, 2, 3, 4, 5], np.arange(7.0)),
-        ([*JOINT_NAMES, "gripper"], [*range(7), 9.0], np.arange(7.0)),
-        (["iiwa_joint_1x", *JOINT_NAMES[1:]], range(7), "lacks"),
-        (JOINT_NAMES, range(6), "names but 6 positions"),
-        (JOINT_NAMES, range(8), "names but 8 positions"),
-        (JOINT_NAMES[:6], range(6), "lacks"),
-        (["iiwa_joint_2", *JOINT_NAMES], range(8), "twice"),
-    ],
-)
+@pytest.mark.parametrize("names, positions, expected", FALLBACK_CASES)
 @pytest.mark.parametrize("little_endian", [True, False])
 def test_joint_state_reader_falls_back_with_the_errors_of_joint_positions(
     names, positions, expected, little_endian
 ):
     raw = joint_state_bytes(names, list(positions), little_endian=little_endian)
-    reader = cdr.JointStateCdrReader(JOINT_NAMES)
-    if isinstance(expected, str):
-        with pytest.raises(ValueError, match=expected):
-            reader.positions(raw)
-    else:
-        np.testing.assert_array_equal(reader.positions(raw), expected)
+    check_positions(cdr.JointStateCdrReader(JOINT_NAMES).positions, raw, expected)
 
 
 def test_joint_state_reader_reads_a_big_endian_message_with_the_expected_names():

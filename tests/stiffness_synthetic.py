@@ -55,7 +55,9 @@ def synthetic_trial(
 def ground_truth_json(rest_position=(0.5, 0.0, 0.6)):
     return json.dumps(
         {
-            "convention": "F_hand_on_robot = -(I a + B v + K x), x = ee position - rest position, base frame",
+            "convention": (
+                "F_hand_on_robot = -(I a + B v + K x), x = ee position - rest position, base frame"
+            ),
             "inertia": I_TRUE.tolist(),
             "viscosity": B_TRUE.tolist(),
             "stiffness": K_TRUE.tolist(),
@@ -185,7 +187,7 @@ def write_mcap_ros2_file(path, t_ns, position, force, ground_truth=None, *, fram
                 {
                     "header": hdr,
                     "pose": {
-                        "position": dict(zip("xyz", map(float, position[i]))),
+                        "position": dict(zip("xyz", map(float, position[i]), strict=True)),
                         "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
                     },
                 },
@@ -198,7 +200,7 @@ def write_mcap_ros2_file(path, t_ns, position, force, ground_truth=None, *, fram
                 {
                     "header": hdr,
                     "wrench": {
-                        "force": dict(zip("xyz", map(float, force[i]))),
+                        "force": dict(zip("xyz", map(float, force[i]), strict=True)),
                         "torque": {"x": 0.0, "y": 0.0, "z": 0.0},
                     },
                 },

@@ -1,4 +1,4 @@
-"""Smoke test of benchmarks/sim_bench.py --quick: it runs, and the node kept commanding at both rates."""
+"""Smoke test of benchmarks/sim_bench.py --quick: it runs, and the node commanded at both rates."""
 
 from __future__ import annotations
 

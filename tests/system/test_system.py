@@ -7,12 +7,12 @@ simulated arm's stiffness.
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
 import pytest
 import yaml
+from graph_harness import next_domain_id
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
@@ -31,7 +31,6 @@ DURATION_S = 10.0
 def trial(tmp_path_factory):
     """One 10 s trial through the real graph (module scope: the tests below read the same bag)."""
     trial_dir = tmp_path_factory.mktemp("system") / "trial"
-    domain_id = 100 + os.getpid() % 100  # its own domain: parallel test processes do not mix
     lines: list[str] = []
     result = run_trial(
         TrialOptions(
@@ -40,7 +39,7 @@ def trial(tmp_path_factory):
             rate_hz=RATE_HZ,
             seed=3,
             analysis=False,
-            domain_id=domain_id,
+            domain_id=next_domain_id(),  # its own domain: parallel graphs do not mix
         ),
         log=lines.append,
     )
@@ -117,9 +116,9 @@ def test_robot_samples_are_exactly_periodic_and_share_stamps(recorded):
         topic: recorded[topic][1]
         for topic in ("/joint_states", "/iiwa/ee_pose", "/iiwa/ee_wrench")
     }
-    # The recorder matches each topic on its own (the first samples of one may come before another's
-    # match), and the node stopped by SIGINT may have sent only some of its last period's messages:
-    # within the window all three cover, they carry the same stamps.
+    # The recorder matches each topic on its own (the first samples of one may come before
+    # another's match), and the node stopped by SIGINT may have sent only some of its last
+    # period's messages: within the window all three cover, they carry the same stamps.
     first, last = max(s[0] for s in stamps.values()), min(s[-1] for s in stamps.values())
     window = {topic: s[(s >= first) & (s <= last)] for topic, s in stamps.items()}
     assert all(np.array_equal(window["/joint_states"], s) for s in window.values()), {
@@ -127,9 +126,8 @@ def test_robot_samples_are_exactly_periodic_and_share_stamps(recorded):
     }
     assert (last - first) * 1e-9 > DURATION_S
     periods = np.diff(stamps["/joint_states"])
-    assert np.all(
-        periods % int(1e9 / RATE_HZ) == 0
-    )  # simulated sample times (a skipped one is a multiple)
+    # simulated sample times (a skipped one is a multiple)
+    assert np.all(periods % int(1e9 / RATE_HZ) == 0)
     assert np.mean(periods == int(1e9 / RATE_HZ)) > 0.99
 
 
@@ -148,8 +146,8 @@ def test_no_command_outside_the_limits_or_faster_than_the_velocity_limits(trial,
     )
     assert np.all((q >= IIWA14.q_min) & (q <= IIWA14.q_max))
     # The IK node bounds every step by velocity_limit_scale * v_max * dt, dt the time since its
-    # previous command capped at the command period (the trial's period); the receive times in a bag
-    # jitter too much to stand in for dt, so check the bound per step.
+    # previous command capped at the command period (the trial's period); the receive times in a
+    # bag jitter too much to stand in for dt, so check the bound per step.
     parameters = yaml.safe_load((trial[0].trial_dir / "parameters.yaml").read_text())["iiwa_ik"][
         "ros__parameters"
     ]
@@ -170,33 +168,30 @@ def test_no_command_outside_the_limits_or_faster_than_the_velocity_limits(trial,
 
 
 def test_the_command_stream_has_no_gaps(recorded):
-    """The IK node answers each robot sample once (command_trigger joint_state) with the newest target."""
+    """The IK node answers each robot sample once (command_trigger joint_state), newest target."""
     target_stamps = recorded["/teleop/ee_target"][1]
     log_ns, command_stamps, _ = recorded["/iiwa/joint_command"]
     state_log_ns = recorded["/joint_states"][0]
     in_window = (state_log_ns >= log_ns[0]) & (state_log_ns <= log_ns[-1])
-    assert len(log_ns) >= 0.95 * np.count_nonzero(
-        in_window
-    )  # a command for (nearly) every robot period
-    assert len(log_ns) <= np.count_nonzero(in_window) + 1  # and never more than one
-    # Never long without a command: between two commands, at most 50 robot samples (half the robot's
-    # 0.2 s command timeout). Counted in robot samples received, not in time: the times are the
-    # recorder's receive times, and a recorder held off the CPU sees a gap in every stream.
+    # a command for (nearly) every robot period, and never more than one
+    assert len(log_ns) >= 0.95 * np.count_nonzero(in_window)
+    assert len(log_ns) <= np.count_nonzero(in_window) + 1
+    # Never long without a command: between two commands, at most 50 robot samples (half the
+    # robot's 0.2 s command timeout). Counted in robot samples received, not in time: the times
+    # are the recorder's receive times, and a recorder held off the CPU sees a gap in every stream.
     states_between = np.diff(np.searchsorted(state_log_ns, log_ns))
     assert states_between.max() <= 50
     assert np.mean(states_between > 5) < 0.002  # more than 5 periods without one is rare
     assert np.all(np.isin(command_stamps, target_stamps))  # each answers a target that was sent
-    assert (
-        np.mean(np.isin(target_stamps, command_stamps)) > 0.8
-    )  # few targets superseded unanswered
+    # few targets superseded unanswered
+    assert np.mean(np.isin(target_stamps, command_stamps)) > 0.8
     assert command_stamps[-1] == target_stamps[-1]  # the last target was answered
 
 
 def test_the_analysis_recovers_the_arms_stiffness(trial):
     trial_data = bag_io.read_trial(trial[0].trial_dir)
-    settings = spectral.WelchSettings.from_overlap(
-        int(RATE_HZ)
-    )  # 1 s segments: 19 averages in 10 s
+    # 1 s segments: 19 averages in 10 s
+    settings = spectral.WelchSettings.from_overlap(int(RATE_HZ))
     estimate = spectral.estimate_impedance(
         trial_data.displacement_m, trial_data.force_n, trial_data.sample_rate_hz, settings
     )

@@ -1,9 +1,9 @@
-"""Fault survival of the whole graph (issue 7, "Faults, each a test"), as separate processes at 500 Hz.
+"""Fault survival of the whole graph (issue 7, "Faults, each a test"), separate processes, 500 Hz.
 
-Each test brings the trial's graph up the way ``experiment.run_trial`` does (recorder, sim_bridge,
-iiwa_ik; wait until the recorder records, the robot is ready for commands and the IK node reports;
-then the perturbation), on its own ROS_DOMAIN_ID, waits until the trial is mid-perturbation,
-injects one fault and checks what the robot, the IK node and the bag do:
+Each test brings the trial's graph up with the ``trial_graph`` fixture (``graph_harness``: the
+node processes as ``experiment.run_trial`` starts them, on a ROS_DOMAIN_ID of their own, and an
+observer node), waits until the trial is mid-perturbation, injects one fault and checks what the
+robot, the IK node and the bag do:
 
 1. a safety stop of the sim bridge (a jump command injected on /iiwa/joint_command): reported, the
    robot holds, the IK node does not run away; a restart through /iiwa/start_commanding follows
@@ -14,35 +14,36 @@ injects one fault and checks what the robot, the IK node and the bag do:
 4. the target stream flooded with garbage at 5 kHz for 5 s: no unsafe command, valid targets still
    served with bounded latency, rejections counted, no memory growth of the IK process.
 
-The test's own node (:class:`Observer`, private Context on the graph's domain) takes the 500 Hz
-streams directly from deep reliable queues (``ros_io.take_all``) in a collector thread; its executor
-serves only the Trigger client. Node logs go to ``tmp_path/graph/logs``; assertion messages carry
-their tails. Measured numbers are printed (``pytest -s`` or ``-rP``).
+Node logs go to ``tmp_path/graph0/graph/logs``; assertion messages carry their tails. Measured
+numbers are printed (``pytest -s`` or ``-rP``).
 """
 
 from __future__ import annotations
 
-import contextlib
 import math
-import os
 import re
 import signal
 import threading
 import time
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import NamedTuple
 
 import numpy as np
-import rclpy
-from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import PoseStamped, Vector3Stamped
-from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
-from sensor_msgs.msg import JointState
-from std_srvs.srv import Trigger
+from geometry_msgs.msg import PoseStamped
+from graph_harness import (
+    COMMANDS,
+    JOINT_STATES,
+    PERIOD_S,
+    RATE_HZ,
+    START_TIMEOUT_S,
+    TARGETS,
+    WAIT_TIMEOUT_S,
+    TrialGraph,
+    assert_no_spurious_stop,
+)
 
 from iiwa_common import ros_io
-from iiwa_common.kinematics import IIWA14, JOINT_NAMES
+from iiwa_common.kinematics import IIWA14
 from iiwa_ik_node.ik_core import IKConfig
 from sim_bridge.sim_core import SimConfig
 from stiffness_node import analysis_cli, bag_io
@@ -50,23 +51,10 @@ from stiffness_node.experiment import (
     FRI_STATE_TOPIC,
     IK_DIAGNOSTICS_TOPIC,
     PERTURBATION_DIAGNOSTICS_TOPIC,
-    READY_STATES,
-    RECORDER_STATUS_TOPIC,
-    TrialOptions,
-    trial_node_specs,
 )
-from stiffness_node.graph import ProcessGraph, graph_environment
 from stiffness_node.perturbation import DEFAULT_CUTOFF_HZ
 from stiffness_node.recorder import RecorderConfig
 
-RATE_HZ = 500.0
-PERIOD_S = 1.0 / RATE_HZ
-PERIOD_NS = int(round(PERIOD_S * 1e9))
-JOINT_STATES = "/joint_states"
-COMMANDS = "/iiwa/joint_command"
-OFFSETS = "/perturbation/offset"
-TARGETS = "/teleop/ee_target"
-START_SERVICE = "/iiwa/start_commanding"
 SIM = SimConfig()  # the sim's defaults, as the trial runs it (only period_s and seed are set)
 START_TOLERANCE_RAD = SIM.start_tolerance_rad
 COMMAND_TIMEOUT_S = SIM.command_timeout_periods * PERIOD_S
@@ -74,36 +62,6 @@ COMMAND_TIMEOUT_S = SIM.command_timeout_periods * PERIOD_S
 V_MAX = IIWA14.v_max
 #: Round-off and stamp jitter allowance of the per-sample velocity checks (relative).
 VELOCITY_SLACK = 1e-6
-INJECTED_FRAME = (
-    "fault_injection"  # frame_id of the commands the test injects (told apart from the IK's)
-)
-#: Short trial timeline: the perturbation starts 0.5 s after the nominal pose, fades in over 0.5 s.
-PERTURBATION_OVERRIDES = {"start_delay_s": 0.5, "fade_s": 0.5}
-MID_TRIAL_S = (
-    1.2  # perturbation elapsed time (incl. the pre-roll) after which a fault is "mid-trial"
-)
-START_TIMEOUT_S = 30.0
-WAIT_TIMEOUT_S = 10.0
-
-
-def assert_no_spurious_stop(
-    system: "System", expected_stops: int, when: str, fri: dict[str, str] | None = None
-) -> None:
-    """No safety stop beyond those the test caused (``fri``: the FRI state taken while the graph ran;
-    default: the newest). These tests found robot stops under load, on velocity_limit: an IK node
-    held off the CPU sent a burst of steps that reached the robot within one period. The IK node now
-    answers each robot state once (command_trigger joint_state)."""
-    fri = system.fri() if fri is None else fri
-    assert int(fri.get("safety_stops", "0")) <= expected_stops, (
-        f"a safety stop the test did not cause ({when}): {fri.get('last_stop_reason')}; "
-        f"FRI transitions:\n{system.fri_transitions()}"
-    )
-
-
-def domain_for(offset: int) -> int:
-    """A ROS_DOMAIN_ID for test ``offset`` of this process, 100..232: distinct per test here, and away
-    from the 20..99 that conftest gives other test processes."""
-    return 100 + (os.getpid() * 4 + offset) % 133
 
 
 def rss_bytes(pid: int) -> int:
@@ -112,324 +70,14 @@ def rss_bytes(pid: int) -> int:
     return int(re.search(r"^VmRSS:\s+(\d+) kB", text, re.MULTILINE).group(1)) * 1024
 
 
-def diagnostic_values(msg: DiagnosticArray) -> dict[str, str]:
-    status = msg.status[0]
-    values = {kv.key: kv.value for kv in status.values}
-    values["_message"] = status.message
-    values["_level"] = str(status.level[0] if isinstance(status.level, bytes) else status.level)
-    return values
-
-
-# ------------------------------------------------------------------------------------------ observer
-class Observer:
-    """The test's node on the graph's domain: deep reliable queues taken in batches by a collector
-    thread (every 500 Hz stream without an executor wake-up per message), a Trigger client and an
-    injection publisher on /iiwa/joint_command; an executor thread serves only the client.
-
-    Records are kept as arrays: joint streams ``(stamp_ns, source_ns, received_ns, q (7,), frame_id)``
-    (times on the system clock, like the stamps), status topics ``(stamp_ns, values)`` (the sim stamps
-    /iiwa/fri_state with the period's sample time, the other nodes with their clock at publishing).
-    """
-
-    JOINT_TOPICS = (JOINT_STATES, COMMANDS)
-    STATUS_TOPICS = (
-        FRI_STATE_TOPIC,
-        IK_DIAGNOSTICS_TOPIC,
-        RECORDER_STATUS_TOPIC,
-        PERTURBATION_DIAGNOSTICS_TOPIC,
-    )
-
-    def __init__(self, domain_id: int) -> None:
-        self.context = Context()
-        rclpy.init(
-            context=self.context,
-            domain_id=domain_id,
-            args=["--ros-args", "--disable-external-lib-logs"],
-        )
-        self.node = rclpy.create_node("fault_test_observer", context=self.context)
-        direct = ros_io.DirectTakeCallbackGroup()
-        subscribe = lambda kind, topic: self.node.create_subscription(  # noqa: E731
-            kind, topic, lambda msg: None, ros_io.RECORDER_QOS, callback_group=direct
-        )
-        self.subs = {topic: subscribe(JointState, topic) for topic in self.JOINT_TOPICS}
-        self.subs.update(
-            {topic: subscribe(DiagnosticArray, topic) for topic in self.STATUS_TOPICS}
-        )
-        self.subs[OFFSETS] = subscribe(Vector3Stamped, OFFSETS)
-        self.joints: dict[str, list[tuple]] = {topic: [] for topic in self.JOINT_TOPICS}
-        self.status: dict[str, list[tuple[int, dict[str, str]]]] = {
-            topic: [] for topic in self.STATUS_TOPICS
-        }
-        self.offset_stamps: list[int] = []
-        self.lock = threading.Lock()
-        self.injector = self.node.create_publisher(
-            JointState, COMMANDS, ros_io.RELIABLE_REALTIME_QOS
-        )
-        self.start_client = self.node.create_client(Trigger, START_SERVICE)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
-        self._threads = [
-            threading.Thread(target=self._spin, name="observer-executor", daemon=True),
-            threading.Thread(target=self._collect, name="observer-collector", daemon=True),
-        ]
-        for thread in self._threads:
-            thread.start()
-
-    def _spin(self) -> None:
-        while self.context.ok():
-            try:
-                self.executor.spin_once(timeout_sec=0.05)
-            except Exception:  # noqa: BLE001 - the context shut down under the spin
-                return
-
-    def _collect(self) -> None:
-        while self.context.ok():
-            try:
-                self.take()
-            except Exception:  # noqa: BLE001 - destroyed under the take at shutdown
-                if self.context.ok():
-                    raise
-                return
-            time.sleep(0.005)  # 5 ms batches: 2-3 messages per stream, queues 1000 deep
-
-    def take(self) -> None:
-        batches = {topic: ros_io.take_all(sub) for topic, sub in self.subs.items()}
-        now_ns = time.time_ns()
-        with self.lock:
-            for topic in self.JOINT_TOPICS:
-                self.joints[topic].extend(
-                    (
-                        ros_io.stamp_to_ns(msg.header.stamp),
-                        info["source_timestamp"],
-                        info["received_timestamp"],
-                        np.array(msg.position),
-                        msg.header.frame_id,
-                        info["publication_sequence_number"],
-                    )
-                    for msg, info in batches[topic]
-                )
-            for topic in self.STATUS_TOPICS:
-                self.status[topic].extend(
-                    (ros_io.stamp_to_ns(msg.header.stamp) or now_ns, diagnostic_values(msg))
-                    for msg, _ in batches[topic]
-                    if msg.status
-                )
-            self.offset_stamps.extend(
-                ros_io.stamp_to_ns(msg.header.stamp) for msg, _ in batches[OFFSETS]
-            )
-
-    # ---------------------------------------------------------------- queries
-    def latest(self, topic: str) -> dict[str, str]:
-        with self.lock:
-            return dict(self.status[topic][-1][1]) if self.status[topic] else {}
-
-    def history(self, topic: str, since_ns: int = 0) -> list[tuple[int, dict[str, str]]]:
-        with self.lock:
-            return [(t, v) for t, v in self.status[topic] if t >= since_ns]
-
-    def joint_stream(
-        self,
-        topic: str,
-        since_ns: int = 0,
-        until_ns: int | None = None,
-        *,
-        by: str = "stamp",
-        injected: bool = False,
-    ) -> dict[str, np.ndarray]:
-        """Arrays of a joint stream (``by`` 'stamp' or 'source' time selects the window); the injected
-        commands only with ``injected=True``."""
-        column = {"stamp": 0, "source": 1}[by]
-        with self.lock:
-            rows = [
-                r
-                for r in self.joints[topic]
-                if r[column] >= since_ns
-                and (until_ns is None or r[column] < until_ns)
-                and (r[4] == INJECTED_FRAME) == injected
-            ]
-        return {
-            "stamp": np.array([r[0] for r in rows], dtype=np.int64),
-            "source": np.array([r[1] for r in rows], dtype=np.int64),
-            "received": np.array([r[2] for r in rows], dtype=np.int64),
-            "sequence": np.array([r[5] or 0 for r in rows], dtype=np.int64),
-            "q": np.array([r[3] for r in rows]).reshape(-1, 7),
-        }
-
-    def measured_now(self) -> np.ndarray:
-        with self.lock:
-            return self.joints[JOINT_STATES][-1][3].copy()
-
-    def inject(self, q_kuka: np.ndarray) -> None:
-        self.injector.publish(
-            ros_io.joint_state(JOINT_NAMES, q_kuka, time.time_ns(), INJECTED_FRAME)
-        )
-
-    def start_commanding(self, timeout_s: float = WAIT_TIMEOUT_S) -> Trigger.Response:
-        assert self.start_client.wait_for_service(timeout_sec=timeout_s), (
-            f"{START_SERVICE} not available"
-        )
-        future = self.start_client.call_async(Trigger.Request())
-        deadline = time.monotonic() + timeout_s
-        while not future.done():
-            assert time.monotonic() < deadline, (
-                f"{START_SERVICE}: no response within {timeout_s} s"
-            )
-            time.sleep(0.005)
-        return future.result()
-
-    def close(self) -> None:
-        self.context.try_shutdown()
-        for thread in self._threads:
-            thread.join(timeout=2.0)
-        with contextlib.suppress(Exception):
-            self.node.destroy_node()
-
-
-# ------------------------------------------------------------------------------------------ the system
-class System:
-    """The trial graph (node processes) and the observer; waits that fail with the nodes' log tails."""
-
-    def __init__(
-        self,
-        tmp_path: Path,
-        domain_id: int,
-        duration_s: float,
-        node_overrides: dict[str, dict[str, Any]] | None = None,
-    ) -> None:
-        overrides = {"perturbation": dict(PERTURBATION_OVERRIDES)}
-        for name, values in (node_overrides or {}).items():
-            overrides.setdefault(name, {}).update(values)
-        self.options = TrialOptions(
-            trial_dir=tmp_path / "trial",
-            duration_s=duration_s,
-            rate_hz=RATE_HZ,
-            domain_id=domain_id,
-            node_overrides=overrides,
-        )
-        self.graph = ProcessGraph(
-            trial_node_specs(self.options),
-            tmp_path / "graph",
-            graph_environment(domain_id=domain_id),
-        )
-        self.observer = Observer(domain_id)
-        self.expected_exits: set[str] = set()
-
-    @property
-    def bag_dir(self) -> Path:
-        return Path(self.options.trial_dir)
-
-    def logs(self, lines: int = 15) -> str:
-        return "\n".join(
-            f"--- {name} (pid {p.pid}, exit {p.returncode()}):\n{p.log_tail(lines)}"
-            for name, p in self.graph.processes.items()
-        )
-
-    def check_alive(self) -> None:
-        died = {n: c for n, c in self.graph.exited().items() if n not in self.expected_exits}
-        assert not died, f"nodes exited unexpectedly: {died}\n{self.logs()}"
-
-    def wait_for(
-        self, condition: Callable[[], bool], what: str, timeout_s: float = WAIT_TIMEOUT_S
-    ) -> None:
-        deadline = time.monotonic() + timeout_s
-        while not condition():
-            self.check_alive()
-            assert time.monotonic() < deadline, (
-                f"timed out after {timeout_s:g} s waiting until {what}\n{self.logs()}"
-            )
-            time.sleep(0.005)
-
-    def fri(self) -> dict[str, str]:
-        return self.observer.latest(FRI_STATE_TOPIC)
-
-    def bring_up(self) -> None:
-        """As experiment.run_trial: recorder, sim_bridge, iiwa_ik; wait until ready; perturbation; then
-        wait until the robot is commanded and the perturbation is mid-trial."""
-        obs = self.observer
-        started = time.monotonic()
-        for name in ("recorder", "sim_bridge", "iiwa_ik"):
-            self.graph.start(name)
-        self.wait_for(
-            lambda: int(obs.latest(RECORDER_STATUS_TOPIC).get("/iiwa/ee_pose", "0")) > 0,
-            "the recorder records the robot",
-            START_TIMEOUT_S,
-        )
-        self.wait_for(
-            lambda: self.fri().get("session_state") in READY_STATES,
-            "the robot is ready for commands",
-            START_TIMEOUT_S,
-        )
-        self.wait_for(
-            lambda: bool(obs.latest(IK_DIAGNOSTICS_TOPIC)), "the IK node reports", START_TIMEOUT_S
-        )
-        # the observer's deep queues must be matched before anything is counted
-        self.wait_for(
-            lambda: (
-                all(obs.subs[t].get_publisher_count() >= 1 for t in (JOINT_STATES, COMMANDS))
-                and obs.injector.get_subscription_count() >= 2
-            ),
-            "the observer is matched",
-        )
-        self.graph.start("perturbation")
-        self.wait_for(
-            lambda: self.fri().get("session_state") == "COMMANDING_ACTIVE",
-            "the robot is commanded",
-            START_TIMEOUT_S,
-        )
-        self.wait_for(
-            lambda: (
-                obs.latest(PERTURBATION_DIAGNOSTICS_TOPIC).get("phase") == "perturbing"
-                and float(obs.latest(PERTURBATION_DIAGNOSTICS_TOPIC)["elapsed_s"]) >= MID_TRIAL_S
-            ),
-            "the perturbation is mid-trial",
-        )
-        self.bring_up_s = time.monotonic() - started
-        assert_no_spurious_stop(self, 0, "before the fault")
-        fri = self.fri()
-        assert fri["safety_stops"] == "0" and fri["session_state"] == "COMMANDING_ACTIVE", (
-            f"the trial stopped before any fault: {fri}\n{self.fri_transitions()}\n{self.logs()}"
-        )
-
-    def fri_transitions(self) -> str:
-        """The FRI session's changes of state / stop reason so far, one per line (stamps relative)."""
-        history = self.observer.history(FRI_STATE_TOPIC)
-        lines, previous = [], None
-        for t, v in history:
-            key = (v["session_state"], v["last_stop_reason"], v["safety_stops"])
-            if key != previous:
-                lines.append(f"{(t - history[0][0]) * 1e-9:8.3f} s {key}")
-                previous = key
-        return "\n".join(lines)
-
-    def close(self) -> dict[str, int]:
-        try:
-            return self.graph.stop_all(grace_s=3.0)
-        finally:
-            self.observer.close()
-
-
-@contextlib.contextmanager
-def running_trial(
-    tmp_path: Path,
-    offset: int,
-    duration_s: float = 30.0,
-    node_overrides: dict[str, dict[str, Any]] | None = None,
-) -> Iterator[System]:
-    """A mid-trial graph on domain ``domain_for(offset)``; every node stopped afterwards, even on failure."""
-    system = System(tmp_path, domain_for(offset), duration_s, node_overrides)
-    try:
-        system.bring_up()
-        yield system
-    finally:
-        system.close()
-
-
 # ------------------------------------------------------------------------------------------ checks
 def velocity_violations(
     stream: dict[str, np.ndarray], time_key: str = "stamp", min_dt_s: float = 0.0
 ) -> tuple[float, int]:
-    """Largest |dq| / (v_max dt) over consecutive samples, and the index of the worst sample
-    (``dt`` of the ``time_key`` times, at least ``min_dt_s``)."""
+    """Largest |dq| / (v_max dt) over consecutive samples, and the index of the worst sample.
+
+    ``dt`` is of the ``time_key`` times, at least ``min_dt_s``.
+    """
     q, t = stream["q"], stream[time_key]
     if len(q) < 2:
         return 0.0, -1
@@ -441,15 +89,18 @@ def velocity_violations(
 
 
 def measured_at(states: dict[str, np.ndarray], t_ns: np.ndarray) -> np.ndarray:
-    """The newest measured joints stamped at or before each time (the robot's state when a command went out)."""
+    """The newest measured joints stamped at or before each time.
+
+    That is the robot's state when a command went out.
+    """
     index = np.clip(
         np.searchsorted(states["stamp"], t_ns, side="right") - 1, 0, len(states["stamp"]) - 1
     )
     return states["q"][index]
 
 
-def assert_follows(system: System, since_ns: int, what: str) -> dict[str, float]:
-    """After ``since_ns`` the robot is commanded and tracks the IK's commands again; returns numbers."""
+def assert_follows(system: TrialGraph, since_ns: int, what: str) -> dict[str, float]:
+    """After ``since_ns`` the robot is commanded and tracks the IK's commands again; numbers."""
     obs = system.observer
     system.wait_for(
         lambda: len(obs.joint_stream(JOINT_STATES, since_ns)["stamp"]) >= int(0.6 * RATE_HZ),
@@ -457,32 +108,67 @@ def assert_follows(system: System, since_ns: int, what: str) -> dict[str, float]
     )
     states = obs.joint_stream(JOINT_STATES, since_ns)
     commands = obs.joint_stream(COMMANDS, since_ns, by="source")
-    # the IK node answers most periods (one command per target it takes; it skips a target it took late)
+    # the IK node answers most periods (one command per target it takes; it skips a target it
+    # took late)
     assert len(commands["stamp"]) >= int(0.3 * RATE_HZ), (
         f"{len(commands['stamp'])} commands in 0.6 s after {what}\n{system.logs()}"
     )
-    settled = commands["source"] >= since_ns + int(
-        0.1e9
-    )  # servo transient of the first 0.1 s excluded
+    # servo transient of the first 0.1 s excluded
+    settled = commands["source"] >= since_ns + int(0.1e9)
     tracking = np.abs(commands["q"][settled] - measured_at(states, commands["source"][settled]))
     motion = float(np.ptp(states["q"], axis=0).max())
     return {"tracking_error_max_rad": float(tracking.max()), "motion_ptp_rad": motion}
 
 
-# ------------------------------------------------------------------------------------------ 1. safety stop
-def test_safety_stop_holds_and_restart_follows_without_a_jump(tmp_path):
-    with running_trial(tmp_path, offset=0) as system:
+class Restart(NamedTuple):
+    """What commanding did after a call of /iiwa/start_commanding."""
+
+    t_active: int  #: stamp of the first COMMANDING_ACTIVE after the call [ns]
+    follow: dict[str, float]  #: assert_follows' numbers
+    states: dict[str, np.ndarray]  #: joint states since the window's start
+    worst: float  #: largest joint step over the states, in v_max * dt
+    index: int  #: where that step is
+    first_gap: float  #: first command after the call vs the measured joints [rad]
+
+
+def restart_commanding(system: TrialGraph, expected_stops: int, window_ns: int) -> Restart:
+    """Restart commanding; wait until the robot follows, with no stop beyond ``expected_stops``.
+
+    The joint steps are checked over the states stamped from ``window_ns`` on.
+    """
+    obs = system.observer
+    t_call = time.time_ns()
+    response = obs.start_commanding()
+    assert response.success and "COMMANDING_WAIT" in response.message, response
+    system.wait_for(
+        lambda: system.fri()["session_state"] == "COMMANDING_ACTIVE", "commanding restarts"
+    )
+    t_active = next(
+        t
+        for t, v in obs.history(FRI_STATE_TOPIC, t_call)
+        if v["session_state"] == "COMMANDING_ACTIVE"
+    )
+    follow = assert_follows(system, t_active, "the restart")
+    assert_no_spurious_stop(system, expected_stops, "after the restart")
+    states = obs.joint_stream(JOINT_STATES, window_ns)
+    worst, index = velocity_violations(states)
+    first = obs.joint_stream(COMMANDS, t_call, by="source")
+    first_gap = float(np.abs(first["q"][0] - measured_at(states, first["source"][:1])[0]).max())
+    return Restart(t_active, follow, states, worst, index, first_gap)
+
+
+# ---------------------------------------------------------------------------------- 1. safety stop
+def test_safety_stop_holds_and_restart_follows_without_a_jump(trial_graph):
+    with trial_graph() as system:
         obs = system.observer
         stops_before = int(system.fri()["safety_stops"])
         t_inject = time.time_ns()
         q_jump = obs.measured_now()
-        q_jump[6] += (
-            0.3  # > max_command_deviation_rad 0.2, within the joint 7 limit: the guard's "jump"
-        )
+        # > max_command_deviation_rad 0.2, within the joint 7 limit: the guard's "jump"
+        q_jump[6] += 0.3
 
-        def stopped() -> (
-            bool
-        ):  # the IK commands every period too: re-inject until one is the newest
+        def stopped() -> bool:
+            # the IK commands every period too: re-inject until one is the newest
             obs.inject(q_jump)
             return int(system.fri().get("safety_stops", "0")) > stops_before
 
@@ -510,7 +196,8 @@ def test_safety_stop_holds_and_restart_follows_without_a_jump(tmp_path):
         assert hold_ptp < 1e-4, f"the stopped robot moved {hold_ptp:.2e} rad"
         # the IK node, unaware, keeps commanding the perturbation near where the robot stands
         ik_during = obs.joint_stream(COMMANDS, t_stop + int(0.1e9), by="source")
-        # most periods (the IK merges two targets when it takes them late): > 0.3 of 0.5 s at 500 Hz
+        # most periods (the IK merges two targets when it takes them late): > 0.3 of 0.5 s at
+        # 500 Hz
         assert ik_during["stamp"].size > 0.3 * 0.5 * RATE_HZ, (
             f"{ik_during['stamp'].size} IK commands in 0.5 s"
         )
@@ -520,32 +207,16 @@ def test_safety_stop_holds_and_restart_follows_without_a_jump(tmp_path):
             f"a restart would be refused or jump"
         )
 
-        # restart
-        t_call = time.time_ns()
-        response = obs.start_commanding()
-        assert response.success and "COMMANDING_WAIT" in response.message, response
-        system.wait_for(
-            lambda: system.fri()["session_state"] == "COMMANDING_ACTIVE", "commanding restarts"
-        )
-        t_active = next(
-            t
-            for t, v in obs.history(FRI_STATE_TOPIC, t_call)
-            if v["session_state"] == "COMMANDING_ACTIVE"
-        )
-        follow = assert_follows(system, t_active, "the restart")
-        assert_no_spurious_stop(system, stops_before + 1, "after the restart")
-        states = obs.joint_stream(JOINT_STATES, t_inject - int(0.5e9))
-        worst, index = velocity_violations(states)
-        first = obs.joint_stream(COMMANDS, t_call, by="source")
-        first_gap = float(
-            np.abs(first["q"][0] - measured_at(states, first["source"][:1])[0]).max()
+        t_active, follow, states, worst, index, first_gap = restart_commanding(
+            system, stops_before + 1, t_inject - int(0.5e9)
         )
         print(
-            f"\nsafety stop (bring-up {system.bring_up_s:.1f} s): {injected} injected jump commands until the stop; "
-            f"hold ptp {hold_ptp:.2e} rad; IK "
-            f"commands within {ik_offset * 1e3:.2f} mrad of the held robot; first command after the restart "
-            f"{first_gap * 1e3:.2f} mrad from measured; stop->active {(t_active - t_stop) * 1e-9:.2f} s; joint "
-            f"steps <= {worst:.3f} x v_max*dt; after restart {follow}"
+            f"\nsafety stop (bring-up {system.bring_up_s:.1f} s): {injected} injected jump "
+            f"commands until the stop; hold ptp {hold_ptp:.2e} rad; IK commands within "
+            f"{ik_offset * 1e3:.2f} mrad of the held robot; first command after the restart "
+            f"{first_gap * 1e3:.2f} mrad from measured; stop->active "
+            f"{(t_active - t_stop) * 1e-9:.2f} s; joint steps <= {worst:.3f} x v_max*dt; after "
+            f"restart {follow}"
         )
         assert first_gap < START_TOLERANCE_RAD
         assert worst <= 1.0 + VELOCITY_SLACK, (
@@ -558,9 +229,9 @@ def test_safety_stop_holds_and_restart_follows_without_a_jump(tmp_path):
         assert system.fri()["safety_stops"] == str(stops_before + 1), system.fri()
 
 
-# ------------------------------------------------------------------------------------------ 2. IK restart
-def test_ik_node_restart_reseeds_from_joint_states_without_a_jump(tmp_path):
-    with running_trial(tmp_path, offset=1) as system:
+# ----------------------------------------------------------------------------------- 2. IK restart
+def test_ik_node_restart_reseeds_from_joint_states_without_a_jump(trial_graph):
+    with trial_graph() as system:
         obs = system.observer
         system.expected_exits.add("iiwa_ik")
         t_kill = time.time_ns()
@@ -580,7 +251,8 @@ def test_ik_node_restart_reseeds_from_joint_states_without_a_jump(tmp_path):
         last_old = int(obs.joint_stream(COMMANDS, by="source")["source"].max())
         timeout_s = (t_stop - last_old) * 1e-9
         assert COMMAND_TIMEOUT_S - 2 * PERIOD_S <= timeout_s <= COMMAND_TIMEOUT_S + 0.1, (
-            f"stopped {timeout_s:.3f} s after the last command, the timeout is {COMMAND_TIMEOUT_S} s"
+            f"stopped {timeout_s:.3f} s after the last command, the timeout is "
+            f"{COMMAND_TIMEOUT_S} s"
         )
 
         system.expected_exits.discard("iiwa_ik")
@@ -596,18 +268,20 @@ def test_ik_node_restart_reseeds_from_joint_states_without_a_jump(tmp_path):
         new = obs.joint_stream(COMMANDS, t_restart, by="source")
         # seeded from /joint_states: its first commands are where the (held) robot is
         seed_gap = float(np.abs(new["q"][:20] - measured_at(states, new["source"][:20])).max())
-        # its n-th command (publication sequence number; the first ones can go out before the observer's
-        # reader is matched) is the measured position plus at most n rate-limited steps
+        # its n-th command (publication sequence number; the first ones can go out before the
+        # observer's reader is matched) is the measured position plus at most n rate-limited steps
         first_step = np.abs(new["q"][0] - measured_at(states, new["source"][:1])[0])
         n_first = int(new["sequence"][0])
         ik_parameters = next(
             spec.parameters for spec in system.graph.specs if spec.node_name == "iiwa_ik"
         )
+        # the trial's rate limit (velocity_limit_scale, command_period_s)
         max_step = IKConfig(
             **{k: v for k, v in ik_parameters.items() if k in IKConfig.__dataclass_fields__}
-        ).max_step_rad  # the trial's rate limit (velocity_limit_scale, command_period_s)
+        ).max_step_rad
         assert 1 <= n_first and np.all(first_step <= n_first * max_step * (1 + VELOCITY_SLACK)), (
-            f"command {n_first} of the new process {first_step} rad from measured, one step is {max_step}"
+            f"command {n_first} of the new process {first_step} rad from measured, one step is "
+            f"{max_step}"
         )
         held = obs.joint_stream(JOINT_STATES, t_stop + int(0.1e9))
         hold_ptp = float(np.ptp(held["q"], axis=0).max())
@@ -620,33 +294,18 @@ def test_ik_node_restart_reseeds_from_joint_states_without_a_jump(tmp_path):
         )
         assert hold_ptp < 1e-4, f"the robot moved {hold_ptp:.2e} rad while nobody commanded it"
 
-        t_call = time.time_ns()
-        response = obs.start_commanding()
-        assert response.success and "COMMANDING_WAIT" in response.message, response
-        system.wait_for(
-            lambda: system.fri()["session_state"] == "COMMANDING_ACTIVE", "commanding restarts"
-        )
-        t_active = next(
-            t
-            for t, v in obs.history(FRI_STATE_TOPIC, t_call)
-            if v["session_state"] == "COMMANDING_ACTIVE"
-        )
-        follow = assert_follows(system, t_active, "the restart")
-        assert_no_spurious_stop(system, 1, "after the restart")
-        states = obs.joint_stream(JOINT_STATES, t_kill - int(0.5e9))
-        worst, index = velocity_violations(states)
-        first = obs.joint_stream(COMMANDS, t_call, by="source")
-        first_gap = float(
-            np.abs(first["q"][0] - measured_at(states, first["source"][:1])[0]).max()
+        t_active, follow, states, worst, index, first_gap = restart_commanding(
+            system, 1, t_kill - int(0.5e9)
         )
         ik = obs.latest(IK_DIAGNOSTICS_TOPIC)
         print(
-            f"\nIK restart (bring-up {system.bring_up_s:.1f} s): command timeout after {timeout_s:.3f} s; "
-            f"new process "
-            f"commanding {restart_s:.1f} s after its start, its first command seen (no. {n_first}) "
-            f"{first_step.max() * 1e3:.2f} mrad from measured (one step {max_step.min() * 1e3:.2f}-{max_step.max() * 1e3:.2f} mrad), its first 20 within {seed_gap * 1e3:.2f} mrad of "
-            f"measured; hold ptp {hold_ptp:.2e} rad; first command after the restart {first_gap * 1e3:.2f} mrad "
-            f"from measured; joint steps <= {worst:.3f} x v_max*dt; after restart {follow}; IK: {ik.get('status')}"
+            f"\nIK restart (bring-up {system.bring_up_s:.1f} s): command timeout after "
+            f"{timeout_s:.3f} s; new process commanding {restart_s:.1f} s after its start, its "
+            f"first command seen (no. {n_first}) {first_step.max() * 1e3:.2f} mrad from measured "
+            f"(one step {max_step.min() * 1e3:.2f}-{max_step.max() * 1e3:.2f} mrad), its first 20 "
+            f"within {seed_gap * 1e3:.2f} mrad of measured; hold ptp {hold_ptp:.2e} rad; first "
+            f"command after the restart {first_gap * 1e3:.2f} mrad from measured; joint steps <= "
+            f"{worst:.3f} x v_max*dt; after restart {follow}; IK: {ik.get('status')}"
         )
         assert worst <= 1.0 + VELOCITY_SLACK, (
             f"joint step {worst:.2f} x v_max*dt at stamp "
@@ -659,20 +318,18 @@ def test_ik_node_restart_reseeds_from_joint_states_without_a_jump(tmp_path):
         assert system.fri()["safety_stops"] == "1", system.fri()
 
 
-# ------------------------------------------------------------------------------------------ 3. recorder killed
-KILL_RECORDER_AT_S = 12.0  # perturbation elapsed time (0.5 s pre-roll, 0.5 s fade-in) at the kill
-PAUSE_RECORDER_AT_S, PAUSE_RECORDER_S = (
-    5.0,
-    0.5,
-)  # a recorder held off the CPU for 250 samples at 500 Hz
-ANALYSIS_NPERSEG = (
-    500  # 1 s segments (1 Hz bins, 9 in the perturbation's 10 Hz band); ~12 s give 23 averages
-)
+# ------------------------------------------------------------------------------ 3. recorder killed
+#: perturbation elapsed time (0.5 s pre-roll, 0.5 s fade-in) at the kill
+KILL_RECORDER_AT_S = 12.0
+#: a recorder held off the CPU for 250 samples at 500 Hz
+PAUSE_RECORDER_AT_S, PAUSE_RECORDER_S = 5.0, 0.5
+#: 1 s segments (1 Hz bins, 9 in the perturbation's 10 Hz band); ~12 s give 23 averages
+ANALYSIS_NPERSEG = 500
 
 
-def test_killed_recorder_leaves_an_analysable_bag(tmp_path):
+def test_killed_recorder_leaves_an_analysable_bag(tmp_path, trial_graph):
     recorder = RecorderConfig()
-    with running_trial(tmp_path, offset=2) as system:
+    with trial_graph() as system:
         obs = system.observer
         # first the recorder is paused (SIGSTOP) for 250 robot samples: it must go on afterwards
         system.wait_for(
@@ -717,9 +374,8 @@ def test_killed_recorder_leaves_an_analysable_bag(tmp_path):
     assert quality.recovered and quality.recovery is not None, quality
     last_ns = trial.t0_ns + int(round(trial.t_s[-1] * 1e9))
     lost_s = (t_kill - last_ns) * 1e-9
-    bound_s = (
-        recorder.chunk_period_s + recorder.take_period_s + 0.2
-    )  # + scheduling on 2 shared cores
+    # + scheduling on 2 shared cores
+    bound_s = recorder.chunk_period_s + recorder.take_period_s + 0.2
     args = analysis_cli.build_parser().parse_args(
         [
             str(bag),
@@ -741,22 +397,22 @@ def test_killed_recorder_leaves_an_analysable_bag(tmp_path):
     k_error = float(np.linalg.norm(k - k_true) / np.linalg.norm(k_true))
     recovery = quality.recovery
     print(
-        f"\nrecorder killed (bring-up {system.bring_up_s:.1f} s): {quality.duration_s:.2f} s of trial recovered "
-        f"({recovery.bytes_recovered} of {recovery.bytes_total} bytes, {recovery.complete_chunks} chunks); lost "
-        f"{lost_s * 1e3:.0f} ms before the kill (bound {bound_s * 1e3:.0f} ms); K diag "
-        f"{np.round(np.diag(k)).tolist()} vs truth {np.diag(k_true).tolist()}, relative (Frobenius) error {k_error:.1%}"
+        f"\nrecorder killed (bring-up {system.bring_up_s:.1f} s): {quality.duration_s:.2f} s of "
+        f"trial recovered ({recovery.bytes_recovered} of {recovery.bytes_total} bytes, "
+        f"{recovery.complete_chunks} chunks); lost {lost_s * 1e3:.0f} ms before the kill (bound "
+        f"{bound_s * 1e3:.0f} ms); K diag {np.round(np.diag(k)).tolist()} vs truth "
+        f"{np.diag(k_true).tolist()}, relative (Frobenius) error {k_error:.1%}"
     )
     assert 0 <= lost_s < bound_s, (
         f"the bag ends {lost_s:.3f} s before the kill (bound {bound_s:.3f} s)"
     )
-    # the pause: the recorder goes on afterwards (its holes are at most about the pause). Measured
-    # here: often nothing, often a 0.15-0.34 s hole in one stream (the receiver's shared-memory
-    # queue overflows while it is stopped and the reliable repair does not get all of it back).
+    # the pause: the recorder goes on afterwards (its holes are at most about the pause: the
+    # receiver's shared-memory queue can overflow while it is stopped, and the reliable repair
+    # need not get all of it back).
     messages, *_ = bag_io._read_messages(bag, [COMMANDS], recover=True, progress=None)
     command_stamps = np.array([ros_io.stamp_ns_of_cdr(raw) for raw in messages[COMMANDS].raw])
-    assert (
-        command_stamps.size > 0.5 * KILL_RECORDER_AT_S / PERIOD_S
-    )  # recorded (the pause takes 250 or more)
+    # recorded (the pause takes 250 or more)
+    assert command_stamps.size > 0.5 * KILL_RECORDER_AT_S / PERIOD_S
     holes_s = {
         "commands": float(np.diff(np.sort(command_stamps)).max()) * 1e-9,
         **{role: quality.topics[role].longest_gap_s for role in ("displacement", "force")},
@@ -769,22 +425,22 @@ def test_killed_recorder_leaves_an_analysable_bag(tmp_path):
     assert np.all(diagonal_error < 0.35), f"K = {k.tolist()} vs the truth {k_true.tolist()}"
 
 
-# ------------------------------------------------------------------------------------------ 4. garbage flood
+# -------------------------------------------------------------------------------- 4. garbage flood
 FLOOD_RATE_HZ = 5000.0
 FLOOD_S = 5.0
-#: p99 of target stamp -> command publication for valid targets under the flood. Unloaded it is about
-#: 1.5 ms here; 20 ms = 10 periods allows for the 2 cores being shared with other work, and is still
-#: 10x below the sim's command timeout (a late command is one the robot would notice as a gap).
+#: p99 of target stamp -> command publication for valid targets under the flood. 20 ms = 10
+#: periods allows for the 2 cores being shared with other work, and is still 10x below the sim's
+#: command timeout (a late command is one the robot would notice as a gap).
 LATENCY_P99_BOUND_S = 0.020
-#: p99 time until every valid target is answered, by its own command or a newer target's (the IK serves
-#: the newest; a target superseded while the IK was held off the CPU counts its successor's delay), and
-#: the longest pause of the command stream: both within half of the sim's command timeout / the IK's
-#: stale timeout (0.2 s), so that the robot never notices.
+#: p99 time until every valid target is answered, by its own command or a newer target's (the IK
+#: serves the newest; a target superseded while the IK was held off the CPU counts its
+#: successor's delay), and the longest pause of the command stream: both within half of the
+#: sim's command timeout / the IK's stale timeout (0.2 s), so that the robot never notices.
 SERVICE_DELAY_P99_BOUND_S = 0.5 * COMMAND_TIMEOUT_S
 COMMAND_GAP_BOUND_S = 0.5 * COMMAND_TIMEOUT_S
-#: VmRSS growth of the IK process over the flood. The IK keeps no per-message state (fixed counters,
-#: newest sample only) and DDS preallocates its history: a leak of 1 kB per garbage sample would be
-#: 25 MB; allocator and DDS buffer warm-up, measured here, are well below 1 MB.
+#: VmRSS growth of the IK process over the flood. The IK keeps no per-message state (fixed
+#: counters, newest sample only) and DDS preallocates its history: a leak of 1 kB per garbage
+#: sample would be 25 MB; allocator and DDS buffer warm-up stay well below the bound.
 RSS_GROWTH_BOUND_B = 20 * 2**20
 NOMINAL_POSITION = (0.62, 0.0, 0.46)
 DOWN = (1.0, 0.0, 0.0, 0.0)  # x, y, z, w: the tool pointing down (the sim's start pose)
@@ -832,9 +488,12 @@ GARBAGE = [
 
 
 class GarbageFlood(threading.Thread):
-    """Publishes the GARBAGE poses in turn on /teleop/ee_target at ``rate_hz`` for ``duration_s``, paced
-    on the monotonic clock (a late tick publishes at once: the count is kept). Reliable keep-last 10,
-    the QoS of the perturbation's valid stream: every garbage sample is delivered to the IK's queue."""
+    """Publishes the GARBAGE poses in turn on /teleop/ee_target at ``rate_hz`` for ``duration_s``.
+
+    Paced on the monotonic clock (a late tick publishes at once: the count is kept). Reliable
+    keep-last 10, the QoS of the perturbation's valid stream: every garbage sample is delivered
+    to the IK's queue.
+    """
 
     def __init__(self, node, rate_hz: float, duration_s: float) -> None:
         super().__init__(name="garbage-flood", daemon=True)
@@ -871,14 +530,17 @@ class GarbageFlood(threading.Thread):
 
 
 def first_command_latencies(commands: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    """Stamps of the targets the commands answer, and the latency [s] of the first command for each."""
+    """Stamps of the targets the commands answer, and the latency [s] of the first answer."""
     stamps, first = np.unique(commands["stamp"], return_index=True)
     return stamps, (commands["source"][first] - stamps) * 1e-9
 
 
 def service_delays(valid_ns: np.ndarray, commands: dict[str, np.ndarray]) -> np.ndarray:
-    """For each valid target, the time [s] until a command answered it or a newer target (the IK node
-    serves the newest: a target superseded within one cycle is served by its successor's command)."""
+    """For each valid target, the time [s] until a command answered it or a newer target.
+
+    The IK node serves the newest: a target superseded within one cycle is served by its
+    successor's command.
+    """
     order = np.argsort(commands["stamp"], kind="stable")
     stamps, source = commands["stamp"][order], commands["source"][order]
     # the earliest publication among the commands answering a stamp >= v: a suffix minimum
@@ -890,8 +552,8 @@ def service_delays(valid_ns: np.ndarray, commands: dict[str, np.ndarray]) -> np.
     return delays
 
 
-def test_garbage_flood_is_rejected_while_valid_targets_are_served(tmp_path):
-    with running_trial(tmp_path, offset=3) as system:
+def test_garbage_flood_is_rejected_while_valid_targets_are_served(trial_graph):
+    with trial_graph() as system:
         obs = system.observer
         ik_pid = system.graph.processes["iiwa_ik"].pid
         counters_before = obs.latest(IK_DIAGNOSTICS_TOPIC)
@@ -932,21 +594,26 @@ def test_garbage_flood_is_rejected_while_valid_targets_are_served(tmp_path):
     delays = service_delays(valid, answers)
     gaps_s = np.diff(commands["source"]) * 1e-9
     in_limits = bool(np.all((commands["q"] >= IIWA14.q_min) & (commands["q"] <= IIWA14.q_max)))
-    # the robot takes at most one command per FRI period and its guard counts elapsed time in periods:
-    # the publication times of two commands can come closer than their computation (a delayed publish)
+    # the robot takes at most one command per FRI period and its guard counts elapsed time in
+    # periods: the publication times of two commands can come closer than their computation (a
+    # delayed publish)
     raw_worst, _ = velocity_violations(commands, "source")
     worst, index = velocity_violations(commands, "source", min_dt_s=PERIOD_S)
     p99, delay_p99 = float(np.percentile(latency, 99)), float(np.percentile(delays, 99))
     growth_mb = (rss_after - rss_before) / 2**20
     print(
-        f"\ngarbage flood (bring-up {system.bring_up_s:.1f} s): {flood.sent} garbage targets at {achieved_hz:.0f} Hz "
-        f"(reliable keep-last 10); IK counters {dict(sorted(delta.items()))}; {len(commands['stamp'])} commands; "
-        f"{served_fraction:.1%} of {valid.size} valid targets answered by their own command, every one answered (or superseded) within p99 {delay_p99 * 1e3:.1f} ms, max "
-        f"{delays.max() * 1e3:.1f} ms; longest command gap {gaps_s.max() * 1e3:.1f} ms; latency target -> command "
-        f"p50 {np.median(latency) * 1e3:.2f} ms p99 {p99 * 1e3:.2f} ms max {latency.max() * 1e3:.2f} ms (before the "
-        f"flood: p99 {np.percentile(baseline_latency, 99) * 1e3:.2f} ms); steps <= {worst:.3f} x v_max*max(dt, "
-        f"period) ({raw_worst:.3f} x v_max*dt of publication); IK RSS {rss_before / 2**20:.1f} MB, "
-        f"{growth_mb:+.2f} MB"
+        f"\ngarbage flood (bring-up {system.bring_up_s:.1f} s): {flood.sent} garbage targets at "
+        f"{achieved_hz:.0f} Hz (reliable keep-last 10); IK counters "
+        f"{dict(sorted(delta.items()))}; {len(commands['stamp'])} commands; "
+        f"{served_fraction:.1%} of {valid.size} valid targets "
+        f"answered by their own command, every one answered (or superseded) within p99 "
+        f"{delay_p99 * 1e3:.1f} ms, max {delays.max() * 1e3:.1f} ms; longest command gap "
+        f"{gaps_s.max() * 1e3:.1f} ms; latency target -> command p50 "
+        f"{np.median(latency) * 1e3:.2f} ms p99 {p99 * 1e3:.2f} ms max "
+        f"{latency.max() * 1e3:.2f} ms (before the flood: p99 "
+        f"{np.percentile(baseline_latency, 99) * 1e3:.2f} ms); steps <= {worst:.3f} x "
+        f"v_max*max(dt, period) ({raw_worst:.3f} x v_max*dt of publication); IK RSS "
+        f"{rss_before / 2**20:.1f} MB, {growth_mb:+.2f} MB"
     )
     logs = system.logs()
     assert achieved_hz > 0.9 * FLOOD_RATE_HZ and flood.sent == int(FLOOD_RATE_HZ * FLOOD_S), (
@@ -981,9 +648,8 @@ def test_garbage_flood_is_rejected_while_valid_targets_are_served(tmp_path):
         f"IK RSS grew by {growth_mb:.1f} MB over the flood"
     )
     # the robot's own verdict on the command stream, last: every other check above has passed
-    assert_no_spurious_stop(
-        system, 0, "during the flood", fri
-    )  # taken before the graph was stopped
+    # fri was taken before the graph was stopped
+    assert_no_spurious_stop(system, 0, "during the flood", fri)
     assert fri["session_state"] == "COMMANDING_ACTIVE" and fri["safety_stops"] == "0", (
         f"{fri}\n{logs}"
     )

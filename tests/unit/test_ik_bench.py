@@ -1,5 +1,8 @@
-"""Smoke test of benchmarks/ik_bench.py: a --quick run (scipy peer only) makes every table and our LM
-solves the quick cases. No timing assertions: the machine is shared."""
+"""Smoke test of benchmarks/ik_bench.py.
+
+A --quick run (scipy peer only) makes every table and our LM solves the quick cases. No timing
+assertions: the machine is shared.
+"""
 
 import importlib.util
 import json

@@ -1,5 +1,8 @@
-"""Smoke test of benchmarks/stiffness_accuracy.py --quick: the tables are printed and the noise-free
-limb is recovered. No timing assertions: the machine is shared."""
+"""Smoke test of benchmarks/stiffness_accuracy.py --quick.
+
+The tables are printed and the noise-free limb is recovered. No timing assertions: the machine is
+shared.
+"""
 
 import subprocess
 import sys

@@ -4,6 +4,9 @@ the recovery of a bag whose recorder was killed (no metadata.yaml, .mcap cut at 
 """
 
 import shutil
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,6 +23,7 @@ from stiffness_node import bag_io
 T0_NS = 1_700_000_000_123_000_000
 REST = np.array([0.5, 0.0, 0.6])
 TS = get_typestore(Stores.ROS2_JAZZY)
+SAMPLE = Path(__file__).resolve().parents[2] / "bags" / "sample_trial"
 
 
 def arrays(n=2500, fs_hz=500.0, seed=0):
@@ -250,3 +254,17 @@ def test_truncated_file_without_recovery_or_complete_chunk(killed_bag, tmp_path)
         f.truncate(5000)  # inside the first chunk: nothing can be recovered
     with pytest.raises(bag_io.TruncatedBagError, match="killed: no complete chunk"):
         bag_io.read_trial(bag)
+
+
+def test_reading_a_trial_imports_no_rclpy_and_no_generated_messages():
+    script = (
+        "import sys\n"
+        "from stiffness_node import bag_io\n"
+        f"bag_io.read_trial({str(SAMPLE)!r})\n"
+        "print(sorted(m for m in sys.modules if m.split('.')[0] in "
+        "('rclpy', 'sensor_msgs', 'geometry_msgs', 'std_msgs', 'rosidl_parser')))\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, check=True, timeout=120
+    )
+    assert out.stdout.strip() == "[]", out.stdout

@@ -1,12 +1,14 @@
-"""stiffness_node's parameter files are found through the installed package (ament index, the
-distribution's data files, an editable install's project), not beside the source file."""
+"""A package's parameter files are found through the installed package (ament index, the
+distribution's data files, an editable install's project), not through the source tree."""
 
 import json
 from importlib import metadata
 
 import pytest
 
-from stiffness_node import parameters
+from iiwa_common import package_files
+
+PACKAGE = "stiffness_node"
 
 NODES = ("perturbation", "recorder")
 
@@ -14,7 +16,7 @@ NODES = ("perturbation", "recorder")
 @pytest.fixture(scope="module")
 def shipped():
     """The parameter files as this venv has them installed (an editable install)."""
-    folder = parameters.config_dir()
+    folder = package_files.config_dir(PACKAGE)
     return {node: (folder / f"{node}.yaml").read_text() for node in NODES}
 
 
@@ -43,7 +45,7 @@ def fake_distribution(monkeypatch, site, record=(), direct_url=None):
     def distribution(name):
         return metadata.PathDistribution(dist_info) if name == "stiffness_node" else real(name)
 
-    monkeypatch.setattr(parameters.metadata, "distribution", distribution)
+    monkeypatch.setattr(package_files.metadata, "distribution", distribution)
 
 
 def ament_install(prefix, monkeypatch, shipped):
@@ -57,9 +59,8 @@ def ament_install(prefix, monkeypatch, shipped):
 
 def test_the_ament_index_share_directory_comes_first(tmp_path, monkeypatch, shipped):
     config = ament_install(tmp_path / "install" / "stiffness_node", monkeypatch, shipped)
-    assert parameters.config_dir() == config
-    assert parameters.config_file("recorder") == config / "recorder.yaml"
-    assert parameters.CONFIG_DIR == config
+    assert package_files.config_dir(PACKAGE) == config
+    assert package_files.config_file(PACKAGE, "recorder") == config / "recorder.yaml"
 
 
 def test_a_pip_install_is_found_by_its_data_files(tmp_path, monkeypatch, no_ament, shipped):
@@ -69,8 +70,10 @@ def test_a_pip_install_is_found_by_its_data_files(tmp_path, monkeypatch, no_amen
     site = prefix / "lib" / "python3.11" / "site-packages"
     record = [f"../../../share/stiffness_node/config/{node}.yaml" for node in NODES]
     fake_distribution(monkeypatch, site, ["stiffness_node/__init__.py", *record])
-    assert parameters.config_dir() == config.resolve()
-    assert parameters.config_file("perturbation").read_text() == shipped["perturbation"]
+    assert package_files.config_dir(PACKAGE) == config.resolve()
+    assert (
+        package_files.config_file(PACKAGE, "perturbation").read_text() == shipped["perturbation"]
+    )
 
 
 def test_an_editable_install_is_found_by_its_project_folder(
@@ -81,20 +84,20 @@ def test_an_editable_install_is_found_by_its_project_folder(
     config = write_config(project / "config", shipped)
     url = {"url": project.as_uri(), "dir_info": {"editable": True}}
     fake_distribution(monkeypatch, tmp_path / "site", direct_url=url)
-    assert parameters.config_dir() == config
+    assert package_files.config_dir(PACKAGE) == config
 
 
 def test_nothing_installed_is_one_clear_error(tmp_path, monkeypatch, no_ament):
     url = {"url": "https://example.invalid/stiffness_node.tar.gz", "dir_info": {}}
     fake_distribution(monkeypatch, tmp_path / "site", direct_url=url)
     with pytest.raises(FileNotFoundError, match="no config folder of stiffness_node") as caught:
-        parameters.config_dir()
+        package_files.config_dir(PACKAGE)
     assert "ament index (none), installed distribution (none)" in str(caught.value)
     with pytest.raises(FileNotFoundError):
-        parameters.config_file("recorder")
+        package_files.config_file(PACKAGE, "recorder")
 
 
 def test_a_missing_file_is_named(tmp_path, monkeypatch, shipped):
     config = ament_install(tmp_path / "install", monkeypatch, shipped)
     with pytest.raises(FileNotFoundError, match=f"{config / 'teleop.yaml'} is not installed"):
-        parameters.config_file("teleop")
+        package_files.config_file(PACKAGE, "teleop")

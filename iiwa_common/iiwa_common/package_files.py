@@ -1,7 +1,7 @@
-"""The parameter files of this package's nodes, ``config/<node>.yaml``: where they are installed.
+"""Where a package's parameter files, ``config/<node>.yaml``, are installed.
 
-:func:`config_dir` finds the folder through the installed package, never beside this source
-file, in this order:
+:func:`config_dir` finds the folder through the installed package, never through the source
+tree, in this order:
 
 1. the ament index (``colcon build``, a sourced workspace):
    ``get_package_share_directory(PACKAGE) / "config"``;
@@ -10,25 +10,18 @@ file, in this order:
 3. an editable install (``pip install -e``): ``config/`` of the project folder its
    ``direct_url.json`` names.
 
-Regenerate the files from the nodes' config dataclasses with::
-
-    .venv/bin/python -m stiffness_node.parameters [FOLDER]
-
-The declaration and YAML machinery is :mod:`iiwa_common.parameters`.
+The files themselves are generated from the nodes' config dataclasses by
+:mod:`iiwa_common.parameters` (``python -m iiwa_common.parameters --write``).
 """
 
 from __future__ import annotations
 
 import json
-import sys
 from importlib import metadata
 from pathlib import Path
 from urllib.parse import unquote, urlparse
 
-__all__ = ["PACKAGE", "config_dir", "config_file"]
-
-PACKAGE = "stiffness_node"
-NODE_MODULES = ("perturbation_node", "recorder_node")
+__all__ = ["config_dir", "config_file"]
 
 
 def _ament_share_config(package: str) -> Path | None:
@@ -63,7 +56,7 @@ def _distribution_config(package: str) -> Path | None:
     return None
 
 
-def config_dir(package: str = PACKAGE) -> Path:
+def config_dir(package: str) -> Path:
     """Return the installed folder of ``package``'s parameter files (module docstring).
 
     Raises
@@ -82,7 +75,7 @@ def config_dir(package: str = PACKAGE) -> Path:
     raise FileNotFoundError(f"no config folder of {package} is installed; looked in: {looked}")
 
 
-def config_file(node_name: str, package: str = PACKAGE) -> Path:
+def config_file(package: str, node_name: str) -> Path:
     """Return the installed parameter file ``<node_name>.yaml`` of ``package``.
 
     Raises
@@ -94,25 +87,3 @@ def config_file(node_name: str, package: str = PACKAGE) -> Path:
     if not path.is_file():
         raise FileNotFoundError(f"{path} is not installed")
     return path
-
-
-def __getattr__(name: str) -> Path:
-    # CONFIG_DIR stays a module attribute, looked up when first asked for (not on import)
-    if name == "CONFIG_DIR":
-        return config_dir()
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def _write_config_files(folder: Path) -> None:
-    """Regenerate ``<node>.yaml`` in ``folder`` from the nodes' config dataclasses."""
-    import importlib
-
-    # by name: the nodes import rclpy, and the type check of this module should not follow them
-    for module in (importlib.import_module(f"{__package__}.{name}") for name in NODE_MODULES):
-        path = folder / f"{module.NODE_NAME}.yaml"
-        path.write_text(module.config_yaml())
-        print(f"wrote {path}")
-
-
-if __name__ == "__main__":
-    _write_config_files(Path(sys.argv[1]) if len(sys.argv) > 1 else config_dir())

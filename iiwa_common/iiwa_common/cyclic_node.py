@@ -49,6 +49,9 @@ class CyclicNode(Node):
 
     Attributes
     ----------
+    config : object
+        The configuration in force (the frozen dataclass of the node's parameters); a subclass
+        sets ``_config``, or overrides the property.
     loop_log : ThrottledLog
         The loop's warnings and errors (use it from the loop thread only).
     loop_errors : int
@@ -66,6 +69,7 @@ class CyclicNode(Node):
 
     def __init__(self, node_name: str, **kwargs: Any) -> None:
         super().__init__(node_name, **kwargs)
+        self._config: Any = None
         self.loop_log = ThrottledLog(self.get_logger())
         self.loop_errors = 0
         self.last_loop_error = ""
@@ -83,6 +87,11 @@ class CyclicNode(Node):
         self._direct_group = ros_io.DirectTakeCallbackGroup()
         # triggered when the loop ends: wakes an executor blocked in run_node
         self._finished_guard = self.create_guard_condition(_ignore)
+
+    @property
+    def config(self) -> Any:
+        """The configuration in force."""
+        return self._config
 
     # ------------------------------------------------------------------ set-up
     def create_direct_subscription(

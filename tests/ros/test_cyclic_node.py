@@ -8,11 +8,9 @@ from __future__ import annotations
 
 import time
 
-import pytest
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
+from ros_graph import InProcessGraph, graph_fixture
 from std_msgs.msg import String
 
 from iiwa_common import ros_io
@@ -54,60 +52,25 @@ class Scripted(CyclicNode):
         self.publish_status(self._status_pub, "scripted", "", "OK", "running", {"n": 1})
 
 
-class Graph:
-    """A scripted node and a listener of its status, on a private context."""
+class Graph(InProcessGraph):
+    """A scripted node and a listener of its status."""
 
-    def __init__(self, **kwargs):
-        self.ctx = Context()
-        rclpy.init(context=self.ctx)
-        self.node = None
+    def build(self, **kwargs):
         self.statuses: list[tuple[int, str, dict[str, str]]] = []
-        self.listener = rclpy.create_node("listener", context=self.ctx)
+        self.listener = self.add(rclpy.create_node("listener", context=self.ctx))
         self.listener.create_subscription(
             DiagnosticArray, STATUS_TOPIC, self._on_status, ros_io.DIAGNOSTICS_QOS
         )
         self.publisher = self.listener.create_publisher(String, TOPIC, 10)
-        self.executor = SingleThreadedExecutor(context=self.ctx)
-        self.executor.add_node(self.listener)
-        try:
-            self.node = Scripted(context=self.ctx, **kwargs)
-        except BaseException:
-            self.close()
-            raise
-        self.executor.add_node(self.node)
+        self.node = self.add(Scripted(context=self.ctx, **kwargs))
 
     def _on_status(self, msg: DiagnosticArray) -> None:
         status = msg.status[0]
         values = {kv.key: kv.value for kv in status.values}
         self.statuses.append((status.level, status.message, values))
 
-    def spin_until(self, condition, timeout_s: float = 5.0) -> bool:
-        deadline = time.monotonic() + timeout_s
-        while not condition():
-            if time.monotonic() > deadline:
-                return False
-            self.executor.spin_once(timeout_sec=0.01)
-        return True
 
-    def close(self) -> None:
-        self.executor.shutdown()
-        for node in (self.node, self.listener):
-            if node is not None:
-                node.destroy_node()
-        self.ctx.try_shutdown()
-
-
-@pytest.fixture
-def graph_factory():
-    graphs = []
-
-    def make(**kwargs) -> Graph:
-        graphs.append(Graph(**kwargs))
-        return graphs[-1]
-
-    yield make
-    for graph in graphs:
-        graph.close()
+graph_factory = graph_fixture(Graph)
 
 
 def raise_on(*failing: int):

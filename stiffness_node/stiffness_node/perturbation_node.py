@@ -93,15 +93,8 @@ class TargetMessages:
 class PerturbationNode(CyclicNode):
     """One perturbation trial; :mod:`stiffness_node.perturbation` has the signal and the timeline.
 
-    Parameters
-    ----------
-    node_name : str
-    **kwargs : forwarded to :class:`rclpy.node.Node` (``context=``, ``parameter_overrides=``, ...).
-
-    Raises
-    ------
-    ValueError
-        If the parameters are invalid; the message names the parameter.
+    Constructed as a :class:`~iiwa_common.cyclic_node.CyclicNode`; invalid parameters raise
+    ``ValueError`` (the message names the parameter).
 
     Attributes
     ----------
@@ -158,19 +151,14 @@ class PerturbationNode(CyclicNode):
         )
 
     @property
-    def config(self) -> PerturbationNodeConfig:
-        """The configuration in force."""
-        return self._config
+    def max_lateness_s(self) -> float:
+        """The latest a tick was published after its time (``clock_source='monotonic'``) [s]."""
+        return self.pacer.max_lateness_ns * 1e-9
 
     @property
     def schedule(self) -> PerturbationSchedule:
         """The trial's schedule (the signal included)."""
         return self._schedule
-
-    @property
-    def max_lateness_s(self) -> float:
-        """The latest a tick was published after its time (``clock_source='monotonic'``) [s]."""
-        return self.pacer.max_lateness_ns * 1e-9
 
     # ------------------------------------------------------------------ loop (own thread)
     def loop_begin(self) -> None:

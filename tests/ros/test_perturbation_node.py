@@ -15,10 +15,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseStamped, Vector3Stamped
 from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
+from ros_graph import InProcessGraph, graph_fixture
 
 from iiwa_common import ros_io
 from stiffness_node import perturbation_node
@@ -45,72 +46,55 @@ T_MEASURED = np.array(
 )
 
 
-class Graph:
-    """The perturbation node, a listener of its two topics and a fake robot publishing /iiwa/ee_pose."""
+class Graph(InProcessGraph):
+    """The perturbation node, a listener of its two topics, a fake robot on /iiwa/ee_pose."""
 
-    def __init__(self, measured_pose: bool = False, robot_rate_hz: float = 100.0, **overrides):
-        self.ctx = Context()
-        rclpy.init(context=self.ctx)
-        self.node = self.peer = self.executor = None
-        try:
-            self.peer = rclpy.create_node("listener", context=self.ctx)
-            qos = ros_io.realtime_qos("reliable", 5000)
-            direct = ros_io.DirectTakeCallbackGroup()
-            self.target_sub = self.peer.create_subscription(
-                PoseStamped, perturbation_node.TARGET_TOPIC, print, qos, callback_group=direct
+    spin_step_s = 0.01
+    spin_timeout_s = 10.0
+
+    def build(self, measured_pose: bool = False, robot_rate_hz: float = 100.0, **overrides):
+        self.targets: list[PoseStamped] = []
+        self.offsets: list[Vector3Stamped] = []
+        self.peer = self.add(rclpy.create_node("listener", context=self.ctx))
+        qos = ros_io.realtime_qos("reliable", 5000)
+        direct = ros_io.DirectTakeCallbackGroup()
+        self.target_sub = self.peer.create_subscription(
+            PoseStamped, perturbation_node.TARGET_TOPIC, print, qos, callback_group=direct
+        )
+        self.offset_sub = self.peer.create_subscription(
+            Vector3Stamped, perturbation_node.OFFSET_TOPIC, print, qos, callback_group=direct
+        )
+        # the fake robot's samples: exactly periodic stamps, as sim_bridge's
+        self.robot_stamps: list[int] = []
+        if measured_pose:
+            pose_pub = self.peer.create_publisher(
+                PoseStamped, perturbation_node.MEASURED_POSE_TOPIC, 10
             )
-            self.offset_sub = self.peer.create_subscription(
-                Vector3Stamped, perturbation_node.OFFSET_TOPIC, print, qos, callback_group=direct
-            )
-            self.robot_stamps: list[
-                int
-            ] = []  # the fake robot's samples: exactly periodic stamps, as sim_bridge's
-            if measured_pose:
-                pose_pub = self.peer.create_publisher(
-                    PoseStamped, perturbation_node.MEASURED_POSE_TOPIC, 10
-                )
-                period_ns, t0_ns = (
-                    int(1e9 / robot_rate_hz),
-                    self.peer.get_clock().now().nanoseconds,
+            period_ns, t0_ns = int(1e9 / robot_rate_hz), self.peer.get_clock().now().nanoseconds
+
+            def publish_robot_sample():
+                self.robot_stamps.append(t0_ns + len(self.robot_stamps) * period_ns)
+                pose_pub.publish(
+                    ros_io.pose_stamped(T_MEASURED, "iiwa_link_0", self.robot_stamps[-1])
                 )
 
-                def publish_robot_sample():
-                    self.robot_stamps.append(t0_ns + len(self.robot_stamps) * period_ns)
-                    pose_pub.publish(
-                        ros_io.pose_stamped(T_MEASURED, "iiwa_link_0", self.robot_stamps[-1])
-                    )
-
-                self.robot_timer = self.peer.create_timer(
-                    1.0 / robot_rate_hz, publish_robot_sample
-                )
-            self.node = PerturbationNode(
+            self.robot_timer = self.peer.create_timer(1.0 / robot_rate_hz, publish_robot_sample)
+        self.node = self.add(
+            PerturbationNode(
                 context=self.ctx,
                 parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()],
             )
-            self.executor = SingleThreadedExecutor(context=self.ctx)
-            self.executor.add_node(self.node)
-            self.executor.add_node(self.peer)
-        except BaseException:  # a failed set-up must not leave a node behind for the next tests
-            self.close()
-            raise
-        self.targets: list[PoseStamped] = []
-        self.offsets: list[Vector3Stamped] = []
+        )
 
-    def spin_until(self, condition, timeout_s: float = 10.0) -> bool:
-        deadline = time.monotonic() + timeout_s
-        while not condition():
-            if time.monotonic() > deadline:
-                return False
-            self.executor.spin_once(timeout_sec=0.01)
-            self.take()
-        return True
+    def spin_once(self) -> None:
+        super().spin_once()
+        self.take()
 
     def settle(self, quiet_s: float = 0.3, timeout_s: float = 5.0) -> None:
         """Spin and take until no message came for ``quiet_s``."""
         deadline, count, quiet_since = time.monotonic() + timeout_s, -1, time.monotonic()
         while time.monotonic() < deadline and time.monotonic() - quiet_since < quiet_s:
-            self.executor.spin_once(timeout_sec=0.01)
-            self.take()
+            self.spin_once()
             if len(self.targets) + len(self.offsets) != count:
                 count, quiet_since = len(self.targets) + len(self.offsets), time.monotonic()
 
@@ -118,26 +102,8 @@ class Graph:
         self.targets += [m for m, _ in ros_io.take_all(self.target_sub)]
         self.offsets += [m for m, _ in ros_io.take_all(self.offset_sub)]
 
-    def close(self) -> None:
-        if self.executor is not None:
-            self.executor.shutdown()
-        for node in (self.node, self.peer):
-            if node is not None:
-                node.destroy_node()
-        self.ctx.try_shutdown()
 
-
-@pytest.fixture
-def graph_factory():
-    graphs = []
-
-    def make(**kwargs) -> Graph:
-        graphs.append(Graph(**kwargs))
-        return graphs[-1]
-
-    yield make
-    for g in graphs:
-        g.close()
+graph_factory = graph_fixture(Graph)
 
 
 def positions(msgs: list[PoseStamped]) -> np.ndarray:
@@ -163,7 +129,7 @@ def test_publishes_nominal_plus_offset_at_its_rate_then_ends(graph_factory):
     np.testing.assert_array_equal(stamps(g.targets), stamps(g.offsets))
     assert {m.header.frame_id for m in g.targets + g.offsets} == {"iiwa_link_0"}
     # the rate: 1.4 s of ticks at 500 Hz, stamped with their scheduled times (late ticks caught up)
-    # (the first ticks may go before the listener has matched the publisher: volatile, they are lost)
+    # (the first ticks may go before the listener has matched the publisher: volatile, so lost)
     ticks = schedule.total_s * RATE_HZ
     received_span = (stamps(g.targets)[-1] - stamps(g.targets)[0]) / (1e9 / RATE_HZ) + 1
     assert 0.8 * ticks <= received_span <= ticks + 1
@@ -193,6 +159,39 @@ def test_publishes_nominal_plus_offset_at_its_rate_then_ends(graph_factory):
     first, last = np.flatnonzero(np.any(published, axis=1))[[0, -1]]
     assert first >= 0.9 * SHORT["start_delay_s"] * RATE_HZ
     assert len(published) - 1 - last >= 0.9 * SHORT["hold_s"] * RATE_HZ
+
+
+def test_a_failing_tick_is_counted_reported_and_the_trial_goes_on_to_exit_code_1(graph_factory):
+    g = graph_factory(**SHORT, **NOMINAL, diagnostics_rate_hz=10.0)
+    reports = []
+    g.peer.create_subscription(
+        DiagnosticArray,
+        perturbation_node.DIAGNOSTICS_TOPIC,
+        lambda msg: reports.append(msg.status[0]),
+        ros_io.DIAGNOSTICS_QOS,
+    )
+    node, publish_tick, failed = g.node, g.node._publish_tick, []
+
+    def publish_tick_failing_once(elapsed_ns, stamp_ns):
+        if not failed and elapsed_ns >= 0.5e9:
+            failed.append(stamp_ns)
+            raise RuntimeError("the publisher broke")
+        publish_tick(elapsed_ns, stamp_ns)
+
+    node._publish_tick = publish_tick_failing_once
+    assert g.spin_until(node.finished.is_set)
+    g.settle()
+    assert node.loop_errors == 1 and node.exit_code == 1
+    # the loop went on: the ticks after the failed one were published, the failed one is missing
+    target_stamps = stamps(g.targets)
+    assert failed[0] not in target_stamps and target_stamps[-1] > failed[0] + 0.5e9
+    assert np.sum(np.diff(target_stamps) == 2 * round(1e9 / RATE_HZ)) >= 1
+    assert g.spin_until(lambda: reports and reports[-1].level == DiagnosticStatus.ERROR)
+    messages = [r.message for r in reports if r.level == DiagnosticStatus.ERROR]
+    assert (
+        "perturbation loop: cycles failed since the last report: 1; "
+        "last: RuntimeError: the publisher broke"
+    ) in messages
 
 
 def test_measured_nominal_is_the_first_ee_pose(graph_factory):
@@ -299,14 +298,14 @@ def test_console_script_exits_after_the_trial_or_on_invalid_parameters(
 
 
 def test_robot_clock_answers_each_robot_sample_with_its_stamp(graph_factory):
-    """clock_source robot: one target per /iiwa/ee_pose sample, stamped with it, the signal indexed by
-    the robot's sample times; the robot falling silent ends the trial with exit code 1."""
+    """clock_source robot: one target per /iiwa/ee_pose sample, stamped with it, the signal indexed
+    by the robot's sample times; the robot falling silent ends the trial with exit code 1."""
     g = graph_factory(measured_pose=True, robot_rate_hz=RATE_HZ, **SHORT, robot_timeout_s=0.3)
     assert g.spin_until(lambda: g.node.phase is Phase.HOLDING, timeout_s=15.0)
     g.take()
     target_stamps = stamps(g.targets)
     np.testing.assert_array_equal(target_stamps, stamps(g.offsets))
-    # each target is for the robot sample one period after the one it answers (robot_lead_periods 1)
+    # each target is for the robot sample a period after the one it answers (robot_lead_periods 1)
     assert np.all(np.isin(target_stamps - round(1e9 / RATE_HZ), g.robot_stamps)) and np.all(
         np.diff(target_stamps) > 0
     )

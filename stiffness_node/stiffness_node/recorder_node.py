@@ -47,29 +47,19 @@ from iiwa_common import ros_io
 from iiwa_common.cyclic_node import CyclicNode, run_node
 from iiwa_common.parameters import declare_config
 
-from .recorder import (
-    BagWriter,
-    Compression,
-    Durability,
-    RecorderConfig,
-    RecorderError,
-    Reliability,
-    RequestedQos,
-    TopicSpec,
-    adapt_to_offers,
-    qos_from_profile,
-)
+from . import recorder
+from .recorder import BagWriter, Compression, RecorderConfig, RecorderError, TopicSpec
 
 NODE_NAME = "recorder"
 STATUS_TOPIC = "/recorder/status"
 GRAPH_CHECK_PERIOD_S = 0.5  # how often publisher counts are compared (QoS adaptation)
 _RELIABILITY = {
-    Reliability.RELIABLE: ReliabilityPolicy.RELIABLE,
-    Reliability.BEST_EFFORT: ReliabilityPolicy.BEST_EFFORT,
+    recorder.Reliability.RELIABLE: ReliabilityPolicy.RELIABLE,
+    recorder.Reliability.BEST_EFFORT: ReliabilityPolicy.BEST_EFFORT,
 }
 _DURABILITY = {
-    Durability.VOLATILE: DurabilityPolicy.VOLATILE,
-    Durability.TRANSIENT_LOCAL: DurabilityPolicy.TRANSIENT_LOCAL,
+    recorder.Durability.VOLATILE: DurabilityPolicy.VOLATILE,
+    recorder.Durability.TRANSIENT_LOCAL: DurabilityPolicy.TRANSIENT_LOCAL,
 }
 
 
@@ -85,7 +75,7 @@ class _Recorded:
 
     spec: TopicSpec
     msg_type: type
-    requested: RequestedQos
+    requested: recorder.RequestedQos
     subscription: Subscription
     publishers_seen: int = 0
 
@@ -93,17 +83,9 @@ class _Recorded:
 class RecorderNode(CyclicNode):
     """Records the experiment topics into ``bag_path`` until destroyed; see the module notes.
 
-    Parameters
-    ----------
-    node_name : str
-    **kwargs : forwarded to :class:`rclpy.node.Node` (``context=``, ``parameter_overrides=``, ...).
-
-    Raises
-    ------
-    ValueError
-        If the parameters are invalid; the message names the parameter.
-    RecorderError
-        If the bag cannot be created (e.g. ``output_path`` exists).
+    Constructed as a :class:`~iiwa_common.cyclic_node.CyclicNode`. Raises ``ValueError`` for
+    invalid parameters (naming the parameter) and ``RecorderError`` if the bag cannot be created
+    (e.g. ``output_path`` exists).
     """
 
     def __init__(self, node_name: str = NODE_NAME, **kwargs) -> None:
@@ -116,7 +98,7 @@ class RecorderNode(CyclicNode):
             compression=Compression(config.compression),
         )
         self._recorded = [
-            self._subscribe(spec, RequestedQos.initial(spec)) for spec in config.topics
+            self._subscribe(spec, recorder.RequestedQos.initial(spec)) for spec in config.topics
         ]
         self._diagnostics_pub = self.create_publisher(
             DiagnosticArray, STATUS_TOPIC, ros_io.DIAGNOSTICS_QOS
@@ -136,11 +118,6 @@ class RecorderNode(CyclicNode):
         self.get_logger().info(f"recording {len(config.topics)} topics into {config.bag_path}")
 
     @property
-    def config(self) -> RecorderConfig:
-        """The configuration in force."""
-        return self._config
-
-    @property
     def bag_path(self):
         """The bag directory being written."""
         return self._config.bag_path
@@ -155,7 +132,7 @@ class RecorderNode(CyclicNode):
         """Publishers matched per topic, as of the last graph check (every 0.5 s)."""
         return dict(self._matched_snapshot)
 
-    def requested_qos(self, topic: str) -> RequestedQos:
+    def requested_qos(self, topic: str) -> recorder.RequestedQos:
         """Say what the subscription of ``topic`` asks for now (after any adaptation)."""
         return next(r.requested for r in self._recorded if r.spec.topic == topic)
 
@@ -164,7 +141,7 @@ class RecorderNode(CyclicNode):
         self.stop_loop()
 
     # ------------------------------------------------------------------ subscriptions
-    def _subscribe(self, spec: TopicSpec, requested: RequestedQos) -> _Recorded:
+    def _subscribe(self, spec: TopicSpec, requested: recorder.RequestedQos) -> _Recorded:
         qos = QoSProfile(
             history=HistoryPolicy.KEEP_LAST,
             depth=self._config.qos_depth,
@@ -189,11 +166,9 @@ class RecorderNode(CyclicNode):
             if count == recorded.publishers_seen:
                 continue
             recorded.publishers_seen = count
-            offers = [
-                qos_from_profile(info.qos_profile)
-                for info in self.get_publishers_info_by_topic(recorded.spec.topic)
-            ]
-            adapted = adapt_to_offers(recorded.requested, offers)
+            adapted = recorder.adapt_to_offers(
+                recorded.requested, self._offers(recorded.spec.topic)
+            )
             if adapted == recorded.requested:
                 continue
             self.get_logger().warning(
@@ -249,10 +224,12 @@ class RecorderNode(CyclicNode):
 
     def _add_topic(self, topic: str) -> None:
         spec = next(r.spec for r in self._recorded if r.spec.topic == topic)
-        offers = [
-            qos_from_profile(info.qos_profile) for info in self.get_publishers_info_by_topic(topic)
-        ]
-        self._writer.add_topic(topic, spec.msgtype, offers)
+        self._writer.add_topic(topic, spec.msgtype, self._offers(topic))
+
+    def _offers(self, topic: str) -> list[Any]:
+        """Find what the publishers of ``topic`` offer now (rosbags ``Qos`` profiles)."""
+        infos = self.get_publishers_info_by_topic(topic)
+        return [recorder.qos_from_profile(info.qos_profile) for info in infos]
 
     # ------------------------------------------------------------------ diagnostics (executor)
     def _publish_diagnostics(self) -> None:

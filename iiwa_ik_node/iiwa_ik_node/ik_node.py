@@ -54,15 +54,8 @@ EARLY_TARGET_HOLD_NS = 50_000_000
 class IKNode(CyclicNode):
     """Real-time IK node; all logic is in :class:`IKCore`, this class moves messages.
 
-    Parameters
-    ----------
-    node_name : str
-    **kwargs : forwarded to :class:`rclpy.node.Node` (``context=``, ``parameter_overrides=``, ...).
-
-    Raises
-    ------
-    ValueError
-        If the parameters (e.g. overrides) are invalid; the message names the parameter.
+    Constructed as a :class:`~iiwa_common.cyclic_node.CyclicNode` (``node_name`` 'iiwa_ik'). An
+    invalid parameter (an override, say) raises ``ValueError`` naming it.
     """
 
     def __init__(self, node_name: str = "iiwa_ik", **kwargs) -> None:

@@ -1,4 +1,4 @@
-"""Launch-free integration tests of the iiwa_ik node: real rclpy, private Context, SingleThreadedExecutor.
+"""Launch-free integration tests of the iiwa_ik node: real rclpy, private Context, one executor.
 
 A fake robot node in the same executor publishes /joint_states (KUKA convention, shuffled joint
 order) and follows every command perfectly; targets are published from the test thread.
@@ -6,16 +6,14 @@ order) and follows every command perfectly; targets are published from the test 
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 import rclpy
-from diagnostic_msgs.msg import DiagnosticArray
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PointStamped, PoseStamped
 from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
+from ros_graph import InProcessGraph, graph_fixture
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from urdf_oracle import URDF  # the URDF oracle (tests/data/iiwa14.urdf)
@@ -38,25 +36,17 @@ SHUFFLE = [3, 0, 6, 1, 5, 2, 4]
 RELIABLE = {"qos_reliability": "reliable", "qos_depth": 100}
 
 
-class Graph:
+class Graph(InProcessGraph):
     """The IK node, a fake robot that follows its commands, and target/elbow publishers."""
 
-    def __init__(self, **overrides):
-        self.ctx = Context()
-        rclpy.init(context=self.ctx)
-        self.ik = self.robot = self.executor = None
-        try:
-            self._build(overrides)
-        except BaseException:  # a failed set-up must not leave a node behind for the next tests
-            self.close()
-            raise
-
-    def _build(self, overrides):
-        self.ik = IKNode(
-            context=self.ctx,
-            parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()],
+    def build(self, **overrides):
+        self.ik = self.add(
+            IKNode(
+                context=self.ctx,
+                parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()],
+            )
         )
-        self.robot = rclpy.create_node("fake_robot", context=self.ctx)
+        self.robot = self.add(rclpy.create_node("fake_robot", context=self.ctx))
         qos = ros_io.realtime_qos(self.ik.config.qos_reliability, 100)
         self.target_pub = self.robot.create_publisher(PoseStamped, ik_node.TARGET_TOPIC, qos)
         self.elbow_pub = self.robot.create_publisher(PointStamped, ik_node.ELBOW_TARGET_TOPIC, qos)
@@ -81,9 +71,6 @@ class Graph:
             ros_io.DIAGNOSTICS_QOS,
         )
         self.robot.create_timer(0.01, self._publish_joint_state)
-        self.executor = SingleThreadedExecutor(context=self.ctx)
-        self.executor.add_node(self.ik)
-        self.executor.add_node(self.robot)
         assert self.spin_until(
             lambda: (
                 self.target_pub.get_subscription_count() >= 1
@@ -128,40 +115,11 @@ class Graph:
         msg.point.x, msg.point.y, msg.point.z = (float(v) for v in point)
         self.elbow_pub.publish(msg)
 
-    def spin_until(self, condition, timeout_s: float = 5.0) -> bool:
-        deadline = time.monotonic() + timeout_s
-        while not condition():
-            if time.monotonic() > deadline:
-                return False
-            self.executor.spin_once(timeout_sec=0.005)
-        return True
-
-    def spin_for(self, duration_s: float) -> None:
-        self.spin_until(lambda: False, duration_s)
-
     def stamps(self) -> set[int]:
         return {stamp for stamp, _ in self.commands}
 
-    def close(self) -> None:
-        if self.executor is not None:
-            self.executor.shutdown()
-        for node in (self.ik, self.robot):
-            if node is not None:
-                node.destroy_node()
-        self.ctx.try_shutdown()
 
-
-@pytest.fixture
-def make_graph():
-    graphs = []
-
-    def make(**overrides) -> Graph:
-        graphs.append(Graph(**overrides))
-        return graphs[-1]
-
-    yield make
-    for graph in graphs:
-        graph.close()
+make_graph = graph_fixture(Graph)
 
 
 def home_pose(model, offset=(0.0, 0.0, 0.0)):
@@ -179,7 +137,7 @@ def test_stream_of_targets_yields_commands_whose_fk_matches(make_graph):
         sent[graph.send(T)] = T
         graph.spin_for(0.005)
     assert graph.spin_until(lambda: max(sent) in graph.stamps())
-    # between targets the node keeps stepping toward the solution at its period, with the same stamp:
+    # between targets the node keeps stepping toward the solution at its period, same stamp:
     # the last command of each stamp is where the arm settled for that target
     settled = {stamp: q for stamp, q in graph.commands if stamp in sent}
     assert len(settled) >= 0.9 * len(sent)
@@ -198,8 +156,9 @@ def test_stream_of_targets_yields_commands_whose_fk_matches(make_graph):
 
 
 def test_joint_state_trigger_answers_each_robot_state_once(make_graph):
-    """command_trigger joint_state: one command per joint state (the fake robot's 100 Hz), none between,
-    even when targets come three times as fast; the FK of the commands follows the targets."""
+    """command_trigger joint_state: one command per joint state (the fake robot's 100 Hz), none
+    between, even when targets come three times as fast; the FK of the commands follows the
+    targets."""
     graph = make_graph(**RELIABLE, command_trigger="joint_state")
     model = graph.ik.config.model
     joint_states = []
@@ -435,8 +394,9 @@ def test_float64_multi_array_matches_the_joint_state(make_graph):
         return done
 
     assert graph.spin_until(quiet)
-    # Published together; the forward publisher (reliable, keep last 1) may skip samples under load,
-    # so its stream must be an ordered subsequence of the JointState stream, ending at the same command.
+    # Published together; the forward publisher (reliable, keep last 1) may skip samples under
+    # load, so its stream must be an ordered subsequence of the JointState stream, ending at the
+    # same command.
     published = iter([q.tobytes() for _, q in graph.commands])
     assert all(dh_from_kuka(f).tobytes() in published for f in graph.forward)
     np.testing.assert_array_equal(dh_from_kuka(graph.forward[-1]), graph.commands[-1][1])
@@ -459,10 +419,46 @@ def test_solver_exception_is_caught_and_serving_continues(make_graph):
     assert graph.spin_until(lambda: stamp in graph.stamps())
 
 
+def test_a_failing_cycle_is_counted_reported_and_serving_continues(make_graph):
+    graph = make_graph(diagnostics_rate_hz=10.0, **RELIABLE)
+    node = graph.ik
+    command, failed = node._command, []
+
+    def command_failing_once(*args, **kwargs):
+        if not failed:
+            failed.append(True)
+            raise RuntimeError("the publisher broke")
+        return command(*args, **kwargs)
+
+    node._command = command_failing_once
+    assert graph.spin_until(lambda: failed)
+    stamp = graph.send(home_pose(node.config.model, (0.0, 0.001, 0.0)))
+    assert graph.spin_until(lambda: stamp in graph.stamps())  # it went on
+
+    def status(msg):
+        return (
+            msg.status[0].level,
+            msg.status[0].message,
+            {kv.key: kv.value for kv in msg.status[0].values},
+        )
+
+    assert graph.spin_until(
+        lambda: any(status(d)[0] == DiagnosticStatus.ERROR for d in graph.diagnostics)
+    )
+    level, message, values = next(
+        status(d) for d in graph.diagnostics if status(d)[0] == DiagnosticStatus.ERROR
+    )
+    assert message == (
+        "command loop: cycles failed since the last report: 1; "
+        "last: RuntimeError: the publisher broke"
+    )
+    assert values["loop_errors"] == "1" and node.loop_errors == 1
+    assert graph.spin_until(lambda: status(graph.diagnostics[-1])[0] != DiagnosticStatus.ERROR)
+
+
 def test_destroy_node_stops_the_command_loop(make_graph):
     graph = make_graph()
     thread = graph.ik._loop_thread
     assert thread.is_alive()
     graph.close()
     assert not thread.is_alive()
-    graph.close = lambda: None

@@ -79,21 +79,15 @@ _TIMING_WINDOW = 1 << 14  # samples of loop timing kept for the diagnostics (16 
 class SimBridgeNode(CyclicNode):
     """Simulated iiwa with FRI session and hand; :class:`SimCore` has the logic, this the messages.
 
-    Parameters
-    ----------
-    node_name : str
-    **kwargs : forwarded to :class:`rclpy.node.Node` (``context=``, ``parameter_overrides=``, ...).
-
-    Raises
-    ------
-    ValueError
-        If a parameter is invalid or unknown; the message names it.
+    Constructed as a :class:`~iiwa_common.cyclic_node.CyclicNode` (``node_name``
+    'sim_bridge'); ``ValueError`` names a parameter that is invalid or unknown.
     """
 
     def __init__(self, node_name: str = "sim_bridge", **kwargs) -> None:
         super().__init__(node_name, **kwargs)
         config = declare_config(self, SimConfig)  # read-only parameters; unknown names refused
         compile_kernels(config)  # here, not in the first periods of the loop
+        self._config = config
         self._core = SimCore(config)
         self._period_ns = int(round(config.period_s * 1e9))
         #: the loop's deadlines; sample k is due k periods after the loop's start
@@ -157,11 +151,6 @@ class SimBridgeNode(CyclicNode):
     def core(self) -> SimCore:
         """The simulation core (robot, FRI session, hand)."""
         return self._core
-
-    @property
-    def config(self) -> SimConfig:
-        """The configuration in force."""
-        return self._core.config
 
     # ------------------------------------------------------------------ cyclic loop (own thread)
     def loop_begin(self) -> None:

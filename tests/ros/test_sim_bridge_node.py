@@ -17,8 +17,8 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseStamped, WrenchStamped
 from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
+from ros_graph import InProcessGraph, graph_fixture
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
@@ -35,65 +35,56 @@ from sim_bridge import bridge_node
 from sim_bridge.bridge_node import SimBridgeNode
 
 
-class Graph:
+class Graph(InProcessGraph):
     """The sim node and a test node (command publisher, subscribers, service client), spun in a
-    thread."""
+    thread (:meth:`spin_once` only waits and takes the fast streams)."""
 
-    def __init__(self, **overrides):
-        self.ctx = Context()
-        rclpy.init(context=self.ctx)
-        self.sim = self.test_node = self.executor = None
+    def build(self, **overrides):
         self.fri_states: list[dict[str, str]] = []
         self.diagnostics: list[tuple[bytes, str, dict[str, str]]] = []  # (level, message, values)
         self.truths: list[dict] = []
-        try:
-            self.sim = SimBridgeNode(
+        self.sim = self.add(
+            SimBridgeNode(
                 context=self.ctx,
                 parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()],
             )
-            node = self.test_node = rclpy.create_node("sim_test", context=self.ctx)
-            direct = ros_io.DirectTakeCallbackGroup()
-            self.streams = {
-                topic: node.create_subscription(
-                    kind, topic, lambda m: None, ros_io.RECORDER_QOS, callback_group=direct
-                )
-                for topic, kind in (
-                    (bridge_node.JOINT_STATE_TOPIC, JointState),
-                    (bridge_node.EE_POSE_TOPIC, PoseStamped),
-                    (bridge_node.EE_WRENCH_TOPIC, WrenchStamped),
-                )
-            }
-            self.received: dict[str, list] = {topic: [] for topic in self.streams}
-            node.create_subscription(
-                DiagnosticArray,
-                bridge_node.FRI_STATE_TOPIC,
-                self._on_fri_state,
-                ros_io.DIAGNOSTICS_QOS,
+        )
+        node = self.test_node = self.add(rclpy.create_node("sim_test", context=self.ctx))
+        direct = ros_io.DirectTakeCallbackGroup()
+        self.streams = {
+            topic: node.create_subscription(
+                kind, topic, lambda m: None, ros_io.RECORDER_QOS, callback_group=direct
             )
-            node.create_subscription(
-                DiagnosticArray,
-                bridge_node.DIAGNOSTICS_TOPIC,
-                self._on_diagnostics,
-                ros_io.DIAGNOSTICS_QOS,
+            for topic, kind in (
+                (bridge_node.JOINT_STATE_TOPIC, JointState),
+                (bridge_node.EE_POSE_TOPIC, PoseStamped),
+                (bridge_node.EE_WRENCH_TOPIC, WrenchStamped),
             )
-            self.command_pub = node.create_publisher(
-                JointState, bridge_node.COMMAND_TOPIC, ros_io.RELIABLE_REALTIME_QOS
+        }
+        self.received: dict[str, list] = {topic: [] for topic in self.streams}
+        node.create_subscription(
+            DiagnosticArray,
+            bridge_node.FRI_STATE_TOPIC,
+            self._on_fri_state,
+            ros_io.DIAGNOSTICS_QOS,
+        )
+        node.create_subscription(
+            DiagnosticArray,
+            bridge_node.DIAGNOSTICS_TOPIC,
+            self._on_diagnostics,
+            ros_io.DIAGNOSTICS_QOS,
+        )
+        self.command_pub = node.create_publisher(
+            JointState, bridge_node.COMMAND_TOPIC, ros_io.RELIABLE_REALTIME_QOS
+        )
+        self.start_client = node.create_client(Trigger, bridge_node.START_SERVICE)
+        threading.Thread(target=self._spin, daemon=True).start()
+        assert self.spin_until(
+            lambda: (
+                self.command_pub.get_subscription_count() >= 1
+                and all(s.get_publisher_count() >= 1 for s in self.streams.values())
             )
-            self.start_client = node.create_client(Trigger, bridge_node.START_SERVICE)
-            self.executor = SingleThreadedExecutor(context=self.ctx)
-            self.executor.add_node(self.sim)
-            self.executor.add_node(node)
-            self._spinner = threading.Thread(target=self._spin, daemon=True)
-            self._spinner.start()
-            assert self.wait_until(
-                lambda: (
-                    self.command_pub.get_subscription_count() >= 1
-                    and all(s.get_publisher_count() >= 1 for s in self.streams.values())
-                )
-            )
-        except BaseException:
-            self.close()
-            raise
+        )
 
     def _spin(self):
         while self.ctx.ok():
@@ -128,14 +119,9 @@ class Graph:
         for topic, sub in self.streams.items():
             self.received[topic].extend(msg for msg, _ in ros_io.take_all(sub))
 
-    def wait_until(self, condition, timeout_s: float = 5.0) -> bool:
-        deadline = time.monotonic() + timeout_s
-        while not condition():
-            if time.monotonic() > deadline:
-                return False
-            time.sleep(0.005)
-            self.take()
-        return True
+    def spin_once(self) -> None:
+        time.sleep(self.spin_step_s)  # the spinner thread serves the executor
+        self.take()
 
     def state(self) -> str:
         return self.fri_states[-1]["session_state"] if self.fri_states else ""
@@ -150,37 +136,18 @@ class Graph:
     def start_commanding(self):
         assert self.start_client.wait_for_service(timeout_sec=2.0)
         future = self.start_client.call_async(Trigger.Request())
-        assert self.wait_until(future.done)
+        assert self.spin_until(future.done)
         return future.result()
 
     def activate(self) -> np.ndarray:
         """Wait for COMMANDING_WAIT (auto start), send the measured position; returns it (KUKA)."""
-        assert self.wait_until(lambda: self.state() == "COMMANDING_WAIT")
+        assert self.spin_until(lambda: self.state() == "COMMANDING_WAIT")
         q = self.measured_kuka()
-        assert self.wait_until(lambda: self.command(q) or self.state() == "COMMANDING_ACTIVE")
+        assert self.spin_until(lambda: self.command(q) or self.state() == "COMMANDING_ACTIVE")
         return q
 
-    def close(self) -> None:
-        if self.sim is not None:
-            self.sim.destroy_node()  # stops the loop first
-        if self.executor is not None:
-            self.executor.shutdown()
-        if self.test_node is not None:
-            self.test_node.destroy_node()
-        self.ctx.try_shutdown()
 
-
-@pytest.fixture
-def make_graph():
-    graphs = []
-
-    def make(**overrides) -> Graph:
-        graphs.append(Graph(**overrides))
-        return graphs[-1]
-
-    yield make
-    for graph in graphs:
-        graph.close()
+make_graph = graph_fixture(Graph)
 
 
 def by_stamp(messages):
@@ -198,7 +165,7 @@ def test_publishes_every_period_with_exact_stamps_and_consistent_fk(make_graph):
     graph.activate()  # commanding: the hand's spring and its torques are on
     graph.received = {topic: [] for topic in graph.received}
     started = time.monotonic()
-    graph.wait_until(lambda: False, timeout_s=1.0)
+    graph.spin_until(lambda: False, timeout_s=1.0)
     elapsed = time.monotonic() - started
     joint_states = graph.received[joint_topic]
     stamps = np.array([ros_io.stamp_to_ns(m.header.stamp) for m in joint_states])
@@ -242,14 +209,14 @@ def test_follows_commands_and_a_jump_stops_until_the_service_restarts(make_graph
         q = q + step
         graph.command(q)
         time.sleep(0.005)
-    assert graph.wait_until(
+    assert graph.spin_until(
         lambda: np.max(np.abs(graph.measured_kuka() - q)) < 1e-4 or graph.command(q)
     )
     assert graph.state() == "COMMANDING_ACTIVE" and graph.fri_states[-1]["safety_stops"] == "0"
 
     jump = q + np.r_[0.0, 0.0, 0.0, 0.5, 0.0, 0.0, 0.0]
     graph.command(jump)
-    assert graph.wait_until(lambda: graph.state() == "MONITORING_READY")
+    assert graph.spin_until(lambda: graph.state() == "MONITORING_READY")
     stopped = graph.fri_states[-1]
     assert (
         stopped["last_stop_reason"] == "jump"
@@ -263,9 +230,9 @@ def test_follows_commands_and_a_jump_stops_until_the_service_restarts(make_graph
 
     response = graph.start_commanding()
     assert response.success and "COMMANDING_WAIT" in response.message
-    assert graph.wait_until(lambda: graph.state() == "COMMANDING_WAIT")
+    assert graph.spin_until(lambda: graph.state() == "COMMANDING_WAIT")
     q_held = graph.measured_kuka()  # the client re-seeds from /joint_states
-    assert graph.wait_until(lambda: graph.command(q_held) or graph.state() == "COMMANDING_ACTIVE")
+    assert graph.spin_until(lambda: graph.command(q_held) or graph.state() == "COMMANDING_ACTIVE")
     assert graph.start_commanding().message.startswith("already commanding")
 
 
@@ -275,14 +242,14 @@ def test_commands_in_any_joint_order_are_followed_and_a_missing_joint_stops(make
     q = graph.activate() + np.r_[0.002, 0.0, 0.0, -0.002, 0.0, 0.0, 0.001]
     order = [6, 2, 0, 1, 5, 3, 4]
     shuffled = JointState(name=[JOINT_NAMES[i] for i in order], position=q[order].tolist())
-    assert graph.wait_until(
+    assert graph.spin_until(
         lambda: (
             graph.command_pub.publish(shuffled) or np.max(np.abs(graph.measured_kuka() - q)) < 1e-4
         )
     )
     assert graph.state() == "COMMANDING_ACTIVE"
     graph.command_pub.publish(JointState(name=list(JOINT_NAMES[:6]), position=q[:6].tolist()))
-    assert graph.wait_until(lambda: graph.state() == "MONITORING_READY")
+    assert graph.spin_until(lambda: graph.state() == "MONITORING_READY")
     assert graph.fri_states[-1]["last_stop_reason"] == "non_finite"
 
 
@@ -291,7 +258,7 @@ def test_ground_truth_reaches_a_late_subscriber(make_graph):
     graph.activate()
     time.sleep(0.2)
     graph.subscribe_ground_truth()  # after the node published it
-    assert graph.wait_until(lambda: graph.truths)
+    assert graph.spin_until(lambda: graph.truths)
     truth = graph.truths[-1]
     assert truth["seed"] == 5 and truth["force_noise_std"] == 0.2 and truth["period_s"] == 0.01
     assert truth["stiffness"][0] == [300.0, -60.0, 20.0]
@@ -307,7 +274,7 @@ def test_initial_pose_and_a_timeout_after_the_commands_stop(make_graph):
         period_s=0.005, initial_joint_positions=q_initial, command_timeout_periods=10
     )
     np.testing.assert_allclose(graph.activate(), q_initial, atol=1e-12)
-    assert graph.wait_until(lambda: graph.state() == "MONITORING_READY")  # 50 ms without a command
+    assert graph.spin_until(lambda: graph.state() == "MONITORING_READY")  # 50 ms without a command
     assert graph.fri_states[-1]["last_stop_reason"] == "command_timeout"
 
 
@@ -344,7 +311,7 @@ def test_a_refused_realtime_priority_leaves_the_loop_running_and_says_so(make_gr
         realtime, "set_thread_realtime_priority", lambda priority: "refused for the test"
     )
     graph = make_graph(period_s=0.005, realtime_priority=10)
-    assert graph.wait_until(lambda: len(graph.received[bridge_node.JOINT_STATE_TOPIC]) >= 20)
+    assert graph.spin_until(lambda: len(graph.received[bridge_node.JOINT_STATE_TOPIC]) >= 20)
     assert graph.sim.loop_scheduling == "SCHED_OTHER (SCHED_FIFO 10 refused: refused for the test)"
     assert graph.sim.loop_timer_slack == "1 ns"
 
@@ -361,7 +328,7 @@ def test_a_failing_cycle_is_counted_and_reported_and_the_loop_goes_on(make_graph
         return take_command()
 
     sim._take_command = take_command_once_failing
-    assert graph.wait_until(
+    assert graph.spin_until(
         lambda: any(level == DiagnosticStatus.ERROR for level, *_ in graph.diagnostics)
     )
     _, message, values = next(d for d in graph.diagnostics if d[0] == DiagnosticStatus.ERROR)
@@ -371,7 +338,7 @@ def test_a_failing_cycle_is_counted_and_reported_and_the_loop_goes_on(make_graph
     )
     assert values["loop_errors"] == "1" and int(values["periods"]) > failed[0]
     # the loop went on: the next report is OK again, the samples after the failure came
-    assert graph.wait_until(lambda: graph.diagnostics[-1][0] == DiagnosticStatus.OK)
+    assert graph.spin_until(lambda: graph.diagnostics[-1][0] == DiagnosticStatus.OK)
     assert graph.diagnostics[-1][1] == "running" and sim.loop_errors == 1
     stamps = [
         ros_io.stamp_to_ns(m.header.stamp) for m in graph.received[bridge_node.JOINT_STATE_TOPIC]
@@ -381,7 +348,7 @@ def test_a_failing_cycle_is_counted_and_reported_and_the_loop_goes_on(make_graph
 
 def test_diagnostics_keep_their_keys(make_graph):
     graph = make_graph(period_s=0.005)
-    assert graph.wait_until(lambda: len(graph.diagnostics) >= 2)
+    assert graph.spin_until(lambda: len(graph.diagnostics) >= 2)
     level, message, values = graph.diagnostics[-1]
     assert (level, message) == (DiagnosticStatus.OK, "running")
     timing = {"periods", "late_periods", "skipped_periods", "loop_cpu_share", "intervals"}

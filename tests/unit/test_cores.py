@@ -11,6 +11,8 @@ ROOT = Path(__file__).resolve().parents[2]
 CORE_MODULES = [
     "iiwa_common.kinematics",
     "iiwa_common.parameters",
+    "iiwa_common.cdr",
+    "iiwa_common.pacer",
     "iiwa_ik_node.solvers",
     "iiwa_ik_node._ik_kernels",
     "iiwa_ik_node.ik_core",
@@ -24,10 +26,11 @@ CORE_MODULES = [
     "stiffness_node.bag_io",
     "stiffness_node.recorder",
 ]
-#: the cores that pass mypy; ik_core, spectral, fit and bag_io join once their annotations hold
+#: the cores that pass mypy; cdr, ik_core, spectral, fit and bag_io join once their types hold
 TYPED_CORE_MODULES = [
     "iiwa_common.kinematics",
     "iiwa_common.parameters",
+    "iiwa_common.pacer",
     "iiwa_ik_node.solvers",
     "iiwa_ik_node._ik_kernels",
     "sim_bridge.robot",

@@ -21,7 +21,7 @@ PACKAGES := iiwa_common iiwa_ik_node sim_bridge stiffness_node
 
 venv: $(STAMP)
 
-$(STAMP): requirements.txt $(foreach p,$(PACKAGES),$(p)/setup.py)
+$(STAMP): requirements.txt $(foreach p,$(PACKAGES),$(p)/setup.py $(p)/setup.cfg)
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade "pip<26.3"
 	$(PY) -m pip install --quiet -r requirements.txt

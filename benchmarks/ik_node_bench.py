@@ -5,7 +5,7 @@ Processes (each its own GIL):
 * this process: publishes ``/teleop/ee_target`` (a 2 cm circle at 0.5 Hz around a home pose) at
   the rate under test from a clock-paced thread, publishes ``/joint_states`` (a perfect robot: the
   last command received) at the same rate, and takes the commands of both nodes directly
-  (``ros_io.take_all``, deep best-effort queues);
+  (``direct_take.take_all``, deep best-effort queues);
 * the IK node (``python -m iiwa_ik_node.ik_node``, default parameters);
 * an echo node (``--role echo``): subscribes to the targets, copies the stamp into a JointState,
   publishes it on ``/bench/echo``. ``--echo callback`` (default) is the bare rclpy way, a
@@ -46,7 +46,7 @@ def run_echo(mode: str) -> None:
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
     from sensor_msgs.msg import JointState
 
-    from iiwa_common import ros_io
+    from iiwa_common import direct_take, ros_io
 
     rclpy.init()
     node = rclpy.create_node("bench_echo")
@@ -68,13 +68,13 @@ def run_echo(mode: str) -> None:
             "/teleop/ee_target",
             echo,
             ros_io.REALTIME_QOS,
-            callback_group=ros_io.DirectTakeCallbackGroup(),
+            callback_group=direct_take.DirectTakeCallbackGroup(),
         )
 
         def loop() -> None:  # the IK node's mechanism: block in a wait set, take directly
-            waiter = ros_io.SubscriptionWaiter(sub, node.context)
+            waiter = direct_take.SubscriptionWaiter(sub, node.context)
             while not stop.is_set():
-                taken = ros_io.take_newest(sub)
+                taken = direct_take.take_newest(sub)
                 if taken is not None:
                     echo(taken[0])
                 else:
@@ -104,10 +104,10 @@ class Driver:
         from geometry_msgs.msg import PoseStamped
         from sensor_msgs.msg import JointState
 
-        from iiwa_common import ros_io
+        from iiwa_common import direct_take, ros_io
         from iiwa_common.kinematics import JOINT_NAMES, forward_kinematics, kuka_from_dh
 
-        self.ros_io = ros_io
+        self.ros_io, self.direct_take = ros_io, direct_take
         self.JointState = JointState
         self.PoseStamped = PoseStamped
         self.names = JOINT_NAMES
@@ -124,7 +124,7 @@ class Driver:
             JointState, "/joint_states", ros_io.REALTIME_QOS
         )
         deep = ros_io.realtime_qos("best_effort", 1000)
-        direct = ros_io.DirectTakeCallbackGroup()
+        direct = direct_take.DirectTakeCallbackGroup()
         self.command_sub = self.node.create_subscription(
             JointState, "/iiwa/joint_command", lambda m: None, deep, callback_group=direct
         )
@@ -145,18 +145,18 @@ class Driver:
         self._receiver.start()
 
     def _receive(self) -> None:
-        ros_io = self.ros_io
+        ros_io, direct_take = self.ros_io, self.direct_take
         while not self._stop.is_set():
             time.sleep(0.002)
             for key, sub in (("ik", self.command_sub), ("echo", self.echo_sub)):
                 seen = self.received[key]
-                for msg, info in ros_io.take_all(sub):
+                for msg, info in direct_take.take_all(sub):
                     stamp = ros_io.stamp_to_ns(msg.header.stamp)
                     if stamp not in seen:
                         seen[stamp] = info["received_timestamp"]
                     if key == "ik":
                         self.q_robot_kuka = np.asarray(msg.position)
-            for msg, _ in ros_io.take_all(self.diag_sub):
+            for msg, _ in direct_take.take_all(self.diag_sub):
                 values = {kv.key: kv.value for kv in msg.status[0].values}
                 if "solve_time_median_s" in values:
                     self.solve_medians.append(float(values["solve_time_median_s"]))

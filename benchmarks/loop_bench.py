@@ -131,7 +131,7 @@ def run_rate(
     from rclpy.context import Context
     from sensor_msgs.msg import JointState
 
-    from iiwa_common import ros_io
+    from iiwa_common import cdr, direct_take, ros_io
     from stiffness_node.experiment import TrialOptions, trial_node_specs
     from stiffness_node.graph import ProcessGraph, graph_environment
 
@@ -163,7 +163,7 @@ def run_rate(
             lambda m: None,
             ros_io.realtime_qos("best_effort", 10000),
             raw=True,
-            callback_group=ros_io.DirectTakeCallbackGroup(),
+            callback_group=direct_take.DirectTakeCallbackGroup(),
         )
         for topic in ("/iiwa/joint_command", "/joint_states")
     )
@@ -183,7 +183,7 @@ def run_rate(
         # wait until commands flow (the perturbation waits for the robot's pose, the IK node
         # compiles)
         deadline = time.monotonic() + 60.0
-        while not ros_io.take_all(commands):
+        while not direct_take.take_all(commands):
             if (
                 time.monotonic() > deadline
                 or graph.exited()
@@ -197,8 +197,8 @@ def run_rate(
         # the observer's DDS threads stamp the arrivals: they must not wait behind the graph
         require_realtime_priority(realtime_priority)
         time.sleep(WARM_UP_S)
-        ros_io.take_all(commands)
-        ros_io.take_all(states)
+        direct_take.take_all(commands)
+        direct_take.take_all(states)
         pids = (
             {"one process": one.pid}
             if one is not None
@@ -218,12 +218,12 @@ def run_rate(
         while time.monotonic() - wall0 < duration_s:
             time.sleep(0.02)
             command_rows += [
-                (ros_io.stamp_ns_of_cdr(raw), info["source_timestamp"], info["received_timestamp"])
-                for raw, info in ros_io.take_all(commands)
+                (cdr.stamp_ns_of_cdr(raw), info["source_timestamp"], info["received_timestamp"])
+                for raw, info in direct_take.take_all(commands)
             ]
             state_rows += [
-                (ros_io.stamp_ns_of_cdr(raw), info["source_timestamp"])
-                for raw, info in ros_io.take_all(states)
+                (cdr.stamp_ns_of_cdr(raw), info["source_timestamp"])
+                for raw, info in direct_take.take_all(states)
             ]
         wall = time.monotonic() - wall0
         cpu = {name: 100.0 * (cpu_seconds(pid) - cpu0[name]) / wall for name, pid in pids.items()}

@@ -86,7 +86,7 @@ def bench_node(
     from diagnostic_msgs.msg import DiagnosticArray
     from sensor_msgs.msg import JointState
 
-    from iiwa_common import ros_io
+    from iiwa_common import direct_take, ros_io
     from iiwa_common.kinematics import JOINT_NAMES
 
     period_s = 1.0 / rate_hz
@@ -103,7 +103,7 @@ def bench_node(
     context = rclpy.Context()
     rclpy.init(context=context)
     client = rclpy.create_node("sim_bench_client", context=context)
-    direct = ros_io.DirectTakeCallbackGroup()
+    direct = direct_take.DirectTakeCallbackGroup()
     joint_sub = client.create_subscription(
         JointState, "/joint_states", lambda m: None, ros_io.RECORDER_QOS, callback_group=direct
     )
@@ -131,7 +131,7 @@ def bench_node(
         while first is None:
             if time.monotonic() > deadline or node.poll() is not None:
                 raise RuntimeError("the sim_bridge node did not publish /joint_states")
-            taken = ros_io.take_all(joint_sub)
+            taken = direct_take.take_all(joint_sub)
             first = taken[-1][0] if taken else None
             time.sleep(0.01)
         q0 = np.array(first.position)
@@ -154,22 +154,22 @@ def bench_node(
         publisher.start()
         time.sleep(warm_up_s)
         for sub in (joint_sub, diagnostics_sub):
-            ros_io.take_all(sub)
+            direct_take.take_all(sub)
         cpu_start, wall_start = cpu_seconds(node.pid), time.monotonic()
         stamps, arrivals, diagnostics = [], [], []
         while time.monotonic() - wall_start < duration_s:
             time.sleep(0.01)
-            for msg, info in ros_io.take_all(joint_sub):
+            for msg, info in direct_take.take_all(joint_sub):
                 stamps.append(ros_io.stamp_to_ns(msg.header.stamp))
                 arrivals.append(info["received_timestamp"])
             diagnostics.extend(
                 {kv.key: kv.value for kv in msg.status[0].values}
-                for msg, _ in ros_io.take_all(diagnostics_sub)
+                for msg, _ in direct_take.take_all(diagnostics_sub)
             )
         cpu = (cpu_seconds(node.pid) - cpu_start) / (time.monotonic() - wall_start)
         fri_states = [
             {kv.key: kv.value for kv in msg.status[0].values}
-            for msg, _ in ros_io.take_all(fri_sub)
+            for msg, _ in direct_take.take_all(fri_sub)
         ]
     finally:
         stop.set()

@@ -7,7 +7,7 @@ records, the robot is ready for commands and the IK node reports; then the pertu
 ROS_DOMAIN_ID of its own (:func:`next_domain_id`), and waits until the trial is mid-perturbation.
 
 :class:`Observer` is the test's node on that domain (private Context): it takes the 500 Hz
-streams directly from deep reliable queues (``ros_io.take_all``) in a collector thread; its
+streams directly from deep reliable queues (``direct_take.take_all``) in a collector thread; its
 executor serves only the Trigger client. Every wait has a timeout and fails with the tails of
 the nodes' logs; ``close`` stops every node (SIGINT first, so that the recorder finalises) and
 the observer, also after a failure. The ``trial_graph`` fixture of ``conftest.py`` hands these
@@ -33,7 +33,7 @@ from rclpy.executors import SingleThreadedExecutor
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
-from iiwa_common import ros_io
+from iiwa_common import direct_take, ros_io
 from iiwa_common.kinematics import JOINT_NAMES
 from stiffness_node.experiment import (
     FRI_STATE_TOPIC,
@@ -140,7 +140,7 @@ class Observer:
             args=["--ros-args", "--disable-external-lib-logs"],
         )
         self.node = rclpy.create_node(node_name, context=self.context)
-        direct = ros_io.DirectTakeCallbackGroup()
+        direct = direct_take.DirectTakeCallbackGroup()
 
         def subscribe(kind: type, topic: str) -> Any:
             return self.node.create_subscription(
@@ -190,7 +190,7 @@ class Observer:
 
     def take(self) -> None:
         """Move everything queued into the records."""
-        batches = {topic: ros_io.take_all(sub) for topic, sub in self.subs.items()}
+        batches = {topic: direct_take.take_all(sub) for topic, sub in self.subs.items()}
         now_ns = time.time_ns()
         with self.lock:
             for topic in self.JOINT_TOPICS:

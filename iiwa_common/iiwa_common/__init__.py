@@ -1,3 +1,5 @@
-"""The layer the iiwa packages share: kinematics, CDR, ROS plumbing, real-time scheduling,
-parameters and the cyclic-node base. No executables.
+"""The layer the iiwa packages share.
+
+Kinematics, CDR, ROS plumbing, real-time scheduling, parameters and the cyclic-node base; no
+executables.
 """

@@ -32,7 +32,7 @@ from rclpy.qos import QoSProfile
 from rclpy.signals import SignalHandlerOptions
 from rclpy.subscription import Subscription
 
-from . import ros_io
+from . import direct_take, ros_io
 from .realtime import prepare_loop_thread, prepare_process
 from .throttled_log import ThrottledLog
 
@@ -84,7 +84,7 @@ class CyclicNode(Node):
         self._stop = threading.Event()
         self._death = ""  # why the loop died; '' while it has not
         self._reported_loop_errors = 0
-        self._direct_group = ros_io.DirectTakeCallbackGroup()
+        self._direct_group = direct_take.DirectTakeCallbackGroup()
         # triggered when the loop ends: wakes an executor blocked in run_node
         self._finished_guard = self.create_guard_condition(_ignore)
 
@@ -99,8 +99,10 @@ class CyclicNode(Node):
     ) -> Subscription:
         """Subscribe for the loop: no executor serves the subscription, the loop takes from it.
 
-        See :func:`iiwa_common.ros_io.take_newest`, :func:`~iiwa_common.ros_io.take_all` and
-        :class:`~iiwa_common.ros_io.SubscriptionWaiter`. ``raw=True`` takes the serialized bytes.
+        See :func:`~iiwa_common.direct_take.take_newest`,
+        :func:`~iiwa_common.direct_take.take_all` and
+        :class:`~iiwa_common.direct_take.SubscriptionWaiter`. ``raw=True`` takes the serialized
+        bytes.
         """
         return self.create_subscription(
             msg_type, topic, _ignore, qos, callback_group=self._direct_group, raw=raw

@@ -6,7 +6,7 @@ simulator and the recorder reuse it. Times are integer nanoseconds; poses are 4x
 
 Serialized messages (templates to publish as bytes, values read in place from ``raw=True`` takes)
 are :mod:`iiwa_common.cdr`'s; taking messages without an executor is
-:mod:`iiwa_common.direct_take`'s. Both are re-exported here for the existing callers.
+:mod:`iiwa_common.direct_take`'s.
 """
 
 from __future__ import annotations
@@ -23,18 +23,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from .cdr import (
-    CDR_HEADER,
-    CdrField,
-    CdrTemplate,
-    JointStateCdrReader,
-    cdr_layout,
-    joint_positions_by_name,
-    joint_state_template,
-    pose_stamped_of_cdr,
-    stamp_ns_of_cdr,
-)
-from .direct_take import DirectTakeCallbackGroup, SubscriptionWaiter, take_all, take_newest
+from .cdr import joint_positions_by_name
 from .kinematics import matrix_to_quaternion, quaternion_to_matrix
 
 __all__ = [
@@ -56,20 +45,6 @@ __all__ = [
     "joint_positions",
     "float64_multi_array",
     "diagnostic_array",
-    # re-exported for existing callers (new code imports them from iiwa_common.cdr and
-    # iiwa_common.direct_take)
-    "CDR_HEADER",
-    "CdrField",
-    "CdrTemplate",
-    "JointStateCdrReader",
-    "cdr_layout",
-    "joint_state_template",
-    "pose_stamped_of_cdr",
-    "stamp_ns_of_cdr",
-    "DirectTakeCallbackGroup",
-    "SubscriptionWaiter",
-    "take_all",
-    "take_newest",
 ]
 
 # --------------------------------------------------------------------------------------------- QoS

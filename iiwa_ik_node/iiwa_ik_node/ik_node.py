@@ -29,7 +29,7 @@ from geometry_msgs.msg import PointStamped, PoseStamped
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from iiwa_common import ros_io
+from iiwa_common import cdr, direct_take, ros_io
 from iiwa_common.cyclic_node import CyclicNode, run_node
 from iiwa_common.kinematics import JOINT_NAMES, dh_from_kuka, kuka_from_dh
 from iiwa_common.parameters import declare_config
@@ -65,7 +65,7 @@ class IKNode(CyclicNode):
 
         qos = ros_io.realtime_qos(config.qos_reliability, config.qos_depth)
         # all three taken by the command loop; targets as bytes, read in place
-        # (ros_io.pose_stamped_of_cdr)
+        # (cdr.pose_stamped_of_cdr)
         self._target_sub = self.create_direct_subscription(
             PoseStamped, TARGET_TOPIC, qos, raw=True
         )
@@ -75,9 +75,9 @@ class IKNode(CyclicNode):
         self._joint_state_sub = self.create_direct_subscription(
             JointState, JOINT_STATE_TOPIC, qos, raw=True
         )
-        self._joint_state_reader = ros_io.JointStateCdrReader(JOINT_NAMES)
+        self._joint_state_reader = cdr.JointStateCdrReader(JOINT_NAMES)
         self._command_pub = self.create_publisher(JointState, COMMAND_TOPIC, qos)
-        self._command_cdr = ros_io.joint_state_template(JOINT_NAMES, ("position",))
+        self._command_cdr = cdr.joint_state_template(JOINT_NAMES, ("position",))
         self._command_positions = self._command_cdr.view("position")
         # ros2_control's forward command controller subscribes reliably: a best-effort publisher
         # would not match.
@@ -100,7 +100,7 @@ class IKNode(CyclicNode):
         # for targets (not for a robot state); its waiters
         self._pending_targets: list[PreparedTarget] = []
         self._woken_by_targets = False
-        self._waiters: tuple[ros_io.SubscriptionWaiter, ...] = ()  # made by the loop thread
+        self._waiters: tuple[direct_take.SubscriptionWaiter, ...] = ()  # made by the loop thread
         answers_joint_states = config.command_trigger == "joint_state"  # read-only parameter
         self.start_loop(
             self._answer_cycle if answers_joint_states else self._command_cycle,
@@ -128,9 +128,9 @@ class IKNode(CyclicNode):
     def loop_begin(self) -> None:
         """Make the waiters of the loop thread (a wait set is used by one thread only)."""
         self._waiters = (
-            ros_io.SubscriptionWaiter(self._target_sub, self.context),
-            ros_io.SubscriptionWaiter(self._joint_state_sub, self.context, self._target_sub),
-            ros_io.SubscriptionWaiter(self._joint_state_sub, self.context),
+            direct_take.SubscriptionWaiter(self._target_sub, self.context),
+            direct_take.SubscriptionWaiter(self._joint_state_sub, self.context, self._target_sub),
+            direct_take.SubscriptionWaiter(self._joint_state_sub, self.context),
         )
 
     def _command_cycle(self) -> None:
@@ -147,7 +147,7 @@ class IKNode(CyclicNode):
         # state, not a wake-up each
         self._answer_joint_state(self._waiters[2] if self._woken_by_targets else self._waiters[1])
 
-    def _wait_for_targets(self, waiter: ros_io.SubscriptionWaiter, timeout_s: float) -> list:
+    def _wait_for_targets(self, waiter: direct_take.SubscriptionWaiter, timeout_s: float) -> list:
         """Take every queued target as soon as one is queued; ``[]`` after ``timeout_s``.
 
         Returns ``[(raw, info), ...]``, oldest first, at most ``MAX_TARGETS_PER_CYCLE``. All of
@@ -158,11 +158,11 @@ class IKNode(CyclicNode):
         Blocks in an rcl wait set (GIL released), which wakes when DDS delivers: less CPU and
         latency than polling direct takes.
         """
-        taken = ros_io.take_all(self._target_sub, MAX_TARGETS_PER_CYCLE)
+        taken = direct_take.take_all(self._target_sub, MAX_TARGETS_PER_CYCLE)
         if taken:
             return taken
         waiter.wait(timeout_s)
-        return ros_io.take_all(self._target_sub, MAX_TARGETS_PER_CYCLE)
+        return direct_take.take_all(self._target_sub, MAX_TARGETS_PER_CYCLE)
 
     def _prepare_targets(self, taken) -> list[PreparedTarget]:
         """Validate serialized targets (oldest first); return the valid ones.
@@ -178,7 +178,7 @@ class IKNode(CyclicNode):
         prepared = []
         for raw, _ in taken:
             try:
-                stamp_ns, frame_id, position, quaternion = ros_io.pose_stamped_of_cdr(raw)
+                stamp_ns, frame_id, position, quaternion = cdr.pose_stamped_of_cdr(raw)
             except ValueError:
                 stamp_ns, frame_id, position, quaternion = 0, "", (math.nan,) * 3, (math.nan,) * 4
             result = core.prepare_target(
@@ -190,7 +190,7 @@ class IKNode(CyclicNode):
                 prepared.append(result)
         return prepared
 
-    def _answer_joint_state(self, waiter: ros_io.SubscriptionWaiter) -> None:
+    def _answer_joint_state(self, waiter: direct_take.SubscriptionWaiter) -> None:
         """Answer the robot's newest joint state with one command; solve targets as they arrive.
 
         The command is for the newest valid target not later than the state (FRI style). Only the
@@ -200,16 +200,18 @@ class IKNode(CyclicNode):
         validated and solved when it arrives, between two robot cycles, and used in that sample's
         answer: the answer itself costs no solve.
         """
-        taken = ros_io.take_newest(self._joint_state_sub)
+        taken = direct_take.take_newest(self._joint_state_sub)
         if taken is None:
             waiter.wait(self._core.config.stale_timeout_s)
-            taken = ros_io.take_newest(self._joint_state_sub)
+            taken = direct_take.take_newest(self._joint_state_sub)
         pending = self._pending_targets
-        pending += self._prepare_targets(ros_io.take_all(self._target_sub, MAX_TARGETS_PER_CYCLE))
+        pending += self._prepare_targets(
+            direct_take.take_all(self._target_sub, MAX_TARGETS_PER_CYCLE)
+        )
         self._woken_by_targets = taken is None
         if taken is not None:
             self._on_joint_state(taken[0])
-            state_ns = ros_io.stamp_ns_of_cdr(taken[0])
+            state_ns = cdr.stamp_ns_of_cdr(taken[0])
             due, early = [], []
             for prepared in pending:
                 (
@@ -260,10 +262,10 @@ class IKNode(CyclicNode):
                     f"target not reached, moving to the best pose: {core.last_error}",
                 )
         if not answer_every_cycle:
-            taken = ros_io.take_newest(self._joint_state_sub)
+            taken = direct_take.take_newest(self._joint_state_sub)
             if taken is not None:
                 self._on_joint_state(taken[0])
-        taken = ros_io.take_newest(self._elbow_sub)
+        taken = direct_take.take_newest(self._elbow_sub)
         if taken is not None:
             msg = taken[0]
             rejection = core.on_elbow_target(

@@ -22,8 +22,8 @@ the GIL switch interval to 0.2 ms (``realtime.prepare_process``) so that a servi
 loop off for at most that. A cycle that raises is counted and shows as ERROR in the diagnostics;
 the loop goes on.
 
-Commands are taken as bytes and their positions read in place (``ros_io.JointStateCdrReader``).
-Publishing: the three per-period messages are serialized once (``ros_io.CdrTemplate``); each
+Commands are taken as bytes and their positions read in place (``cdr.JointStateCdrReader``).
+Publishing: the three per-period messages are serialized once (``cdr.CdrTemplate``); each
 period writes the numbers and the stamp into those bytes (one compiled call,
 ``sim_core.write_topic_values``) and publishes the bytes, which skips rclpy's conversion of a
 Python message.
@@ -45,7 +45,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
-from iiwa_common import ros_io
+from iiwa_common import cdr, direct_take, ros_io
 from iiwa_common.cyclic_node import CyclicNode, run_node
 from iiwa_common.kinematics import BASE_FRAME, JOINT_NAMES, dh_from_kuka
 from iiwa_common.pacer import LoopTiming, Pacer
@@ -105,7 +105,7 @@ class SimBridgeNode(CyclicNode):
         self._command_sub = self.create_direct_subscription(
             JointState, COMMAND_TOPIC, ros_io.REALTIME_QOS, raw=True
         )
-        self._command_reader = ros_io.JointStateCdrReader(JOINT_NAMES)
+        self._command_reader = cdr.JointStateCdrReader(JOINT_NAMES)
         self._joint_state_pub = self.create_publisher(JointState, JOINT_STATE_TOPIC, qos)
         self._pose_pub = self.create_publisher(PoseStamped, EE_POSE_TOPIC, qos)
         self._wrench_pub = self.create_publisher(WrenchStamped, EE_WRENCH_TOPIC, qos)
@@ -123,8 +123,8 @@ class SimBridgeNode(CyclicNode):
         # the per-period messages, serialized once; each period rewrites their numbers and stamps
         pose, wrench = PoseStamped(), WrenchStamped()
         pose.header.frame_id = wrench.header.frame_id = BASE_FRAME
-        joint_state_cdr = ros_io.joint_state_template(JOINT_NAMES)
-        pose_cdr, wrench_cdr = ros_io.CdrTemplate(pose), ros_io.CdrTemplate(wrench)
+        joint_state_cdr = cdr.joint_state_template(JOINT_NAMES)
+        pose_cdr, wrench_cdr = cdr.CdrTemplate(pose), cdr.CdrTemplate(wrench)
         self._sample_streams = (
             (joint_state_cdr, self._joint_state_pub),
             (pose_cdr, self._pose_pub),
@@ -138,7 +138,7 @@ class SimBridgeNode(CyclicNode):
             wrench_cdr.view("wrench.force"),
         )
         self._published_fri_version = -1
-        self._fri_state_cdr: ros_io.CdrTemplate | None = None
+        self._fri_state_cdr: cdr.CdrTemplate | None = None
         self._published_truth_version = -1
         self._publish_ground_truth()
 
@@ -192,7 +192,7 @@ class SimBridgeNode(CyclicNode):
 
     def _take_command(self) -> np.ndarray | None:
         """Take the newest command, in DH (NaN if malformed: the guard stops on it), or None."""
-        taken = ros_io.take_newest(self._command_sub)
+        taken = direct_take.take_newest(self._command_sub)
         if taken is None:
             return None
         try:
@@ -222,7 +222,7 @@ class SimBridgeNode(CyclicNode):
             version, state, values = self._core.fri_status()
             self._published_fri_version = version
             stopped = values["last_stop_reason"] and values["commanding"] == "false"
-            self._fri_state_cdr = ros_io.CdrTemplate(
+            self._fri_state_cdr = cdr.CdrTemplate(
                 ros_io.diagnostic_array(
                     stamp_ns, "fri", "iiwa14_sim", "WARN" if stopped else "OK", state, values
                 )

@@ -35,7 +35,7 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped, Vector3Stamped
 
-from iiwa_common import ros_io
+from iiwa_common import cdr, direct_take, ros_io
 from iiwa_common.cyclic_node import CyclicNode, run_node
 from iiwa_common.pacer import Pacer
 from iiwa_common.parameters import declare_config
@@ -68,7 +68,7 @@ def vector3_stamped(vector: np.ndarray, frame_id: str, stamp_ns: int) -> Vector3
 
 
 class TargetMessages:
-    """The target and offset messages of a trial, serialized once (``ros_io.CdrTemplate``).
+    """The target and offset messages of a trial, serialized once (``cdr.CdrTemplate``).
 
     Each tick writes the position, the offset and the stamp into the bytes and publishes them,
     which skips rclpy's conversion of two Python messages per tick.
@@ -76,8 +76,8 @@ class TargetMessages:
 
     def __init__(self, T_nominal: np.ndarray, frame_id: str) -> None:
         self.nominal_position = T_nominal[:3, 3].copy()
-        self.target = ros_io.CdrTemplate(ros_io.pose_stamped(T_nominal, frame_id, 0))
-        self.offset = ros_io.CdrTemplate(vector3_stamped(np.zeros(3), frame_id, 0))
+        self.target = cdr.CdrTemplate(ros_io.pose_stamped(T_nominal, frame_id, 0))
+        self.offset = cdr.CdrTemplate(vector3_stamped(np.zeros(3), frame_id, 0))
         self._position = self.target.view("pose")[:3]  # x, y, z of (x, y, z, qx, qy, qz, qw)
         self._vector = self.offset.view("vector")
 
@@ -140,7 +140,7 @@ class PerturbationNode(CyclicNode):
         )
         self._start_stamp_ns = 0  # clock_source monotonic: the node clock at tick 0
         # clock_source robot: the robot's samples answered so far
-        self._robot_waiter: ros_io.SubscriptionWaiter | None = None
+        self._robot_waiter: direct_take.SubscriptionWaiter | None = None
         self._first_robot_stamp_ns: int | None = None
         self._last_elapsed_ns = -1
         self._last_sample_at = 0.0
@@ -175,7 +175,7 @@ class PerturbationNode(CyclicNode):
             return
         self._messages = TargetMessages(self.T_nominal, self._config.frame_id)
         if self._follows_robot:
-            self._robot_waiter = ros_io.SubscriptionWaiter(self._measured_sub, self.context)
+            self._robot_waiter = direct_take.SubscriptionWaiter(self._measured_sub, self.context)
             self._last_sample_at = time.monotonic()
         else:
             self.pacer.start()
@@ -205,9 +205,9 @@ class PerturbationNode(CyclicNode):
         config = self._config
         if config.nominal_source == NominalSource.PARAMETER.value:
             return config.T_nominal
-        waiter = ros_io.SubscriptionWaiter(self._measured_sub, self.context)
+        waiter = direct_take.SubscriptionWaiter(self._measured_sub, self.context)
         while not self.stopping and time.monotonic() < deadline:
-            taken = ros_io.take_newest(self._measured_sub)
+            taken = direct_take.take_newest(self._measured_sub)
             if taken is None:
                 waiter.wait(min(0.1, max(0.0, deadline - time.monotonic())))
                 continue
@@ -269,7 +269,7 @@ class PerturbationNode(CyclicNode):
         code 1 if the robot goes silent for ``robot_timeout_s``.
         """
         config = self._config
-        taken = ros_io.take_newest(self._measured_sub)
+        taken = direct_take.take_newest(self._measured_sub)
         if taken is None:
             # the first sample may take as long as the start; then the robot must keep its period
             timeout_s = (

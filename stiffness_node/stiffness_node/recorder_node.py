@@ -13,8 +13,8 @@ subscription is recreated with that policy downgraded (queued messages taken fir
 warning says that this topic may lose messages. The offered profiles go into the bag's metadata.
 
 Threads: one loop thread (:class:`~iiwa_common.cyclic_node.CyclicNode`) takes ALL queued
-messages of every subscription every ``take_period_s`` (``ros_io.take_all``; no executor wake-up
-per message), writes them in receive-time order within the batch with log time =
+messages of every subscription every ``take_period_s`` (``direct_take.take_all``; no executor
+wake-up per message), writes them in receive-time order within the batch with log time =
 ``received_timestamp`` (as ``ros2 bag record``), and closes the MCAP chunk at least every
 ``chunk_period_s`` (SIGKILL loses at most that, see :mod:`stiffness_node.recorder`). A batch that
 fails is counted (key ``loop_errors``; WARN from then on, ERROR in the report after it) and the
@@ -43,7 +43,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.subscription import Subscription
 
-from iiwa_common import ros_io
+from iiwa_common import direct_take, ros_io
 from iiwa_common.cyclic_node import CyclicNode, run_node
 from iiwa_common.parameters import declare_config
 
@@ -210,7 +210,9 @@ class RecorderNode(CyclicNode):
     def _write_batch(self, recorded: list[_Recorded]) -> None:
         batch: list[tuple[int, str, bytes]] = []
         for r in recorded:
-            for raw, info in ros_io.take_all(r.subscription, max_messages=self._config.qos_depth):
+            for raw, info in direct_take.take_all(
+                r.subscription, max_messages=self._config.qos_depth
+            ):
                 batch.append((info["received_timestamp"], r.spec.topic, raw))
         if not batch:
             return

@@ -160,13 +160,12 @@ def test_the_junk_case_is_real():
     assert len(serialize_message(msg)) > len(cdr.CdrTemplate(msg))
 
 
-def test_ros_io_re_exports_the_moved_names():
+def test_each_name_has_one_home():
+    """CDR in cdr, executor-free takes in direct_take, and ros_io holds neither."""
     for name in ("CdrTemplate", "joint_state_template", "JointStateCdrReader", "cdr_layout"):
-        assert getattr(ros_io, name) is getattr(cdr, name)
-    for name in ("pose_stamped_of_cdr", "stamp_ns_of_cdr", "CdrField", "CDR_HEADER"):
-        assert getattr(ros_io, name) is getattr(cdr, name)
+        assert hasattr(cdr, name) and not hasattr(ros_io, name)
     for name in ("take_all", "take_newest", "SubscriptionWaiter", "DirectTakeCallbackGroup"):
-        assert getattr(ros_io, name) is getattr(direct_take, name)
+        assert hasattr(direct_take, name) and not hasattr(ros_io, name)
 
 
 def patched_messages(rng):

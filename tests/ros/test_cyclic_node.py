@@ -13,7 +13,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from ros_graph import InProcessGraph, graph_fixture
 from std_msgs.msg import String
 
-from iiwa_common import ros_io
+from iiwa_common import direct_take, ros_io
 from iiwa_common.cyclic_node import CyclicNode, run_node
 
 STATUS_TOPIC = "/cyclic_test/status"
@@ -130,7 +130,7 @@ def test_direct_subscriptions_are_left_to_the_loop(graph_factory):
     assert g.spin_until(lambda: g.node.direct_sub.get_publisher_count() >= 1)
     g.publisher.publish(String(data="for the loop"))
     g.spin_until(lambda: False, timeout_s=0.3)  # the executor spins the node meanwhile
-    taken = ros_io.take_all(g.node.direct_sub)
+    taken = direct_take.take_all(g.node.direct_sub)
     assert [msg.data for msg, _ in taken] == ["for the loop"]
 
 

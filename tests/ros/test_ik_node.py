@@ -57,7 +57,12 @@ class Graph(InProcessGraph):
         self.diagnostics: list[DiagnosticArray] = []
         self.q_robot = Q_HOME.copy()
         self.after_joint_state = None  # called with the stamp of each joint state published
-        self.robot.create_subscription(JointState, ik_node.COMMAND_TOPIC, self._on_command, qos)
+        # a reader history deep enough for the whole test: a busy executor must not lose a command
+        # (a lost one would look like a double step)
+        command_qos = ros_io.realtime_qos(self.ik.config.qos_reliability, 20_000)
+        self.robot.create_subscription(
+            JointState, ik_node.COMMAND_TOPIC, self._on_command, command_qos
+        )
         self.robot.create_subscription(
             Float64MultiArray,
             ik_node.FORWARD_COMMAND_TOPIC,

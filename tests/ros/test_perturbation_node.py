@@ -21,7 +21,7 @@ from rclpy.context import Context
 from rclpy.parameter import Parameter
 from ros_graph import InProcessGraph, graph_fixture
 
-from iiwa_common import ros_io
+from iiwa_common import direct_take, ros_io
 from stiffness_node import perturbation_node
 from stiffness_node.perturbation import Phase
 from stiffness_node.perturbation_node import PerturbationNode
@@ -57,7 +57,7 @@ class Graph(InProcessGraph):
         self.offsets: list[Vector3Stamped] = []
         self.peer = self.add(rclpy.create_node("listener", context=self.ctx))
         qos = ros_io.realtime_qos("reliable", 5000)
-        direct = ros_io.DirectTakeCallbackGroup()
+        direct = direct_take.DirectTakeCallbackGroup()
         self.target_sub = self.peer.create_subscription(
             PoseStamped, perturbation_node.TARGET_TOPIC, print, qos, callback_group=direct
         )
@@ -99,8 +99,8 @@ class Graph(InProcessGraph):
                 count, quiet_since = len(self.targets) + len(self.offsets), time.monotonic()
 
     def take(self) -> None:
-        self.targets += [m for m, _ in ros_io.take_all(self.target_sub)]
-        self.offsets += [m for m, _ in ros_io.take_all(self.offset_sub)]
+        self.targets += [m for m, _ in direct_take.take_all(self.target_sub)]
+        self.offsets += [m for m, _ in direct_take.take_all(self.offset_sub)]
 
 
 graph_factory = graph_fixture(Graph)

@@ -37,7 +37,7 @@ from rosbags.interfaces import QosDurability, QosReliability
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 
-from iiwa_common import ros_io
+from iiwa_common import direct_take, ros_io
 from stiffness_node import recorder_node
 from stiffness_node.recorder import (
     EXPERIMENT_TOPICS,
@@ -495,7 +495,7 @@ class RecorderProcess:
             recorder_node.STATUS_TOPIC,
             print,
             ros_io.DIAGNOSTICS_QOS,
-            callback_group=ros_io.DirectTakeCallbackGroup(),
+            callback_group=direct_take.DirectTakeCallbackGroup(),
         )
         # cross-process discovery and matching can take seconds; both sides must have matched (the
         # recorder says so in its diagnostics), or the first messages may be lost
@@ -503,7 +503,7 @@ class RecorderProcess:
         self.sent_ns: list[int] = []
 
     def _recorder_matched(self, diagnostics) -> bool:
-        for msg, _ in ros_io.take_all(diagnostics):
+        for msg, _ in direct_take.take_all(diagnostics):
             values = {kv.key: kv.value for kv in msg.status[0].values}
             if all(int(values[f"{topic} publishers"]) >= 1 for topic, *_ in self.TOPICS):
                 return True

@@ -1,8 +1,8 @@
 """Launch-free tests of the sim_bridge node: real rclpy, private Context, an executor in a thread.
 
 The fast streams (/joint_states, /iiwa/ee_pose, /iiwa/ee_wrench) are taken directly from deep
-reliable queues (ros_io.take_all) so the test's executor only serves /iiwa/fri_state, the ground
-truth and the service client.
+reliable queues (direct_take.take_all) so the test's executor only serves /iiwa/fri_state, the
+ground truth and the service client.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
-from iiwa_common import realtime, ros_io
+from iiwa_common import direct_take, realtime, ros_io
 from iiwa_common.kinematics import (
     JOINT_NAMES,
     KUKA_JOINT_SIGN,
@@ -50,7 +50,7 @@ class Graph(InProcessGraph):
             )
         )
         node = self.test_node = self.add(rclpy.create_node("sim_test", context=self.ctx))
-        direct = ros_io.DirectTakeCallbackGroup()
+        direct = direct_take.DirectTakeCallbackGroup()
         self.streams = {
             topic: node.create_subscription(
                 kind, topic, lambda m: None, ros_io.RECORDER_QOS, callback_group=direct
@@ -117,7 +117,7 @@ class Graph(InProcessGraph):
 
     def take(self) -> None:
         for topic, sub in self.streams.items():
-            self.received[topic].extend(msg for msg, _ in ros_io.take_all(sub))
+            self.received[topic].extend(msg for msg, _ in direct_take.take_all(sub))
 
     def spin_once(self) -> None:
         time.sleep(self.spin_step_s)  # the spinner thread serves the executor

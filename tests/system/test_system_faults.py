@@ -42,7 +42,7 @@ from graph_harness import (
     assert_no_spurious_stop,
 )
 
-from iiwa_common import ros_io
+from iiwa_common import cdr, ros_io
 from iiwa_common.kinematics import IIWA14
 from iiwa_ik_node.ik_core import IKConfig
 from sim_bridge.sim_core import SimConfig
@@ -410,7 +410,7 @@ def test_killed_recorder_leaves_an_analysable_bag(tmp_path, trial_graph):
     # receiver's shared-memory queue can overflow while it is stopped, and the reliable repair
     # need not get all of it back).
     messages, *_ = bag_io._read_messages(bag, [COMMANDS], recover=True, progress=None)
-    command_stamps = np.array([ros_io.stamp_ns_of_cdr(raw) for raw in messages[COMMANDS].raw])
+    command_stamps = np.array([cdr.stamp_ns_of_cdr(raw) for raw in messages[COMMANDS].raw])
     # recorded (the pause takes 250 or more)
     assert command_stamps.size > 0.5 * KILL_RECORDER_AT_S / PERIOD_S
     holes_s = {

@@ -150,22 +150,11 @@ def options_from_arguments(args: argparse.Namespace) -> dict[str, Any]:
     }
 
 
-def analyse(args: argparse.Namespace) -> analysis.AnalysisResult:
-    """Run :func:`analysis.analyse` with the options of a parsed command line.
-
-    Raises
-    ------
-    analysis.AnalysisError
-        For bad input, with a one-line message.
-    """
-    return analysis.analyse(args.bag, **options_from_arguments(args))
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the ``stiffness`` command; 0 on success, 2 (and a one-line message) for bad input."""
     args = build_parser().parse_args(argv)
     try:
-        result = analyse(args)
+        result = analysis.analyse(args.bag, **options_from_arguments(args))
     except analysis.AnalysisError as err:
         print(f"stiffness: error: {err}", file=sys.stderr)
         return 2

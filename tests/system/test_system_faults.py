@@ -46,7 +46,7 @@ from iiwa_common import cdr, ros_io
 from iiwa_common.kinematics import IIWA14
 from iiwa_ik_node.ik_core import IKConfig
 from sim_bridge.sim_core import SimConfig
-from stiffness_node import analysis_cli, bag_io
+from stiffness_node import analysis, bag_io
 from stiffness_node.experiment import (
     FRI_STATE_TOPIC,
     IK_DIAGNOSTICS_TOPIC,
@@ -376,22 +376,14 @@ def test_killed_recorder_leaves_an_analysable_bag(tmp_path, trial_graph):
     lost_s = (t_kill - last_ns) * 1e-9
     # + scheduling on 2 shared cores
     bound_s = recorder.chunk_period_s + recorder.take_period_s + 0.2
-    args = analysis_cli.build_parser().parse_args(
-        [
-            str(bag),
-            "--out",
-            str(tmp_path / "analysis"),
-            "--no-plots",
-            "--quiet",
-            "--nperseg",
-            str(ANALYSIS_NPERSEG),
-            "--band",
-            "1",
-            f"{DEFAULT_CUTOFF_HZ:g}",
-            "--symmetric",
-        ]
+    output = analysis.analyse(
+        bag,
+        out_dir=tmp_path / "analysis",
+        plots=False,
+        nperseg=ANALYSIS_NPERSEG,
+        band_hz=(1.0, DEFAULT_CUTOFF_HZ),
+        symmetric=True,
     )
-    output = analysis_cli.analyse(args)
     k = np.array(output.report["fit"]["stiffness"]["value"], dtype=float)
     k_true = np.array(trial.ground_truth["stiffness"], dtype=float)
     k_error = float(np.linalg.norm(k - k_true) / np.linalg.norm(k_true))

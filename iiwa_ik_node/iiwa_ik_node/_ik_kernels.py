@@ -247,10 +247,12 @@ def pose_defect(T):
 # Whole local searches: one compiled call per search, no Python between its iterations; the
 # Python layer (solvers.py) owns restarts, time budgets, the elbow polish and the results.
 #
-# Tuples carry the search's arrays between the kernels (numba passes them at no cost):
+# Tuples carry a search's arrays between its kernels:
 # problem = (model, T_target, elbow_target, sqrt_w, frames): what is solved, and FK scratch;
 # point = (q, r, J, errors, g): an iterate, its residual, Jacobian, errors and (BFGS) gradient;
-# work = (direction, vector, matrix, J_free, joint_flags, scalars, last): the step's buffers.
+# work: one method's buffers and state (_nr_work, _lm_work, _bfgs_work).
+# The kernels on the path of every iteration are inlined into the search (inline="always"): in
+# one function numba can drop the reference counting of the arrays the tuples pass around.
 # ----------------------------------------------------------------------------------------------
 # method codes: the constant that specialises a generated kernel
 M_NR, M_LM, M_BFGS = range(3)
@@ -291,7 +293,7 @@ M_NR, M_LM, M_BFGS = range(3)
     R_NON_FINITE,
 ) = range(6)
 
-# entries of the work tuple's scalars: state a method carries from one iteration to the next
+# entries of a method's state vector: what it carries from one iteration to the next
 W_LM_LAMBDA = 0  # LM's damping lambda (eq. 3.9)
 W_BFGS_SCALE = 0  # BFGS's scale of H_0 = scale I
 W_BFGS_UPDATES = 1  # BFGS's inverse-Hessian updates since H was last reset
@@ -303,58 +305,48 @@ ACTIVE_TOLERANCE = 1e-12
 NR_BACKTRACKS = 30  # halvings of an NR step that increases phi while an elbow target is traded
 
 
-@numba.njit(cache=True)
-def _search_buffers():
-    """Allocate the current and trial points and the work buffers of one search (module notes)."""
-    vectors = np.empty((6, N_JOINTS))
+@numba.njit(cache=True, inline="always")
+def _new_points():
+    """Allocate the current and the trial point of a search (module notes)."""
+    vectors = np.empty((4, N_JOINTS))
     residuals = np.empty((2, N_ROWS))
     jacobians = np.empty((2, N_ROWS, N_JOINTS))
     errors = np.empty((2, 3))
     current = (vectors[0], residuals[0], jacobians[0], errors[0], vectors[1])
     trial = (vectors[2], residuals[1], jacobians[1], errors[1], vectors[3])
-    work = (
-        vectors[4],  # direction: the step of NR and LM, the search direction of BFGS
-        vectors[5],  # vector: LM's J^T r, BFGS's gradient change y
-        np.empty((N_JOINTS, N_JOINTS)),  # matrix: LM's normal matrix, BFGS's inverse Hessian
-        np.empty((N_ROWS, N_JOINTS)),  # J_free: NR's Jacobian without the frozen joints
-        np.zeros((4, N_JOINTS), dtype=np.bool_),  # free (NR, LM) or held (BFGS), held_new, ...
-        np.zeros(2),  # scalars (W_*)
-        np.zeros(2),  # last: alpha and phi of the last line-search trial (BFGS)
-    )
-    return current, trial, work
+    return current, trial
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def _evaluate_point(problem, point):
     """Evaluate ``point`` (its residual, Jacobian and errors at its q); return phi."""
-    model, T_target, elbow_target, sqrt_w, frames = problem
-    q, r, J, errors, _ = point
+    model, sqrt_w = problem[0], problem[3]
     return evaluate(
-        q,
+        point[0],
         model[0],
         model[1],
         model[2],
         model[3],
-        T_target,
-        elbow_target,
+        problem[1],
+        problem[2],
         sqrt_w[0],
         sqrt_w[1],
         sqrt_w[2],
-        frames,
-        r,
-        J,
-        errors,
+        problem[4],
+        point[1],
+        point[2],
+        point[3],
     )
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def _clip_into(x, q_min, q_max, out):
     """Write ``x`` clamped into ``[q_min, q_max]`` into ``out``."""
     for i in range(N_JOINTS):
         out[i] = q_max[i] if x[i] > q_max[i] else (q_min[i] if x[i] < q_min[i] else x[i])
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def _clipped_step(q, alpha, direction, q_min, q_max, out):
     """Write ``q + alpha direction`` clamped into ``[q_min, q_max]`` into ``out``."""
     for i in range(N_JOINTS):
@@ -362,7 +354,7 @@ def _clipped_step(q, alpha, direction, q_min, q_max, out):
         out[i] = q_max[i] if x > q_max[i] else (q_min[i] if x < q_min[i] else x)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def _within_tolerance(errors, settings):
     """Tell whether the pose is within tolerance and the search may stop on it.
 
@@ -376,7 +368,7 @@ def _within_tolerance(errors, settings):
     )
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def _early_stop(iteration, phi, errors, phi_history, settings):
     """Check before a step for non-finite, within tolerance or stalled; -1 to go on."""
     if not math.isfinite(phi):
@@ -394,7 +386,7 @@ def _early_stop(iteration, phi, errors, phi_history, settings):
     return -1
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def _stop_after_step(phi, phi_t, method_done, settings):
     """Return the stop reason once a step from phi to phi_t was taken, or -1 to go on."""
     if method_done:
@@ -404,7 +396,7 @@ def _stop_after_step(phi, phi_t, method_done, settings):
     return -1
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def _freeze_outward(q, q_min, q_max, delta, free):
     """Freeze the free joints on a limit whose step points outwards; True if any was frozen."""
     changed = False
@@ -417,6 +409,22 @@ def _freeze_outward(q, q_min, q_max, delta, free):
     return changed
 
 
+@numba.njit(cache=True)
+def _nr_work():
+    """Allocate NR's work: the step, the Jacobian of the free joints and the free joints."""
+    return np.empty(N_JOINTS), np.empty((N_ROWS, N_JOINTS)), np.empty(N_JOINTS, dtype=np.bool_)
+
+
+@numba.njit(cache=True)
+def _lm_work(settings):
+    """Allocate LM's work: step, ``J^T r``, normal matrix, free joints and state (W_LM_*)."""
+    vectors = np.empty((2, N_JOINTS))
+    state = np.empty(1)
+    state[W_LM_LAMBDA] = settings[S_LM_LAMBDA0]
+    normal = np.empty((N_JOINTS, N_JOINTS))
+    return vectors[0], vectors[1], normal, np.empty(N_JOINTS, dtype=np.bool_), state
+
+
 def _make_active_set_step(method):
     """Return the compiled active-set step of NR or LM (``M_NR`` or ``M_LM``).
 
@@ -424,7 +432,7 @@ def _make_active_set_step(method):
     before typing, so LM does not compile NR's SVD.
     """
 
-    @numba.njit(cache=True)
+    @numba.njit(cache=True, inline="always")
     def active_set_step(J, r, damping, q, q_min, q_max, work):
         """Solve the step into ``work[0]`` with the "clamping" active set of the limits.
 
@@ -434,9 +442,12 @@ def _make_active_set_step(method):
         unused), LM's the damped :func:`damped_step`. Returns False if LM's system is not
         positive definite.
         """
-        delta, rhs, normal, J_free, joint_flags, _, _ = work
-        free = joint_flags[0]
-        free[:] = True
+        if method == M_LM:
+            delta, rhs, normal, free, _ = work
+        else:
+            delta, J_free, free = work
+        for i in range(N_JOINTS):
+            free[i] = True
         for _ in range(N_JOINTS):
             if method == M_LM:
                 if not damped_step(J, r, damping, free, delta, normal, rhs):
@@ -457,22 +468,23 @@ _nr_active_set_step = _make_active_set_step(M_NR)
 _lm_active_set_step = _make_active_set_step(M_LM)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def _nr_step(settings, problem, current, phi, trial, work):
     """Newton-Raphson: the full minimum-norm step ``J^+ e`` (eq. 3.1-3.3), stop rule eq. 3.4.
 
     Evaluates the trial point into ``trial``; returns ``(phi_t, method_done, stop)`` with stop
     -1 (take the step), as every step function.
     """
-    model, T_target, _, sqrt_w, _ = problem
-    q, r, J, _, _ = current
-    q_t, r_t, _, _, _ = trial
+    model, T_target, sqrt_w = problem[0], problem[1], problem[3]
+    q, r, J = current[0], current[1], current[2]
+    q_t, r_t = trial[0], trial[1]
     q_min, q_max = model[4], model[5]
+    delta = work[0]
     _nr_active_set_step(J, r, 0.0, q, q_min, q_max, work)
     step = 1.0
     phi_t = math.inf
     for _ in range(NR_BACKTRACKS + 1):
-        _clipped_step(q, step, work[0], q_min, q_max, q_t)
+        _clipped_step(q, step, delta, q_min, q_max, q_t)
         phi_t = _evaluate_point(problem, trial)
         # the pose alone has a solution, so full steps; a traded elbow makes the system
         # inconsistent, where a full step can overshoot: halve it until phi decreases
@@ -489,7 +501,7 @@ def _nr_step(settings, problem, current, phi, trial, work):
     return phi_t, math.sqrt(change) <= settings[S_NR_EPSILON] * math.sqrt(scale), -1
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def _lm_step(settings, problem, current, phi, trial, work):
     """Levenberg-Marquardt (eq. 3.6-3.8) with the damping rule of eq. 3.9, stop rule eq. 3.10.
 
@@ -498,18 +510,43 @@ def _lm_step(settings, problem, current, phi, trial, work):
     search as stalled when none does, or (without an elbow target) when phi does not decrease at
     all: a minimum of the clamped problem, or a zero step on a limit.
     """
-    model = problem[0]
-    q, r, J, _, _ = current
-    q_t = trial[0]
-    scalars = work[5]
+    # the candidates' loop takes no array from a tuple (each would be reference-counted there)
+    model, T_target, elbow_target, sqrt_w, frames = problem
+    a, cos_alpha, sin_alpha, d, q_min, q_max = (
+        model[0],
+        model[1],
+        model[2],
+        model[3],
+        model[4],
+        model[5],
+    )
+    w_position, w_orientation, w_elbow = sqrt_w[0], sqrt_w[1], sqrt_w[2]
+    q, r, J = current[0], current[1], current[2]
+    q_t, r_t, J_t, errors_t = trial[0], trial[1], trial[2], trial[3]
+    delta, state = work[0], work[4]
     nu, lam_max = settings[S_LM_NU], settings[S_LM_LAMBDA_MAX]
-    candidate = max(scalars[W_LM_LAMBDA] / nu, LM_LAMBDA_MIN)  # then lambda, lambda nu, ...
+    candidate = max(state[W_LM_LAMBDA] / nu, LM_LAMBDA_MIN)  # then lambda, lambda nu, ...
     while candidate <= lam_max:
-        if _lm_active_set_step(J, r, candidate * candidate, q, model[4], model[5], work):
-            _clipped_step(q, 1.0, work[0], model[4], model[5], q_t)
-            phi_t = _evaluate_point(problem, trial)
+        if _lm_active_set_step(J, r, candidate * candidate, q, q_min, q_max, work):
+            _clipped_step(q, 1.0, delta, q_min, q_max, q_t)
+            phi_t = evaluate(
+                q_t,
+                a,
+                cos_alpha,
+                sin_alpha,
+                d,
+                T_target,
+                elbow_target,
+                w_position,
+                w_orientation,
+                w_elbow,
+                frames,
+                r_t,
+                J_t,
+                errors_t,
+            )
             if phi_t <= phi:
-                scalars[W_LM_LAMBDA] = candidate
+                state[W_LM_LAMBDA] = candidate
                 if phi_t == phi and settings[S_HAS_ELBOW] == 0.0:
                     return phi_t, False, R_STALLED
                 return phi_t, phi_t <= settings[S_LM_PHI_MAX], -1
@@ -517,7 +554,7 @@ def _lm_step(settings, problem, current, phi, trial, work):
     return math.inf, False, R_STALLED
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def _bfgs_trial(q, p, alpha, problem, trial, last):
     """Evaluate phi and its gradient at ``clip(q + alpha p)`` into ``trial``; return phi.
 
@@ -532,7 +569,7 @@ def _bfgs_trial(q, p, alpha, problem, trial, last):
     return phi
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def _dot(x, y):
     """Return the dot product of two vectors."""
     s = 0.0
@@ -541,7 +578,7 @@ def _dot(x, y):
     return s
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def _armijo(q, p, phi0, slope, alpha_max, settings, problem, trial, last):
     """Backtrack ``alpha <- beta alpha`` until eq. 3.19 holds; return alpha, or -1.
 
@@ -556,7 +593,7 @@ def _armijo(q, p, phi0, slope, alpha_max, settings, problem, trial, last):
     return -1.0
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def _wolfe(q, p, phi0, slope, alpha_max, settings, problem, trial, last):
     """Find alpha <= alpha_max meeting the strong Wolfe conditions (eq. 3.19-3.20); -1 if none.
 
@@ -652,18 +689,25 @@ def _reset_inverse_hessian(H, J, held, gauss_newton, scale):
 
 
 @numba.njit(cache=True)
-def _bfgs_start(settings, current, work):
-    """Prepare BFGS at the seed: its gradient, no joint held, H = H_0 with scale 1."""
-    _, r, J, _, g = current
-    H, joint_flags, scalars = work[2], work[4], work[5]
+def _bfgs_work(settings, current):
+    """Allocate BFGS's work at the seed (gradient of ``current``, no joint held, H = H_0).
+
+    The work is the direction p, the gradient change y, H, the joint flags (held, held_new,
+    at_upper, at_lower), the state (W_BFGS_*) and the last line-search trial (alpha, phi).
+    """
+    r, J, g = current[1], current[2], current[4]
+    vectors = np.empty((2, N_JOINTS))
+    H = np.empty((N_JOINTS, N_JOINTS))
+    joint_flags = np.zeros((4, N_JOINTS), dtype=np.bool_)
+    state = np.empty(2)
+    state[W_BFGS_SCALE] = 1.0
+    state[W_BFGS_UPDATES] = 0.0
     gradient(J, r, g)
-    joint_flags[0, :] = False
-    scalars[W_BFGS_SCALE] = 1.0
-    scalars[W_BFGS_UPDATES] = 0.0
     _reset_inverse_hessian(H, J, joint_flags[0], settings[S_BFGS_GAUSS_NEWTON_H0] != 0.0, 1.0)
+    return vectors[0], vectors[1], H, joint_flags, state, np.zeros(2)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def _bfgs_step(settings, problem, current, phi, trial, work):
     """Projected BFGS (eq. 3.13-3.18) with Armijo (eq. 3.19) or strong-Wolfe line searches.
 
@@ -676,9 +720,9 @@ def _bfgs_step(settings, problem, current, phi, trial, work):
     """
     model = problem[0]
     q_min, q_max = model[4], model[5]
-    q, _, J, _, g = current
-    q_t, _, _, _, g_t = trial
-    p, y, H, _, joint_flags, scalars, last = work
+    q, J, g = current[0], current[2], current[4]
+    q_t, g_t = trial[0], trial[4]
+    p, y, H, joint_flags, state, last = work
     held, held_new, at_upper, at_lower = (
         joint_flags[0],
         joint_flags[1],
@@ -700,8 +744,8 @@ def _bfgs_step(settings, problem, current, phi, trial, work):
                     changed = True
                 held[i] = held_new[i]
             if changed or attempt == 1:
-                _reset_inverse_hessian(H, J, held, gauss_newton, scalars[W_BFGS_SCALE])
-                scalars[W_BFGS_UPDATES] = 0.0
+                _reset_inverse_hessian(H, J, held, gauss_newton, state[W_BFGS_SCALE])
+                state[W_BFGS_UPDATES] = 0.0
             outwards = False
             for i in range(N_JOINTS):
                 s = 0.0
@@ -747,13 +791,9 @@ def _bfgs_step(settings, problem, current, phi, trial, work):
         ys += y[i] * (q_t[i] - q[i])
         yy += y[i] * y[i]
     if ys > 1e-300:  # the curvature condition (Armijo alone does not guarantee it)
-        if (
-            scalars[W_BFGS_UPDATES] == 0.0
-            and not gauss_newton
-            and settings[S_BFGS_SCALE_H0] != 0.0
-        ):
-            scalars[W_BFGS_SCALE] = ys / yy
-            _reset_inverse_hessian(H, J, held, gauss_newton, scalars[W_BFGS_SCALE])
+        if state[W_BFGS_UPDATES] == 0.0 and not gauss_newton and settings[S_BFGS_SCALE_H0] != 0.0:
+            state[W_BFGS_SCALE] = ys / yy
+            _reset_inverse_hessian(H, J, held, gauss_newton, state[W_BFGS_SCALE])
         rho = 1.0 / ys
         Hy = H @ y
         yHy = _dot(y, Hy)
@@ -763,7 +803,7 @@ def _bfgs_step(settings, problem, current, phi, trial, work):
                 sj = q_t[j] - q[j]
                 # (I - rho s y^T) H (I - rho y s^T) + rho s s^T, expanded
                 H[i, j] += (rho * rho * yHy + rho) * si * sj - rho * (Hy[i] * sj + si * Hy[j])
-        scalars[W_BFGS_UPDATES] += 1.0
+        state[W_BFGS_UPDATES] += 1.0
     free_gradient_sq = 0.0
     for i in range(N_JOINTS):
         if not held[i]:
@@ -813,16 +853,18 @@ def _make_local_search(method):
         phi; BFGS: no descent direction or a failed line search). With ``max_iterations = 0``
         it only evaluates the clamped seed.
         """
-        problem = (model, T_target, elbow_target, sqrt_w, np.empty((N_JOINTS + 1, 4, 4)))
-        current, trial, work = _search_buffers()
-        _clip_into(q0, model[4], model[5], current[0])  # the seed, clamped into the limits
         max_iterations = int(settings[S_MAX_ITERATIONS])
         phi_history = np.empty(max_iterations + 1)
+        problem = (model, T_target, elbow_target, sqrt_w, np.empty((N_JOINTS + 1, 4, 4)))
+        current, trial = _new_points()
+        _clip_into(q0, model[4], model[5], current[0])  # the seed, clamped into the limits
         phi = _evaluate_point(problem, current)
         if method == M_LM:
-            work[5][W_LM_LAMBDA] = settings[S_LM_LAMBDA0]
-        elif method == M_BFGS:
-            _bfgs_start(settings, current, work)
+            work = _lm_work(settings)
+        elif method == M_NR:
+            work = _nr_work()
+        else:
+            work = _bfgs_work(settings, current)
         iterations, reason = max_iterations, R_MAX_ITERATIONS
         for iteration in range(max_iterations):
             stop = _early_stop(iteration, phi, current[3], phi_history, settings)

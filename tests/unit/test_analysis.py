@@ -147,7 +147,10 @@ def test_experiment_analyses_through_the_api(synthetic_bag, tmp_path):
     options = experiment.analysis_options(short)
     assert options == {"band_hz": (1.0, experiment.DEFAULT_CUTOFF_HZ), "nperseg": 200}
     lines = []
-    report_md = experiment.run_analysis(synthetic_bag, tmp_path / "a", options, lines.append)
+    # the figures are the CLI tests' (tests/system/test_stiffness_cli.py); this checks the plumbing
+    report_md = experiment.run_analysis(
+        synthetic_bag, tmp_path / "a", {**options, "plots": False}, lines.append
+    )
     assert report_md == tmp_path / "a" / "report.md" and report_md.is_file()
     assert lines[0].startswith("K [N/m] = [[") and lines[1].startswith("VAF = ")
     with pytest.raises(experiment.TrialError, match="failed: .*needs 30000 samples"):

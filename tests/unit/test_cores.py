@@ -1,10 +1,9 @@
 """The numerical cores stay free of rclpy and pass the type checker."""
 
+import configparser
 import subprocess
 import sys
 from pathlib import Path
-
-import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
 #: every numerical core module of the four packages (the nodes wrap these; none may import rclpy)
@@ -26,20 +25,6 @@ CORE_MODULES = [
     "stiffness_node.bag_io",
     "stiffness_node.recorder",
 ]
-#: the cores that pass mypy; cdr, ik_core, spectral, fit and bag_io join once their types hold
-TYPED_CORE_MODULES = [
-    "iiwa_common.kinematics",
-    "iiwa_common.parameters",
-    "iiwa_common.pacer",
-    "iiwa_ik_node.solvers",
-    "iiwa_ik_node._ik_kernels",
-    "sim_bridge.robot",
-    "sim_bridge.fri",
-    "sim_bridge.limb",
-    "sim_bridge.sim_core",
-    "stiffness_node.perturbation",
-    "stiffness_node.recorder",
-]
 
 
 def module_path(module: str) -> Path:
@@ -47,26 +32,45 @@ def module_path(module: str) -> Path:
     return ROOT / package / (module.replace(".", "/") + ".py")
 
 
-def test_the_module_lists_name_existing_cores():
-    assert set(TYPED_CORE_MODULES) <= set(CORE_MODULES)
+def test_the_module_list_names_existing_cores():
     assert all(module_path(module).is_file() for module in CORE_MODULES)
 
 
-@pytest.mark.parametrize("module", CORE_MODULES)
-def test_core_imports_no_rclpy(module):
-    code = (
-        f"import sys, {module}; "
-        "assert 'rclpy' not in sys.modules, sorted(m for m in sys.modules if 'rcl' in m)"
-    )
-    subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
+#: imports the cores one after another and names the first after which rclpy is loaded
+NO_RCLPY_PROBE = """
+import importlib, sys
+for module in sys.argv[1:]:
+    importlib.import_module(module)
+    if "rclpy" in sys.modules:
+        sys.exit(f"{module} imports rclpy")
+"""
 
 
-def test_cores_type_check():
-    paths = [str(module_path(module)) for module in TYPED_CORE_MODULES]
+def test_no_core_imports_rclpy():
     completed = subprocess.run(
-        [sys.executable, "-m", "mypy", "--ignore-missing-imports", "--no-error-summary", *paths],
+        [sys.executable, "-c", NO_RCLPY_PROBE, *CORE_MODULES],
         capture_output=True,
         text=True,
-        timeout=240,
+        timeout=120,
     )
-    assert completed.returncode == 0, completed.stdout + completed.stderr
+    assert completed.returncode == 0, completed.stderr
+
+
+def test_the_probe_names_a_module_that_imports_rclpy():
+    completed = subprocess.run(
+        [sys.executable, "-c", NO_RCLPY_PROBE, "iiwa_common.kinematics", "iiwa_common.ros_io"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert completed.returncode == 1 and "iiwa_common.ros_io imports rclpy" in completed.stderr
+
+
+def test_every_typed_core_is_a_core():
+    """The modules under mypy (mypy.ini, run by make lint) are cores of this list."""
+    config = configparser.ConfigParser()
+    config.read(ROOT / "mypy.ini")
+    typed = config["mypy"]["files"].split(",")
+    assert typed and {path.strip() for path in typed} <= {
+        str(module_path(module).relative_to(ROOT)) for module in CORE_MODULES
+    }

@@ -17,7 +17,7 @@ export OPENBLAS_NUM_THREADS := 1
 
 PACKAGES := iiwa_common iiwa_ik_node sim_bridge stiffness_node
 
-.PHONY: demo test test-fast lint bench bench-all bench-peers venv clean
+.PHONY: demo test test-fast lint config bench bench-all bench-peers venv clean
 
 venv: $(STAMP)
 
@@ -34,6 +34,10 @@ test: lint
 # the unit layer alone (tests/unit: no rclpy, no processes of the graph), in about a minute
 test-fast: $(STAMP)
 	$(PY) -m pytest -m unit
+
+# rewrite every config/*.yaml from the nodes' config classes (a unit test checks they agree)
+config: $(STAMP)
+	$(PY) -m iiwa_common.parameters --write
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

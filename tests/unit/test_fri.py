@@ -329,3 +329,133 @@ def test_sim_core_external_torque_is_j_transpose_of_the_measured_force():
         sample.tau_external, core.robot.jacobian.T @ sample.forces.measured, atol=1e-12
     )
     assert np.any(sample.tau_external != 0.0)
+
+
+def _guard_oracle(command, reference, q_measured, elapsed_s):
+    """The documented checks in their order, written out for the property test (None: accept)."""
+    if command.shape != (7,) or not np.all(np.isfinite(command)):
+        return StopReason.NON_FINITE
+    if np.any(command < IIWA14.q_min) or np.any(command > IIWA14.q_max):
+        return StopReason.JOINT_LIMIT
+    if np.any(np.abs(command - q_measured) > CONFIG.max_command_deviation_rad):
+        return StopReason.JUMP
+    if np.any(np.abs(command - reference) > IIWA14.v_max * elapsed_s):
+        return StopReason.VELOCITY_LIMIT
+    return None
+
+
+_KINDS = ("slow", "fast", "limit", "nan", "jump")
+_KIND_CUMULATIVE = np.cumsum((0.7, 0.12, 0.08, 0.05))  # the rest: jump
+
+
+def _random_command(rng, reference, q_measured, elapsed_s):
+    """A command near ``reference``: within or beyond the velocity bound, at or past a limit, NaN.
+
+    A step's share of the bound is never within 0.1 % of 1, so that round-off cannot decide.
+    """
+    kind = _KINDS[np.searchsorted(_KIND_CUMULATIVE, rng.random())]
+    bound = IIWA14.v_max * elapsed_s
+    share = rng.uniform(-0.999, 0.999, 7)
+    if kind == "fast":
+        joint = rng.integers(7)
+        share[joint] = np.copysign(rng.uniform(1.001, 3.0), rng.random() - 0.5)
+    command = reference + share * bound
+    joint = rng.integers(7)
+    if kind == "limit":  # just past the nearer limit, often also slow enough
+        to_max = IIWA14.q_max[joint] - reference[joint]
+        to_min = reference[joint] - IIWA14.q_min[joint]
+        past = rng.uniform(1e-9, 0.5 * bound[joint])
+        command[joint] = (
+            IIWA14.q_max[joint] + past if to_max < to_min else IIWA14.q_min[joint] - past
+        )
+    elif kind == "nan":
+        command[joint] = (np.nan, np.inf, -np.inf)[rng.integers(3)]
+    elif kind == "jump":
+        command[joint] = q_measured[joint] + np.copysign(
+            rng.uniform(0.2001, 0.5), rng.random() - 0.5
+        )
+    return command
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_random_command_streams_accept_nothing_outside_the_limits_or_too_fast(seed):
+    """Random streams at the guard: it accepts exactly what the documented checks allow.
+
+    Between two cycles the loop's clock advances a random ``dt`` (a burst of catch-up periods:
+    ~0; on time: one period; a stall: up to 40 periods); a period may bring no command (now and
+    then for a timeout's worth of periods). The guard
+    is given the clock time since the last accepted command, as the node gives it; its
+    documented elapsed time is the larger of that and the periods counted since. Every accepted
+    command is within the joint limits, within ``max_command_deviation_rad`` of the measured
+    joints and within ``v_max * elapsed`` of the last accepted one; every refused one is the
+    documented stop (the first failing check, the measured position held, a restart through
+    COMMANDING_WAIT); a command the checks allow is never refused.
+    """
+    rng = np.random.default_rng(seed)
+    q_start = rng.uniform(IIWA14.q_min + 0.05, IIWA14.q_max - 0.05)
+    near = rng.random(7) < 0.5  # these joints start just inside a limit
+    q_start[near] = np.where(rng.random(7) < 0.5, IIWA14.q_max - 1e-3, IIWA14.q_min + 1e-3)[near]
+    session = FriSession(CONFIG)
+    session.open(q_start)
+    for _ in range(fri.MONITORING_WAIT_PERIODS):
+        session.cycle(None, q_start)
+    session.request_commanding()
+    session.cycle(q_start, q_start)
+    assert session.commanding
+    accepted = q_start.copy()  # the last accepted command
+    clock_since_s, periods_since, silent_periods, silence_left = 0.0, 0, 0, 0
+    counts = {"accepted": 0, **{reason: 0 for reason in StopReason}}
+    for _ in range(2500):
+        draw = rng.random()
+        dt_s = (
+            0.0 if draw < 0.15 else PERIOD_S if draw < 0.85 else PERIOD_S * rng.uniform(1.0, 40.0)
+        ) * rng.uniform(0.99, 1.01)
+        clock_since_s += dt_s
+        periods_since += 1
+        q_measured = np.clip(
+            accepted + rng.uniform(-0.02, 0.02, 7), IIWA14.q_min, IIWA14.q_max
+        )  # the robot lags its reference
+        elapsed_s = max(clock_since_s, periods_since * PERIOD_S)
+        if silence_left == 0 and rng.random() < 0.002:
+            silence_left = CONFIG.command_timeout_periods + 5
+        silence_left = max(0, silence_left - 1)
+        command = (
+            None
+            if silence_left or rng.random() < 0.1
+            else _random_command(rng, accepted, q_measured, elapsed_s)
+        )
+        stops = session.safety_stops
+        reference = session.cycle(command, q_measured, elapsed_s=clock_since_s).copy()
+        if command is None:
+            silent_periods += 1
+            expected = (
+                StopReason.COMMAND_TIMEOUT
+                if silent_periods >= CONFIG.command_timeout_periods
+                and clock_since_s >= CONFIG.command_timeout_periods * PERIOD_S
+                else None
+            )
+        else:
+            expected = _guard_oracle(command, accepted, q_measured, elapsed_s)
+        if expected is None:
+            assert session.commanding and session.safety_stops == stops
+            if command is not None:
+                np.testing.assert_array_equal(reference, command)
+                assert np.all((command >= IIWA14.q_min) & (command <= IIWA14.q_max))
+                assert np.all(np.abs(command - accepted) <= IIWA14.v_max * elapsed_s)
+                accepted = command
+                clock_since_s, periods_since, silent_periods = 0.0, 0, 0
+                counts["accepted"] += 1
+            continue
+        # refused: the documented stop, then a restart from where the robot is
+        counts[expected] += 1
+        assert not session.commanding and session.state is SessionState.MONITORING_READY
+        assert session.safety_stops == stops + 1
+        assert session.last_stop_reason == expected.value
+        np.testing.assert_array_equal(reference, q_measured)
+        assert session.request_commanding()[0]
+        session.cycle(q_measured, q_measured)
+        assert session.commanding
+        accepted = q_measured
+        clock_since_s, periods_since, silent_periods, silence_left = 0.0, 0, 0, 0
+    # every kind of outcome happened, else the stream tested less than it claims
+    assert counts["accepted"] > 1000 and all(counts[reason] > 0 for reason in StopReason), counts

@@ -602,6 +602,11 @@ class IKCore:
             self._divergent_samples = 0
             self._q_command = np.clip(measured.value, model.q_min, model.q_max)
             self._command_ns = now_ns - int(config.command_period_s * 1e9)
+            # Solve the target again from where the robot is: a solution warm-started from the
+            # abandoned command may lie elsewhere in the null space, and the command would drift
+            # off a robot that stands at the target until it re-seeds again (a cycle).
+            self._last_solution = self._q_command.copy()
+            self._new_target, self._solved_ahead = True, None
 
         solved = False
         if self._new_target:

@@ -56,6 +56,7 @@ class Graph(InProcessGraph):
         self.forward: list[np.ndarray] = []
         self.diagnostics: list[DiagnosticArray] = []
         self.q_robot = Q_HOME.copy()
+        self.robot_follows = True  # False: the robot is held (publishes a fixed joint state)
         self.after_joint_state = None  # called with the stamp of each joint state published
         # a reader history deep enough for the whole test: a busy executor must not lose a command
         # (a lost one would look like a double step)
@@ -88,7 +89,8 @@ class Graph(InProcessGraph):
         self.commands_kuka.append(q_kuka)
         q = dh_from_kuka(q_kuka)
         self.commands.append((ros_io.stamp_to_ns(msg.header.stamp), q))
-        self.q_robot = q
+        if self.robot_follows:
+            self.q_robot = q
 
     def _publish_joint_state(self) -> None:
         q_kuka = kuka_from_dh(self.q_robot)
@@ -327,6 +329,29 @@ def test_stale_target_holds_the_last_command(make_graph):
     # it stopped on the way, well before the 30 cm target
     model = graph.ik.config.model
     assert pose_error(forward_kinematics(graph.commands[-1][1], model), T_far)[0] > 0.05
+
+
+def test_a_held_robot_at_the_target_is_not_left_after_a_reseed(make_graph):
+    """The robot is held (a fixed joint state) while a far target streams, then the target is
+    the robot's own pose: after the next re-seed the command stays on the robot, no cycle of
+    drift and re-seed."""
+    graph = make_graph()
+    model = graph.ik.config.model
+    graph.robot_follows = False
+    T_far = forward_kinematics(Q_HOME + np.array([0.8, 0.0, 0.8, 0.0, 0.0, 0.0, 0.0]), model)
+    T_home = forward_kinematics(Q_HOME, model)
+    target = [T_far]
+    graph.after_joint_state = lambda _: graph.send(target[0])  # streamed at 100 Hz
+    assert graph.spin_until(lambda: graph.ik.core.counters["reseeds"] >= 1, timeout_s=10.0)
+    graph.spin_for(0.5)
+    target[0] = T_home
+    graph.spin_for(1.0)
+    reseeds, n_commands = graph.ik.core.counters["reseeds"], len(graph.commands)
+    graph.spin_for(2.0)
+    graph.after_joint_state = None
+    assert len(graph.commands) > n_commands  # still answering the streamed targets
+    assert graph.ik.core.counters["reseeds"] == reseeds, "drifted off the robot again"
+    assert all(np.max(np.abs(q - Q_HOME)) < 1e-6 for _, q in graph.commands[n_commands:])
 
 
 def test_parameter_overrides_and_runtime_changes(make_graph):

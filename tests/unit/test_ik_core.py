@@ -306,6 +306,73 @@ def test_reseeds_from_measurement_when_the_robot_did_not_follow():
     assert np.all(np.abs(command.q - q_stopped) <= config.max_step_rad + 1e-12)
 
 
+def run_with_robot(core: IKCore, t_ns: int, targets, robot_follows: bool, q_robot):
+    """Step once a period for each target pose (streamed, as teleoperation does).
+
+    The robot reports ``q_robot`` each period and, if it follows, moves to each command. Returns
+    the commands, the time and the robot's position.
+    """
+    commands = []
+    for T in targets:
+        t_ns += PERIOD_NS
+        core.on_measurement(q_robot, t_ns)
+        send_target(core, T, t_ns)
+        command = core.step(t_ns)
+        if command is not None:
+            commands.append(command)
+            if robot_follows:
+                q_robot = command.q
+    return commands, t_ns, q_robot
+
+
+def test_after_a_reseed_a_target_at_the_robots_pose_settles_there():
+    """The robot was held (did not follow a far target); then the target is where the robot is.
+
+    The re-seed solves from the measured joints: the command stays on the robot, no cycle of
+    drift and re-seed.
+    """
+    config = IKConfig()
+    model = config.model
+    core, t = start_core(config)
+    T_home = forward_kinematics(Q_HOME, model)
+    # a far target in another part of the null space of the home pose
+    T_far = forward_kinematics(Q_HOME + np.array([0.8, 0.0, 0.8, 0.0, 0.0, 0.0, 0.0]), model)
+    # held: the command leaves the robot, diverges and re-seeds again and again
+    _, t, _ = run_with_robot(core, t, [T_far] * 1000, robot_follows=False, q_robot=Q_HOME)
+    assert core.counters["reseeds"] >= 1
+    _, t, _ = run_with_robot(core, t, [T_home] * 500, robot_follows=False, q_robot=Q_HOME)
+    reseeds = core.counters["reseeds"]
+    commands, t, _ = run_with_robot(core, t, [T_home] * 3000, robot_follows=False, q_robot=Q_HOME)
+    assert core.counters["reseeds"] == reseeds, "drifted off the robot and re-seeded again"
+    assert np.max(np.abs(core.q_command - Q_HOME)) < 1e-6
+    assert all(np.max(np.abs(c.q - Q_HOME)) < 1e-6 for c in commands)
+
+
+def test_held_while_targets_move_then_released_settles_on_the_last_target():
+    config = IKConfig()
+    model = config.model
+    core, t = start_core(config)
+    path = [
+        forward_kinematics(
+            Q_HOME + np.array([0.0, 0.3, 0.0, 0.2, 0.0, 0.0, 0.3]) * k / 1000, model
+        )
+        for k in range(1000)
+    ]
+    _, t, q_robot = run_with_robot(core, t, path, robot_follows=False, q_robot=Q_HOME)
+    assert core.counters["reseeds"] >= 1
+    T_last = path[-1]
+    # released: the robot follows; after it has arrived nothing moves any more
+    _, t, q_robot = run_with_robot(core, t, [T_last] * 2000, robot_follows=True, q_robot=q_robot)
+    reseeds = core.counters["reseeds"]
+    commands, t, q_robot = run_with_robot(
+        core, t, [T_last] * 2000, robot_follows=True, q_robot=q_robot
+    )
+    assert core.counters["reseeds"] == reseeds
+    assert all(np.max(np.abs(c.q - q_robot)) < 1e-9 for c in commands)
+    position_error, rotation_error = pose_error(forward_kinematics(q_robot, model), T_last)
+    assert position_error < 1e-5 and rotation_error < 1e-4
+
+
 def test_one_odd_joint_state_holds_without_a_jump():
     """A single sample far from the command (e.g. a publisher in the wrong joint convention)."""
     config = IKConfig()

@@ -608,15 +608,18 @@ def test_config_swap_applies_to_the_next_step():
 def test_no_input_stream_produces_an_unsafe_command(seed):
     """Random streams of good, jumping, unreachable and garbage inputs, random timing.
 
-    Every command lies inside limits minus margin and within one rate-limited step of the previous
-    command (or of the measured joints when re-seeded).
+    Every command lies inside limits minus margin and within ``v_max * scale * min(dt, period)``
+    of the previous command, ``dt`` the time since it (or within one period's step of the measured
+    joints when re-seeded).
     """
     rng = np.random.default_rng(seed)
     config = IKConfig(method=("lm", "nr", "bfgs", "lm")[seed], stale_timeout_s=0.02)
     model = config.model
     core, t = start_core(config)
-    q_measured, q_previous = Q_HOME.copy(), None
+    q_measured, q_previous, t_previous = Q_HOME.copy(), None, None
     n_commands = 0
+    period_s = config.command_period_s
+    short_steps = 0  # commands less than a period after the previous one
     pending = []
     for _ in range(1500):
         t += int(rng.choice([0, 1, 1, 1, 3, 50]) * PERIOD_NS * rng.uniform(0.1, 1.5)) - (
@@ -662,8 +665,13 @@ def test_no_input_stream_produces_an_unsafe_command(seed):
         q = command.q
         assert np.all(np.isfinite(q))
         assert np.all(q >= model.q_min) and np.all(q <= model.q_max)
-        reference = core._measured.value if command.reseeded else q_previous
-        assert np.all(np.abs(q - reference) <= config.max_step_rad + 1e-9)
-        q_previous = q
-    assert n_commands > 100
+        if command.reseeded:
+            reference, dt_s = core._measured.value, period_s
+        else:
+            reference, dt_s = q_previous, min(max(t - t_previous, 0) * 1e-9, period_s)
+            short_steps += dt_s < 0.9 * period_s and bool(np.any(q != reference))
+        max_step = model.v_max * config.velocity_limit_scale * dt_s
+        assert np.all(np.abs(q - reference) <= max_step + 1e-12)
+        q_previous, t_previous = q, t
+    assert n_commands > 100 and short_steps > 10  # the time-dependent part was exercised
     assert core.counters["rate_limited_steps"] > 0 and core.counters["inputs_rejected"] > 0

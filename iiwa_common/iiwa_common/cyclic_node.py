@@ -70,7 +70,7 @@ class CyclicNode(Node):
     def __init__(self, node_name: str, **kwargs: Any) -> None:
         super().__init__(node_name, **kwargs)
         self._config: Any = None
-        self.loop_log = ThrottledLog(self.get_logger())
+        self.loop_log = ThrottledLog(_SeverityCallSites(self.get_logger()))
         self.loop_errors = 0
         self.last_loop_error = ""
         self.loop_scheduling = "starting"
@@ -148,6 +148,30 @@ class CyclicNode(Node):
             daemon=True,
         )
         self._loop_thread.start()
+
+    def log_start(self, **settings: object) -> str:
+        """Log the node's start line (INFO) and return it; once, at the end of ``__init__``.
+
+        The line names the node, then ``settings`` as ``key=value`` in the order given (the
+        configuration that matters: method, trigger, rates, ...), the scheduling of the loop
+        (:meth:`start_loop`'s ``realtime_priority``) and the resolved names of the node's
+        publishers and subscriptions (rclpy's own ``/rosout`` and ``/parameter_events`` left out).
+        """
+        parts = [f"{key}={value}" for key, value in settings.items()]
+        priority = self.realtime_priority
+        parts.append(
+            f"scheduling=SCHED_FIFO {priority} (requested)" if priority else "scheduling=normal"
+        )
+        for label, endpoints in (
+            ("publishes", self.publishers),
+            ("subscribes", self.subscriptions),
+        ):
+            topics = sorted({e.topic_name for e in endpoints} - _RCLPY_TOPICS)
+            if topics:
+                parts.append(f"{label} {' '.join(topics)}")
+        line = f"{self.get_name()} started: {', '.join(parts)}"
+        self.get_logger().info(line)
+        return line
 
     # ------------------------------------------------------------------ hooks (loop thread)
     def loop_begin(self) -> None:
@@ -271,6 +295,27 @@ class CyclicNode(Node):
                 self.loop_log.error("loop_error", f"{self._loop_name}: {self.last_loop_error}")
                 if error_pause_s:
                     stop.wait(error_pause_s)
+
+
+class _SeverityCallSites:
+    """An rclpy logger's ``warning`` and ``error``, each called from a line of its own.
+
+    rclpy keeps state per call site (the first caller outside rclpy) and refuses a second severity
+    from one site (``ValueError``); :class:`ThrottledLog` emits both from one line.
+    """
+
+    def __init__(self, logger: Any) -> None:
+        self._logger = logger
+
+    def warning(self, text: str) -> None:
+        self._logger.warning(text)
+
+    def error(self, text: str) -> None:
+        self._logger.error(text)
+
+
+#: Topics every rclpy node has, left out of its start line.
+_RCLPY_TOPICS = frozenset({"/rosout", "/parameter_events"})
 
 
 def _ignore(*_: Any) -> None:

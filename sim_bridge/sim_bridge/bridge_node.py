@@ -22,6 +22,10 @@ the GIL switch interval to 0.2 ms (``realtime.prepare_process``) so that a servi
 loop off for at most that. A cycle that raises is counted and shows as ERROR in the diagnostics;
 the loop goes on.
 
+Logs: the start line (:meth:`~iiwa_common.cyclic_node.CyclicNode.log_start`), every change of
+the session state (INFO) and every safety stop with its reason, period and detail (ERROR, the
+loop's throttled log), all from the loop when it publishes a changed FRI state.
+
 Commands are taken as bytes and their positions read in place (``cdr.JointStateCdrReader``).
 Publishing: the three per-period messages are serialized once (``cdr.CdrTemplate``); each
 period writes the numbers and the stamp into those bytes (one compiled call,
@@ -145,7 +149,16 @@ class SimBridgeNode(CyclicNode):
         self._t0_stamp_ns = 0  # node clock at the loop's start: the stamp of sample 0
         self._last_applied_ns = 0  # when the last command the FRI session applied was taken
         self._commands_applied = 0
+        self._logged_transitions = 0
         self.start_loop(self._cycle, name="FRI loop", realtime_priority=config.realtime_priority)
+        self.log_start(
+            period_s=config.period_s,
+            mode="real time",
+            auto_start_commanding=config.auto_start_commanding,
+            command_timeout_periods=config.command_timeout_periods,
+            joint_stiffness_nm_per_rad=config.joint_stiffness_nm_per_rad,
+            qos_depth=config.qos_depth,
+        )
 
     @property
     def core(self) -> SimCore:
@@ -221,6 +234,7 @@ class SimBridgeNode(CyclicNode):
         if self._core.fri.version != self._published_fri_version or self._fri_state_cdr is None:
             version, state, values = self._core.fri_status()
             self._published_fri_version = version
+            self._log_session()
             stopped = values["last_stop_reason"] and values["commanding"] == "false"
             self._fri_state_cdr = cdr.CdrTemplate(
                 ros_io.diagnostic_array(
@@ -229,6 +243,22 @@ class SimBridgeNode(CyclicNode):
             )
         self._fri_state_cdr.set_stamp(stamp_ns)
         self._fri_pub.publish(self._fri_state_cdr.to_bytes())
+
+    def _log_session(self) -> None:
+        """Log each change of the session state (INFO) and each safety stop (ERROR, throttled)."""
+        self._logged_transitions, transitions, detail = self._core.transitions_since(
+            self._logged_transitions
+        )
+        for period, before, after, reason in transitions:
+            if not reason:
+                self.get_logger().info(f"FRI session: {before.name} -> {after.name}")
+                continue
+            self.loop_log.error(
+                "safety_stop",
+                f"FRI safety stop: {reason} at period {period}"
+                f"{': ' + detail if detail else ''}; {before.name} -> {after.name}, holding the "
+                f"measured position until {START_SERVICE} restarts commanding",
+            )
 
     def _publish_ground_truth(self) -> None:
         self._published_truth_version = self._core.ground_truth_version

@@ -192,7 +192,7 @@ class FriSession:
         last one and what its command did.
     counters : commands applied and ignored, start rejections, late periods.
     version : incremented on every change of state or quality, so a publisher can send on change.
-    history : the recent transitions.
+    history, transitions : the recent transitions and how many there were in all.
 
     All are read-only to callers.
     """
@@ -206,6 +206,7 @@ class FriSession:
         self.last_stop_detail = ""  # e.g. the joint and step of a velocity_limit stop
         self.version = 0
         self.history: deque[Transition] = deque(maxlen=100)
+        self.transitions = 0
         self.counters = {
             "commands_applied": 0,
             "commands_ignored": 0,
@@ -232,6 +233,7 @@ class FriSession:
 
     def _go(self, state: SessionState, reason: str = "") -> None:
         self.history.append(Transition(self.period_index, self.state, state, reason))
+        self.transitions += 1
         self.state = state
         self._periods_in_state = 0
         self.version += 1
@@ -291,6 +293,16 @@ class FriSession:
             deviation = np.abs(command - np.asarray(q_measured))
             joint = int(np.argmax(deviation))
             return f"joint {joint + 1}: {float(deviation.max()):.4f} rad from the measured joints"
+        if reason is StopReason.JOINT_LIMIT:
+            model = self.config.model
+            joint = int(np.argmax((command < model.q_min) | (command > model.q_max)))
+            return (
+                f"joint {joint + 1}: {command[joint]:.4f} rad outside "
+                f"[{model.q_min[joint]:.4f}, {model.q_max[joint]:.4f}]"
+            )
+        if reason is StopReason.NON_FINITE and command.shape == (N_JOINTS,):
+            joint = int(np.argmin(np.isfinite(command)))
+            return f"joint {joint + 1}: {command[joint]}"
         return ""
 
     def _stop(self, reason: StopReason, q_measured: NDArray[np.float64]) -> None:

@@ -40,7 +40,7 @@ from iiwa_common.kinematics import (
 )
 from iiwa_common.parameters import check_parameters, param, realtime_priority_param
 
-from .fri import FriConfig, FriSession, SessionState
+from .fri import FriConfig, FriSession, SessionState, Transition
 from .limb import DEFAULT_LIMB, HumanLimb, LimbForces, LimbImpedance, ground_truth
 from .robot import SUPPORTED_PERIODS_S, HandCoupling, SimulatedRobot
 
@@ -398,6 +398,20 @@ class SimCore:
         """``(version, session state name, contract values)`` of the FRI session."""
         with self._lock:
             return self.fri.version, self.fri.state.name, self.fri.status()
+
+    def transitions_since(self, seen: int) -> tuple[int, list[Transition], str]:
+        """``(transitions so far, those after the first seen ones, last stop detail)``.
+
+        The list holds at most the session's history (the oldest may be gone).
+        """
+        with self._lock:
+            fri = self.fri
+            new = min(fri.transitions - seen, len(fri.history))
+            return (
+                fri.transitions,
+                list(fri.history)[len(fri.history) - new :],
+                fri.last_stop_detail,
+            )
 
     def ground_truth(self) -> dict[str, Any]:
         """Return the contract's ground-truth dict."""

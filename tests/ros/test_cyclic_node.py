@@ -134,6 +134,28 @@ def test_direct_subscriptions_are_left_to_the_loop(graph_factory):
     assert [msg.data for msg, _ in taken] == ["for the loop"]
 
 
+def test_the_loop_log_takes_warnings_and_errors_and_the_start_line_says_what_runs(
+    graph_factory, capfd
+):
+    def warn_then_fail(node, n):
+        if n == 2:
+            node.loop_log.warning("odd", "an odd input")
+        elif n == 3:
+            raise RuntimeError("cycle 3 failed")  # an ERROR from the same throttled log
+
+    g = graph_factory(script=warn_then_fail)
+    assert g.spin_until(lambda: g.node.cycles >= 10)
+    assert not g.node.finished.is_set() and g.node.loop_errors == 1
+    line = g.node.log_start(rate_hz=1000, method="dls")
+    assert line == (
+        "scripted started: rate_hz=1000, method=dls, scheduling=normal, "
+        f"publishes {STATUS_TOPIC}, subscribes {TOPIC}"
+    )
+    err = capfd.readouterr().err
+    assert "[WARN]" in err and "an odd input" in err and "scripted loop: RuntimeError" in err
+    assert f"[scripted]: {line}" in err
+
+
 # -------------------------------------------------------------------------------- run_node
 def test_run_node_returns_1_and_logs_why_when_the_loop_dies(capfd):
     def begin(node):

@@ -236,6 +236,50 @@ def test_follows_commands_and_a_jump_stops_until_the_service_restarts(make_graph
     assert graph.start_commanding().message.startswith("already commanding")
 
 
+def test_the_start_every_session_change_and_every_stop_are_logged_with_the_reason(
+    make_graph, capfd
+):
+    graph = make_graph(period_s=0.005)
+    q = graph.activate()
+    too_fast = q + np.r_[0.0, 0.0, 0.0, 0.03, 0.0, 0.0, 0.0]  # 0.03 rad in 5 ms: about 4 x v_max
+    assert graph.spin_until(
+        lambda: graph.command(too_fast) or graph.state() == "MONITORING_READY"
+    )  # sent until taken: the command topic is best effort
+    stop = graph.fri_states[-1]
+    assert stop["last_stop_reason"] == "velocity_limit"
+    err = ""
+
+    def logged(text):
+        nonlocal err
+        err += capfd.readouterr().err
+        return text in err
+
+    assert graph.spin_until(lambda: logged("FRI safety stop"))
+    lines = [line.split("[sim_bridge]: ", 1)[-1] for line in err.splitlines()]
+    start = next(line for line in lines if line.startswith("sim_bridge started: "))
+    assert "period_s=0.005, mode=real time, auto_start_commanding=True" in start
+    assert start.endswith(
+        "scheduling=normal, publishes /iiwa/ee_pose /iiwa/ee_wrench /iiwa/fri_state "
+        "/joint_states /sim_bridge/diagnostics /sim_bridge/ground_truth, "
+        "subscribes /iiwa/joint_command"
+    )
+    sessions = [line for line in lines if line.startswith("FRI session: ")]
+    assert sessions == [
+        "FRI session: IDLE -> MONITORING_WAIT",
+        "FRI session: MONITORING_WAIT -> MONITORING_READY",
+        "FRI session: MONITORING_READY -> COMMANDING_WAIT",
+        "FRI session: COMMANDING_WAIT -> COMMANDING_ACTIVE",
+    ]
+    (stop_line,) = [line for line in err.splitlines() if "FRI safety stop" in line]
+    assert stop_line.startswith("[ERROR]")
+    period = graph.sim.core.fri.history[-1].period_index
+    assert (
+        f"FRI safety stop: velocity_limit at period {period}: joint 4: 0.0300 rad in " in stop_line
+    )
+    assert "COMMANDING_ACTIVE -> MONITORING_READY" in stop_line
+    assert stop["last_stop_detail"] in stop_line and "x v_max" in stop_line
+
+
 def test_commands_in_any_joint_order_are_followed_and_a_missing_joint_stops(make_graph):
     """The command reader's fallback path (names not in the node's order), and its errors."""
     graph = make_graph(period_s=0.005)

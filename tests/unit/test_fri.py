@@ -451,6 +451,9 @@ def test_random_command_streams_accept_nothing_outside_the_limits_or_too_fast(se
         assert not session.commanding and session.state is SessionState.MONITORING_READY
         assert session.safety_stops == stops + 1
         assert session.last_stop_reason == expected.value
+        if expected is StopReason.JOINT_LIMIT:  # the report names a joint outside its limits
+            joint = int(session.last_stop_detail.split(":")[0].removeprefix("joint ")) - 1
+            assert not IIWA14.q_min[joint] <= command[joint] <= IIWA14.q_max[joint]
         np.testing.assert_array_equal(reference, q_measured)
         assert session.request_commanding()[0]
         session.cycle(q_measured, q_measured)

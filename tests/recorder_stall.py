@@ -52,8 +52,7 @@ def hold_recorder(system: TrialGraph, hold_s: float, at_elapsed_s: float = 2.0) 
     obs = system.observer
     system.wait_for(
         lambda: (
-            float(obs.latest(PERTURBATION_DIAGNOSTICS_TOPIC).get("elapsed_s", "0"))
-            >= at_elapsed_s
+            float(obs.latest(PERTURBATION_DIAGNOSTICS_TOPIC).get("elapsed_s", "0")) >= at_elapsed_s
         ),
         f"{at_elapsed_s} s into the perturbation",
         at_elapsed_s + WAIT_TIMEOUT_S,
@@ -93,6 +92,4 @@ def stalled_trial(system: TrialGraph, hold_s: float) -> StallLoss:
         missing[topic] = int(np.setdiff1d(published, recorded).size)
     period_ns = round(PERIOD_S * 1e9)
     steps = np.diff(published) // period_ns
-    return StallLoss(
-        hold_s, int(published.size), missing, int(np.sum(steps - 1)), status
-    )
+    return StallLoss(hold_s, int(published.size), missing, int(np.sum(steps - 1)), status)

@@ -8,7 +8,10 @@ parameters of all nodes go into one YAML file (``--ros-args --params-file``), wh
 keeps.
 
 Every child gets ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` unless the caller's environment sets
-a range: DDS discovery stays on this machine.
+a range: DDS discovery stays on this machine. It also gets the graph's Fast DDS profile
+(``config/fastdds_graph.xml`` of this package, as ``FASTRTPS_DEFAULT_PROFILES_FILE``) unless the
+caller names a profile of its own: shared-memory ports and segments deep enough that a recorder
+held off the CPU for 2 s at 1 kHz loses nothing (the file says why).
 """
 
 from __future__ import annotations
@@ -31,6 +34,8 @@ __all__ = [
     "ProcessGraph",
     "NODE_ENTRY_POINTS",
     "graph_environment",
+    "FASTDDS_PROFILE",
+    "fastdds_profile_path",
     "write_parameter_file",
 ]
 
@@ -42,6 +47,28 @@ NODE_ENTRY_POINTS: Mapping[str, tuple[str, str]] = {
     "recorder": ("stiffness_node", "stiffness_node.recorder_node"),
 }
 
+#: the graph's Fast DDS profile, in this package's installed config folder
+FASTDDS_PROFILE = "fastdds_graph.xml"
+#: what Fast DDS 2.x (rmw_fastrtps_cpp on Jazzy) reads the default profiles from
+PROFILES_ENV = "FASTRTPS_DEFAULT_PROFILES_FILE"
+
+
+def fastdds_profile_path() -> Path:
+    """Return the installed Fast DDS profile of the graph's processes (:data:`FASTDDS_PROFILE`).
+
+    Raises
+    ------
+    FileNotFoundError
+        The package's config folder or the file is not installed.
+    """
+    from iiwa_common.package_files import config_dir
+
+    path = config_dir("stiffness_node") / FASTDDS_PROFILE
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} is not installed")
+    return path
+
+
 #: SIGINT lets a node finalise (the recorder writes metadata.yaml); then SIGTERM, then SIGKILL.
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGKILL)
 
@@ -51,11 +78,14 @@ def graph_environment(
 ) -> dict[str, str]:
     """Return the environment of the node processes.
 
-    ``base`` (default: this process's environment) with localhost discovery and one BLAS thread
-    unless set, unbuffered output and ``ROS_DOMAIN_ID`` when ``domain_id`` is given (0..232).
+    ``base`` (default: this process's environment) with localhost discovery, the graph's Fast DDS
+    profile (:func:`fastdds_profile_path`) and one BLAS thread unless set, unbuffered output and
+    ``ROS_DOMAIN_ID`` when ``domain_id`` is given (0..232).
     """
     env = dict(os.environ if base is None else base)
     env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    if not env.get(PROFILES_ENV):
+        env[PROFILES_ENV] = str(fastdds_profile_path())
     env.setdefault("OMP_NUM_THREADS", "1")
     env.setdefault("OPENBLAS_NUM_THREADS", "1")
     env["PYTHONUNBUFFERED"] = "1"  # logs reach the file as they happen

@@ -58,6 +58,7 @@ __all__ = [
     "TYPESTORE",
     "default_bag_name",
     "Compression",
+    "SequenceGaps",
 ]
 
 #: Message definitions and RIHS01 hashes of the bag (they equal rclpy's on Jazzy).
@@ -189,6 +190,47 @@ def qos_from_profile(profile: Any) -> Qos:
         liveliness_lease_duration=_qos_time(profile.liveliness_lease_duration),
         avoid_ros_namespace_conventions=bool(profile.avoid_ros_namespace_conventions),
     )
+
+
+# ------------------------------------------------------------------------------------------ losses
+class SequenceGaps:
+    """Messages lost per topic, counted from the publishers' sequence numbers.
+
+    A DDS writer numbers its samples 1, 2, 3, ...; the take info carries that number
+    (``publication_sequence_number``) but not the writer, so the publishers of a topic are told
+    apart as streams: a number continues the stream whose last number is the largest below it
+    (each publisher counts up on its own, so its next number lies just above its last). A number
+    below every stream starts a new one (a new or restarted publisher) and counts no loss: what a
+    publisher sent before it matched the recorder was never due to it. A stream that skips
+    numbers lost the skipped messages; that is exact for a topic with one publisher, as every
+    robot stream has. At most ``max_streams`` per topic are kept (the lowest is forgotten).
+    """
+
+    def __init__(self, max_streams: int = 8) -> None:
+        self.max_streams = max_streams
+        self.lost: dict[str, int] = {}
+        self._streams: dict[str, list[int]] = {}
+
+    def note(self, topic: str, sequence: int) -> int:
+        """Count message ``sequence`` of ``topic``; return how many it shows lost before it."""
+        streams = self._streams.setdefault(topic, [])
+        below = [i for i, last in enumerate(streams) if last < sequence]
+        if not below:
+            streams.append(sequence)
+            if len(streams) > self.max_streams:
+                streams.remove(min(streams))
+            self.lost.setdefault(topic, 0)
+            return 0
+        index = max(below, key=streams.__getitem__)
+        skipped = sequence - streams[index] - 1
+        streams[index] = sequence
+        self.lost[topic] = self.lost.get(topic, 0) + skipped
+        return skipped
+
+    @property
+    def total(self) -> int:
+        """Messages lost on all topics."""
+        return sum(self.lost.values())
 
 
 # ------------------------------------------------------------------------------------------ config

@@ -26,6 +26,14 @@ The executor serves only parameters and ``/recorder/status`` (diagnostic_msgs/Di
 recorded: a publisher can see the recorder's subscription before the recorder has matched it, and
 reliable volatile messages sent in between are lost.
 
+Losses are reported, not guessed: every taken message's ``publication_sequence_number`` goes
+through :class:`~stiffness_node.recorder.SequenceGaps`, and what a publisher sent after it matched
+but the recorder never got is key ``lost`` (all topics) and ``<topic> lost`` of the status (WARN
+once any is lost) and a warning in the log per batch that showed a gap. A recorder held off the
+CPU loses nothing while the DDS transport holds what was sent meanwhile: in the runner's graph,
+the shared-memory port queue of the Fast DDS profile that every node process gets
+(:func:`stiffness_node.graph.graph_environment`).
+
 Stopping: SIGINT or SIGTERM (:func:`main`), or :meth:`RecorderNode.destroy_node` in-process,
 takes what is still queued, then writes the summary and ``metadata.yaml`` (also after a failure
 of the loop).
@@ -48,7 +56,14 @@ from iiwa_common.cyclic_node import CyclicNode, run_node
 from iiwa_common.parameters import declare_config
 
 from . import recorder
-from .recorder import BagWriter, Compression, RecorderConfig, RecorderError, TopicSpec
+from .recorder import (
+    BagWriter,
+    Compression,
+    RecorderConfig,
+    RecorderError,
+    SequenceGaps,
+    TopicSpec,
+)
 
 NODE_NAME = "recorder"
 STATUS_TOPIC = "/recorder/status"
@@ -105,6 +120,8 @@ class RecorderNode(CyclicNode):
         )
         self.create_timer(1.0, self._publish_diagnostics)
         self._counts_snapshot: dict[str, int] = {spec.topic: 0 for spec in config.topics}
+        self._gaps = SequenceGaps()
+        self._lost_snapshot: dict[str, int] = {}
         self._matched_snapshot: dict[str, int] = {spec.topic: 0 for spec in config.topics}
         self._next_graph_check = 0.0  # monotonic [s]
         # an ordinary thread (no real-time scheduling); finalising a bag may take long
@@ -126,6 +143,11 @@ class RecorderNode(CyclicNode):
     def counts(self) -> dict[str, int]:
         """Messages written per topic (a copy, updated after every batch)."""
         return dict(self._counts_snapshot)
+
+    @property
+    def lost(self) -> dict[str, int]:
+        """Messages lost per topic (publisher sequence gaps; a copy, updated after every batch)."""
+        return dict(self._lost_snapshot)
 
     @property
     def matched_publishers(self) -> dict[str, int]:
@@ -201,19 +223,33 @@ class RecorderNode(CyclicNode):
         finally:
             self._writer.close()
             self._counts_snapshot = dict(self._writer.counts)
+            self._lost_snapshot = dict(self._gaps.lost)
             counts = ", ".join(f"{topic} {n}" for topic, n in self._writer.counts.items())
             self.get_logger().info(
                 f"bag {self._writer.path} closed: {sum(self._writer.counts.values())} messages "
-                f"({counts or 'none'})"
+                f"({counts or 'none'}); lost {self._lost_text()}"
             )
 
     def _write_batch(self, recorded: list[_Recorded]) -> None:
         batch: list[tuple[int, str, bytes]] = []
+        lost_now: dict[str, int] = {}
+        note_gap = self._gaps.note
         for r in recorded:
+            topic = r.spec.topic
             for raw, info in direct_take.take_all(
                 r.subscription, max_messages=self._config.qos_depth
             ):
-                batch.append((info["received_timestamp"], r.spec.topic, raw))
+                batch.append((info["received_timestamp"], topic, raw))
+                skipped = note_gap(topic, info["publication_sequence_number"])
+                if skipped:
+                    lost_now[topic] = lost_now.get(topic, 0) + skipped
+        if lost_now:
+            self._lost_snapshot = dict(self._gaps.lost)
+            self.get_logger().warning(
+                "messages lost before they reached the recorder (publisher sequence gaps): "
+                + ", ".join(f"{topic} {n}" for topic, n in lost_now.items())
+                + f"; in all {self._lost_text()}"
+            )
         if not batch:
             return
         batch.sort(key=lambda item: item[0])  # stable: per topic the order stays the arrival order
@@ -233,17 +269,24 @@ class RecorderNode(CyclicNode):
         infos = self.get_publishers_info_by_topic(topic)
         return [recorder.qos_from_profile(info.qos_profile) for info in infos]
 
+    def _lost_text(self) -> str:
+        lost = {topic: n for topic, n in self._gaps.lost.items() if n}
+        return ", ".join(f"{topic} {n}" for topic, n in lost.items()) or "none"
+
     # ------------------------------------------------------------------ diagnostics (executor)
     def _publish_diagnostics(self) -> None:
-        counts, matched = self._counts_snapshot, self._matched_snapshot
+        counts, matched, lost = self._counts_snapshot, self._matched_snapshot, self._lost_snapshot
         values: dict[str, Any] = {}
         for topic, count in counts.items():
             values[topic] = count
             values[f"{topic} publishers"] = matched.get(topic, 0)
+            values[f"{topic} lost"] = lost.get(topic, 0)
         values["messages"] = sum(counts.values())
+        values["lost"] = sum(lost.values())
         values["chunks_closed"] = self._writer.chunks_closed
         values["loop_errors"] = self.loop_errors
-        level = "WARN" if self.loop_errors else "OK"  # a failed batch may have lost messages
+        # a failed batch may have lost messages; a sequence gap did
+        level = "WARN" if self.loop_errors or values["lost"] else "OK"
         self.publish_status(
             self._diagnostics_pub,
             "recorder",

@@ -49,6 +49,7 @@ from stiffness_node.recorder import (
     RecorderError,
     Reliability,
     RequestedQos,
+    SequenceGaps,
     TopicSpec,
     adapt_to_offers,
     parse_topic_spec,
@@ -352,6 +353,7 @@ def test_round_trip_records_every_message_in_order_with_stamps_and_the_latched_g
         )
         assert recorder.requested_qos("/iiwa/joint_command").reliability is Reliability.BEST_EFFORT
         assert recorder.requested_qos("/teleop/ee_target") == RELIABLE_VOLATILE
+        assert sum(recorder.lost.values()) == 0, recorder.lost  # every message arrived
         recorder.destroy_node()  # finalises the bag
         recorder = None
     finally:
@@ -390,6 +392,26 @@ def test_round_trip_records_every_message_in_order_with_stamps_and_the_latched_g
         topic: len(ms) for topic, ms in messages.items()
     }
     assert [header_stamp(m) for m in decoded["/iiwa/fri_state"]] == published["/iiwa/fri_state"]
+
+
+def test_sequence_gaps_count_exactly_what_each_publisher_lost():
+    rng = np.random.default_rng(7)
+    # the runs of numbers of one topic's publishers: (first arrival [s], count); a publisher
+    # joining late and one restarted after its first run (numbers from 1 again)
+    runs = [(0.0, 1000), (0.5, 1000), (1.0, 300)]
+    arrivals, lost = [], 0
+    for start_s, count in runs:
+        kept = rng.random(count) > 0.05
+        # oracle: a dropped message is seen as lost if a later one of its run arrives; what a run
+        # drops at its start (before its first arrival) was never due, and its tail is unseen
+        first, last = np.flatnonzero(kept)[[0, -1]]
+        lost += int(np.sum(~kept[first : last + 1]))
+        times = start_s + np.arange(count) * 1e-3
+        arrivals += [(t, q) for t, q, k in zip(times, range(1, count + 1), kept, strict=True) if k]
+    gaps = SequenceGaps()
+    skipped = [gaps.note("/t", number) for _, number in sorted(arrivals)]
+    assert gaps.lost == {"/t": lost} and sum(skipped) == lost == gaps.total
+    assert gaps.note("/other", 5) == 0 and gaps.note("/other", 9) == 3 and gaps.total == lost + 3
 
 
 def test_a_failing_batch_is_counted_reported_and_recording_goes_on(tmp_path):

@@ -9,8 +9,8 @@ robot, the IK node and the bag do:
    robot holds, the IK node does not run away; a restart through /iiwa/start_commanding follows
    again without a jump;
 2. the IK node SIGKILLed and started again: command timeout, re-seed from /joint_states, no jump;
-3. the recorder paused for 0.5 s (it goes on afterwards), then SIGKILLed:
-   the truncated bag is still analysable; how much was lost;
+3. the recorder SIGKILLed: the truncated bag is still analysable; how much was lost (a recorder
+   held off the CPU: ``test_recorder_stall.py``);
 4. the target stream flooded with garbage at 5 kHz for 5 s: no unsafe command, valid targets still
    served with bounded latency, rejections counted, no memory growth of the IK process.
 
@@ -42,7 +42,7 @@ from graph_harness import (
     assert_no_spurious_stop,
 )
 
-from iiwa_common import cdr, ros_io
+from iiwa_common import ros_io
 from iiwa_common.kinematics import IIWA14
 from iiwa_ik_node.ik_core import IKConfig
 from sim_bridge.sim_core import SimConfig
@@ -321,8 +321,6 @@ def test_ik_node_restart_reseeds_from_joint_states_without_a_jump(trial_graph):
 # ------------------------------------------------------------------------------ 3. recorder killed
 #: perturbation elapsed time (0.5 s pre-roll, 0.5 s fade-in) at the kill
 KILL_RECORDER_AT_S = 12.0
-#: a recorder held off the CPU for 250 samples at 500 Hz
-PAUSE_RECORDER_AT_S, PAUSE_RECORDER_S = 5.0, 0.5
 #: 1 s segments (1 Hz bins, 9 in the perturbation's 10 Hz band); ~12 s give 23 averages
 ANALYSIS_NPERSEG = 500
 
@@ -331,19 +329,6 @@ def test_killed_recorder_leaves_an_analysable_bag(tmp_path, trial_graph):
     recorder = RecorderConfig()
     with trial_graph() as system:
         obs = system.observer
-        # first the recorder is paused (SIGSTOP) for 250 robot samples: it must go on afterwards
-        system.wait_for(
-            lambda: (
-                float(obs.latest(PERTURBATION_DIAGNOSTICS_TOPIC)["elapsed_s"])
-                >= PAUSE_RECORDER_AT_S
-            ),
-            f"{PAUSE_RECORDER_AT_S} s into the perturbation",
-            PAUSE_RECORDER_AT_S + WAIT_TIMEOUT_S,
-        )
-        recorder_process = system.graph.processes["recorder"].process
-        recorder_process.send_signal(signal.SIGSTOP)
-        time.sleep(PAUSE_RECORDER_S)
-        recorder_process.send_signal(signal.SIGCONT)
         system.wait_for(
             lambda: (
                 float(obs.latest(PERTURBATION_DIAGNOSTICS_TOPIC)["elapsed_s"])
@@ -398,19 +383,6 @@ def test_killed_recorder_leaves_an_analysable_bag(tmp_path, trial_graph):
     assert 0 <= lost_s < bound_s, (
         f"the bag ends {lost_s:.3f} s before the kill (bound {bound_s:.3f} s)"
     )
-    # the pause: the recorder goes on afterwards (its holes are at most about the pause: the
-    # receiver's shared-memory queue can overflow while it is stopped, and the reliable repair
-    # need not get all of it back).
-    messages, *_ = bag_io._read_messages(bag, [COMMANDS], recover=True, progress=None)
-    command_stamps = np.array([cdr.stamp_ns_of_cdr(raw) for raw in messages[COMMANDS].raw])
-    # recorded (the pause takes 250 or more)
-    assert command_stamps.size > 0.5 * KILL_RECORDER_AT_S / PERIOD_S
-    holes_s = {
-        "commands": float(np.diff(np.sort(command_stamps)).max()) * 1e-9,
-        **{role: quality.topics[role].longest_gap_s for role in ("displacement", "force")},
-    }
-    print(f"recorder paused {PAUSE_RECORDER_S} s: longest holes {holes_s}")
-    assert all(hole < 2 * PAUSE_RECORDER_S for hole in holes_s.values()), holes_s
     assert np.all(np.isfinite(k)) and np.all(np.linalg.eigvalsh(0.5 * (k + k.T)) > 0), k
     # an estimate from ~12 s, recovered from a killed recorder: the diagonal within 35 %
     diagonal_error = np.abs(np.diag(k) / np.diag(k_true) - 1)

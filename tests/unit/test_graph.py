@@ -2,6 +2,7 @@
 
 import sys
 import textwrap
+from xml.etree import ElementTree
 
 import pytest
 import yaml
@@ -58,6 +59,34 @@ def test_environment_keeps_discovery_on_this_machine():
     )
     with pytest.raises(ValueError, match="domain_id"):
         graph.graph_environment({}, domain_id=300)
+
+
+def test_environment_gives_the_graph_fastdds_profile_unless_the_caller_has_one():
+    profile = graph.graph_environment({})["FASTRTPS_DEFAULT_PROFILES_FILE"]
+    assert profile == str(graph.fastdds_profile_path())
+    own = {"FASTRTPS_DEFAULT_PROFILES_FILE": "/etc/mine.xml"}
+    assert graph.graph_environment(own)["FASTRTPS_DEFAULT_PROFILES_FILE"] == "/etc/mine.xml"
+
+
+def test_fastdds_profile_holds_two_seconds_of_a_1khz_trial_for_a_stalled_recorder():
+    namespace = {"dds": "http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles"}
+    root = ElementTree.parse(graph.fastdds_profile_path()).getroot()
+    (shm,) = [
+        d
+        for d in root.iterfind(".//dds:transport_descriptor", namespace)
+        if d.findtext("dds:type", namespaces=namespace) == "SHM"
+    ]
+    participant = root.find(".//dds:participant", namespace)
+    assert participant.get("is_default_profile") == "true"
+    used = [
+        t.text for t in participant.iterfind(".//dds:userTransports/dds:transport_id", namespace)
+    ]
+    assert used == [shm.findtext("dds:transport_id", namespaces=namespace)]
+    # every experiment topic reaches the recorder: at 1 kHz the 6 sample streams (robot x3,
+    # command, target, offset) alone are 6,000 messages/s
+    assert int(shm.findtext("dds:port_queue_capacity", namespaces=namespace)) >= 2 * 6 * 1000
+    # the sim bridge's 3 robot streams for 2 s at 1 kHz, >= 256 bytes a buffer
+    assert int(shm.findtext("dds:segment_size", namespaces=namespace)) >= 2 * 3 * 1000 * 256
 
 
 SLEEPER = textwrap.dedent("""

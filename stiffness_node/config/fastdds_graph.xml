@@ -1,0 +1,38 @@
+<?xml version="1.0" encoding="UTF-8"?>
+<!--
+  Fast DDS profile of every node process of the experiment's graph (stiffness_node.graph:
+  graph_environment sets FASTRTPS_DEFAULT_PROFILES_FILE to this file unless the caller set one).
+
+  A shared-memory receive port whose queue holds what the recorder is sent while it is held off
+  the CPU: a process that does not run does not empty its port, and once the queue is full the
+  writers drop what they send it (the reliable repair then recovers only what is still in their
+  histories of 100 samples, 0.2 s at 500 Hz). The recorder is sent every experiment topic, about
+  3,100 messages/s at 500 Hz and 6,200 at 1 kHz: 16384 entries (the default is 512) hold more than
+  2 s at 1 kHz. The entries point into the writer's segment, so the segment holds them too: the
+  sim bridge sends about 1,500 robot messages/s at 500 Hz of at most a few hundred bytes each, so
+  8 MiB (the default is 512 KiB) hold more than 2 s at 1 kHz for every writer.
+
+  With ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST, rmw_fastrtps_cpp keeps these transports and
+  appends its own (shared memory and UDPv4 on localhost), so no UDP transport is declared here;
+  the first shared-memory transport, this one, creates the participant's ports.
+-->
+<dds xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+  <profiles>
+    <transport_descriptors>
+      <transport_descriptor>
+        <transport_id>graph_shm</transport_id>
+        <type>SHM</type>
+        <segment_size>8388608</segment_size>
+        <port_queue_capacity>16384</port_queue_capacity>
+      </transport_descriptor>
+    </transport_descriptors>
+    <participant profile_name="iiwa_stiffness_graph" is_default_profile="true">
+      <rtps>
+        <userTransports>
+          <transport_id>graph_shm</transport_id>
+        </userTransports>
+        <useBuiltinTransports>false</useBuiltinTransports>
+      </rtps>
+    </participant>
+  </profiles>
+</dds>

@@ -1,0 +1,94 @@
+"""A recorder held off the CPU mid-trial (SIGSTOP for 1 s, then SIGCONT) loses no robot sample.
+
+Through the runner's graph (``trial_graph``: the node processes with the environment that
+``stiffness_node.graph.graph_environment`` gives them) at 500 Hz. The oracle is the observer
+(``tests/recorder_stall.py``): every robot sample it received in the window must be in the bag
+on each of the three robot topics, by its stamp on the exact grid. Where the transport cannot
+hold a stall (the Fast DDS defaults: a 512-entry shared-memory port queue), the recorder says
+exactly what it lost.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from graph_harness import JOINT_STATES, PERIOD_S
+from recorder_stall import MARGIN_S, ROBOT_TOPICS, stalled_trial
+
+from iiwa_common import cdr
+from stiffness_node import bag_io
+
+HOLD_S = 1.0
+#: the trial outlasts the bring-up, the 2 s before the stop, the hold and the catch-up
+TRIAL_S = 12.0
+#: the stock transport of Fast DDS 2.x (512-entry port queue, 512 KiB segment), given as the
+#: caller's own profile so that the runner does not add the graph's
+STOCK_SHM_PROFILE = """<?xml version="1.0" encoding="UTF-8"?>
+<dds xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+  <profiles>
+    <transport_descriptors>
+      <transport_descriptor>
+        <transport_id>stock_shm</transport_id>
+        <type>SHM</type>
+        <segment_size>524288</segment_size>
+        <port_queue_capacity>512</port_queue_capacity>
+      </transport_descriptor>
+    </transport_descriptors>
+    <participant profile_name="stock" is_default_profile="true">
+      <rtps>
+        <userTransports><transport_id>stock_shm</transport_id></userTransports>
+        <useBuiltinTransports>false</useBuiltinTransports>
+      </rtps>
+    </participant>
+  </profiles>
+</dds>
+"""
+
+
+def test_recorder_held_off_the_cpu_for_1s_loses_no_robot_sample(trial_graph):
+    system = trial_graph(duration_s=TRIAL_S)
+    loss = stalled_trial(system, HOLD_S)
+    print(f"\nrecorder held {HOLD_S} s: {loss}")
+    # the robot published most of its grid in the window (the oracle is not empty)
+    assert loss.published >= 0.8 * (HOLD_S + 2 * MARGIN_S) / PERIOD_S, loss
+    assert loss.missing == dict.fromkeys(ROBOT_TOPICS, 0), (
+        f"robot samples published while the recorder was held are missing from the bag: "
+        f"{loss.missing} of {loss.published}\n{system.logs()}"
+    )
+    assert loss.recorder_status["lost"] == "0", loss.recorder_status
+
+
+def test_recorder_reports_exactly_what_a_stock_transport_lost(trial_graph, tmp_path, monkeypatch):
+    profile = tmp_path / "stock_shm.xml"
+    profile.write_text(STOCK_SHM_PROFILE)
+    monkeypatch.setenv("FASTRTPS_DEFAULT_PROFILES_FILE", str(profile))
+    system = trial_graph(duration_s=TRIAL_S)
+    loss = stalled_trial(system, HOLD_S)
+    print(f"\nrecorder held {HOLD_S} s on the stock transport: {loss}")
+    # precondition: that transport loses samples in such a stall (else nothing is checked here)
+    assert all(n > 0 for n in loss.missing.values()), loss
+    # the report: every robot sample between the bag's first and last one that the observer got
+    # and the bag lacks is one the recorder counted as lost, and nothing else
+    messages, *_ = bag_io._read_messages(
+        system.bag_dir, ROBOT_TOPICS, recover=False, progress=None
+    )
+    published = np.unique(system.observer.joint_stream(JOINT_STATES)["stamp"])
+    reported = final_losses(system.graph.processes["recorder"].log_path.read_text())
+    for topic in ROBOT_TOPICS:
+        recorded = np.array([cdr.stamp_ns_of_cdr(raw) for raw in messages[topic].raw])
+        span = published[(published >= recorded.min()) & (published <= recorded.max())]
+        absent = int(np.setdiff1d(span, recorded).size)
+        assert reported.get(topic, 0) == absent, (topic, absent, reported)
+    # and the status said so while the trial ran
+    status = loss.recorder_status
+    assert int(status["lost"]) >= sum(loss.missing.values()), status
+    assert status["_level"] == "1", status  # WARN
+
+
+def final_losses(recorder_log: str) -> dict[str, int]:
+    """The losses per topic of the recorder's closing line ``bag ... closed: ...; lost ...``."""
+    closing = [line for line in recorder_log.splitlines() if " closed: " in line]
+    assert closing, f"the recorder did not close its bag:\n{recorder_log[-2000:]}"
+    text = closing[-1].rsplit("; lost ", 1)[1]
+    if text == "none":
+        return {}
+    return {topic: int(n) for topic, n in (item.rsplit(" ", 1) for item in text.split(", "))}

@@ -154,11 +154,15 @@ class CyclicNode(Node):
 
         The line names the node, then ``settings`` as ``key=value`` in the order given (the
         configuration that matters: method, trigger, rates, ...), the scheduling of the loop
-        (:meth:`start_loop`'s ``realtime_priority``) and the resolved names of the node's
-        publishers and subscriptions (rclpy's own ``/rosout`` and ``/parameter_events`` left out).
+        (:meth:`start_loop`'s ``realtime_priority``, before it the configuration's) and the
+        resolved names of the node's publishers and subscriptions (rclpy's own ``/rosout`` and
+        ``/parameter_events`` left out). Called just before :meth:`start_loop`, it comes before
+        anything the loop logs.
         """
         parts = [f"{key}={value}" for key, value in settings.items()]
         priority = self.realtime_priority
+        if priority is None:
+            priority = getattr(self.config, "realtime_priority", None)
         parts.append(
             f"scheduling=SCHED_FIFO {priority} (requested)" if priority else "scheduling=normal"
         )

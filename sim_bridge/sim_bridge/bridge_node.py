@@ -150,7 +150,6 @@ class SimBridgeNode(CyclicNode):
         self._last_applied_ns = 0  # when the last command the FRI session applied was taken
         self._commands_applied = 0
         self._logged_transitions = 0
-        self.start_loop(self._cycle, name="FRI loop", realtime_priority=config.realtime_priority)
         self.log_start(
             period_s=config.period_s,
             mode="real time",
@@ -159,6 +158,7 @@ class SimBridgeNode(CyclicNode):
             joint_stiffness_nm_per_rad=config.joint_stiffness_nm_per_rad,
             qos_depth=config.qos_depth,
         )
+        self.start_loop(self._cycle, name="FRI loop", realtime_priority=config.realtime_priority)
 
     @property
     def core(self) -> SimCore:

@@ -23,6 +23,10 @@ publishes the ticks it owes back to back, and only beyond ``MAX_CATCH_UP_TICKS``
 (the skipped samples are counted). With ``clock_source='robot'`` it answers each measured robot
 sample. A cycle that raises is counted and shows as ERROR in the diagnostics; the loop goes on.
 The executor serves only parameters and the diagnostics timer.
+
+Logs the start line (:meth:`~iiwa_common.cyclic_node.CyclicNode.log_start`), what it waits for
+(subscribers, the robot's first pose) and each phase change (pre-roll, perturbing, holding, done)
+as one INFO line each.
 """
 
 from __future__ import annotations
@@ -144,6 +148,17 @@ class PerturbationNode(CyclicNode):
         self._first_robot_stamp_ns: int | None = None
         self._last_elapsed_ns = -1
         self._last_sample_at = 0.0
+        self.log_start(
+            clock_source=config.clock_source,
+            sample_rate_hz=config.sample_rate_hz,
+            nominal_source=config.nominal_source,
+            axes="".join(config.axes),
+            rms_m=config.rms_m,
+            start_delay_s=config.start_delay_s,
+            duration_s=config.duration_s,
+            hold_s=config.hold_s,
+            end_action=config.end_action,
+        )
         self.start_loop(
             self._follow_robot_cycle if self._follows_robot else self._publish_cycle,
             name="perturbation loop",
@@ -174,6 +189,7 @@ class PerturbationNode(CyclicNode):
                 self.finish(1)
             return
         self._messages = TargetMessages(self.T_nominal, self._config.frame_id)
+        self._log_phase(self.phase)
         if self._follows_robot:
             self._robot_waiter = direct_take.SubscriptionWaiter(self._measured_sub, self.context)
             self._last_sample_at = time.monotonic()
@@ -187,6 +203,10 @@ class PerturbationNode(CyclicNode):
         False on timeout (logged) or when the loop is asked to end.
         """
         wanted = self._config.wait_for_subscribers
+        if wanted:
+            self.get_logger().info(
+                f"waiting for {wanted} subscription(s) on {TARGET_TOPIC} and {OFFSET_TOPIC}"
+            )
         while (
             min(pub.get_subscription_count() for pub in (self._target_pub, self._offset_pub))
             < wanted
@@ -205,6 +225,7 @@ class PerturbationNode(CyclicNode):
         config = self._config
         if config.nominal_source == NominalSource.PARAMETER.value:
             return config.T_nominal
+        self.get_logger().info(f"waiting for the robot: the first pose on {MEASURED_POSE_TOPIC}")
         waiter = direct_take.SubscriptionWaiter(self._measured_sub, self.context)
         while not self.stopping and time.monotonic() < deadline:
             taken = direct_take.take_newest(self._measured_sub)
@@ -312,13 +333,28 @@ class PerturbationNode(CyclicNode):
         elif phase in (Phase.HOLDING, Phase.DONE):
             self.perturbation_done.set()
         if phase is Phase.DONE and not self._hold_forever:
+            self._log_phase(phase)
             self.phase = phase
             self.finish(1 if self.loop_errors else 0)  # a failed cycle lost a tick of the trial
             return
-        self.phase = Phase.HOLDING if phase is Phase.DONE else phase
+        if phase is Phase.DONE:
+            phase = Phase.HOLDING
+        if phase is not self.phase:
+            self._log_phase(phase)
+        self.phase = phase
         target, offset = self._messages.fill(self._schedule.offset(index), stamp_ns)
         self._target_pub.publish(target)
         self._offset_pub.publish(offset)
+
+    def _log_phase(self, phase: Phase) -> None:
+        """Log the phase the trial enters (the counts at its end)."""
+        if phase is Phase.DONE:
+            self.get_logger().info(
+                f"phase: done: {self.samples_published} perturbation samples published, "
+                f"{self.samples_skipped} skipped, loop errors {self.loop_errors}"
+            )
+        else:
+            self.get_logger().info(f"phase: {phase.value}")
 
     def _perturbation_samples_between(self, first_tick: int, end_tick: int) -> int:
         """Count the perturbation samples (not pre-roll / hold ticks) of the ticks [first, end)."""

@@ -118,11 +118,29 @@ def stamps(msgs) -> np.ndarray:
     return np.array([ros_io.stamp_to_ns(m.header.stamp) for m in msgs])
 
 
-def test_publishes_nominal_plus_offset_at_its_rate_then_ends(graph_factory):
+def test_publishes_nominal_plus_offset_at_its_rate_then_ends(graph_factory, capfd):
     g = graph_factory(**SHORT, **NOMINAL)
     assert g.spin_until(g.node.finished.is_set)
     g.settle()  # what is still in flight under load
     assert g.node.exit_code == 0 and g.node.perturbation_done.is_set()
+    # it says what it does: the start line, what it waits for, each phase once, in order
+    lines = [
+        line.split("[perturbation]: ", 1)[1]
+        for line in capfd.readouterr().err.splitlines()
+        if "[perturbation]: " in line
+    ]
+    assert lines[0].startswith(
+        "perturbation started: clock_source=monotonic, sample_rate_hz=500.0, "
+        "nominal_source=parameter, axes=xyz"
+    )
+    assert lines[1:] == [
+        "waiting for 1 subscription(s) on /teleop/ee_target and /perturbation/offset",
+        "phase: pre-roll: holding the nominal pose",
+        "phase: perturbing",
+        "phase: holding the nominal pose after the perturbation",
+        f"phase: done: {g.node.samples_published} perturbation samples published, "
+        f"{g.node.samples_skipped} skipped, loop errors 0",
+    ]
     schedule = g.node.schedule
     # every tick publishes both topics with one stamp
     assert len(g.targets) == len(g.offsets)

@@ -149,17 +149,19 @@ class CyclicNode(Node):
         )
         self._loop_thread.start()
 
-    def log_start(self, **settings: object) -> str:
+    def log_start(self, *config_fields: str, **settings: object) -> str:
         """Log the node's start line (INFO) and return it; once, at the end of ``__init__``.
 
-        The line names the node, then ``settings`` as ``key=value`` in the order given (the
-        configuration that matters: method, trigger, rates, ...), the scheduling of the loop
+        The line names the node, then the configuration that matters as ``key=value`` in the
+        order given: the fields ``config_fields`` of :attr:`config` (its parameters: method,
+        trigger, rates, ...), then ``settings``; then the scheduling of the loop
         (:meth:`start_loop`'s ``realtime_priority``, before it the configuration's) and the
         resolved names of the node's publishers and subscriptions (rclpy's own ``/rosout`` and
         ``/parameter_events`` left out). Called just before :meth:`start_loop`, it comes before
         anything the loop logs.
         """
-        parts = [f"{key}={value}" for key, value in settings.items()]
+        values = {name: getattr(self.config, name) for name in config_fields} | settings
+        parts = [f"{key}={value}" for key, value in values.items()]
         priority = self.realtime_priority
         if priority is None:
             priority = getattr(self.config, "realtime_priority", None)

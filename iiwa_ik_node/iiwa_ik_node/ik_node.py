@@ -108,6 +108,7 @@ class IKNode(CyclicNode):
             realtime_priority=config.realtime_priority,
             error_pause_s=config.command_period_s,
         )
+        self.log_start("method", "command_trigger", "command_period_s", "qos_reliability")
 
     @property
     def core(self) -> IKCore:

@@ -151,12 +151,12 @@ class SimBridgeNode(CyclicNode):
         self._commands_applied = 0
         self._logged_transitions = 0
         self.log_start(
-            period_s=config.period_s,
+            "period_s",
+            "auto_start_commanding",
+            "command_timeout_periods",
+            "joint_stiffness_nm_per_rad",
+            "qos_depth",
             mode="real time",
-            auto_start_commanding=config.auto_start_commanding,
-            command_timeout_periods=config.command_timeout_periods,
-            joint_stiffness_nm_per_rad=config.joint_stiffness_nm_per_rad,
-            qos_depth=config.qos_depth,
         )
         self.start_loop(self._cycle, name="FRI loop", realtime_priority=config.realtime_priority)
 

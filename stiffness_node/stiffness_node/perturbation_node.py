@@ -149,15 +149,15 @@ class PerturbationNode(CyclicNode):
         self._last_elapsed_ns = -1
         self._last_sample_at = 0.0
         self.log_start(
-            clock_source=config.clock_source,
-            sample_rate_hz=config.sample_rate_hz,
-            nominal_source=config.nominal_source,
+            "clock_source",
+            "sample_rate_hz",
+            "nominal_source",
+            "rms_m",
+            "start_delay_s",
+            "duration_s",
+            "hold_s",
+            "end_action",
             axes="".join(config.axes),
-            rms_m=config.rms_m,
-            start_delay_s=config.start_delay_s,
-            duration_s=config.duration_s,
-            hold_s=config.hold_s,
-            end_action=config.end_action,
         )
         self.start_loop(
             self._follow_robot_cycle if self._follows_robot else self._publish_cycle,

@@ -133,6 +133,7 @@ class RecorderNode(CyclicNode):
             join_timeout_s=30.0,
         )
         self.get_logger().info(f"recording {len(config.topics)} topics into {config.bag_path}")
+        self.log_start("bag_path", "take_period_s", "chunk_period_s", "compression", "qos_depth")
 
     @property
     def bag_path(self):

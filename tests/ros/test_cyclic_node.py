@@ -7,6 +7,7 @@ runs in this process on the default context, as a console script would.
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
@@ -50,6 +51,11 @@ class Scripted(CyclicNode):
 
     def _publish_status(self) -> None:
         self.publish_status(self._status_pub, "scripted", "", "OK", "running", {"n": 1})
+
+
+@dataclass(frozen=True)
+class Config:
+    method: str = "dls"
 
 
 class Graph(InProcessGraph):
@@ -146,9 +152,10 @@ def test_the_loop_log_takes_warnings_and_errors_and_the_start_line_says_what_run
     g = graph_factory(script=warn_then_fail)
     assert g.spin_until(lambda: g.node.cycles >= 10)
     assert not g.node.finished.is_set() and g.node.loop_errors == 1
-    line = g.node.log_start(rate_hz=1000, method="dls")
+    g.node._config = Config()
+    line = g.node.log_start("method", rate_hz=1000)
     assert line == (
-        "scripted started: rate_hz=1000, method=dls, scheduling=normal, "
+        "scripted started: method=dls, rate_hz=1000, scheduling=normal, "
         f"publishes {STATUS_TOPIC}, subscribes {TOPIC}"
     )
     err = capfd.readouterr().err

@@ -131,8 +131,9 @@ def test_publishes_nominal_plus_offset_at_its_rate_then_ends(graph_factory, capf
     ]
     assert lines[0].startswith(
         "perturbation started: clock_source=monotonic, sample_rate_hz=500.0, "
-        "nominal_source=parameter, axes=xyz"
+        "nominal_source=parameter, rms_m="
     )
+    assert ", axes=xyz, scheduling=normal, publishes " in lines[0]
     assert lines[1:] == [
         "waiting for 1 subscription(s) on /teleop/ee_target and /perturbation/offset",
         "phase: pre-roll: holding the nominal pose",

@@ -257,7 +257,8 @@ def test_the_start_every_session_change_and_every_stop_are_logged_with_the_reaso
     assert graph.spin_until(lambda: logged("FRI safety stop"))
     lines = [line.split("[sim_bridge]: ", 1)[-1] for line in err.splitlines()]
     start = next(line for line in lines if line.startswith("sim_bridge started: "))
-    assert "period_s=0.005, mode=real time, auto_start_commanding=True" in start
+    assert "period_s=0.005, auto_start_commanding=True, command_timeout_periods=100, " in start
+    assert ", mode=real time, scheduling=normal, " in start
     assert start.endswith(
         "scheduling=normal, publishes /iiwa/ee_pose /iiwa/ee_wrench /iiwa/fri_state "
         "/joint_states /sim_bridge/diagnostics /sim_bridge/ground_truth, "

@@ -675,3 +675,52 @@ def test_no_input_stream_produces_an_unsafe_command(seed):
         q_previous, t_previous = q, t
     assert n_commands > 100 and short_steps > 10  # the time-dependent part was exercised
     assert core.counters["rate_limited_steps"] > 0 and core.counters["inputs_rejected"] > 0
+
+
+@pytest.mark.parametrize("seed", range(2))
+def test_a_robot_that_applies_only_some_commands_never_receives_a_step_beyond_the_bound(seed):
+    """Random step times, stalls and publish delays (the loop held off between a step and its
+    publish); a robot that takes the newest command sent at each of its own (late, jittered)
+    cycles, so that most are overwritten unseen (dropped). Two commands it applies one after the
+    other differ by at most ``v_max * scale * (period + elapsed)``, ``elapsed`` the robot's time
+    between them (at least a period): within the robot's velocity guard at the default scale 0.5.
+
+    The first step after the robot's applied command is capped at a period, the rest sum to at
+    most the time between their steps, which lies inside ``elapsed`` when each command reaches
+    the robot as it is sent (a delivery delayed by more than a period is outside this bound)."""
+    rng = np.random.default_rng(seed)
+    config = IKConfig(stale_timeout_s=1.0)
+    model, period_ns = config.model, PERIOD_NS
+    core, t = start_core(config)
+    far = [forward_kinematics(q, model) for q in (Q_HOME + 0.6, Q_HOME - 0.6)]
+    sent = []  # (send time, command), in order
+    for k in range(2500):
+        send_target(core, far[(k // 400) % 2], t)  # always on the way: rate limited
+        if core.q_command is not None:
+            core.on_measurement(core.q_command, t)
+        command = core.step(t)
+        if command is not None:
+            if rng.random() < 0.2:  # held off before the publish
+                t += int(rng.uniform(0.0, 3.0) * period_ns)
+            sent.append((t, command.q))
+        t += int(period_ns * rng.choice([0.1, 0.5, 1.0, 1.0, 1.0, 1.3, 4.0]))
+    assert core.counters["rate_limited_steps"] > 800
+    send_times = np.array([s for s, _ in sent])
+    reference, applied_ns, newest = None, None, -1
+    robot_ns, n_applied = send_times[0], 0
+    while robot_ns < send_times[-1]:
+        robot_ns += period_ns
+        tick_ns = robot_ns + int(rng.uniform(0.0, 0.9) * period_ns)  # the robot's loop is late
+        index = int(np.searchsorted(send_times, tick_ns, side="right")) - 1
+        if index <= newest:
+            continue
+        newest, q = index, sent[index][1]
+        if reference is not None:
+            elapsed_s = max(tick_ns - applied_ns, period_ns) * 1e-9
+            bound = (
+                model.v_max * config.velocity_limit_scale * (config.command_period_s + elapsed_s)
+            )
+            assert np.all(np.abs(q - reference) <= bound + 1e-12)
+            assert np.all(np.abs(q - reference) <= model.v_max * elapsed_s + 1e-12)
+        reference, applied_ns, n_applied = q, tick_ns, n_applied + 1
+    assert 0.2 * len(sent) < n_applied < 0.9 * len(sent)  # the robot applied only some

@@ -241,7 +241,7 @@ def test_the_start_every_session_change_and_every_stop_are_logged_with_the_reaso
 ):
     graph = make_graph(period_s=0.005)
     q = graph.activate()
-    too_fast = q + np.r_[0.0, 0.0, 0.0, 0.03, 0.0, 0.0, 0.0]  # 0.03 rad in 5 ms: about 4 x v_max
+    too_fast = q + np.r_[0.0, 0.0, 0.0, 0.15, 0.0, 0.0, 0.0]  # 0.15 rad: 115 ms at v_max, no jump
     assert graph.spin_until(
         lambda: graph.command(too_fast) or graph.state() == "MONITORING_READY"
     )  # sent until taken: the command topic is best effort
@@ -275,7 +275,7 @@ def test_the_start_every_session_change_and_every_stop_are_logged_with_the_reaso
     assert stop_line.startswith("[ERROR]")
     period = graph.sim.core.fri.history[-1].period_index
     assert (
-        f"FRI safety stop: velocity_limit at period {period}: joint 4: 0.0300 rad in " in stop_line
+        f"FRI safety stop: velocity_limit at period {period}: joint 4: 0.1500 rad in " in stop_line
     )
     assert "COMMANDING_ACTIVE -> MONITORING_READY" in stop_line
     assert stop["last_stop_detail"] in stop_line and "x v_max" in stop_line

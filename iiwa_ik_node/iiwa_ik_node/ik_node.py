@@ -16,6 +16,10 @@ state with one command and solves a target that arrives between two states right
 the diagnostics, and the loop goes on after a command period. The executor (spun in :func:`main`)
 serves only parameters and the diagnostics timer. Joint topics use KUKA's joint convention; the
 core works in the DH convention: :func:`kuka_from_dh` / :func:`dh_from_kuka` convert here.
+
+Logs: from the loop, through its throttled log (at most one line per second and kind), one line
+per change of the core's state (waiting for a target or for joint states, tracking, holding a
+stale target, diverged, measured outside limits) and per re-seed.
 """
 
 from __future__ import annotations
@@ -35,7 +39,7 @@ from iiwa_common.kinematics import JOINT_NAMES, dh_from_kuka, kuka_from_dh
 from iiwa_common.parameters import declare_config
 
 from . import solvers
-from .ik_core import IKConfig, IKCore, PreparedTarget, Rejection
+from .ik_core import Command, IKConfig, IKCore, PreparedTarget, Rejection, Status
 
 TARGET_TOPIC = "/teleop/ee_target"
 ELBOW_TARGET_TOPIC = "/teleop/elbow_target"
@@ -101,6 +105,8 @@ class IKNode(CyclicNode):
         self._pending_targets: list[PreparedTarget] = []
         self._woken_by_targets = False
         self._waiters: tuple[direct_take.SubscriptionWaiter, ...] = ()  # made by the loop thread
+        self._logged_status: Status | None = None  # the core's state the log last spoke of
+        self._logged_reseeds = 0
         answers_joint_states = config.command_trigger == "joint_state"  # read-only parameter
         self.start_loop(
             self._answer_cycle if answers_joint_states else self._command_cycle,
@@ -246,6 +252,8 @@ class IKNode(CyclicNode):
         """
         core = self._core
         command = core.step(time.monotonic_ns(), clock=time.monotonic_ns)
+        if core.status is not self._logged_status or (command is not None and command.reseeded):
+            self._log_state(command)
         if command is None and answer_every_cycle:
             command = (
                 core.repeat_last_command()
@@ -280,6 +288,35 @@ class IKNode(CyclicNode):
                 self.loop_log.warning(
                     "elbow_target", f"rejected an elbow target: {rejection.value}"
                 )
+
+    def _log_state(self, command: Command | None) -> None:
+        """Log a change of the core's state, and a re-seed; throttled per state (loop_log)."""
+        core = self._core
+        status = self._logged_status = core.status
+        reseeds = core.counters["reseeds"]
+        if reseeds != self._logged_reseeds:
+            self._logged_reseeds = reseeds
+            self.loop_log.warning(
+                "reseeded",
+                f"re-seeded from the measured joints ({reseeds} re-seeds so far): the robot did "
+                "not follow the command",
+            )
+        if status is Status.TRACKING and command is not None and command.reseeded:
+            text = "tracking, from the measured joints"
+        elif status is Status.HOLDING_STALE:
+            text = f"{status.value} (no target for {core.config.stale_timeout_s:g} s)"
+        elif status is Status.WAITING_FOR_JOINT_STATE:
+            text = f"waiting for {JOINT_STATE_TOPIC} to seed the first command"
+        elif status is Status.WAITING_FOR_TARGET:
+            text = f"waiting for a target on {TARGET_TOPIC}"
+        else:
+            text = status.value
+        log = (
+            self.loop_log.error
+            if status is Status.MEASURED_OUTSIDE_LIMITS
+            else (self.loop_log.warning)
+        )
+        log(f"state {status.name}", f"state: {text}")
 
     # ------------------------------------------------------------------ diagnostics (executor)
     def _publish_diagnostics(self) -> None:

@@ -28,6 +28,7 @@ from iiwa_common.kinematics import (
     kuka_from_dh,
     pose_error,
 )
+from iiwa_common.throttled_log import ThrottledLog
 from iiwa_ik_node import ik_node
 from iiwa_ik_node.ik_node import IKNode
 
@@ -352,6 +353,45 @@ def test_a_held_robot_at_the_target_is_not_left_after_a_reseed(make_graph):
     assert len(graph.commands) > n_commands  # still answering the streamed targets
     assert graph.ik.core.counters["reseeds"] == reseeds, "drifted off the robot again"
     assert all(np.max(np.abs(q - Q_HOME)) < 1e-6 for _, q in graph.commands[n_commands:])
+
+
+class LogRecorder:
+    """A logger for the node's ThrottledLog: keeps every line it is given."""
+
+    def __init__(self) -> None:
+        self.lines: list[tuple[str, str]] = []
+
+    def warning(self, text: str) -> None:
+        self.lines.append(("warning", text))
+
+    def error(self, text: str) -> None:
+        self.lines.append(("error", text))
+
+    def texts(self) -> str:
+        return "\n".join(text for _, text in self.lines)
+
+
+def test_each_change_of_state_is_logged_once(make_graph):
+    """Tracking, diverged (the robot held), re-seeded, holding a stale target: one line each."""
+    graph = make_graph(stale_timeout_s=0.3)
+    model = graph.ik.config.model
+    recorder = LogRecorder()
+    graph.ik.loop_log = ThrottledLog(recorder)
+    target = [home_pose(model)]
+    graph.after_joint_state = lambda _: graph.send(target[0])
+    assert graph.spin_until(lambda: "state: tracking" in recorder.texts())
+    graph.robot_follows = False
+    target[0] = home_pose(model, (0.0, 0.3, 0.0))
+    assert graph.spin_until(lambda: "re-seeded" in recorder.texts(), timeout_s=10.0)
+    graph.after_joint_state = None
+    assert graph.spin_until(lambda: "state: target stale" in recorder.texts())
+    texts = recorder.texts()
+    assert "state: robot not at the command" in texts
+    assert "tracking, from the measured joints" in texts  # the start, and after the re-seed
+    n_lines = len(recorder.lines)
+    graph.spin_for(0.5)  # holding: no change, no line
+    assert len(recorder.lines) == n_lines, recorder.lines[n_lines:]
+    assert len(recorder.lines) < 20, recorder.lines  # one per change (and throttled)
 
 
 def test_parameter_overrides_and_runtime_changes(make_graph):

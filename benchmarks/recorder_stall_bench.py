@@ -6,7 +6,11 @@ after the hold, given 2 s to catch up, and the graph closed; the table has, per 
 samples published in the window (the hold plus 0.5 s either side, as the observer received them)
 that the bag lacks, and the gaps the recorder itself reported in ``/recorder/status``.
 
-Run: ``.venv/bin/python benchmarks/recorder_stall_bench.py [--holds 0.5 1 2] [--repeat N]``.
+``--stock-transport`` gives the graph the stock shared-memory transport of Fast DDS instead of
+the runner's profile (``stiffness_node/config/fastdds_graph.xml``): the numbers before the fix.
+
+Run: ``.venv/bin/python benchmarks/recorder_stall_bench.py [--holds 0.5 1 2] [--repeat N]
+[--stock-transport]``.
 """
 
 from __future__ import annotations
@@ -25,14 +29,21 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--holds", type=float, nargs="+", default=[0.5, 1.0, 2.0])
     parser.add_argument("--repeat", type=int, default=1, help="trials per hold")
+    parser.add_argument(
+        "--stock-transport",
+        action="store_true",
+        help="the stock Fast DDS shared-memory transport instead of the graph's profile",
+    )
     args = parser.parse_args(argv)
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"  # before rclpy is imported
     sys.path.insert(0, str(ROOT / "tests"))
     from graph_harness import TrialGraph, next_domain_id
-    from recorder_stall import ROBOT_TOPICS, stalled_trial
+    from recorder_stall import ROBOT_TOPICS, stalled_trial, stock_profile
 
     rows = []
     with tempfile.TemporaryDirectory(prefix="recorder_stall_") as tmp:
+        if args.stock_transport:  # the caller's own profile: the runner does not add the graph's
+            os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(stock_profile(Path(tmp)))
         for hold_s in args.holds:
             for run in range(args.repeat):
                 work = Path(tmp) / f"hold{hold_s:g}_{run}"

@@ -12,6 +12,7 @@ from __future__ import annotations
 import signal
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from graph_harness import JOINT_STATES, PERIOD_S, WAIT_TIMEOUT_S, TrialGraph
@@ -26,6 +27,36 @@ ROBOT_TOPICS = (JOINT_STATES, "/iiwa/ee_pose", "/iiwa/ee_wrench")
 MARGIN_S = 0.5
 #: time the recorder gets after SIGCONT to catch up before the graph is stopped [s]
 CATCH_UP_S = 2.0
+
+#: the stock shared-memory transport of Fast DDS 2.x (512-entry port queue, 512 KiB segment,
+#: 1 s health check), to be given as the caller's own profile: the runner then adds not the graph's
+STOCK_SHM_PROFILE = """<?xml version="1.0" encoding="UTF-8"?>
+<dds xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+  <profiles>
+    <transport_descriptors>
+      <transport_descriptor>
+        <transport_id>stock_shm</transport_id>
+        <type>SHM</type>
+        <segment_size>524288</segment_size>
+        <port_queue_capacity>512</port_queue_capacity>
+      </transport_descriptor>
+    </transport_descriptors>
+    <participant profile_name="stock" is_default_profile="true">
+      <rtps>
+        <userTransports><transport_id>stock_shm</transport_id></userTransports>
+        <useBuiltinTransports>false</useBuiltinTransports>
+      </rtps>
+    </participant>
+  </profiles>
+</dds>
+"""
+
+
+def stock_profile(folder: Path) -> Path:
+    """Write :data:`STOCK_SHM_PROFILE` into ``folder`` and return its path."""
+    path = Path(folder) / "stock_shm.xml"
+    path.write_text(STOCK_SHM_PROFILE)
+    return path
 
 
 @dataclass(frozen=True)

@@ -9,8 +9,15 @@
   histories of 100 samples, 0.2 s at 500 Hz). The recorder is sent every experiment topic, about
   3,100 messages/s at 500 Hz and 6,200 at 1 kHz: 16384 entries (the default is 512) hold more than
   2 s at 1 kHz. The entries point into the writer's segment, so the segment holds them too: the
-  sim bridge sends about 1,500 robot messages/s at 500 Hz of at most a few hundred bytes each, so
-  8 MiB (the default is 512 KiB) hold more than 2 s at 1 kHz for every writer.
+  sim bridge sends about 1,500 robot messages/s at 500 Hz; 8 MiB overflowed within a 2 s hold,
+  32 MiB (the default is 512 KiB) do not. A full segment costs the writer a scan of its buffers
+  at every send (the robot's loop slows down), so it must not overflow within the hold covered.
+  Only the pages a stall fills are touched: the memory of a process is bounded by the segment.
+
+  A port whose listener has not run for healthy_check_timeout_ms is taken for the port of a dead
+  process and dropped with all it holds (the default, 1 s, is exactly the stall to cover): 3 s
+  covers a 2 s hold. The price: a participant that reopens the port of a killed process (the
+  same participant id) waits up to that long at its start.
 
   With ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST, rmw_fastrtps_cpp keeps these transports and
   appends its own (shared memory and UDPv4 on localhost), so no UDP transport is declared here;
@@ -22,8 +29,9 @@
       <transport_descriptor>
         <transport_id>graph_shm</transport_id>
         <type>SHM</type>
-        <segment_size>8388608</segment_size>
+        <segment_size>33554432</segment_size>
         <port_queue_capacity>16384</port_queue_capacity>
+        <healthy_check_timeout_ms>3000</healthy_check_timeout_ms>
       </transport_descriptor>
     </transport_descriptors>
     <participant profile_name="iiwa_stiffness_graph" is_default_profile="true">

@@ -11,7 +11,7 @@ Every child gets ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` unless the caller's
 a range: DDS discovery stays on this machine. It also gets the graph's Fast DDS profile
 (``config/fastdds_graph.xml`` of this package, as ``FASTRTPS_DEFAULT_PROFILES_FILE``) unless the
 caller names a profile of its own: shared-memory ports and segments deep enough that a recorder
-held off the CPU for 2 s at 1 kHz loses nothing (the file says why).
+held off the CPU for 2 s at 500 Hz loses nothing (the file says why).
 """
 
 from __future__ import annotations

@@ -202,8 +202,10 @@ class SequenceGaps:
     (each publisher counts up on its own, so its next number lies just above its last). A number
     below every stream starts a new one (a new or restarted publisher) and counts no loss: what a
     publisher sent before it matched the recorder was never due to it. A stream that skips
-    numbers lost the skipped messages; that is exact for a topic with one publisher, as every
-    robot stream has. At most ``max_streams`` per topic are kept (the lowest is forgotten).
+    numbers lost the skipped messages. Exact for a topic with one publisher, as every robot
+    stream has; with several, a gap can be counted on the wrong stream once their numbers cross,
+    and a lost tail (nothing after it arrives) is not seen. At most ``max_streams`` per topic are
+    kept (the lowest is forgotten).
     """
 
     def __init__(self, max_streams: int = 8) -> None:

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 from graph_harness import JOINT_STATES, PERIOD_S
-from recorder_stall import MARGIN_S, ROBOT_TOPICS, stalled_trial
+from recorder_stall import MARGIN_S, ROBOT_TOPICS, stalled_trial, stock_profile
 
 from iiwa_common import cdr
 from stiffness_node import bag_io
@@ -20,28 +20,6 @@ from stiffness_node import bag_io
 HOLD_S = 1.0
 #: the trial outlasts the bring-up, the 2 s before the stop, the hold and the catch-up
 TRIAL_S = 12.0
-#: the stock transport of Fast DDS 2.x (512-entry port queue, 512 KiB segment), given as the
-#: caller's own profile so that the runner does not add the graph's
-STOCK_SHM_PROFILE = """<?xml version="1.0" encoding="UTF-8"?>
-<dds xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
-  <profiles>
-    <transport_descriptors>
-      <transport_descriptor>
-        <transport_id>stock_shm</transport_id>
-        <type>SHM</type>
-        <segment_size>524288</segment_size>
-        <port_queue_capacity>512</port_queue_capacity>
-      </transport_descriptor>
-    </transport_descriptors>
-    <participant profile_name="stock" is_default_profile="true">
-      <rtps>
-        <userTransports><transport_id>stock_shm</transport_id></userTransports>
-        <useBuiltinTransports>false</useBuiltinTransports>
-      </rtps>
-    </participant>
-  </profiles>
-</dds>
-"""
 
 
 def test_recorder_held_off_the_cpu_for_1s_loses_no_robot_sample(trial_graph):
@@ -58,9 +36,7 @@ def test_recorder_held_off_the_cpu_for_1s_loses_no_robot_sample(trial_graph):
 
 
 def test_recorder_reports_exactly_what_a_stock_transport_lost(trial_graph, tmp_path, monkeypatch):
-    profile = tmp_path / "stock_shm.xml"
-    profile.write_text(STOCK_SHM_PROFILE)
-    monkeypatch.setenv("FASTRTPS_DEFAULT_PROFILES_FILE", str(profile))
+    monkeypatch.setenv("FASTRTPS_DEFAULT_PROFILES_FILE", str(stock_profile(tmp_path)))
     system = trial_graph(duration_s=TRIAL_S)
     loss = stalled_trial(system, HOLD_S)
     print(f"\nrecorder held {HOLD_S} s on the stock transport: {loss}")

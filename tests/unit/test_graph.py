@@ -85,8 +85,10 @@ def test_fastdds_profile_holds_two_seconds_of_a_1khz_trial_for_a_stalled_recorde
     # every experiment topic reaches the recorder: at 1 kHz the 6 sample streams (robot x3,
     # command, target, offset) alone are 6,000 messages/s
     assert int(shm.findtext("dds:port_queue_capacity", namespaces=namespace)) >= 2 * 6 * 1000
-    # the sim bridge's 3 robot streams for 2 s at 1 kHz, >= 256 bytes a buffer
-    assert int(shm.findtext("dds:segment_size", namespaces=namespace)) >= 2 * 3 * 1000 * 256
+    # a port whose reader has not run this long is dropped with its queue: longer than a 2 s hold
+    assert int(shm.findtext("dds:healthy_check_timeout_ms", namespaces=namespace)) > 2000
+    # the sim bridge's 3 robot streams for 2 s at 500 Hz, >= 4 KiB a buffer (8 MiB overflowed)
+    assert int(shm.findtext("dds:segment_size", namespaces=namespace)) >= 2 * 3 * 500 * 4096
 
 
 SLEEPER = textwrap.dedent("""

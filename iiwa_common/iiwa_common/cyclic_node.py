@@ -382,9 +382,10 @@ def run_node(
     except KeyboardInterrupt:  # Ctrl-C while the node starts (kernels compile, say)
         rclpy.try_shutdown()
         return 0
-    if node.realtime_priority is not None:  # DDS's threads too, not only the loop
-        prepare_process(node.realtime_priority, node.get_logger())
+    executor: SingleThreadedExecutor | None = None
     try:
+        if node.realtime_priority is not None:  # DDS's threads too, not only the loop
+            prepare_process(node.realtime_priority, node.get_logger())
         # Ctrl-C during start-up shuts the context down
         if node.context.ok():
             executor = SingleThreadedExecutor(context=node.context)
@@ -395,6 +396,22 @@ def run_node(
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
+        _tear_down(node, executor)
     return node.exit_code or 0
+
+
+def _tear_down(node: CyclicNode, executor: SingleThreadedExecutor | None) -> None:
+    """Undo what :func:`run_node` built, users before what they use, whatever interrupts it.
+
+    The loop (it publishes and takes) ends first, then the executor lets go of the node and
+    ends, then the node's entities go, then the context.
+    """
+    steps: list[Callable[[], object]] = [node.stop_loop]
+    if executor is not None:
+        steps += [lambda: executor.remove_node(node), lambda: executor.shutdown(timeout_sec=1.0)]
+    steps += [node.destroy_node, rclpy.try_shutdown]
+    for step in steps:
+        try:
+            step()
+        except KeyboardInterrupt:  # a second Ctrl-C: the rest of the teardown all the same
+            pass

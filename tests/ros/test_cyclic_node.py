@@ -14,7 +14,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from ros_graph import InProcessGraph, graph_fixture
 from std_msgs.msg import String
 
-from iiwa_common import direct_take, ros_io
+from iiwa_common import cyclic_node, direct_take, ros_io
 from iiwa_common.cyclic_node import CyclicNode, run_node
 
 STATUS_TOPIC = "/cyclic_test/status"
@@ -190,6 +190,23 @@ def test_run_node_keeps_a_loop_whose_cycles_fail_running_until_it_finishes():
     started = time.monotonic()
     assert run_node(lambda: Scripted(script=fail_then_finish), "scripted", []) == 0
     assert time.monotonic() - started < 10.0
+
+
+def test_run_node_exits_0_on_ctrl_c_while_it_prepares_the_process(monkeypatch):
+    """A Ctrl-C between the node's start and the executor's first spin ends it cleanly too."""
+
+    def interrupted(priority, logger):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cyclic_node, "prepare_process", interrupted)
+    made = []
+
+    def make():
+        made.append(Scripted())
+        return made[-1]
+
+    assert run_node(make, "scripted", []) == 0
+    assert made[0].finished.is_set() and made[0].ended and not rclpy.ok()
 
 
 def test_run_node_refuses_invalid_parameters_with_the_reason(capsys):

@@ -550,7 +550,8 @@ class IKCore:
         The command starts from the measured joints (a re-seed) for the first command, after a
         stale hold, and when ``reseed_confirmations`` consecutive fresh joint states differ from
         the command by more than ``reseed_threshold_rad``; while fewer have, it holds. A re-seed
-        bounds the step relative to the measured position instead of the previous command.
+        bounds the step relative to the measured position instead of the previous command, and
+        solves the target again warm-started from the measured joints.
         """
         config = self.config  # read once: a parameter change swaps it between steps
         model = config.model

@@ -226,8 +226,12 @@ class SequenceGaps:
         index = max(below, key=streams.__getitem__)
         skipped = sequence - streams[index] - 1
         streams[index] = sequence
-        self.lost[topic] = self.lost.get(topic, 0) + skipped
+        self.add(topic, skipped)
         return skipped
+
+    def add(self, topic: str, count: int) -> None:
+        """Count ``count`` messages of ``topic`` lost otherwise (e.g. taken but not written)."""
+        self.lost[topic] = self.lost.get(topic, 0) + count
 
     @property
     def total(self) -> int:

@@ -27,11 +27,12 @@ recorded: a publisher can see the recorder's subscription before the recorder ha
 reliable volatile messages sent in between are lost.
 
 Losses are reported, not guessed: every taken message's ``publication_sequence_number`` goes
-through :class:`~stiffness_node.recorder.SequenceGaps`, and what a publisher sent after it matched
-but the recorder never got is key ``lost`` (all topics) and ``<topic> lost`` of the status (WARN
-once any is lost) and a warning in the log per batch that showed a gap. A recorder held off the
-CPU loses nothing while the DDS transport holds what was sent meanwhile: in the runner's graph,
-the shared-memory port queue of the Fast DDS profile that every node process gets
+through :class:`~stiffness_node.recorder.SequenceGaps`; what a publisher sent after it matched but
+the recorder never got, and what a failed batch took but did not write, is key ``lost`` (all
+topics) and ``<topic> lost`` of the status (WARN once any is lost), a warning in the log per batch
+that showed a gap, and the closing line of the log. A recorder held off the CPU loses nothing
+while the DDS transport holds what was sent meanwhile: in the runner's graph, the shared-memory
+port queue and segments of the Fast DDS profile that every node process gets
 (:func:`stiffness_node.graph.graph_environment`).
 
 Stopping: SIGINT or SIGTERM (:func:`main`), or :meth:`RecorderNode.destroy_node` in-process,
@@ -245,7 +246,6 @@ class RecorderNode(CyclicNode):
                 if skipped:
                     lost_now[topic] = lost_now.get(topic, 0) + skipped
         if lost_now:
-            self._lost_snapshot = dict(self._gaps.lost)
             self.get_logger().warning(
                 "messages lost before they reached the recorder (publisher sequence gaps): "
                 + ", ".join(f"{topic} {n}" for topic, n in lost_now.items())
@@ -255,11 +255,18 @@ class RecorderNode(CyclicNode):
             return
         batch.sort(key=lambda item: item[0])  # stable: per topic the order stays the arrival order
         writer = self._writer
-        for received_ns, topic, raw in batch:
-            if not writer.has_topic(topic):
-                self._add_topic(topic)
-            writer.write(topic, raw, received_ns)
-        self._counts_snapshot = dict(writer.counts)
+        written = 0
+        try:
+            for received_ns, topic, raw in batch:
+                if not writer.has_topic(topic):
+                    self._add_topic(topic)
+                writer.write(topic, raw, received_ns)
+                written += 1
+        finally:
+            for _, topic, _ in batch[written:]:  # taken, never written: lost as well
+                self._gaps.add(topic, 1)
+            self._lost_snapshot = dict(self._gaps.lost)
+            self._counts_snapshot = dict(writer.counts)
 
     def _add_topic(self, topic: str) -> None:
         spec = next(r.spec for r in self._recorded if r.spec.topic == topic)

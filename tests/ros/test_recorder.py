@@ -468,6 +468,8 @@ def test_a_failing_batch_is_counted_reported_and_recording_goes_on(tmp_path):
         values = {kv.key: kv.value for kv in statuses[-1].values}
         assert values["loop_errors"] == "1"
         assert values["last_loop_error"] == "OSError: disk hiccup"
+        # the failure came after the batch was written: nothing lost
+        assert values["lost"] == values[f"{topic} lost"] == "0"
         recorder.destroy_node()  # finalises the bag
         recorder = None
     finally:

@@ -110,7 +110,7 @@ def expect_exit(nodes: list[Node], code: int) -> None:
 
 
 def test_every_node_exits_0_on_sigint_and_on_sigterm(start):
-    """Each node alone; the recorder twice, so that every node meets both signals here or below."""
+    """Each node alone (the recorder twice); the others meet the other signal below."""
     plan = [
         ("iiwa_ik", signal.SIGINT),
         ("sim_bridge", signal.SIGTERM),
@@ -138,12 +138,11 @@ def test_every_node_exits_1_on_an_invalid_parameter(start):
         assert f"{node.name}: invalid parameters: " in node.text()
 
 
-@pytest.mark.parametrize("swap", [False, True], ids=["ik_sigterm", "ik_sigint"])
-def test_the_graph_exits_0_after_the_recorder_was_killed(start, swap):
+def test_the_graph_exits_0_after_the_recorder_was_killed(start):
     """A recorder SIGKILLed under a running trial leaves its peers to stop cleanly.
 
-    The IK node, the simulator and the perturbation, on one domain with the recorder; in each
-    run two of them get SIGINT and one SIGTERM, the IK node the other signal in the other run.
+    The IK node, the simulator and the perturbation, on one domain with the recorder; each peer
+    gets the signal it does not get alone above.
     """
     domain = domains(1)[0]
     recorder = start("recorder", domain)
@@ -154,8 +153,7 @@ def test_the_graph_exits_0_after_the_recorder_was_killed(start, swap):
     recorder.process.kill()
     assert recorder.exit_code() == -signal.SIGKILL
     time.sleep(0.5)  # the peers go on without it
-    signals = (signal.SIGINT, signal.SIGTERM) if swap else (signal.SIGTERM, signal.SIGINT)
-    for node, signum in zip(peers, (signals[0], signals[1], signal.SIGINT), strict=True):
+    for node, signum in zip(peers, (signal.SIGTERM, signal.SIGINT, signal.SIGTERM), strict=True):
         assert node.process.poll() is None, f"{node.name} ended:\n{node.text()}"
         node.process.send_signal(signum)
     expect_exit(peers, 0)

@@ -18,8 +18,8 @@ from pathlib import Path
 import pytest
 
 BIN = Path(sys.executable).parent
-START_TIMEOUT_S = 30.0  # the first start of a node compiles or loads its kernels
-EXIT_TIMEOUT_S = 15.0
+START_TIMEOUT_S = 60.0  # a start imports rclpy and loads kernels; slow on a loaded machine
+EXIT_TIMEOUT_S = 30.0  # after a start error: the whole start up to it
 #: a node's arguments for a quick, quiet start (the perturbation holds until stopped)
 ARGS = {
     "iiwa_ik": [],

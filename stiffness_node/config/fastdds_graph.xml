@@ -14,10 +14,11 @@
   at every send (the robot's loop slows down), so it must not overflow within the hold covered.
   Only the pages a stall fills are touched: the memory of a process is bounded by the segment.
 
-  A port whose listener has not run for healthy_check_timeout_ms is taken for the port of a dead
-  process and dropped with all it holds (the default, 1 s, is exactly the stall to cover): 3 s
-  covers a 2 s hold. The price: a participant that reopens the port of a killed process (the
-  same participant id) waits up to that long at its start.
+  A port whose listener has not run for healthy_check_timeout_ms (default 1 s) is taken for the
+  port of a dead process and dropped with all it holds: the recorder's ports wait longer
+  (fastdds_recorder.xml, the same transport with a 3 s check, given to the recorder alone); every
+  other node keeps the default, with which a node restarted after a SIGKILL reopens its ports at
+  once (3 s made a restarted IK node hang at its start).
 
   With ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST, rmw_fastrtps_cpp keeps these transports and
   appends its own (shared memory and UDPv4 on localhost), so no UDP transport is declared here;
@@ -31,7 +32,6 @@
         <type>SHM</type>
         <segment_size>33554432</segment_size>
         <port_queue_capacity>16384</port_queue_capacity>
-        <healthy_check_timeout_ms>3000</healthy_check_timeout_ms>
       </transport_descriptor>
     </transport_descriptors>
     <participant profile_name="iiwa_stiffness_graph" is_default_profile="true">

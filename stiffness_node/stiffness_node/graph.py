@@ -11,7 +11,9 @@ Every child gets ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` unless the caller's
 a range: DDS discovery stays on this machine. It also gets the graph's Fast DDS profile
 (``config/fastdds_graph.xml`` of this package, as ``FASTRTPS_DEFAULT_PROFILES_FILE``) unless the
 caller names a profile of its own: shared-memory ports and segments deep enough that a recorder
-held off the CPU for 2 s at 500 Hz loses nothing (the file says why).
+held off the CPU for 2 s at 500 Hz loses nothing (the file says why). The recorder's process
+gets ``config/fastdds_recorder.xml`` in its place, the same transport whose ports also wait 3 s
+before they take a held recorder for a dead one (:func:`node_environment`).
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ __all__ = [
     "graph_environment",
     "FASTDDS_PROFILE",
     "fastdds_profile_path",
+    "node_environment",
     "write_parameter_file",
 ]
 
@@ -49,12 +52,14 @@ NODE_ENTRY_POINTS: Mapping[str, tuple[str, str]] = {
 
 #: the graph's Fast DDS profile, in this package's installed config folder
 FASTDDS_PROFILE = "fastdds_graph.xml"
+#: the profiles of nodes whose ports differ (by executable), in the same folder
+NODE_FASTDDS_PROFILES: Mapping[str, str] = {"recorder": "fastdds_recorder.xml"}
 #: what Fast DDS 2.x (rmw_fastrtps_cpp on Jazzy) reads the default profiles from
 PROFILES_ENV = "FASTRTPS_DEFAULT_PROFILES_FILE"
 
 
-def fastdds_profile_path() -> Path:
-    """Return the installed Fast DDS profile of the graph's processes (:data:`FASTDDS_PROFILE`).
+def fastdds_profile_path(name: str = FASTDDS_PROFILE) -> Path:
+    """Return an installed Fast DDS profile of the graph's processes (:data:`FASTDDS_PROFILE`).
 
     Raises
     ------
@@ -63,7 +68,7 @@ def fastdds_profile_path() -> Path:
     """
     from iiwa_common.package_files import config_dir
 
-    path = config_dir("stiffness_node") / FASTDDS_PROFILE
+    path = config_dir("stiffness_node") / name
     if not path.is_file():
         raise FileNotFoundError(f"{path} is not installed")
     return path
@@ -94,6 +99,19 @@ def graph_environment(
             raise ValueError(f"{domain_id=} must be within 0..232")
         env["ROS_DOMAIN_ID"] = str(domain_id)
     return env
+
+
+def node_environment(executable: str, env: Mapping[str, str]) -> dict[str, str]:
+    """Return the environment of node ``executable`` in a graph whose environment is ``env``.
+
+    ``env`` itself, except that a node of :data:`NODE_FASTDDS_PROFILES` gets its own profile where
+    ``env`` names the graph's (a caller's own profile stays).
+    """
+    node_env = dict(env)
+    profile = NODE_FASTDDS_PROFILES.get(executable)
+    if profile is not None and node_env.get(PROFILES_ENV) == str(fastdds_profile_path()):
+        node_env[PROFILES_ENV] = str(fastdds_profile_path(profile))
+    return node_env
 
 
 def node_command(executable: str) -> list[str]:
@@ -244,7 +262,9 @@ class ProcessGraph:
         running = self.processes.get(node_name)
         if running is not None and running.returncode() is None:
             raise RuntimeError(f"{node_name} is already running (pid {running.pid})")
-        self.processes[node_name] = NodeProcess(spec, self.parameter_file, self.log_dir, self.env)
+        self.processes[node_name] = NodeProcess(
+            spec, self.parameter_file, self.log_dir, node_environment(spec.executable, self.env)
+        )
         return self.processes[node_name]
 
     def start_all(self) -> None:

@@ -68,9 +68,19 @@ def test_environment_gives_the_graph_fastdds_profile_unless_the_caller_has_one()
     assert graph.graph_environment(own)["FASTRTPS_DEFAULT_PROFILES_FILE"] == "/etc/mine.xml"
 
 
-def test_fastdds_profile_holds_two_seconds_of_a_1khz_trial_for_a_stalled_recorder():
+def test_the_recorder_gets_its_own_profile_where_the_graph_has_the_graphs():
+    env = graph.graph_environment({})
+    recorder = graph.node_environment("recorder", env)["FASTRTPS_DEFAULT_PROFILES_FILE"]
+    assert recorder == str(graph.fastdds_profile_path("fastdds_recorder.xml"))
+    assert graph.node_environment("iiwa_ik", env) == env
+    own = graph.graph_environment({"FASTRTPS_DEFAULT_PROFILES_FILE": "/etc/mine.xml"})
+    assert graph.node_environment("recorder", own) == own
+
+
+@pytest.mark.parametrize("profile", ["fastdds_graph.xml", "fastdds_recorder.xml"])
+def test_fastdds_profile_holds_two_seconds_of_a_stalled_recorder(profile):
     namespace = {"dds": "http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles"}
-    root = ElementTree.parse(graph.fastdds_profile_path()).getroot()
+    root = ElementTree.parse(graph.fastdds_profile_path(profile)).getroot()
     (shm,) = [
         d
         for d in root.iterfind(".//dds:transport_descriptor", namespace)
@@ -85,8 +95,13 @@ def test_fastdds_profile_holds_two_seconds_of_a_1khz_trial_for_a_stalled_recorde
     # every experiment topic reaches the recorder: at 1 kHz the 6 sample streams (robot x3,
     # command, target, offset) alone are 6,000 messages/s
     assert int(shm.findtext("dds:port_queue_capacity", namespaces=namespace)) >= 2 * 6 * 1000
-    # a port whose reader has not run this long is dropped with its queue: longer than a 2 s hold
-    assert int(shm.findtext("dds:healthy_check_timeout_ms", namespaces=namespace)) > 2000
+    # a port whose reader has not run this long is dropped with its queue: the recorder's ports
+    # wait longer than a 2 s hold, every other node's the default 1 s (restarts after SIGKILL)
+    check_ms = shm.findtext("dds:healthy_check_timeout_ms", namespaces=namespace)
+    if profile == "fastdds_recorder.xml":
+        assert int(check_ms) > 2000
+    else:
+        assert check_ms is None
     # the sim bridge's 3 robot streams for 2 s at 500 Hz, >= 4 KiB a buffer (8 MiB overflowed)
     assert int(shm.findtext("dds:segment_size", namespaces=namespace)) >= 2 * 3 * 500 * 4096
 

@@ -251,8 +251,9 @@ def pose_defect(T):
 # problem = (model, T_target, elbow_target, sqrt_w, frames): what is solved, and FK scratch;
 # point = (q, r, J, errors, g): an iterate, its residual, Jacobian, errors and (BFGS) gradient;
 # work: one method's buffers and state (_nr_work, _lm_work, _bfgs_work).
-# The kernels on the path of every iteration are inlined into the search (inline="always"): in
-# one function numba can drop the reference counting of the arrays the tuples pass around.
+# The kernels that take these tuples on the path of every iteration are inlined into the search
+# (inline="always"): an array taken from a tuple is reference-counted, which numba mostly drops
+# within one function. Kernels on plain arrays stay calls (inlining them costs compile time).
 # ----------------------------------------------------------------------------------------------
 # method codes: the constant that specialises a generated kernel
 M_NR, M_LM, M_BFGS = range(3)
@@ -305,7 +306,7 @@ ACTIVE_TOLERANCE = 1e-12
 NR_BACKTRACKS = 30  # halvings of an NR step that increases phi while an elbow target is traded
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def _new_points():
     """Allocate the current and the trial point of a search (module notes)."""
     vectors = np.empty((4, N_JOINTS))
@@ -339,14 +340,14 @@ def _evaluate_point(problem, point):
     )
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def _clip_into(x, q_min, q_max, out):
     """Write ``x`` clamped into ``[q_min, q_max]`` into ``out``."""
     for i in range(N_JOINTS):
         out[i] = q_max[i] if x[i] > q_max[i] else (q_min[i] if x[i] < q_min[i] else x[i])
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def _clipped_step(q, alpha, direction, q_min, q_max, out):
     """Write ``q + alpha direction`` clamped into ``[q_min, q_max]`` into ``out``."""
     for i in range(N_JOINTS):
@@ -354,7 +355,7 @@ def _clipped_step(q, alpha, direction, q_min, q_max, out):
         out[i] = q_max[i] if x > q_max[i] else (q_min[i] if x < q_min[i] else x)
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def _within_tolerance(errors, settings):
     """Tell whether the pose is within tolerance and the search may stop on it.
 
@@ -368,7 +369,7 @@ def _within_tolerance(errors, settings):
     )
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def _early_stop(iteration, phi, errors, phi_history, settings):
     """Check before a step for non-finite, within tolerance or stalled; -1 to go on."""
     if not math.isfinite(phi):
@@ -386,7 +387,7 @@ def _early_stop(iteration, phi, errors, phi_history, settings):
     return -1
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def _stop_after_step(phi, phi_t, method_done, settings):
     """Return the stop reason once a step from phi to phi_t was taken, or -1 to go on."""
     if method_done:
@@ -396,7 +397,7 @@ def _stop_after_step(phi, phi_t, method_done, settings):
     return -1
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def _freeze_outward(q, q_min, q_max, delta, free):
     """Freeze the free joints on a limit whose step points outwards; True if any was frozen."""
     changed = False
@@ -510,16 +511,10 @@ def _lm_step(settings, problem, current, phi, trial, work):
     search as stalled when none does, or (without an elbow target) when phi does not decrease at
     all: a minimum of the clamped problem, or a zero step on a limit.
     """
-    # the candidates' loop takes no array from a tuple (each would be reference-counted there)
+    # the candidates' loop takes no array from a tuple: each would be reference-counted there
     model, T_target, elbow_target, sqrt_w, frames = problem
-    a, cos_alpha, sin_alpha, d, q_min, q_max = (
-        model[0],
-        model[1],
-        model[2],
-        model[3],
-        model[4],
-        model[5],
-    )
+    a, cos_alpha, sin_alpha, d = model[0], model[1], model[2], model[3]
+    q_min, q_max = model[4], model[5]
     w_position, w_orientation, w_elbow = sqrt_w[0], sqrt_w[1], sqrt_w[2]
     q, r, J = current[0], current[1], current[2]
     q_t, r_t, J_t, errors_t = trial[0], trial[1], trial[2], trial[3]
@@ -569,7 +564,7 @@ def _bfgs_trial(q, p, alpha, problem, trial, last):
     return phi
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def _dot(x, y):
     """Return the dot product of two vectors."""
     s = 0.0

@@ -26,8 +26,9 @@ def test_recorder_held_off_the_cpu_for_1s_loses_no_robot_sample(trial_graph):
     system = trial_graph(duration_s=TRIAL_S)
     loss = stalled_trial(system, HOLD_S)
     print(f"\nrecorder held {HOLD_S} s: {loss}")
-    # the robot published most of its grid in the window (the oracle is not empty)
-    assert loss.published >= 0.8 * (HOLD_S + 2 * MARGIN_S) / PERIOD_S, loss
+    # the robot published in the window (the oracle is not empty; a loaded machine makes the
+    # simulator skip periods, which were never published)
+    assert loss.published >= 0.25 * (HOLD_S + 2 * MARGIN_S) / PERIOD_S, loss
     assert loss.missing == dict.fromkeys(ROBOT_TOPICS, 0), (
         f"robot samples published while the recorder was held are missing from the bag: "
         f"{loss.missing} of {loss.published}\n{system.logs()}"

@@ -70,7 +70,7 @@ class CyclicNode(Node):
     def __init__(self, node_name: str, **kwargs: Any) -> None:
         super().__init__(node_name, **kwargs)
         self._config: Any = None
-        self.loop_log = ThrottledLog(_SeverityCallSites(self.get_logger()))
+        self.loop_log = ThrottledLog(self.get_logger())
         self.loop_errors = 0
         self.last_loop_error = ""
         self.loop_scheduling = "starting"
@@ -301,23 +301,6 @@ class CyclicNode(Node):
                 self.loop_log.error("loop_error", f"{self._loop_name}: {self.last_loop_error}")
                 if error_pause_s:
                     stop.wait(error_pause_s)
-
-
-class _SeverityCallSites:
-    """An rclpy logger's ``warning`` and ``error``, each called from a line of its own.
-
-    rclpy keeps state per call site (the first caller outside rclpy) and refuses a second severity
-    from one site (``ValueError``); :class:`ThrottledLog` emits both from one line.
-    """
-
-    def __init__(self, logger: Any) -> None:
-        self._logger = logger
-
-    def warning(self, text: str) -> None:
-        self._logger.warning(text)
-
-    def error(self, text: str) -> None:
-        self._logger.error(text)
 
 
 #: Topics every rclpy node has, left out of its start line.

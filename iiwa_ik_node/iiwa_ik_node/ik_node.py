@@ -53,6 +53,15 @@ MAX_TARGETS_PER_CYCLE = 32
 #: kept for a later state's answer (further ahead, it goes to validation at once, which may reject
 #: it).
 EARLY_TARGET_HOLD_NS = 50_000_000
+#: states of a working node, logged as information; the others are warnings (or errors)
+_ROUTINE_STATES = frozenset(
+    {
+        Status.WAITING_FOR_TARGET,
+        Status.WAITING_FOR_JOINT_STATE,
+        Status.TRACKING,
+        Status.HOLDING_STALE,
+    }
+)
 
 
 class IKNode(CyclicNode):
@@ -311,11 +320,12 @@ class IKNode(CyclicNode):
             text = f"waiting for a target on {TARGET_TOPIC}"
         else:
             text = status.value
-        log = (
-            self.loop_log.error
-            if status is Status.MEASURED_OUTSIDE_LIMITS
-            else (self.loop_log.warning)
-        )
+        if status is Status.MEASURED_OUTSIDE_LIMITS:
+            log = self.loop_log.error
+        elif status in _ROUTINE_STATES:
+            log = self.loop_log.info
+        else:
+            log = self.loop_log.warning
         log(f"state {status.name}", f"state: {text}")
 
     # ------------------------------------------------------------------ diagnostics (executor)

@@ -140,11 +140,11 @@ def test_direct_subscriptions_are_left_to_the_loop(graph_factory):
     assert [msg.data for msg, _ in taken] == ["for the loop"]
 
 
-def test_the_loop_log_takes_warnings_and_errors_and_the_start_line_says_what_runs(
-    graph_factory, capfd
-):
+def test_the_loop_log_takes_every_severity_and_the_start_line_says_what_runs(graph_factory, capfd):
     def warn_then_fail(node, n):
-        if n == 2:
+        if n == 1:
+            node.loop_log.info("state", "a change of state")
+        elif n == 2:
             node.loop_log.warning("odd", "an odd input")
         elif n == 3:
             raise RuntimeError("cycle 3 failed")  # an ERROR from the same throttled log
@@ -160,6 +160,7 @@ def test_the_loop_log_takes_warnings_and_errors_and_the_start_line_says_what_run
     )
     err = capfd.readouterr().err
     assert "[WARN]" in err and "an odd input" in err and "scripted loop: RuntimeError" in err
+    assert "[INFO]" in err and "a change of state" in err
     assert f"[scripted]: {line}" in err
 
 

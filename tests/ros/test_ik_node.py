@@ -361,6 +361,9 @@ class LogRecorder:
     def __init__(self) -> None:
         self.lines: list[tuple[str, str]] = []
 
+    def info(self, text: str) -> None:
+        self.lines.append(("info", text))
+
     def warning(self, text: str) -> None:
         self.lines.append(("warning", text))
 
@@ -388,6 +391,9 @@ def test_each_change_of_state_is_logged_once(make_graph):
     texts = recorder.texts()
     assert "state: robot not at the command" in texts
     assert "tracking, from the measured joints" in texts  # the start, and after the re-seed
+    severity = {text: level for level, text in recorder.lines}
+    assert severity["state: tracking, from the measured joints"] == "info"
+    assert any(level == "warning" and "re-seeded" in text for level, text in recorder.lines)
     n_lines = len(recorder.lines)
     graph.spin_for(0.5)  # holding: no change, no line
     assert len(recorder.lines) == n_lines, recorder.lines[n_lines:]

@@ -175,6 +175,9 @@ class Logger:
     def __init__(self):
         self.lines: list[tuple[str, str]] = []
 
+    def info(self, text):
+        self.lines.append(("info", text))
+
     def warning(self, text):
         self.lines.append(("warning", text))
 

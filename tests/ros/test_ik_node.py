@@ -312,7 +312,11 @@ def test_a_30_cm_jump_is_followed_within_the_velocity_limits(make_graph):
     q = np.array([q for _, q in graph.commands[n_before - 1 :]])
     assert len(q) > 100  # the jump took many rate-limited steps
     # dt between commands is capped at the period, so no step may exceed v_max * scale * period
-    assert np.all(np.abs(np.diff(q, axis=0)) <= config.max_step_rad + 1e-9)
+    ratios = np.max(np.abs(np.diff(q, axis=0)) / config.max_step_rad, axis=1)
+    assert np.all(ratios <= 1.0 + 1e-6), (
+        f"step {int(np.argmax(ratios))} of {len(ratios)} is {ratios.max():.2f} x the bound; "
+        f"re-seeds: {graph.ik.core.counters['reseeds']}"
+    )
     assert graph.ik.core.counters["rate_limited_steps"] > 100
     assert all(np.all(q >= config.model.q_min) and np.all(q <= config.model.q_max) for q in q)
 

@@ -245,7 +245,11 @@ def test_end_action_hold_keeps_publishing_the_nominal(graph_factory):
     )  # past the 0.2 s hold
     assert not g.node.finished.is_set()
     g.settle()
-    np.testing.assert_array_equal(vectors(g.offsets[done_at:]), 0.0)
+    # the newest 0.3 s of offsets: all published well after the perturbation ended (the flag is
+    # set as its last sample is published, which may still be on its way when the test reads it)
+    held = g.offsets[-int(0.3 * RATE_HZ) :]
+    assert len(g.offsets) - len(held) >= done_at - 1
+    np.testing.assert_array_equal(vectors(held), 0.0)
 
 
 @pytest.mark.parametrize(

@@ -75,15 +75,15 @@ def config_dir(package: str) -> Path:
     raise FileNotFoundError(f"no config folder of {package} is installed; looked in: {looked}")
 
 
-def config_file(package: str, node_name: str) -> Path:
-    """Return the installed parameter file ``<node_name>.yaml`` of ``package``.
+def config_file(package: str, file_name: str) -> Path:
+    """Return ``package``'s installed config file ``file_name`` (``recorder.yaml``, an XML).
 
     Raises
     ------
     FileNotFoundError
         The folder or the file is not installed.
     """
-    path = config_dir(package) / f"{node_name}.yaml"
+    path = config_dir(package) / file_name
     if not path.is_file():
         raise FileNotFoundError(f"{path} is not installed")
     return path

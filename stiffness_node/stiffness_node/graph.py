@@ -66,12 +66,9 @@ def fastdds_profile_path(name: str = FASTDDS_PROFILE) -> Path:
     FileNotFoundError
         The package's config folder or the file is not installed.
     """
-    from iiwa_common.package_files import config_dir
+    from iiwa_common.package_files import config_file
 
-    path = config_dir("stiffness_node") / name
-    if not path.is_file():
-        raise FileNotFoundError(f"{path} is not installed")
-    return path
+    return config_file("stiffness_node", name)
 
 
 #: SIGINT lets a node finalise (the recorder writes metadata.yaml); then SIGTERM, then SIGKILL.

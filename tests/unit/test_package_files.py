@@ -60,7 +60,7 @@ def ament_install(prefix, monkeypatch, shipped):
 def test_the_ament_index_share_directory_comes_first(tmp_path, monkeypatch, shipped):
     config = ament_install(tmp_path / "install" / "stiffness_node", monkeypatch, shipped)
     assert package_files.config_dir(PACKAGE) == config
-    assert package_files.config_file(PACKAGE, "recorder") == config / "recorder.yaml"
+    assert package_files.config_file(PACKAGE, "recorder.yaml") == config / "recorder.yaml"
 
 
 def test_a_pip_install_is_found_by_its_data_files(tmp_path, monkeypatch, no_ament, shipped):
@@ -72,7 +72,8 @@ def test_a_pip_install_is_found_by_its_data_files(tmp_path, monkeypatch, no_amen
     fake_distribution(monkeypatch, site, ["stiffness_node/__init__.py", *record])
     assert package_files.config_dir(PACKAGE) == config.resolve()
     assert (
-        package_files.config_file(PACKAGE, "perturbation").read_text() == shipped["perturbation"]
+        package_files.config_file(PACKAGE, "perturbation.yaml").read_text()
+        == shipped["perturbation"]
     )
 
 
@@ -94,10 +95,10 @@ def test_nothing_installed_is_one_clear_error(tmp_path, monkeypatch, no_ament):
         package_files.config_dir(PACKAGE)
     assert "ament index (none), installed distribution (none)" in str(caught.value)
     with pytest.raises(FileNotFoundError):
-        package_files.config_file(PACKAGE, "recorder")
+        package_files.config_file(PACKAGE, "recorder.yaml")
 
 
 def test_a_missing_file_is_named(tmp_path, monkeypatch, shipped):
     config = ament_install(tmp_path / "install", monkeypatch, shipped)
     with pytest.raises(FileNotFoundError, match=f"{config / 'teleop.yaml'} is not installed"):
-        package_files.config_file(PACKAGE, "teleop")
+        package_files.config_file(PACKAGE, "teleop.yaml")

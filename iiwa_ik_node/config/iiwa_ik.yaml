@@ -39,8 +39,10 @@ iiwa_ik:
     measurement_timeout_s: 0.05
     # Consecutive fresh joint states that must diverge from the command before a re-seed; until then the node holds (publishes nothing).
     reseed_confirmations: 3
-    # Re-seed from the measured joints when any differs from the command by more [rad]: the robot did not follow (stopped, or moved by something else).
+    # Re-seed from the measured joints when any differs by more from every command of the last follow_lag_s [rad]: the robot did not follow (stopped, or moved by something else).
     reseed_threshold_rad: 0.05
+    # How far the measured joints may lag behind the commands (transport, scheduling, servo) and still count as following: they are compared with every command of this window [s].
+    follow_lag_s: 0.1
     # History depth of the real-time topics. (read-only)
     qos_depth: 1
     # Reliability of the real-time topics: best_effort or reliable. (read-only)

@@ -150,10 +150,18 @@ class IKConfig:
     )
     reseed_threshold_rad: float = param(
         0.05,
-        "Re-seed from the measured joints when any differs from the command by more [rad]: the "
-        "robot did not follow (stopped, or moved by something else).",
+        "Re-seed from the measured joints when any differs by more from every command of the "
+        "last follow_lag_s [rad]: the robot did not follow (stopped, or moved by something else).",
         read_only=False,
         gt=0.0,
+    )
+    follow_lag_s: float = param(
+        0.1,
+        "How far the measured joints may lag behind the commands (transport, scheduling, servo) "
+        "and still count as following: they are compared with every command of this window [s].",
+        read_only=False,
+        gt=0.0,
+        le=1.0,
     )
     qos_depth: int = param(1, "History depth of the real-time topics.", ge=1, le=10_000)
     qos_reliability: str = param(
@@ -388,6 +396,45 @@ def solve_with_config(
     return config.solver.solve(T_target, q_seed, elbow)
 
 
+class CommandWindow:
+    """The commands of a recent time window: a robot that follows late is at one of them.
+
+    ``add`` keeps at most ``capacity`` commands (the oldest go first); ``distance`` looks at those
+    issued at or after a time, and always at the newest.
+    """
+
+    def __init__(self, capacity: int = 2048) -> None:
+        self._q = np.empty((capacity, N_JOINTS))
+        self._ns = np.empty(capacity, dtype=np.int64)
+        self._size = 0
+        self._next = 0
+
+    def clear(self) -> None:
+        """Forget every command."""
+        self._size = self._next = 0
+
+    def add(self, q: NDArray[np.float64], now_ns: int) -> None:
+        """Keep command ``q`` issued at ``now_ns``."""
+        self._q[self._next] = q
+        self._ns[self._next] = now_ns
+        self._next = (self._next + 1) % len(self._ns)
+        self._size = min(self._size + 1, len(self._ns))
+
+    def distance(self, q: NDArray[np.float64], since_ns: int) -> float:
+        """Largest joint difference [rad] of ``q`` to its nearest command issued from ``since_ns``.
+
+        The newest command counts whenever it was issued; 0 with no command kept.
+        """
+        if self._size == 0:
+            return 0.0
+        newest = (self._next - 1) % len(self._ns)
+        to_newest = max(map(abs, (self._q[newest] - q).tolist()))  # the common case: at the newest
+        recent = self._ns[: self._size] >= since_ns
+        if not recent.any():
+            return to_newest
+        return min(to_newest, float(np.min(np.max(np.abs(self._q[: self._size][recent] - q), 1))))
+
+
 class IKCore:
     """Warm-started, rate-limited IK from the newest target to a safe joint command.
 
@@ -426,6 +473,8 @@ class IKCore:
         self._reachable = True
         self._divergent_samples = 0
         self._resume_from_measurement = False  # after a hold, start again from where the robot is
+        # the commands of the last follow_lag_s (newest last): a lagging robot is at one of them
+        self._recent_commands = CommandWindow()
 
     # ---------------------------------------------------------------- inputs
     def prepare_target(
@@ -517,16 +566,18 @@ class IKCore:
     ) -> Rejection | None:
         """Keep the measured DH joint positions [rad] (None: the message could not be parsed).
 
-        Each sample also updates the divergence count: consecutive samples that differ from the
-        last command by more than ``reseed_threshold_rad``.
+        Each sample also updates the divergence count: consecutive samples that differ by more
+        than ``reseed_threshold_rad`` from every command of the last ``follow_lag_s`` (a robot
+        that follows late is at one of them).
         """
         q = None if q_measured is None else np.asarray(q_measured, dtype=np.float64)
         if q is None or q.shape != (N_JOINTS,) or not np.all(np.isfinite(q)):
             return self._reject("joint_state", Rejection.BAD_JOINT_STATE)
         self._measured = Sample(q, 0, int(now_ns))
-        diverged = (
-            self._q_command is not None
-            and float(np.max(np.abs(q - self._q_command))) > self.config.reseed_threshold_rad
+        config = self.config
+        diverged = self._q_command is not None and (
+            self._recent_commands.distance(q, now_ns - int(config.follow_lag_s * 1e9))
+            > config.reseed_threshold_rad
         )
         self._divergent_samples = self._divergent_samples + 1 if diverged else 0
         return None
@@ -603,6 +654,7 @@ class IKCore:
             self._divergent_samples = 0
             self._q_command = np.clip(measured.value, model.q_min, model.q_max)
             self._command_ns = now_ns - int(config.command_period_s * 1e9)
+            self._recent_commands.clear()
             # Solve the target again from where the robot is: a solution warm-started from the
             # abandoned command may lie elsewhere in the null space, and the command would drift
             # off a robot that stands at the target until it re-seeds again (a cycle).
@@ -643,6 +695,7 @@ class IKCore:
         q = np.clip(q, model.q_min, model.q_max)
         self._q_command = q
         self._command_ns = now_ns
+        self._recent_commands.add(q, now_ns)
         self.status = Status.TRACKING
         self.counters["commands"] += 1
         if rate_limited:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import collections
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -371,6 +373,41 @@ def test_held_while_targets_move_then_released_settles_on_the_last_target():
     assert all(np.max(np.abs(c.q - q_robot)) < 1e-9 for c in commands)
     position_error, rotation_error = pose_error(forward_kinematics(q_robot, model), T_last)
     assert position_error < 1e-5 and rotation_error < 1e-4
+
+
+def run_with_lagging_robot(core: IKCore, t_ns: int, T, lag_periods: int, periods: int):
+    """Stream ``T`` once a period; the robot reports the command of ``lag_periods`` ago."""
+    reported = collections.deque([core.q_command] * lag_periods, maxlen=lag_periods)
+    commands = []
+    for _ in range(periods):
+        t_ns += PERIOD_NS
+        core.on_measurement(reported[0], t_ns)
+        send_target(core, T, t_ns)
+        command = core.step(t_ns)
+        if command is not None:
+            commands.append(command)
+        reported.append(core.q_command)
+    return commands, t_ns
+
+
+@pytest.mark.parametrize("lag_s, reseeds", [(0.08, False), (0.25, True)])
+def test_a_robot_that_follows_late_is_not_reseeded(lag_s, reseeds):
+    """A robot that reports the commands late (here at the rate limit, further from the newest
+    command than the re-seed threshold) follows: no re-seed, every step within the bound of the
+    previous command. Beyond ``follow_lag_s`` it counts as not following."""
+    config = IKConfig()
+    core, t = settled_at_home(config)
+    lag_periods = round(lag_s * 1e9 / PERIOD_NS)
+    # the lagging robot is further from the newest command than the threshold
+    assert lag_periods * config.max_step_rad.min() > config.reseed_threshold_rad
+    q_far = Q_HOME + np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.8])
+    T_far = forward_kinematics(q_far, config.model)
+    commands, t = run_with_lagging_robot(core, t, T_far, lag_periods, periods=600)
+    assert (core.counters["reseeds"] > 0) is reseeds
+    if not reseeds:
+        assert len(commands) == 600 and not any(c.reseeded for c in commands)
+        steps = np.abs(np.diff([c.q for c in commands], axis=0))
+        assert np.all(steps <= config.max_step_rad * (1 + 1e-9))
 
 
 def test_one_odd_joint_state_holds_without_a_jump():

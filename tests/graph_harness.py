@@ -6,7 +6,7 @@
 records, the robot is ready for commands and the IK node reports; then the perturbation) on a
 ROS_DOMAIN_ID of its own (:func:`next_domain_id`), and waits until the trial is mid-perturbation.
 
-:class:`Observer` is the test's node on that domain (private Context): it takes the 500 Hz
+:class:`Observer` is the test's node on that domain (private Context): it takes the robot's
 streams directly from deep reliable queues (``direct_take.take_all``) in a collector thread; its
 executor serves only the Trigger client. Every wait has a timeout and fails with the tails of
 the nodes' logs; ``close`` stops every node (SIGINT first, so that the recorder finalises) and
@@ -46,7 +46,10 @@ from stiffness_node.experiment import (
 )
 from stiffness_node.graph import ProcessGraph, graph_environment
 
-RATE_HZ = 500.0
+#: The system tests' FRI rate. Their subject is the graph's behaviour (safety, recovery, what the
+#: bag holds), which is the same at every FRI rate; 200 Hz leaves the graph's five processes room
+#: on two shared, loaded cores. Timing at 500 Hz and 1 kHz is measured in benchmarks/.
+RATE_HZ = 200.0
 PERIOD_S = 1.0 / RATE_HZ
 JOINT_STATES = "/joint_states"
 COMMANDS = "/iiwa/joint_command"

@@ -153,11 +153,11 @@ def test_publishes_nominal_plus_offset_at_its_rate_then_ends(graph_factory, capf
     received_span = (stamps(g.targets)[-1] - stamps(g.targets)[0]) / (1e9 / RATE_HZ) + 1
     assert 0.8 * ticks <= received_span <= ticks + 1
     assert len(g.targets) >= 0.99 * received_span  # nothing lost once matched
+    # on the grid; a gap only where the loop skipped ahead after a stall (counted by the node)
     periods = np.diff(stamps(g.targets))
-    assert (
-        np.all(periods % round(1e9 / RATE_HZ) == 0)
-        and np.mean(periods == round(1e9 / RATE_HZ)) > 0.99
-    )
+    period_ns = round(1e9 / RATE_HZ)
+    assert np.all(periods % period_ns == 0)
+    assert np.sum(periods // period_ns - 1) <= g.node.pacer.skipped_ticks
     # target = nominal + offset, nominal orientation
     nominal = np.array(NOMINAL["nominal_position"])
     np.testing.assert_allclose(positions(g.targets) - nominal, vectors(g.offsets), atol=1e-12)
@@ -170,7 +170,7 @@ def test_publishes_nominal_plus_offset_at_its_rate_then_ends(graph_factory, capf
     row = {tuple(r): k for k, r in enumerate(schedule.offset_m) if np.any(r)}
     indices = np.array([row[tuple(r)] for r in published if np.any(r)])
     assert np.all(np.diff(indices) > 0)
-    assert len(indices) >= 0.95 * (len(schedule) - 2)
+    assert len(indices) >= len(schedule) - 2 - g.node.samples_skipped
     assert (
         len(indices) <= g.node.samples_published <= len(indices) + 2
     )  # the fade's end samples are 0

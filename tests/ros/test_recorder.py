@@ -514,7 +514,7 @@ class RecorderProcess:
         self.publishers = [
             self.node.create_publisher(cls, topic, RELIABLE_10) for topic, cls, _ in self.TOPICS
         ]
-        diagnostics = self.node.create_subscription(
+        self.diagnostics = diagnostics = self.node.create_subscription(
             DiagnosticArray,
             recorder_node.STATUS_TOPIC,
             print,
@@ -525,6 +525,15 @@ class RecorderProcess:
         # recorder says so in its diagnostics), or the first messages may be lost
         assert wait_until(lambda: self._recorder_matched(diagnostics), 15.0), self.output()
         self.sent_ns: list[int] = []
+
+    def recorded_messages(self) -> int:
+        """The recorder's newest count of messages taken (its status reports), 0 if none came."""
+        counts = [
+            int({kv.key: kv.value for kv in msg.status[0].values}["messages"])
+            for msg, _ in direct_take.take_all(self.diagnostics)
+        ]
+        self._recorded = max([getattr(self, "_recorded", 0), *counts])
+        return self._recorded
 
     def _recorder_matched(self, diagnostics) -> bool:
         for msg, _ in direct_take.take_all(diagnostics):
@@ -579,7 +588,9 @@ def test_console_script_finalises_the_bag_on_sigint_and_sigterm(tmp_path, signum
     recorder = RecorderProcess(bag)
     try:
         recorder.publish(0.6)
-        time.sleep(0.2)  # the last messages reach the recorder's queue
+        # every message reached the recorder (however late a loaded machine delivers them)
+        sent = len(recorder.sent_ns) * len(RecorderProcess.TOPICS)
+        assert wait_until(lambda: recorder.recorded_messages() >= sent, 15.0), recorder.output()
         recorder.process.send_signal(signum)
         assert recorder.process.wait(timeout=10) == 0, recorder.output()
         messages = read_bag(bag)

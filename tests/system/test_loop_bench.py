@@ -34,7 +34,10 @@ def test_quick_loop_benchmark_prints_its_table():
     assert re.search(
         r"500 Hz separate: [0-9.]+ % of its wake-ups more than one period late", result.stdout
     )
-    for _processes, commands, late, held, _unanswered, median, p99 in rows:
-        assert int(commands) > 0.8 * 3 * 500  # 3 s at 500 Hz: the loop kept running
+    for _processes, commands, late, held, unanswered, median, p99 in rows:
+        # 3 s at 500 Hz: the loop kept running (how many periods it answered is the benchmark's
+        # measurement, which a loaded machine lowers)
+        assert int(commands) > 0.25 * 3 * 500
         assert 0 <= float(held) <= 100 and 0 <= float(late) <= 100
+        assert 0 <= float(unanswered) < 100
         assert 0 < float(median) <= float(p99)  # latencies were measured

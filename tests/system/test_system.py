@@ -1,5 +1,6 @@
 """The whole graph end to end, as the experiment runner brings it up: one process per node (the
-console scripts), Fast DDS on loopback, a private ROS_DOMAIN_ID; a 10 s trial at 500 Hz, recorded,
+console scripts), Fast DDS on loopback, a private ROS_DOMAIN_ID; a 10 s trial at the system tests'
+rate (``graph_harness.RATE_HZ``), recorded,
 then analysed. Checks what a lab would: the bag holds every topic at its rate, no command left the
 joint limits or the velocity limits, the command stream has no gaps, and the analysis finds the
 simulated arm's stiffness.
@@ -12,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from graph_harness import next_domain_id
+from graph_harness import RATE_HZ, next_domain_id
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
@@ -23,7 +24,6 @@ from stiffness_node.experiment import TrialOptions, run_trial
 from stiffness_node.perturbation import DEFAULT_CUTOFF_HZ
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
-RATE_HZ = 500.0
 DURATION_S = 10.0
 
 

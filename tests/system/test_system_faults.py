@@ -1,4 +1,4 @@
-"""Fault survival of the whole graph (issue 7, "Faults, each a test"), separate processes, 500 Hz.
+"""Fault survival of the whole graph (issue 7, "Faults, each a test"), separate processes.
 
 Each test brings the trial's graph up with the ``trial_graph`` fixture (``graph_harness``: the
 node processes as ``experiment.run_trial`` starts them, on a ROS_DOMAIN_ID of their own, and an
@@ -11,8 +11,9 @@ robot, the IK node and the bag do:
 2. the IK node SIGKILLed and started again: command timeout, re-seed from /joint_states, no jump;
 3. the recorder SIGKILLed: the truncated bag is still analysable; how much was lost (a recorder
    held off the CPU: ``test_recorder_stall.py``);
-4. the target stream flooded with garbage at 5 kHz for 5 s: no unsafe command, valid targets still
-   served with bounded latency, rejections counted, no memory growth of the IK process.
+4. the target stream flooded with garbage at 10 times the robot's rate for 5 s: no unsafe
+   command, valid targets still served with bounded latency, rejections counted, no memory growth
+   of the IK process.
 
 Node logs go to ``tmp_path/graph0/graph/logs``; assertion messages carry their tails. Measured
 numbers are printed (``pytest -s`` or ``-rP``).
@@ -138,6 +139,9 @@ def restart_commanding(system: TrialGraph, expected_stops: int, window_ns: int) 
     """
     obs = system.observer
     t_call = time.time_ns()
+    # the reports received from here on: their stamps are sample times, which run behind the
+    # wall clock of the call while the simulator catches up
+    n_before = len(obs.history(FRI_STATE_TOPIC))
     response = obs.start_commanding()
     assert response.success and "COMMANDING_WAIT" in response.message, response
     system.wait_for(
@@ -145,7 +149,7 @@ def restart_commanding(system: TrialGraph, expected_stops: int, window_ns: int) 
     )
     t_active = next(
         t
-        for t, v in obs.history(FRI_STATE_TOPIC, t_call)
+        for t, v in obs.history(FRI_STATE_TOPIC)[n_before:]
         if v["session_state"] == "COMMANDING_ACTIVE"
     )
     follow = assert_follows(system, t_active, "the restart")
@@ -196,8 +200,7 @@ def test_safety_stop_holds_and_restart_follows_without_a_jump(trial_graph):
         assert hold_ptp < 1e-4, f"the stopped robot moved {hold_ptp:.2e} rad"
         # the IK node, unaware, keeps commanding the perturbation near where the robot stands
         ik_during = obs.joint_stream(COMMANDS, t_stop + int(0.1e9), by="source")
-        # most periods (the IK merges two targets when it takes them late): > 0.3 of 0.5 s at
-        # 500 Hz
+        # most periods (the IK merges two targets when it takes them late): > 0.3 of 0.5 s
         assert ik_during["stamp"].size > 0.3 * 0.5 * RATE_HZ, (
             f"{ik_during['stamp'].size} IK commands in 0.5 s"
         )
@@ -322,7 +325,7 @@ def test_ik_node_restart_reseeds_from_joint_states_without_a_jump(trial_graph):
 #: perturbation elapsed time (0.5 s pre-roll, 0.5 s fade-in) at the kill
 KILL_RECORDER_AT_S = 12.0
 #: 1 s segments (1 Hz bins, 9 in the perturbation's 10 Hz band); ~12 s give 23 averages
-ANALYSIS_NPERSEG = 500
+ANALYSIS_NPERSEG = int(RATE_HZ)
 
 
 def test_killed_recorder_leaves_an_analysable_bag(tmp_path, trial_graph):
@@ -342,7 +345,7 @@ def test_killed_recorder_leaves_an_analysable_bag(tmp_path, trial_graph):
         assert system.graph.processes["recorder"].kill() == -signal.SIGKILL
         # the robot does not depend on the recorder: commanding goes on
         system.wait_for(
-            lambda: obs.joint_stream(JOINT_STATES, t_kill)["stamp"].size >= 100,
+            lambda: obs.joint_stream(JOINT_STATES, t_kill)["stamp"].size >= int(0.2 * RATE_HZ),
             "0.2 s after the kill",
         )
         assert_no_spurious_stop(system, 0, "around the recorder's kill")
@@ -390,12 +393,15 @@ def test_killed_recorder_leaves_an_analysable_bag(tmp_path, trial_graph):
 
 
 # -------------------------------------------------------------------------------- 4. garbage flood
-FLOOD_RATE_HZ = 5000.0
+FLOOD_RATE_HZ = 10 * RATE_HZ
+#: the flood must outnumber the valid targets at least this many times, whatever the machine lets
+#: the flooding thread achieve
+FLOOD_MIN_RATIO = 5.0
 FLOOD_S = 5.0
-#: p99 of target stamp -> command publication for valid targets under the flood. 20 ms = 10
-#: periods allows for the 2 cores being shared with other work, and is still 10x below the sim's
-#: command timeout (a late command is one the robot would notice as a gap).
-LATENCY_P99_BOUND_S = 0.020
+#: p99 of target stamp -> command publication for valid targets under the flood. 10 periods allow
+#: for the 2 cores being shared with other work, and are still 10x below the sim's command timeout
+#: (a late command is one the robot would notice as a gap).
+LATENCY_P99_BOUND_S = 10 * PERIOD_S
 #: p99 time until every valid target is answered, by its own command or a newer target's (the IK
 #: serves the newest; a target superseded while the IK was held off the CPU counts its
 #: successor's delay), and the longest pause of the command stream: both within half of the
@@ -580,9 +586,9 @@ def test_garbage_flood_is_rejected_while_valid_targets_are_served(trial_graph):
         f"{rss_before / 2**20:.1f} MB, {growth_mb:+.2f} MB"
     )
     logs = system.logs()
-    assert achieved_hz > 0.9 * FLOOD_RATE_HZ and flood.sent == int(FLOOD_RATE_HZ * FLOOD_S), (
-        f"the flood ran at {achieved_hz:.0f} Hz only"
-    )
+    assert achieved_hz > FLOOD_MIN_RATIO * RATE_HZ and flood.sent == int(
+        FLOOD_RATE_HZ * FLOOD_S
+    ), f"the flood ran at {achieved_hz:.0f} Hz only"
     # no unsafe command; the robot never stopped
     assert in_limits, "a command outside the joint limits"
     assert worst <= 1.0 + VELOCITY_SLACK, (

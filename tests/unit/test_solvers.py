@@ -320,7 +320,8 @@ def test_restarts_from_arbitrary_seeds_are_reproducible():
 def test_time_budget_ends_restarts():
     T = K.forward_kinematics(np.zeros(7))
     T[:3, 3] = [0.0, 0.0, 2.0]
-    result = S.solve(T, np.zeros(7), "lm", restarts=100000, time_budget_s=0.02)
+    # 0.2 s: a loaded machine may hold the first solve off the CPU for tens of ms
+    result = S.solve(T, np.zeros(7), "lm", restarts=100000, time_budget_s=0.2)
     assert not result.success and result.reason is S.Reason.TIME_BUDGET
     assert 0 < result.restarts < 100000
 

@@ -753,12 +753,19 @@ class IKCore:
         return goal, bool(result.success)
 
     def repeat_last_command(self) -> Command | None:
-        """Return the last command again (same position and stamp) while tracking, else None.
+        """Return the last command again (same position, stamp) if tracking or holding, else None.
 
-        The answer of a node that must answer every robot cycle (command_trigger joint_state) when
-        nothing moved.
+        Holding means holding a stale target. The answer of a node that must answer every robot
+        cycle (command_trigger joint_state) when nothing moved: a robot driven FRI style stops on
+        its command timeout when a cycle goes unanswered, so a stale target holds the robot by
+        repeating the last command (it ends no
+        trial); when a fresh target comes, the command starts again from the measured joints.
         """
-        if self.status is not Status.TRACKING or self._q_command is None or self._target is None:
+        if (
+            self.status not in (Status.TRACKING, Status.HOLDING_STALE)
+            or self._q_command is None
+            or self._target is None
+        ):
             return None
         self.counters["repeated_commands"] += 1
         return Command(

@@ -349,6 +349,25 @@ def test_stale_target_holds_the_last_command(make_graph):
     assert pose_error(forward_kinematics(graph.commands[-1][1], model), T_far)[0] > 0.05
 
 
+def test_joint_state_trigger_holds_a_stale_target_by_answering_with_the_last_command(make_graph):
+    """Answering every robot cycle (FRI style), the node keeps answering while the target is
+    stale: the robot stands at the last command instead of stopping on its command timeout."""
+    graph = make_graph(stale_timeout_s=0.3, command_trigger="joint_state", **RELIABLE)
+    T_far = home_pose(graph.ik.config.model, (0.0, 0.3, 0.0))
+    graph.send(T_far)
+    assert graph.spin_until(lambda: len(graph.commands) > 5)
+    graph.spin_for(0.5)  # the target went stale while the arm was still on its way
+    assert graph.ik.core.status.name == "HOLDING_STALE"
+    n_held, q_held = len(graph.commands), graph.commands[-1][1]
+    graph.spin_for(0.5)  # 50 joint states of the fake robot
+    held = [q for _, q in graph.commands[n_held:]]
+    assert len(held) >= 10, "the node stopped answering the robot"
+    assert all(np.array_equal(q, q_held) for q in held)
+    # it stopped on the way, well before the 30 cm target
+    model = graph.ik.config.model
+    assert pose_error(forward_kinematics(q_held, model), T_far)[0] > 0.05
+
+
 def test_a_held_robot_at_the_target_is_not_left_after_a_reseed(make_graph):
     """The robot is held (a fixed joint state) while a far target streams, then the target is
     the robot's own pose: after the next re-seed the command stays on the robot, no cycle of

@@ -284,6 +284,10 @@ def test_stale_target_holds_the_last_command_then_resumes():
     assert core.step(t) is None and core.status is Status.HOLDING_STALE
     assert core.step(t + PERIOD_NS) is None
     np.testing.assert_array_equal(core.q_command, q_held)
+    # a node that answers every robot cycle repeats the held command: the robot stands, no stop
+    repeated = core.repeat_last_command()
+    assert repeated is not None and not repeated.reseeded
+    np.testing.assert_array_equal(repeated.q, q_held)
     core.on_measurement(q_held, t)
     send_target(core, T_far, t + 2 * PERIOD_NS)
     assert core.step(t + 3 * PERIOD_NS) is not None

@@ -126,10 +126,12 @@ def trial_node_specs(options: TrialOptions) -> list[NodeSpec]:
         # period) a factor 2 for two commands that a loaded machine delivers within one period;
         # the few perturbation samples that need more are smoothed by that rate limit (the
         # analysis uses the measured motion).
+        # Its target queue holds 20 ms of a 5 kHz stream: a stream of invalid targets on the topic
+        # cannot push a valid one out before the loop has seen it, even while the loop is late.
         "iiwa_ik": {
             "command_period_s": options.period_s,
             "qos_reliability": "reliable",
-            "qos_depth": 10,
+            "qos_depth": 100,
             "command_trigger": "joint_state",
         },
         "perturbation": perturbation,

@@ -63,6 +63,8 @@ COMMAND_TIMEOUT_S = SIM.command_timeout_periods * PERIOD_S
 V_MAX = IIWA14.v_max
 #: Round-off and stamp jitter allowance of the per-sample velocity checks (relative).
 VELOCITY_SLACK = 1e-6
+#: a robot that follows reaches each command within this time of its publication
+FOLLOW_LAG_S = 0.1
 
 
 def rss_bytes(pid: int) -> int:
@@ -114,11 +116,29 @@ def assert_follows(system: TrialGraph, since_ns: int, what: str) -> dict[str, fl
     assert len(commands["stamp"]) >= int(0.3 * RATE_HZ), (
         f"{len(commands['stamp'])} commands in 0.6 s after {what}\n{system.logs()}"
     )
-    # servo transient of the first 0.1 s excluded
-    settled = commands["source"] >= since_ns + int(0.1e9)
-    tracking = np.abs(commands["q"][settled] - measured_at(states, commands["source"][settled]))
+    # servo transient of the first 0.1 s excluded; each command is reached within FOLLOW_LAG_S
+    # of its publication (however late a loaded machine delivered it)
+    settled = (commands["source"] >= since_ns + int(0.1e9)) & (
+        commands["source"] <= states["stamp"][-1] - int(FOLLOW_LAG_S * 1e9)
+    )
+    tracking = reach_errors(states, commands["source"][settled], commands["q"][settled])
     motion = float(np.ptp(states["q"], axis=0).max())
     return {"tracking_error_max_rad": float(tracking.max()), "motion_ptp_rad": motion}
+
+
+def reach_errors(
+    states: dict[str, np.ndarray], t_ns: np.ndarray, q: np.ndarray, lag_s: float = FOLLOW_LAG_S
+) -> np.ndarray:
+    """Per command: the smallest largest-joint error of the states stamped within ``lag_s`` of
+    its time (how close the robot came to it) [rad]."""
+    first = np.searchsorted(states["stamp"], t_ns, side="left")
+    last = np.searchsorted(states["stamp"], t_ns + int(lag_s * 1e9), side="right")
+    return np.array(
+        [
+            np.abs(states["q"][i:j] - qi).max(axis=1).min() if j > i else np.inf
+            for i, j, qi in zip(first, last, q, strict=True)
+        ]
+    )
 
 
 class Restart(NamedTuple):

@@ -1,5 +1,5 @@
 """The whole graph end to end, as the experiment runner brings it up: one process per node (the
-console scripts), Fast DDS on loopback, a private ROS_DOMAIN_ID; a 10 s trial at the system tests'
+console scripts), Fast DDS on loopback, a private ROS_DOMAIN_ID; a 25 s trial at the system tests'
 rate (``graph_harness.RATE_HZ``), recorded,
 then analysed. Checks what a lab would: the bag holds every topic at its rate, no command left the
 joint limits or the velocity limits, the command stream has no gaps, and the analysis finds the
@@ -24,12 +24,14 @@ from stiffness_node.experiment import TrialOptions, run_trial
 from stiffness_node.perturbation import DEFAULT_CUTOFF_HZ
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
-DURATION_S = 10.0
+#: 5000 robot samples at 200 Hz: the statistical error of the fit is that of 10 s at 500 Hz (the
+#: force noise is white per sample, so its density in the band falls with the sample rate)
+DURATION_S = 25.0
 
 
 @pytest.fixture(scope="module")
 def trial(tmp_path_factory):
-    """One 10 s trial through the real graph (module scope: the tests below read the same bag)."""
+    """One trial through the real graph (module scope: the tests below read the same bag)."""
     trial_dir = tmp_path_factory.mktemp("system") / "trial"
     lines: list[str] = []
     result = run_trial(
@@ -190,7 +192,7 @@ def test_the_command_stream_has_no_gaps(recorded):
 
 def test_the_analysis_recovers_the_arms_stiffness(trial):
     trial_data = bag_io.read_trial(trial[0].trial_dir)
-    # 1 s segments: 19 averages in 10 s
+    # 1 s segments: 49 averages in 25 s
     settings = spectral.WelchSettings.from_overlap(int(RATE_HZ))
     estimate = spectral.estimate_impedance(
         trial_data.displacement_m, trial_data.force_n, trial_data.sample_rate_hz, settings

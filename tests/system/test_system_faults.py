@@ -342,9 +342,10 @@ def test_ik_node_restart_reseeds_from_joint_states_without_a_jump(trial_graph):
 
 
 # ------------------------------------------------------------------------------ 3. recorder killed
-#: perturbation elapsed time (0.5 s pre-roll, 0.5 s fade-in) at the kill
-KILL_RECORDER_AT_S = 12.0
-#: 1 s segments (1 Hz bins, 9 in the perturbation's 10 Hz band); ~12 s give 23 averages
+#: perturbation elapsed time (0.5 s pre-roll, 0.5 s fade-in) at the kill: ~24 s at 200 Hz hold
+#: as many robot samples as 10 s at 500 Hz (the force noise is white per sample)
+KILL_RECORDER_AT_S = 25.0
+#: 1 s segments (1 Hz bins, 9 in the perturbation's 10 Hz band); ~24 s give 47 averages
 ANALYSIS_NPERSEG = int(RATE_HZ)
 
 
@@ -407,7 +408,7 @@ def test_killed_recorder_leaves_an_analysable_bag(tmp_path, trial_graph):
         f"the bag ends {lost_s:.3f} s before the kill (bound {bound_s:.3f} s)"
     )
     assert np.all(np.isfinite(k)) and np.all(np.linalg.eigvalsh(0.5 * (k + k.T)) > 0), k
-    # an estimate from ~12 s, recovered from a killed recorder: the diagonal within 35 %
+    # an estimate from ~24 s, recovered from a killed recorder: the diagonal within 35 %
     diagonal_error = np.abs(np.diag(k) / np.diag(k_true) - 1)
     assert np.all(diagonal_error < 0.35), f"K = {k.tolist()} vs the truth {k_true.tolist()}"
 

@@ -22,6 +22,7 @@ import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+RATE_HZ = 500.0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -47,7 +48,9 @@ def main(argv: list[str] | None = None) -> int:
         for hold_s in args.holds:
             for run in range(args.repeat):
                 work = Path(tmp) / f"hold{hold_s:g}_{run}"
-                with TrialGraph(work, next_domain_id(), duration_s=12.0) as system:
+                with TrialGraph(
+                    work, next_domain_id(), duration_s=12.0, rate_hz=RATE_HZ
+                ) as system:
                     system.bring_up()
                     loss = stalled_trial(system, hold_s)
                 reported = loss.recorder_status.get("lost", "?")

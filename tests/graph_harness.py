@@ -303,6 +303,7 @@ class TrialGraph:
         domain_id: int,
         duration_s: float,
         node_overrides: Mapping[str, Mapping[str, Any]] | None = None,
+        rate_hz: float = RATE_HZ,
     ) -> None:
         overrides: dict[str, dict[str, Any]] = {"perturbation": dict(SHORT_TIMELINE)}
         for name, values in (node_overrides or {}).items():
@@ -310,7 +311,7 @@ class TrialGraph:
         self.options = TrialOptions(
             trial_dir=work_dir / "trial",
             duration_s=duration_s,
-            rate_hz=RATE_HZ,
+            rate_hz=rate_hz,
             domain_id=domain_id,
             node_overrides=overrides,
         )

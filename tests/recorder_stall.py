@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from graph_harness import JOINT_STATES, PERIOD_S, WAIT_TIMEOUT_S, TrialGraph
+from graph_harness import JOINT_STATES, WAIT_TIMEOUT_S, TrialGraph
 
 from iiwa_common import cdr
 from stiffness_node import bag_io
@@ -121,6 +121,6 @@ def stalled_trial(system: TrialGraph, hold_s: float) -> StallLoss:
         raws = messages[topic].raw if topic in messages else []
         recorded = np.array([cdr.stamp_ns_of_cdr(raw) for raw in raws], dtype=np.int64)
         missing[topic] = int(np.setdiff1d(published, recorded).size)
-    period_ns = round(PERIOD_S * 1e9)
+    period_ns = round(system.options.period_s * 1e9)
     steps = np.diff(published) // period_ns
     return StallLoss(hold_s, int(published.size), missing, int(np.sum(steps - 1)), status)

@@ -16,11 +16,12 @@ paced on the monotonic clock like FRI itself (:class:`~iiwa_common.pacer.Pacer`:
 take the newest command, step to the next sample. The loop thread runs with a timer slack of 1 ns
 and, if ``realtime_priority`` > 0, SCHED_FIFO. A late loop runs the missed periods back to back,
 so every stamp of the grid is published; more than ``MAX_CATCH_UP_PERIODS`` behind, it skips
-ahead (a gap, counted in ``skipped_periods``). The loop also sends the 10 Hz / 1 Hz reports, so
-that no executor wake-up adds jitter to it; the executor serves only the service. ``main`` sets
-the GIL switch interval to 0.2 ms (``realtime.prepare_process``) so that a service call holds the
-loop off for at most that. A cycle that raises is counted and shows as ERROR in the diagnostics;
-the loop goes on.
+ahead (a gap, counted in ``skipped_periods``), and the robot and the hand run the skipped periods
+on the reference in force (``SimCore.advance``): each published state belongs to its stamp. The
+loop also sends the 10 Hz / 1 Hz reports, so that no executor wake-up adds jitter to it; the
+executor serves only the service. ``main`` sets the GIL switch interval to 0.2 ms
+(``realtime.prepare_process``) so that a service call holds the loop off for at most that. A
+cycle that raises is counted and shows as ERROR in the diagnostics; the loop goes on.
 
 Logs: the start line (:meth:`~iiwa_common.cyclic_node.CyclicNode.log_start`), every change of
 the session state (INFO) and every safety stop with its reason, period and detail (ERROR, the
@@ -182,6 +183,10 @@ class SimBridgeNode(CyclicNode):
         pacer, core = self.pacer, self._core
         pacer.wait()
         k = pacer.tick
+        if pacer.skipped_now:
+            # skipped ahead: the robot and the hand went on meanwhile (simulated time is the
+            # stamps' time), on the reference in force
+            self._write_sample(core.advance(pacer.skipped_now))
         stamp_ns = self._t0_stamp_ns + k * self._period_ns
         self._publish_sample(stamp_ns)
         command = self._take_command()

@@ -363,31 +363,46 @@ class SimCore:
                     limb.drift.copy(),
                 )
                 self.ground_truth_version += 1
-            hand = self._hand
-            if hand is not None:
-                hand.exogenous_force[:] = limb.drift  # the previous sample's drift: it is slow
-            robot.step(reference, hand)
-            forces = limb.step(robot.ee_position, robot.ee_velocity, robot.ee_acceleration)
-            q_measured = robot.measured_positions()
-            self._q_measured = q_measured
-            T = (
-                robot.T_base_ee
-                if robot.position_noise_std_rad == 0.0
-                else robot.pose_of(q_measured)
-            )
-            self.index += 1
-            return SimSample(
-                self.index,
-                robot.q,
-                robot.qdot,
-                q_measured,
-                robot.external_torque(forces.measured),
-                T,
-                robot.ee_position,
-                robot.ee_velocity,
-                robot.ee_acceleration,
-                forces,
-            )
+            return self._physics_step(reference)
+
+    def advance(self, periods: int) -> SimSample:
+        """Run ``periods`` periods of physics on the reference in force; the last sample.
+
+        For periods the simulator's own loop missed (it was held off the CPU): the robot and the
+        hand go on in simulated time, so that every sample's state belongs to its stamp; the FRI
+        session does not count them (no client missed a cycle).
+        """
+        if periods < 1:
+            raise ValueError(f"periods={periods} must be >= 1")
+        with self._lock:
+            reference = self.fri.reference
+            for _ in range(periods):
+                sample = self._physics_step(reference)
+            return sample
+
+    def _physics_step(self, reference: NDArray[np.float64]) -> SimSample:
+        """One period of robot and hand toward ``reference``; the new sample (lock held)."""
+        robot, limb, hand = self.robot, self.limb, self._hand
+        if hand is not None:
+            hand.exogenous_force[:] = limb.drift  # the previous sample's drift: it is slow
+        robot.step(reference, hand)
+        forces = limb.step(robot.ee_position, robot.ee_velocity, robot.ee_acceleration)
+        q_measured = robot.measured_positions()
+        self._q_measured = q_measured
+        T = robot.T_base_ee if robot.position_noise_std_rad == 0.0 else robot.pose_of(q_measured)
+        self.index += 1
+        return SimSample(
+            self.index,
+            robot.q,
+            robot.qdot,
+            q_measured,
+            robot.external_torque(forces.measured),
+            T,
+            robot.ee_position,
+            robot.ee_velocity,
+            robot.ee_acceleration,
+            forces,
+        )
 
     def request_commanding(self) -> tuple[bool, str]:
         """(Re)start commanding (the ``/iiwa/start_commanding`` service)."""

@@ -310,6 +310,31 @@ def test_sim_core_starts_commanding_by_itself_and_sets_the_rest_position():
     assert np.linalg.norm(sample.ee_position - rest) > 0  # it moved toward the new command
 
 
+def test_sim_core_advance_runs_the_physics_of_periods_no_client_missed():
+    """advance(n): the robot and the hand move on exactly as in n periods without a new command
+    (the reference held), with the hand's spring on and moving; the FRI session counts none."""
+    cores = [SimCore(SimConfig(period_s=0.002, seed=7)) for _ in range(2)]
+    for core in cores:
+        for _ in range(fri.MONITORING_WAIT_PERIODS + 1):
+            sample = core.step(None)
+        sample = core.step(sample.q_measured + 0.002)  # commanding: the hand is on
+        for _ in range(5):
+            sample = core.step(core.fri.reference + 0.001)
+    stepped, advanced = cores
+    periods_before = advanced.fri.period_index
+    for _ in range(30):
+        expected = stepped.step(None)
+    sample = advanced.advance(30)
+    np.testing.assert_array_equal(sample.q, expected.q)
+    np.testing.assert_array_equal(sample.q_measured, expected.q_measured)
+    np.testing.assert_array_equal(sample.forces.measured, expected.forces.measured)
+    assert sample.period_index == expected.period_index
+    assert np.any(sample.forces.impedance != 0.0) and np.any(sample.qdot != 0.0)
+    assert advanced.fri.period_index == periods_before and advanced.fri.commanding
+    with pytest.raises(ValueError, match="periods"):
+        advanced.advance(0)
+
+
 def test_sim_core_without_auto_start_waits_for_the_request():
     core = SimCore(SimConfig(auto_start_commanding=False))
     for _ in range(50):

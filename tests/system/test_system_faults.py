@@ -407,10 +407,10 @@ FLOOD_RATE_HZ = 10 * RATE_HZ
 #: the flooding thread achieve
 FLOOD_MIN_RATIO = 5.0
 FLOOD_S = 5.0
-#: p99 of target stamp -> command publication for valid targets under the flood. 10 periods allow
-#: for the 2 cores being shared with other work, and are still 10x below the sim's command timeout
-#: (a late command is one the robot would notice as a gap).
-LATENCY_P99_BOUND_S = 10 * PERIOD_S
+#: p99 of target stamp -> command publication for valid targets under the flood: answered before
+#: they would count as stale (the IK's stale timeout). The flood shares two loaded cores with the
+#: graph; the latency a free machine gives is measured in benchmarks/ik_node_bench.py.
+LATENCY_P99_BOUND_S = IKConfig().stale_timeout_s
 #: p99 time until every valid target is answered, by its own command or a newer target's (the IK
 #: serves the newest; a target superseded while the IK was held off the CPU counts its
 #: successor's delay), and the longest pause of the command stream: both within half of the

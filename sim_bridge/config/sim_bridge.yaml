@@ -43,6 +43,8 @@ sim_bridge:
     auto_start_commanding: true
     # History depth of the published topics (reliable, keep-last; covers the periods a late loop publishes back to back, so that a reliable recorder loses none).
     qos_depth: 100
+    # Lock-step (0: real time): while commanding, each period waits up to this long for the client's answer to the sample just published before the robot steps, and never skips ahead; the guard counts time in periods [s].
+    lock_step_timeout_s: 0.0
     # Busy-wait this long before each deadline instead of sleeping [s] (less jitter, more CPU).
     spin_wait_s: 5.0e-05
     # SCHED_FIFO priority (1-99) of the loop thread and, when the node runs as its own process, of all its threads (DDS's too); 0: normal scheduling. Needs CAP_SYS_NICE or an rtprio limit; if refused, the node warns and runs with normal scheduling.

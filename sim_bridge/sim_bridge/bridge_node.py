@@ -33,7 +33,12 @@ period writes the numbers and the stamp into those bytes (one compiled call,
 ``sim_core.write_topic_values``) and publishes the bytes, which skips rclpy's conversion of a
 Python message.
 
-No lock-step / simulated-time (``/clock``) mode: the simulator runs in real time only.
+Lock-step (``lock_step_timeout_s`` > 0): while commanding, each period waits for the client's
+answer to the sample just published (up to that long) before the robot steps; the loop never skips
+ahead (late periods run back to back, as fast as the client answers) and the guard counts time in
+periods, so what the robot does depends on what the client sent, not on how the machine scheduled
+the processes. The stamps stay on the grid ``t_0 + k * period_s`` and fall behind the node clock
+while the loop is late. There is no ``/clock``.
 """
 
 from __future__ import annotations
@@ -69,6 +74,9 @@ START_SERVICE = "/iiwa/start_commanding"
 FRI_STATE_RATE_HZ = 10.0
 DIAGNOSTICS_RATE_HZ = 1.0
 MAX_CATCH_UP_PERIODS = 20
+NEVER_SKIP = 1 << 62
+#: how often a lock-step wait for the client's answer looks whether the node is asked to stop [s]
+STOP_CHECK_S = 0.05
 #: Ground truth: reliable, transient local, depth 1, so that a late recorder still gets it.
 GROUND_TRUTH_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST,
@@ -96,9 +104,11 @@ class SimBridgeNode(CyclicNode):
         self._core = SimCore(config)
         self._period_ns = int(round(config.period_s * 1e9))
         #: the loop's deadlines; sample k is due k periods after the loop's start
+        self._lock_step = config.lock_step_timeout_s > 0.0
         self.pacer = Pacer(
             self._period_ns,
-            max_catch_up=MAX_CATCH_UP_PERIODS,
+            # lock-step: every period runs, however late (the client sets the pace)
+            max_catch_up=NEVER_SKIP if self._lock_step else MAX_CATCH_UP_PERIODS,
             spin_ns=int(config.spin_wait_s * 1e9),
         )
         self.timing = LoopTiming(
@@ -157,7 +167,7 @@ class SimBridgeNode(CyclicNode):
             "command_timeout_periods",
             "joint_stiffness_nm_per_rad",
             "qos_depth",
-            mode="real time",
+            mode="lock-step" if self._lock_step else "real time",
         )
         self.start_loop(self._cycle, name="FRI loop", realtime_priority=config.realtime_priority)
 
@@ -170,6 +180,8 @@ class SimBridgeNode(CyclicNode):
     def loop_begin(self) -> None:
         """Start the grid now; sample 0 is the state now, the loop publishes from sample 1 on."""
         self.timing.mark_cpu()
+        # a wait set belongs to the thread that waits on it
+        self._command_waiter = direct_take.SubscriptionWaiter(self._command_sub, self.context)
         self._last_applied_ns = self.pacer.start(first_tick=1)
         self._t0_stamp_ns = self.get_clock().now().nanoseconds
         # The state of sample k is computed in period k - 1 and published first thing at its time:
@@ -189,11 +201,17 @@ class SimBridgeNode(CyclicNode):
             self._write_sample(core.advance(pacer.skipped_now))
         stamp_ns = self._t0_stamp_ns + k * self._period_ns
         self._publish_sample(stamp_ns)
-        command = self._take_command()
-        # the guard's time between applied commands runs from take to take: a stall between the
-        # wake-up and the take (in the publish, say) lets the client move on meanwhile
-        taken_ns = time.monotonic_ns()
-        sample = core.step(command, pacer.on_time, (taken_ns - self._last_applied_ns) * 1e-9)
+        if self._lock_step and core.fri.commanding:
+            # the robot steps when the client has answered: time is counted in periods
+            command = self._take_command(self._config.lock_step_timeout_s)
+            taken_ns = time.monotonic_ns()
+            sample = core.step(command, True, None)
+        else:
+            command = self._take_command()
+            # the guard's time between applied commands runs from take to take: a stall between
+            # the wake-up and the take (in the publish, say) lets the client move on meanwhile
+            taken_ns = time.monotonic_ns()
+            sample = core.step(command, pacer.on_time, (taken_ns - self._last_applied_ns) * 1e-9)
         applied = core.fri.counters["commands_applied"]
         if applied != self._commands_applied:
             self._commands_applied = applied
@@ -208,9 +226,21 @@ class SimBridgeNode(CyclicNode):
         if k % self._diagnostics_every == 0:
             self._publish_diagnostics()
 
-    def _take_command(self) -> np.ndarray | None:
-        """Take the newest command, in DH (NaN if malformed: the guard stops on it), or None."""
+    def _take_command(self, wait_s: float = 0.0) -> np.ndarray | None:
+        """Take the newest command, in DH (NaN if malformed: the guard stops on it), or None.
+
+        With ``wait_s`` > 0, wait up to that long for one to arrive.
+        """
         taken = direct_take.take_newest(self._command_sub)
+        deadline_ns = time.monotonic_ns() + int(wait_s * 1e9)
+        while (
+            taken is None
+            and not self.stopping
+            and (remaining_ns := deadline_ns - time.monotonic_ns()) > 0
+        ):
+            # in slices: a node asked to stop does not wait out the whole timeout
+            self._command_waiter.wait(min(remaining_ns * 1e-9, STOP_CHECK_S))
+            taken = direct_take.take_newest(self._command_sub)
         if taken is None:
             return None
         try:

@@ -130,6 +130,14 @@ class SimConfig:
         ge=1,
         le=10_000,
     )
+    lock_step_timeout_s: float = param(
+        0.0,
+        "Lock-step (0: real time): while commanding, each period waits up to this long for the "
+        "client's answer to the sample just published before the robot steps, and never skips "
+        "ahead; the guard counts time in periods [s].",
+        ge=0.0,
+        le=10.0,
+    )
     spin_wait_s: float = param(
         5e-5,
         "Busy-wait this long before each deadline instead of sleeping [s] (less jitter, more "

@@ -53,6 +53,8 @@ STATUS_TOPICS = (
     PERTURBATION_DIAGNOSTICS_TOPIC,
 )
 READY_STATES = ("COMMANDING_WAIT", "COMMANDING_ACTIVE")
+#: lock-step: the longest the simulated robot waits each period for the IK node's answer [s]
+LOCK_STEP_TIMEOUT_S = 0.5
 #: below this duration [s], 2 s Welch segments give fewer than the 11 averages the analysis needs
 SHORT_TRIAL_S = 24.0
 
@@ -81,6 +83,7 @@ class TrialOptions:
     realtime_priority: int = (
         0  # real-time mode of the robot, IK and perturbation processes; 0: normal scheduling
     )
+    lock_step: bool = False  # the simulated robot steps when the IK node has answered
     node_overrides: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -120,7 +123,11 @@ def trial_node_specs(options: TrialOptions) -> list[NodeSpec]:
         perturbation["cutoff_hz"] = options.cutoff_hz
     parameters: dict[str, dict[str, Any]] = {
         "recorder": {"output_path": str(options.trial_dir), "compression": options.compression},
-        "sim_bridge": {"period_s": options.period_s, "seed": options.seed},
+        "sim_bridge": {
+            "period_s": options.period_s,
+            "seed": options.seed,
+            "lock_step_timeout_s": LOCK_STEP_TIMEOUT_S if options.lock_step else 0.0,
+        },
         # The IK node answers each robot sample once (FRI style): at most one step per robot
         # period. Its default velocity_limit_scale (0.5) leaves the robot's guard (v_max over the
         # period) a factor 2 for two commands that a loaded machine delivers within one period;
@@ -508,6 +515,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "priority for all their threads and a CPU wake-up latency request (needs "
         "CAP_SYS_NICE; default 0: normal scheduling)",
     )
+    parser.add_argument(
+        "--lock-step",
+        action="store_true",
+        help="the simulated robot steps each period when the IK node has answered (up to "
+        f"{LOCK_STEP_TIMEOUT_S:g} s), whatever the machine's load; the trial then takes longer "
+        "than its duration on a slow machine",
+    )
     return parser.parse_args(argv)
 
 
@@ -529,6 +543,7 @@ def main(argv: list[str] | None = None) -> int:
             analysis=not args.no_analysis,
             domain_id=args.domain_id,
             realtime_priority=args.realtime_priority,
+            lock_step=args.lock_step,
         )
     except ValueError as err:
         print(f"stiffness_experiment: {err}", file=sys.stderr)

@@ -333,6 +333,29 @@ def test_initial_pose_and_a_timeout_after_the_commands_stop(make_graph):
     assert graph.fri_states[-1]["last_stop_reason"] == "command_timeout"
 
 
+def test_lock_step_runs_one_period_per_answer_and_waits_for_it(make_graph):
+    """lock_step_timeout_s > 0: while commanding, a period runs when the client has answered the
+    sample before; unanswered, the robot waits (in real time 0.5 s would be 100 periods)."""
+    period_ns = 5_000_000
+    graph = make_graph(period_s=period_ns * 1e-9, lock_step_timeout_s=5.0)
+    q = graph.activate()
+    joint_states = graph.received[bridge_node.JOINT_STATE_TOPIC]
+    graph.spin_for(0.3)  # what went out while the commands of the activation were answered
+    unanswered = len(joint_states)
+    graph.spin_for(0.5)
+    assert len(joint_states) - unanswered <= 1
+    before = len(joint_states)
+    for _ in range(20):
+        n = len(joint_states)
+        graph.command(q)
+        assert graph.spin_until(lambda n=n: len(joint_states) > n, timeout_s=3.0)
+    graph.spin_for(0.1)
+    assert len(joint_states) == before + 20  # one period per answer, none more
+    stamps = np.array([ros_io.stamp_to_ns(m.header.stamp) for m in joint_states[before - 1 :]])
+    assert np.all(np.diff(stamps) == period_ns)  # on the grid, none skipped however long it took
+    assert graph.state() == "COMMANDING_ACTIVE"
+
+
 @pytest.mark.parametrize(
     "name, value, match",
     [

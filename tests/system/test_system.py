@@ -1,6 +1,7 @@
 """The whole graph end to end, as the experiment runner brings it up: one process per node (the
 console scripts), Fast DDS on loopback, a private ROS_DOMAIN_ID; a 25 s trial at the system tests'
-rate (``graph_harness.RATE_HZ``), recorded,
+rate (``graph_harness.RATE_HZ``) in lock-step (the simulated robot steps when the IK node has
+answered: what the graph does does not depend on how a loaded machine schedules it), recorded,
 then analysed. Checks what a lab would: the bag holds every topic at its rate, no command left the
 joint limits or the velocity limits, the command stream has no gaps, and the analysis finds the
 simulated arm's stiffness.
@@ -41,6 +42,7 @@ def trial(tmp_path_factory):
             rate_hz=RATE_HZ,
             seed=3,
             analysis=False,
+            lock_step=True,
             domain_id=next_domain_id(),  # its own domain: parallel graphs do not mix
         ),
         log=lines.append,
@@ -128,9 +130,8 @@ def test_robot_samples_are_exactly_periodic_and_share_stamps(recorded):
     }
     assert (last - first) * 1e-9 > DURATION_S
     periods = np.diff(stamps["/joint_states"])
-    # simulated sample times (a skipped one is a multiple)
-    assert np.all(periods % int(1e9 / RATE_HZ) == 0)
-    assert np.mean(periods == int(1e9 / RATE_HZ)) > 0.99
+    # simulated sample times, every one (lock-step never skips ahead)
+    assert np.all(periods == int(1e9 / RATE_HZ))
 
 
 def test_ground_truth_is_in_the_bag(recorded):
@@ -170,13 +171,17 @@ def test_no_command_outside_the_limits_or_faster_than_the_velocity_limits(trial,
 
 
 def test_the_command_stream_has_no_gaps(recorded):
-    """The IK node answers each robot sample once (command_trigger joint_state), newest target."""
+    """The IK node answers each robot sample once (command_trigger joint_state), newest target.
+
+    In lock-step the robot waits for each answer (up to 0.5 s), so every sample is answered but
+    where the IK node was held off the CPU longer than that.
+    """
     target_stamps = recorded["/teleop/ee_target"][1]
     log_ns, command_stamps, _ = recorded["/iiwa/joint_command"]
     state_log_ns = recorded["/joint_states"][0]
     in_window = (state_log_ns >= log_ns[0]) & (state_log_ns <= log_ns[-1])
     # a command for (nearly) every robot period, and never more than one
-    assert len(log_ns) >= 0.95 * np.count_nonzero(in_window)
+    assert len(log_ns) >= 0.99 * np.count_nonzero(in_window)
     assert len(log_ns) <= np.count_nonzero(in_window) + 1
     # Never long without a command: between two commands, at most 50 robot samples (half the
     # robot's 0.2 s command timeout). Counted in robot samples received, not in time: the times

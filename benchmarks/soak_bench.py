@@ -79,27 +79,45 @@ class Sampler(threading.Thread):
             self.stop.wait(SAMPLE_PERIOD_S)
 
 
-def unsafe_commands(bag: Path, parameters: dict) -> tuple[int, int]:
-    """(commands in the bag, those outside the limits or over the IK node's step bound)."""
+def unsafe_commands(bag: Path, parameters: dict) -> tuple[int, int, int]:
+    """(commands in the bag, re-seeds, unsafe commands) of the IK node's stream.
+
+    Unsafe: outside the joint limits, or a step larger than the IK node's bound
+    ``velocity_limit_scale * v_max * command_period_s`` both from the previous command and, as a
+    re-seed may start from the measured joints, from every joint state recorded in the 0.5 s
+    before it.
+    """
+    from rosbags.highlevel import AnyReader
+
     from iiwa_common import cdr
     from iiwa_common.kinematics import IIWA14, JOINT_NAMES, dh_from_kuka
     from iiwa_ik_node.ik_core import IKConfig
-    from stiffness_node import bag_io
 
-    messages, *_ = bag_io._read_messages(
-        bag, ["/iiwa/joint_command"], recover=False, progress=None
-    )
     reader = cdr.JointStateCdrReader(JOINT_NAMES)
-    q = np.array(
-        [dh_from_kuka(reader.positions(raw)) for raw in messages["/iiwa/joint_command"].raw]
+    q: dict[str, list] = {"/iiwa/joint_command": [], "/joint_states": []}
+    log_ns: dict[str, list] = {topic: [] for topic in q}
+    with AnyReader([bag]) as bag_reader:
+        connections = [c for c in bag_reader.connections if c.topic in q]
+        for connection, timestamp, raw in bag_reader.messages(connections=connections):
+            q[connection.topic].append(dh_from_kuka(reader.positions(raw)))
+            log_ns[connection.topic].append(timestamp)
+    fields = IKConfig.__dataclass_fields__
+    max_step = IKConfig(**{k: v for k, v in parameters.items() if k in fields}).max_step_rad
+    commands, states = np.array(q["/iiwa/joint_command"]), np.array(q["/joint_states"])
+    command_ns, state_ns = (
+        np.array(log_ns["/iiwa/joint_command"]),
+        np.array(log_ns["/joint_states"]),
     )
-    config = IKConfig(
-        **{k: v for k, v in parameters.items() if k in IKConfig.__dataclass_fields__}
-    )
-    outside = ~np.all((q >= IIWA14.q_min) & (q <= IIWA14.q_max), axis=1)
-    over = np.zeros(len(q), dtype=bool)
-    over[1:] = np.any(np.abs(np.diff(q, axis=0)) > config.max_step_rad * (1 + 1e-9), axis=1)
-    return len(q), int(np.count_nonzero(outside | over))
+    outside = ~np.all((commands >= IIWA14.q_min) & (commands <= IIWA14.q_max), axis=1)
+    over = np.zeros(len(commands), dtype=bool)
+    over[1:] = np.any(np.abs(np.diff(commands, axis=0)) > max_step * (1 + 1e-9), axis=1)
+    reseeds = 0
+    for i in np.flatnonzero(over):
+        recent = (state_ns <= command_ns[i]) & (state_ns >= command_ns[i] - int(0.5e9))
+        if np.any(np.all(np.abs(states[recent] - commands[i]) <= max_step * (1 + 1e-9), axis=1)):
+            over[i] = False  # a re-seed: one bounded step from where the robot was
+            reseeds += 1
+    return len(commands), reseeds, int(np.count_nonzero(outside | over))
 
 
 def missing_robot_samples(bag: Path, published: np.ndarray) -> int:
@@ -142,15 +160,21 @@ def soak(rate_hz: float, minutes: float, flood_hz: float, work: Path) -> dict:
         published = np.unique(obs.joint_stream(JOINT_STATES)["stamp"])
         ik_parameters = next(s.parameters for s in system.graph.specs if s.node_name == "iiwa_ik")
         codes = system.close()
-    commands, unsafe = unsafe_commands(system.bag_dir, ik_parameters)
+    commands, reseeds, unsafe = unsafe_commands(system.bag_dir, ik_parameters)
+    sim_log = (system.graph.log_dir / "sim_bridge.log").read_text(errors="replace")
+    for line in sim_log.splitlines():
+        if "safety stop" in line:
+            print(f"{rate_hz:g} Hz: {line}", flush=True)
     samples = sampler.samples
     return {
         "rate_hz": rate_hz,
         "minutes": elapsed_s / 60.0,
         "flood_sent": flood.sent,
         "commands": commands,
+        "reseeds": reseeds,
         "unsafe": unsafe,
         "stops": int(fri.get("safety_stops", "-1")),
+        "stop_reason": fri.get("last_stop_reason", ""),
         "missing": missing_robot_samples(system.bag_dir, published),
         "reported_lost": recorder_status.get("lost", "?"),
         "exit_codes": codes,
@@ -177,7 +201,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{rate_hz:g} Hz: {row}", flush=True)
             rows.append(row)
     header = (
-        "| rate | minutes | flood sent | commands | unsafe | stops | bag missing (reported lost) "
+        "| rate | minutes | flood sent | commands | re-seeds | unsafe | stops (last reason) "
+        "| bag missing (reported lost) "
         "| RSS growth MB " + " / ".join(NODES) + " | CPU % first -> last minute |"
     )
     print("\n" + header)
@@ -187,7 +212,8 @@ def main(argv: list[str] | None = None) -> int:
         cpu = ", ".join(f"{n} {r['cpu_first'][n]:.0f} -> {r['cpu_last'][n]:.0f}" for n in NODES)
         print(
             f"| {r['rate_hz']:g} Hz | {r['minutes']:.1f} | {r['flood_sent']} | {r['commands']} "
-            f"| {r['unsafe']} | {r['stops']} | {r['missing']} ({r['reported_lost']}) | {rss} "
+            f"| {r['reseeds']} | {r['unsafe']} | {r['stops']} ({r['stop_reason'] or '-'}) "
+            f"| {r['missing']} ({r['reported_lost']}) | {rss} "
             f"| {cpu} |"
         )
     return 0

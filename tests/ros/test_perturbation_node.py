@@ -326,6 +326,11 @@ def test_robot_clock_answers_each_robot_sample_with_its_stamp(graph_factory):
     g = graph_factory(measured_pose=True, robot_rate_hz=RATE_HZ, **SHORT, robot_timeout_s=0.3)
     assert g.spin_until(lambda: g.node.phase is Phase.HOLDING, timeout_s=15.0)
     g.take()
+    # a sample's target and offset go out one after the other: the newest offset (or target) may
+    # still be on its way
+    n = min(len(g.targets), len(g.offsets))
+    assert max(len(g.targets), len(g.offsets)) - n <= 1
+    del g.targets[n:], g.offsets[n:]
     target_stamps = stamps(g.targets)
     np.testing.assert_array_equal(target_stamps, stamps(g.offsets))
     # each target is for the robot sample a period after the one it answers (robot_lead_periods 1)

@@ -179,10 +179,15 @@ def test_the_command_stream_has_no_gaps(recorded):
     target_stamps = recorded["/teleop/ee_target"][1]
     log_ns, command_stamps, _ = recorded["/iiwa/joint_command"]
     state_log_ns = recorded["/joint_states"][0]
-    in_window = (state_log_ns >= log_ns[0]) & (state_log_ns <= log_ns[-1])
-    # a command for (nearly) every robot period, and never more than one
-    assert len(log_ns) >= 0.99 * np.count_nonzero(in_window)
-    assert len(log_ns) <= np.count_nonzero(in_window) + 1
+    # from 0.5 s after the first command on: before, the robot waits in real time for a first
+    # command it accepts, and the first answers may lag by more than a period
+    start_ns = log_ns[0] + int(0.5e9)
+    answered = log_ns[log_ns >= start_ns]
+    in_window = (state_log_ns >= start_ns) & (state_log_ns <= log_ns[-1])
+    # a command for (nearly) every robot period, and never more than one (in lock-step one sample
+    # at a time waits for its answer: at most one answer in the window is for a sample before it)
+    assert len(answered) >= 0.99 * np.count_nonzero(in_window)
+    assert len(answered) <= np.count_nonzero(in_window) + 1
     # Never long without a command: between two commands, at most 50 robot samples (half the
     # robot's 0.2 s command timeout). Counted in robot samples received, not in time: the times
     # are the recorder's receive times, and a recorder held off the CPU sees a gap in every stream.

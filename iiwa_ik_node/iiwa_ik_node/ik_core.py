@@ -399,7 +399,7 @@ def solve_with_config(
 class CommandWindow:
     """The commands of a recent time window: a robot that follows late is at one of them.
 
-    ``add`` keeps at most ``capacity`` commands (the oldest go first); ``distance`` looks at those
+    ``add`` keeps at most ``capacity`` commands (the oldest go first); ``follows`` looks at those
     issued at or after a time, and always at the newest.
     """
 
@@ -420,19 +420,21 @@ class CommandWindow:
         self._next = (self._next + 1) % len(self._ns)
         self._size = min(self._size + 1, len(self._ns))
 
-    def distance(self, q: NDArray[np.float64], since_ns: int) -> float:
-        """Largest joint difference [rad] of ``q`` to its nearest command issued from ``since_ns``.
+    def follows(self, q: NDArray[np.float64], since_ns: int, tolerance: float) -> bool:
+        """Whether ``q`` is within ``tolerance`` [rad] (every joint) of one kept command.
 
-        The newest command counts whenever it was issued; 0 with no command kept.
+        The commands looked at are the newest and those issued from ``since_ns`` on; True with no
+        command kept.
         """
         if self._size == 0:
-            return 0.0
+            return True
         newest = (self._next - 1) % len(self._ns)
-        to_newest = max(map(abs, (self._q[newest] - q).tolist()))  # the common case: at the newest
+        # the common case, at 1 kHz: the robot is at the newest command, no window search
+        if max(map(abs, (self._q[newest] - q).tolist())) <= tolerance:
+            return True
         recent = self._ns[: self._size] >= since_ns
-        if not recent.any():
-            return to_newest
-        return min(to_newest, float(np.min(np.max(np.abs(self._q[: self._size][recent] - q), 1))))
+        kept = self._q[: self._size][recent]
+        return bool(np.any(np.all(np.abs(kept - q) <= tolerance, axis=1)))
 
 
 class IKCore:
@@ -575,9 +577,8 @@ class IKCore:
             return self._reject("joint_state", Rejection.BAD_JOINT_STATE)
         self._measured = Sample(q, 0, int(now_ns))
         config = self.config
-        diverged = self._q_command is not None and (
-            self._recent_commands.distance(q, now_ns - int(config.follow_lag_s * 1e9))
-            > config.reseed_threshold_rad
+        diverged = self._q_command is not None and not self._recent_commands.follows(
+            q, now_ns - int(config.follow_lag_s * 1e9), config.reseed_threshold_rad
         )
         self._divergent_samples = self._divergent_samples + 1 if diverged else 0
         return None

@@ -51,6 +51,11 @@ from stiffness_node.graph import ProcessGraph, graph_environment
 #: on two shared, loaded cores. Timing at 500 Hz and 1 kHz is measured in benchmarks/.
 RATE_HZ = 200.0
 PERIOD_S = 1.0 / RATE_HZ
+#: The robot, IK and perturbation processes run SCHED_FIFO at this priority, as a lab runs them
+#: (README, "Real-time scheduling"): on shared, loaded cores a normal process may wait hundreds of
+#: milliseconds for a CPU, and a robot's command stream with it. Where the machine refuses
+#: SCHED_FIFO, the nodes log why and run with normal scheduling.
+REALTIME_PRIORITY = 10
 JOINT_STATES = "/joint_states"
 COMMANDS = "/iiwa/joint_command"
 OFFSETS = "/perturbation/offset"
@@ -313,6 +318,7 @@ class TrialGraph:
             duration_s=duration_s,
             rate_hz=rate_hz,
             domain_id=domain_id,
+            realtime_priority=REALTIME_PRIORITY,
             node_overrides=overrides,
         )
         self.graph = ProcessGraph(
@@ -441,6 +447,7 @@ def assert_no_spurious_stop(
     """
     fri = graph.fri() if fri is None else fri
     assert int(fri.get("safety_stops", "0")) <= expected_stops, (
-        f"a safety stop the test did not cause ({when}): {fri.get('last_stop_reason')}; "
+        f"a safety stop the test did not cause ({when}): {fri.get('last_stop_reason')} "
+        f"({fri.get('last_stop_detail', '')}); "
         f"FRI transitions:\n{graph.fri_transitions()}"
     )

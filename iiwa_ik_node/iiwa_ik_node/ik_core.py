@@ -19,6 +19,14 @@ Safety invariants of every :class:`Command` (tested as properties over random in
   where ``q_previous`` is the previous command, or the measured position after a re-seed
   (``Command.reseeded``) or for the first command. A limited step is the full step scaled down
   by its most limited joint, so the arm keeps its direction in joint space.
+
+When the robot reports the joint position it has applied (:meth:`IKCore.on_robot_reference`, the
+FRI's commanded joint position), each command also lies within ``v_max * command_period_s`` (the
+robot's guard for one period) of that position and of every command issued after it, joint by
+joint, where the previous-command bound allows it: whichever of them the robot holds when it takes
+the command, the step is one the guard accepts. Commands that reach the robot late (a loaded
+machine, a queue) otherwise add up to several steps in one period. ``command_period_s`` is the
+robot's period here.
 """
 
 from __future__ import annotations
@@ -436,6 +444,25 @@ class CommandWindow:
         kept = self._q[: self._size][recent]
         return bool(np.any(np.all(np.abs(kept - q) <= tolerance, axis=1)))
 
+    def issued_after(
+        self, q: NDArray[np.float64], since_ns: int, tolerance: float = 1e-9
+    ) -> NDArray[np.float64]:
+        """Return the commands issued after the newest one within ``tolerance`` of ``q``.
+
+        Oldest first, shape (n, 7); if none issued from ``since_ns`` on is, all of those.
+        """
+        capacity = len(self._ns)
+        newer = 0  # commands newer than the match, counted from the newest
+        index = self._next
+        for _ in range(self._size):
+            index = (index - 1) % capacity
+            if self._ns[index] < since_ns or max(map(abs, (self._q[index] - q).tolist())) <= (
+                tolerance
+            ):
+                break
+            newer += 1
+        return self._q[(self._next - newer + np.arange(newer)) % capacity]
+
 
 class IKCore:
     """Warm-started, rate-limited IK from the newest target to a safe joint command.
@@ -462,6 +489,7 @@ class IKCore:
         self._target: Sample | None = None
         self._elbow: Sample | None = None
         self._measured: Sample | None = None
+        self._robot_reference: Sample | None = None  # the joint position the robot last applied
         self._new_target = False
         self._q_command: NDArray[np.float64] | None = None
         self._command_ns = 0
@@ -583,6 +611,47 @@ class IKCore:
         self._divergent_samples = self._divergent_samples + 1 if diverged else 0
         return None
 
+    def on_robot_reference(self, q_applied: NDArray[np.float64] | None, now_ns: int) -> None:
+        """Keep the DH joint position [rad] the robot reports it has applied.
+
+        That is the robot's commanded joint position; None or malformed: ignored (the step is then
+        bounded against the previous command only).
+        """
+        q = None if q_applied is None else np.asarray(q_applied, dtype=np.float64)
+        if q is not None and q.shape == (N_JOINTS,) and np.all(np.isfinite(q)):
+            self._robot_reference = Sample(q, 0, int(now_ns))
+
+    def _within_robot_guard(
+        self,
+        q: NDArray[np.float64],
+        max_step: NDArray[np.float64],
+        config: IKConfig,
+        now_ns: int,
+    ) -> NDArray[np.float64]:
+        """Move ``q`` within one period's guard step of what the robot may hold (module notes).
+
+        That is the robot's reported position and every command issued after it; the result stays
+        within ``max_step`` of the previous command.
+        """
+        reference = self._robot_reference
+        timeout_ns = config.measurement_timeout_s * 1e9
+        if reference is None or now_ns - reference.received_ns > timeout_ns:
+            return q
+        pending = self._recent_commands.issued_after(
+            reference.value, now_ns - int(config.follow_lag_s * 1e9)
+        )
+        held = np.vstack((reference.value, pending))  # what the robot may hold when it takes q
+        highest, lowest = held.max(axis=0), held.min(axis=0)
+        reach = config.model.v_max * config.command_period_s
+        middle = 0.5 * (highest + lowest)
+        # where they span more than two reaches no command is within reach of all: the middle
+        low, high = np.minimum(highest - reach, middle), np.maximum(lowest + reach, middle)
+        bounded = np.clip(q, low, high)
+        if float(np.max(np.abs(bounded - q))) > 1e-12:  # more than the round-off at the reach
+            self.counters["robot_guard_limited_steps"] += 1
+        previous = self._q_command
+        return np.clip(bounded, previous - max_step, previous + max_step)
+
     def _reject(self, kind: str, rejection: Rejection) -> Rejection:
         self.counters[f"{kind}_rejected_{rejection.value}"] += 1
         self.counters["inputs_rejected"] += 1
@@ -692,6 +761,7 @@ class IKCore:
         rate_limited = ratio > 1.0
         # Land exactly on the goal when within reach (a + (b - a) need not equal b in floats).
         q = self._q_command + wanted / ratio if rate_limited else self._q_goal.copy()
+        q = self._within_robot_guard(q, max_step, config, now_ns)
         # The clip is a safety net: command and goal both lie inside, so the segment does too.
         q = np.clip(q, model.q_min, model.q_max)
         self._q_command = q

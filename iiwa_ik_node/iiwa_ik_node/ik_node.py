@@ -1,7 +1,9 @@
 """The ``iiwa_ik`` node: desired end-effector poses in, safe joint commands out, in real time.
 
 Subscribes ``/teleop/ee_target`` (geometry_msgs/PoseStamped), ``/teleop/elbow_target``
-(geometry_msgs/PointStamped, optional) and ``/joint_states`` (sensor_msgs/JointState, measured);
+(geometry_msgs/PointStamped, optional), ``/joint_states`` (sensor_msgs/JointState, measured) and
+``/iiwa/commanded_joint_states`` (JointState, the position the robot has applied, optional: with
+it each command is also bounded against what the robot holds, ``ik_core``'s module notes);
 publishes ``/iiwa/joint_command`` (sensor_msgs/JointState, stamped with the target's stamp),
 optionally ``/forward_position_controller/commands`` (std_msgs/Float64MultiArray) and
 ``/iiwa_ik/diagnostics`` (diagnostic_msgs/DiagnosticArray).
@@ -44,6 +46,8 @@ from .ik_core import Command, IKConfig, IKCore, PreparedTarget, Rejection, Statu
 TARGET_TOPIC = "/teleop/ee_target"
 ELBOW_TARGET_TOPIC = "/teleop/elbow_target"
 JOINT_STATE_TOPIC = "/joint_states"
+#: the joint position the robot has applied (the simulator's FRI commanded position), optional
+COMMANDED_TOPIC = "/iiwa/commanded_joint_states"
 COMMAND_TOPIC = "/iiwa/joint_command"
 FORWARD_COMMAND_TOPIC = "/forward_position_controller/commands"
 DIAGNOSTICS_TOPIC = "/iiwa_ik/diagnostics"
@@ -87,6 +91,9 @@ class IKNode(CyclicNode):
         # conversions are the largest Python cost of the loop after the solve
         self._joint_state_sub = self.create_direct_subscription(
             JointState, JOINT_STATE_TOPIC, qos, raw=True
+        )
+        self._commanded_sub = self.create_direct_subscription(
+            JointState, COMMANDED_TOPIC, qos, raw=True
         )
         self._joint_state_reader = cdr.JointStateCdrReader(JOINT_NAMES)
         self._command_pub = self.create_publisher(JointState, COMMAND_TOPIC, qos)
@@ -244,14 +251,22 @@ class IKNode(CyclicNode):
             self._core.solve_ahead(pending[-1], time.monotonic_ns())
 
     def _on_joint_state(self, raw: bytes) -> None:
-        try:
-            q_measured = dh_from_kuka(self._joint_state_reader.positions(raw))
-        except ValueError:
-            q_measured = None
-        if self._core.on_measurement(q_measured, time.monotonic_ns()) is not None:
+        """Hand a joint state to the core, and the robot's newest commanded position with it."""
+        now_ns = time.monotonic_ns()
+        if self._core.on_measurement(self._joint_positions(raw), now_ns) is not None:
             self.loop_log.warning(
                 "joint_state", "rejected a joint state (missing joints or non-finite)"
             )
+        taken = direct_take.take_newest(self._commanded_sub)
+        if taken is not None:
+            self._core.on_robot_reference(self._joint_positions(taken[0]), now_ns)
+
+    def _joint_positions(self, raw: bytes):
+        """Return the DH joint positions of a serialized JointState, None if it lacks a joint."""
+        try:
+            return dh_from_kuka(self._joint_state_reader.positions(raw))
+        except ValueError:
+            return None
 
     def _command(self, answer_every_cycle: bool = False) -> None:
         """Step the core and publish its command (if any); then take the other inputs.

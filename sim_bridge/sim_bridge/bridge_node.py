@@ -4,7 +4,9 @@ Subscribes ``/iiwa/joint_command`` (sensor_msgs/JointState, KUKA convention, bes
 1, taken directly by the loop); publishes every period ``/joint_states`` (position, velocity,
 effort = external joint torque ``J^T F``, KUKA convention), ``/iiwa/ee_pose`` (PoseStamped, FK of
 the measured joints) and ``/iiwa/ee_wrench`` (WrenchStamped: measured force of the hand on the
-robot, base frame, torque zero), all three with the same stamp, the sample time
+robot, base frame, torque zero) and ``/iiwa/commanded_joint_states`` (JointState, position only:
+the joint position the servos are commanded to at the sample, i.e. the FRI session's reference,
+FRI's commanded joint position, published first), all four with the same stamp, the sample time
 ``t_0 + k * period_s`` (``t_0`` = node clock when the loop starts); ``/iiwa/fri_state``
 (DiagnosticArray, on every change and at 10 Hz), ``/sim_bridge/ground_truth`` (std_msgs/String,
 JSON, transient local: at start and when the rest position is set) and ``/sim_bridge/diagnostics``
@@ -57,7 +59,7 @@ from std_srvs.srv import Trigger
 
 from iiwa_common import cdr, direct_take, ros_io
 from iiwa_common.cyclic_node import CyclicNode, run_node
-from iiwa_common.kinematics import BASE_FRAME, JOINT_NAMES, dh_from_kuka
+from iiwa_common.kinematics import BASE_FRAME, JOINT_NAMES, dh_from_kuka, kuka_from_dh
 from iiwa_common.pacer import LoopTiming, Pacer
 from iiwa_common.parameters import declare_config
 
@@ -66,6 +68,7 @@ from .sim_core import SimConfig, SimCore, SimSample, compile_kernels, write_topi
 COMMAND_TOPIC = "/iiwa/joint_command"
 JOINT_STATE_TOPIC = "/joint_states"
 EE_POSE_TOPIC = "/iiwa/ee_pose"
+COMMANDED_TOPIC = "/iiwa/commanded_joint_states"
 EE_WRENCH_TOPIC = "/iiwa/ee_wrench"
 FRI_STATE_TOPIC = "/iiwa/fri_state"
 GROUND_TRUTH_TOPIC = "/sim_bridge/ground_truth"
@@ -122,6 +125,7 @@ class SimBridgeNode(CyclicNode):
         )
         self._command_reader = cdr.JointStateCdrReader(JOINT_NAMES)
         self._joint_state_pub = self.create_publisher(JointState, JOINT_STATE_TOPIC, qos)
+        self._commanded_pub = self.create_publisher(JointState, COMMANDED_TOPIC, qos)
         self._pose_pub = self.create_publisher(PoseStamped, EE_POSE_TOPIC, qos)
         self._wrench_pub = self.create_publisher(WrenchStamped, EE_WRENCH_TOPIC, qos)
         self._fri_pub = self.create_publisher(DiagnosticArray, FRI_STATE_TOPIC, qos)
@@ -140,7 +144,11 @@ class SimBridgeNode(CyclicNode):
         pose.header.frame_id = wrench.header.frame_id = BASE_FRAME
         joint_state_cdr = cdr.joint_state_template(JOINT_NAMES)
         pose_cdr, wrench_cdr = cdr.CdrTemplate(pose), cdr.CdrTemplate(wrench)
+        commanded_cdr = cdr.joint_state_template(JOINT_NAMES, ("position",))
+        self._commanded_positions = commanded_cdr.view("position")
+        # the reference first: a client that answers /joint_states then has it
         self._sample_streams = (
+            (commanded_cdr, self._commanded_pub),
             (joint_state_cdr, self._joint_state_pub),
             (pose_cdr, self._pose_pub),
             (wrench_cdr, self._wrench_pub),
@@ -252,6 +260,8 @@ class SimBridgeNode(CyclicNode):
     def _write_sample(self, sample: SimSample) -> None:
         """Write ``sample`` into the serialized /joint_states, /iiwa/ee_pose, /iiwa/ee_wrench."""
         write_topic_values(sample, *self._sample_views)
+        # the reference the session holds from now to the next sample's take
+        self._commanded_positions[:] = kuka_from_dh(self._core.fri.reference)
 
     def _publish_sample(self, stamp_ns: int) -> None:
         """Publish the written sample on the three topics, all stamped ``stamp_ns``."""

@@ -64,6 +64,9 @@ class Graph(InProcessGraph):
         self.robot_follows = True  # False: the robot is held (publishes a fixed joint state)
         self.after_joint_state = None  # called with the stamp of each joint state published
         self.published_states: list[np.ndarray] = []  # q DH of each joint state published
+        # the position the robot reports it has applied, DH (None: it reports none)
+        self.reported_reference: np.ndarray | None = None
+        self.reference_pub = self.robot.create_publisher(JointState, ik_node.COMMANDED_TOPIC, qos)
         # a reader history deep enough for the whole test: a busy executor must not lose a command
         # (a lost one would look like a double step)
         command_qos = ros_io.realtime_qos(self.ik.config.qos_reliability, 20_000)
@@ -103,6 +106,10 @@ class Graph(InProcessGraph):
         msg = JointState(name=[JOINT_NAMES[i] for i in SHUFFLE], position=list(q_kuka[SHUFFLE]))
         stamp_ns = self.now_ns()
         msg.header.stamp = ros_io.ns_to_stamp(stamp_ns)
+        if self.reported_reference is not None:  # first, as the simulator does
+            self.reference_pub.publish(
+                ros_io.joint_state(JOINT_NAMES, kuka_from_dh(self.reported_reference), stamp_ns)
+            )
         self.joint_pub.publish(msg)
         self.published_states.append(self.q_robot.copy())
         if self.after_joint_state is not None:
@@ -171,8 +178,7 @@ def test_stream_of_targets_yields_commands_whose_fk_matches(make_graph):
 
 def test_joint_state_trigger_answers_each_robot_state_once(make_graph):
     """command_trigger joint_state: one command per joint state (the fake robot's 100 Hz), none
-    between, even when targets come three times as fast; the FK of the commands follows the
-    targets."""
+    between, when three targets come per state; the FK of the commands follows the targets."""
     graph = make_graph(**RELIABLE, command_trigger="joint_state")
     model = graph.ik.config.model
     joint_states = []
@@ -183,16 +189,22 @@ def test_joint_state_trigger_answers_each_robot_state_once(make_graph):
         ros_io.realtime_qos("reliable", 100),
     )
     sent = {}
-    for k in range(90):  # 0.1 mm steps at ~300 Hz
-        T = home_pose(model, (0.0002 * k / 2, 0.0, 0.0))
-        sent[graph.send(T)] = T
-        graph.spin_for(1 / 300)
+
+    # 0.03 mm steps, three per robot state: 9 mm/s, within what the rate limit lets the answers
+    # of a 100 Hz robot follow (about 17 mm/s with a 1 ms command period)
+    def send_three_targets(state_stamp_ns):
+        for _ in range(3):
+            T = home_pose(model, (0.00003 * len(sent), 0.0, 0.0))
+            sent[graph.send(T)] = T
+
+    graph.after_joint_state = send_three_targets
+    assert graph.spin_until(lambda: len(sent) >= 90)
+    graph.after_joint_state = None
     graph.spin_for(0.1)
     states, commands = len(joint_states), len(graph.commands)
     assert 0.5 * states <= commands <= states + 1  # at most one answer per state
-    assert commands <= 0.85 * len(
-        sent
-    )  # targets were superseded, not answered one by one (that gives ~all)
+    # targets were superseded, not answered one by one (that gives ~all)
+    assert commands <= 0.85 * len(sent)
     last_stamp, q = graph.commands[-1]
     assert pose_error(forward_kinematics(q, model), sent[last_stamp])[0] < 1e-4
 
@@ -574,3 +586,26 @@ def test_destroy_node_stops_the_command_loop(make_graph):
     assert thread.is_alive()
     graph.close()
     assert not thread.is_alive()
+
+
+def test_commands_stay_within_the_guard_of_the_position_the_robot_reports(make_graph):
+    """A robot that reports it still holds its start position (its applied commands lag): every
+    command stays within one period's guard step (``v_max * command_period_s``) of it; when the
+    reports stop (and age out), the node goes on to the target."""
+    graph = make_graph()
+    model, period_s = graph.ik.config.model, graph.ik.config.command_period_s
+    graph.reported_reference = Q_HOME.copy()
+    target = home_pose(model, (0.05, 0.0, 0.0))
+    graph.after_joint_state = lambda _: graph.send(target)  # streamed at 100 Hz
+    assert graph.spin_until(lambda: len(graph.commands) > 50)
+    graph.spin_for(0.2)
+    reach = model.v_max * period_s
+    held = np.array([q for _, q in graph.commands])
+    assert np.all(np.abs(held - Q_HOME) <= reach + 1e-12)
+    assert np.max(np.abs(held - Q_HOME) / reach) > 0.9  # it went to the edge of the guard
+    graph.reported_reference = None
+    n = len(graph.commands)
+    graph.spin_for(0.3)
+    assert len(graph.commands) > n
+    assert np.max(np.abs(graph.commands[-1][1] - Q_HOME) / reach) > 10  # on its way again
+    graph.after_joint_state = None

@@ -59,6 +59,7 @@ class Graph(InProcessGraph):
                 (bridge_node.JOINT_STATE_TOPIC, JointState),
                 (bridge_node.EE_POSE_TOPIC, PoseStamped),
                 (bridge_node.EE_WRENCH_TOPIC, WrenchStamped),
+                (bridge_node.COMMANDED_TOPIC, JointState),
             )
         }
         self.received: dict[str, list] = {topic: [] for topic in self.streams}
@@ -270,8 +271,9 @@ def test_the_start_every_session_change_and_every_stop_are_logged_with_the_reaso
     assert "period_s=0.005, auto_start_commanding=True, command_timeout_periods=100, " in start
     assert ", mode=real time, scheduling=normal, " in start
     assert start.endswith(
-        "scheduling=normal, publishes /iiwa/ee_pose /iiwa/ee_wrench /iiwa/fri_state "
-        "/joint_states /sim_bridge/diagnostics /sim_bridge/ground_truth, "
+        "scheduling=normal, publishes /iiwa/commanded_joint_states /iiwa/ee_pose "
+        "/iiwa/ee_wrench /iiwa/fri_state /joint_states /sim_bridge/diagnostics "
+        "/sim_bridge/ground_truth, "
         "subscribes /iiwa/joint_command"
     )
     sessions = [line for line in lines if line.startswith("FRI session: ")]
@@ -345,15 +347,20 @@ def test_lock_step_runs_one_period_per_answer_and_waits_for_it(make_graph):
     graph.spin_for(0.5)
     assert len(joint_states) - unanswered <= 1
     before = len(joint_states)
-    for _ in range(20):
+    sent = [q + 1e-4 * np.arange(1, 8) * (i + 1) for i in range(20)]  # every joint, every answer
+    for command in sent:
         n = len(joint_states)
-        graph.command(q)
+        graph.command(command)
         assert graph.spin_until(lambda n=n: len(joint_states) > n, timeout_s=3.0)
     graph.spin_for(0.1)
     assert len(joint_states) == before + 20  # one period per answer, none more
     stamps = np.array([ros_io.stamp_to_ns(m.header.stamp) for m in joint_states[before - 1 :]])
     assert np.all(np.diff(stamps) == period_ns)  # on the grid, none skipped however long it took
     assert graph.state() == "COMMANDING_ACTIVE"
+    # each sample reports the command the robot applied in the period before it, exactly
+    commanded = by_stamp(graph.received[bridge_node.COMMANDED_TOPIC])
+    for stamp, command in zip(stamps[1:], sent, strict=True):
+        assert np.array_equal(commanded[stamp].position, command)
 
 
 @pytest.mark.parametrize(

@@ -699,6 +699,10 @@ def test_no_input_stream_produces_an_unsafe_command(seed):
             if q_previous is not None:
                 q_measured = q_previous + rng.choice([0.0, 0.01, 0.5]) * rng.standard_normal(7)
             core.on_measurement(q_measured, t)
+            if rng.random() < 0.7:  # the position the robot reports it applied: ours, or not
+                core.on_robot_reference(
+                    q_measured if rng.random() < 0.5 else rng.choice([np.nan, 0.0, 1.0], 7), t
+                )
         command = core.step(t)
         if command is None:
             continue
@@ -765,3 +769,74 @@ def test_a_robot_that_applies_only_some_commands_never_receives_a_step_beyond_th
             assert np.all(np.abs(q - reference) <= model.v_max * elapsed_s + 1e-12)
         reference, applied_ns, n_applied = q, tick_ns, n_applied + 1
     assert 0.2 * len(sent) < n_applied < 0.9 * len(sent)  # the robot applied only some
+
+
+def run_against_fri_guard(
+    seed: int, reports_reference: bool, delays=(0, 0, 0, 0, 1, 2, 3), periods: int = 3000
+):
+    """The core answering a simulated FRI session (``sim_bridge.fri``) once per robot period, at
+    full speed toward far targets, its commands reaching the robot late by a number of periods
+    drawn from ``delays`` (in order); the robot takes the newest arrived command each period.
+    Returns (the session, the core, the robot's references, one per period)."""
+    from sim_bridge.fri import FriConfig, FriSession
+
+    rng = np.random.default_rng(seed)
+    config = IKConfig(stale_timeout_s=1.0)
+    period_ns = int(config.command_period_s * 1e9)
+    session = FriSession(
+        FriConfig(
+            period_s=config.command_period_s,
+            command_timeout_periods=100,
+            start_tolerance_rad=0.05,
+            max_command_deviation_rad=0.2,
+        )
+    )
+    session.open(Q_HOME)
+    while not session.request_commanding()[0]:
+        session.cycle(None, Q_HOME)
+    core = IKCore(config)
+    far = [forward_kinematics(q, config.model) for q in (Q_HOME + 0.6, Q_HOME - 0.6)]
+    in_flight: collections.deque = collections.deque()  # (first period it can be taken, q)
+    arrival, references = 0, []
+    for k in range(periods):
+        t = T0_NS + k * period_ns
+        reference = session.reference  # a stiff servo: the robot is where it is commanded
+        core.on_measurement(reference, t)
+        if reports_reference:
+            core.on_robot_reference(reference, t)
+        send_target(core, far[(k // 400) % 2], t)
+        # the robot's take of period k comes before this state's answer (the next period's at
+        # the earliest)
+        newest = None
+        while in_flight and in_flight[0][0] <= k:
+            newest = in_flight.popleft()[1]
+        session.cycle(newest, reference)
+        references.append(session.reference)
+        if session.safety_stops:
+            break
+        command = core.step(t)
+        if command is not None:
+            arrival = max(arrival, k + 1 + int(rng.choice(delays)))
+            in_flight.append((arrival, command.q))
+    return session, core, np.array(references)
+
+
+@pytest.mark.parametrize("seed", range(2))
+def test_commands_that_reach_the_robot_late_stay_within_its_guard_when_it_reports_its_position(
+    seed,
+):
+    """Without the robot's reported position, commands delivered late reach the robot as several
+    steps in one period and its guard stops it; with it, none does, and the arm still moves."""
+    stopped, _, _ = run_against_fri_guard(seed, reports_reference=False)
+    assert stopped.last_stop_reason == "velocity_limit"
+
+    session, core, references = run_against_fri_guard(seed, reports_reference=True)
+    assert session.safety_stops == 0 and session.commanding
+    assert core.counters["robot_guard_limited_steps"] > 10  # the bound was at work
+    # the bound slows the arm, it does not hold it: at least half the way of commands on time
+    _, on_time_core, on_time = run_against_fri_guard(seed, reports_reference=True, delays=(0,))
+    assert on_time_core.counters["robot_guard_limited_steps"] == 0  # on time it costs nothing
+    travel, travel_on_time = (
+        np.abs(np.diff(r, axis=0)).max(axis=1).sum() for r in (references, on_time)
+    )
+    assert travel > 0.5 * travel_on_time

@@ -30,11 +30,15 @@ from dataclasses import Field, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping, Sequence, TypeVar
 
+from .kinematics import JOINT_NAMES, N_JOINTS
+
 __all__ = [
     "Range",
     "ParameterSpec",
     "param",
     "realtime_priority_param",
+    "joint_names_param",
+    "check_joint_names",
     "parameter_fields",
     "parameter_spec",
     "check_parameters",
@@ -145,6 +149,21 @@ def realtime_priority_param() -> Any:
         ge=0,
         le=99,
     )
+
+
+def joint_names_param() -> Any:
+    """Return the ``joint_names`` parameter: the robot's seven joint names (read-only)."""
+    return param(
+        tuple(JOINT_NAMES),
+        "Names of the seven joints, base to flange, in joint states (matched by name) and "
+        "commands (in this order); lbr_fri_ros2_stack: lbr_A1 .. lbr_A7.",
+    )
+
+
+def check_joint_names(names: Sequence[str]) -> None:
+    """Raise ``ValueError`` unless ``names`` are seven distinct, non-empty joint names."""
+    if len(names) != N_JOINTS or len(set(names)) != N_JOINTS or not all(names):
+        raise ValueError(f"joint_names={list(names)} must be {N_JOINTS} distinct, non-empty names")
 
 
 def _range(ge: float | None, gt: float | None, le: float | None, lt: float | None) -> Range | None:

@@ -33,6 +33,8 @@ iiwa_ik:
     stale_timeout_s: 0.2
     # Expected frame_id of targets; others are rejected.
     frame_id: "iiwa_link_0"
+    # Names of the seven joints, base to flange, in joint states (matched by name) and commands (in this order); lbr_fri_ros2_stack: lbr_A1 .. lbr_A7. (read-only)
+    joint_names: ["iiwa_joint_1", "iiwa_joint_2", "iiwa_joint_3", "iiwa_joint_4", "iiwa_joint_5", "iiwa_joint_6", "iiwa_joint_7"]
     # Targets stamped further than this in the future are rejected [s].
     max_future_stamp_s: 0.1
     # A joint state older than this (by arrival) is not used to seed or to check divergence [s].

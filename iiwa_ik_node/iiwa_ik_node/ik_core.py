@@ -49,7 +49,13 @@ from iiwa_common.kinematics import (
     iiwa14_model,
     quaternion_to_matrix,
 )
-from iiwa_common.parameters import check_parameters, param, realtime_priority_param
+from iiwa_common.parameters import (
+    check_joint_names,
+    check_parameters,
+    joint_names_param,
+    param,
+    realtime_priority_param,
+)
 
 from . import solvers
 
@@ -135,6 +141,7 @@ class IKConfig:
     frame_id: str = param(
         BASE_FRAME, "Expected frame_id of targets; others are rejected.", read_only=False
     )
+    joint_names: tuple[str, ...] = joint_names_param()
     max_future_stamp_s: float = param(
         0.1,
         "Targets stamped further than this in the future are rejected [s].",
@@ -194,6 +201,7 @@ class IKConfig:
         check_parameters(self)
         if not self.frame_id:
             raise ValueError("frame_id must not be empty")
+        check_joint_names(self.joint_names)
         try:
             model = iiwa14_model(self.tool_length_m, self.joint_limit_margin_rad)
         except ValueError as err:

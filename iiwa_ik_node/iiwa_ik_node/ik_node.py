@@ -8,6 +8,10 @@ publishes ``/iiwa/joint_command`` (sensor_msgs/JointState, stamped with the targ
 optionally ``/forward_position_controller/commands`` (std_msgs/Float64MultiArray) and
 ``/iiwa_ik/diagnostics`` (diagnostic_msgs/DiagnosticArray).
 
+Topic names are relative (those above in the root namespace): ``-r __ns:=/lbr`` with
+``joint_names`` (lbr_A1 .. lbr_A7) and ``frame_id`` (lbr_link_0) puts the node beside
+lbr_fri_ros2_stack. Joint states are read by name; commands carry the names in that order.
+
 Threads: the command loop runs in its own thread (:class:`~iiwa_common.cyclic_node.CyclicNode`).
 It waits on the target subscription (an rcl wait set, no executor) for at most one command
 period, takes every queued target directly (each is validated; the newest valid one counts), runs
@@ -37,20 +41,22 @@ from std_msgs.msg import Float64MultiArray
 
 from iiwa_common import cdr, direct_take, ros_io
 from iiwa_common.cyclic_node import CyclicNode, run_node
-from iiwa_common.kinematics import JOINT_NAMES, dh_from_kuka, kuka_from_dh
+from iiwa_common.kinematics import dh_from_kuka, kuka_from_dh
 from iiwa_common.parameters import declare_config
 
 from . import solvers
 from .ik_core import Command, IKConfig, IKCore, PreparedTarget, Rejection, Status
 
-TARGET_TOPIC = "/teleop/ee_target"
-ELBOW_TARGET_TOPIC = "/teleop/elbow_target"
-JOINT_STATE_TOPIC = "/joint_states"
+# Relative: in the node's namespace (``-r __ns:=/lbr`` puts them all under /lbr); in the root
+# namespace they are the absolute names below with a leading slash.
+TARGET_TOPIC = "teleop/ee_target"
+ELBOW_TARGET_TOPIC = "teleop/elbow_target"
+JOINT_STATE_TOPIC = "joint_states"
 #: the joint position the robot has applied (the simulator's FRI commanded position), optional
-COMMANDED_TOPIC = "/iiwa/commanded_joint_states"
-COMMAND_TOPIC = "/iiwa/joint_command"
-FORWARD_COMMAND_TOPIC = "/forward_position_controller/commands"
-DIAGNOSTICS_TOPIC = "/iiwa_ik/diagnostics"
+COMMANDED_TOPIC = "iiwa/commanded_joint_states"
+COMMAND_TOPIC = "iiwa/joint_command"
+FORWARD_COMMAND_TOPIC = "forward_position_controller/commands"
+DIAGNOSTICS_TOPIC = "iiwa_ik/diagnostics"
 #: Most targets validated in one cycle (a flood cannot hold the loop off the command for long).
 MAX_TARGETS_PER_CYCLE = 32
 #: command_trigger joint_state: a target stamped up to this far after the answered joint state is
@@ -95,9 +101,9 @@ class IKNode(CyclicNode):
         self._commanded_sub = self.create_direct_subscription(
             JointState, COMMANDED_TOPIC, qos, raw=True
         )
-        self._joint_state_reader = cdr.JointStateCdrReader(JOINT_NAMES)
+        self._joint_state_reader = cdr.JointStateCdrReader(config.joint_names)
         self._command_pub = self.create_publisher(JointState, COMMAND_TOPIC, qos)
-        self._command_cdr = cdr.joint_state_template(JOINT_NAMES, ("position",))
+        self._command_cdr = cdr.joint_state_template(config.joint_names, ("position",))
         self._command_positions = self._command_cdr.view("position")
         # ros2_control's forward command controller subscribes reliably: a best-effort publisher
         # would not match.
@@ -330,9 +336,10 @@ class IKNode(CyclicNode):
         elif status is Status.HOLDING_STALE:
             text = f"{status.value} (no target for {core.config.stale_timeout_s:g} s)"
         elif status is Status.WAITING_FOR_JOINT_STATE:
-            text = f"waiting for {JOINT_STATE_TOPIC} to seed the first command"
+            topic = self.resolve_topic_name(JOINT_STATE_TOPIC)
+            text = f"waiting for {topic} to seed the first command"
         elif status is Status.WAITING_FOR_TARGET:
-            text = f"waiting for a target on {TARGET_TOPIC}"
+            text = f"waiting for a target on {self.resolve_topic_name(TARGET_TOPIC)}"
         else:
             text = status.value
         if status is Status.MEASURED_OUTSIDE_LIMITS:

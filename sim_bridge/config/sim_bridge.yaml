@@ -49,3 +49,7 @@ sim_bridge:
     spin_wait_s: 5.0e-05
     # SCHED_FIFO priority (1-99) of the loop thread and, when the node runs as its own process, of all its threads (DDS's too); 0: normal scheduling. Needs CAP_SYS_NICE or an rtprio limit; if refused, the node warns and runs with normal scheduling.
     realtime_priority: 0
+    # Names of the seven joints, base to flange, in joint states (matched by name) and commands (in this order); lbr_fri_ros2_stack: lbr_A1 .. lbr_A7.
+    joint_names: ["iiwa_joint_1", "iiwa_joint_2", "iiwa_joint_3", "iiwa_joint_4", "iiwa_joint_5", "iiwa_joint_6", "iiwa_joint_7"]
+    # frame_id of the end-effector pose and the wrench (the robot's base frame).
+    base_frame: "iiwa_link_0"

@@ -59,21 +59,22 @@ from std_srvs.srv import Trigger
 
 from iiwa_common import cdr, direct_take, ros_io
 from iiwa_common.cyclic_node import CyclicNode, run_node
-from iiwa_common.kinematics import BASE_FRAME, JOINT_NAMES, dh_from_kuka, kuka_from_dh
+from iiwa_common.kinematics import dh_from_kuka, kuka_from_dh
 from iiwa_common.pacer import LoopTiming, Pacer
 from iiwa_common.parameters import declare_config
 
 from .sim_core import SimConfig, SimCore, SimSample, compile_kernels, write_topic_values
 
-COMMAND_TOPIC = "/iiwa/joint_command"
-JOINT_STATE_TOPIC = "/joint_states"
-EE_POSE_TOPIC = "/iiwa/ee_pose"
-COMMANDED_TOPIC = "/iiwa/commanded_joint_states"
-EE_WRENCH_TOPIC = "/iiwa/ee_wrench"
-FRI_STATE_TOPIC = "/iiwa/fri_state"
-GROUND_TRUTH_TOPIC = "/sim_bridge/ground_truth"
-DIAGNOSTICS_TOPIC = "/sim_bridge/diagnostics"
-START_SERVICE = "/iiwa/start_commanding"
+# Relative: in the node's namespace (in the root namespace, the absolute names of the notes).
+COMMAND_TOPIC = "iiwa/joint_command"
+JOINT_STATE_TOPIC = "joint_states"
+EE_POSE_TOPIC = "iiwa/ee_pose"
+COMMANDED_TOPIC = "iiwa/commanded_joint_states"
+EE_WRENCH_TOPIC = "iiwa/ee_wrench"
+FRI_STATE_TOPIC = "iiwa/fri_state"
+GROUND_TRUTH_TOPIC = "sim_bridge/ground_truth"
+DIAGNOSTICS_TOPIC = "sim_bridge/diagnostics"
+START_SERVICE = "iiwa/start_commanding"
 FRI_STATE_RATE_HZ = 10.0
 DIAGNOSTICS_RATE_HZ = 1.0
 MAX_CATCH_UP_PERIODS = 20
@@ -123,7 +124,7 @@ class SimBridgeNode(CyclicNode):
         self._command_sub = self.create_direct_subscription(
             JointState, COMMAND_TOPIC, ros_io.REALTIME_QOS, raw=True
         )
-        self._command_reader = cdr.JointStateCdrReader(JOINT_NAMES)
+        self._command_reader = cdr.JointStateCdrReader(config.joint_names)
         self._joint_state_pub = self.create_publisher(JointState, JOINT_STATE_TOPIC, qos)
         self._commanded_pub = self.create_publisher(JointState, COMMANDED_TOPIC, qos)
         self._pose_pub = self.create_publisher(PoseStamped, EE_POSE_TOPIC, qos)
@@ -134,6 +135,7 @@ class SimBridgeNode(CyclicNode):
             DiagnosticArray, DIAGNOSTICS_TOPIC, ros_io.DIAGNOSTICS_QOS
         )
         self._service = self.create_service(Trigger, START_SERVICE, self._on_start_commanding)
+        self._start_service_name = self.resolve_service_name(START_SERVICE)
         # the 10 Hz and 1 Hz reports are sent by the loop: an executor timer's wake-up would hold
         # the GIL, jitter of the loop
         self._fri_state_every = max(1, round(1.0 / (FRI_STATE_RATE_HZ * config.period_s)))
@@ -141,10 +143,10 @@ class SimBridgeNode(CyclicNode):
 
         # the per-period messages, serialized once; each period rewrites their numbers and stamps
         pose, wrench = PoseStamped(), WrenchStamped()
-        pose.header.frame_id = wrench.header.frame_id = BASE_FRAME
-        joint_state_cdr = cdr.joint_state_template(JOINT_NAMES)
+        pose.header.frame_id = wrench.header.frame_id = config.base_frame
+        joint_state_cdr = cdr.joint_state_template(config.joint_names)
         pose_cdr, wrench_cdr = cdr.CdrTemplate(pose), cdr.CdrTemplate(wrench)
-        commanded_cdr = cdr.joint_state_template(JOINT_NAMES, ("position",))
+        commanded_cdr = cdr.joint_state_template(config.joint_names, ("position",))
         self._commanded_positions = commanded_cdr.view("position")
         # the reference first: a client that answers /joint_states then has it
         self._sample_streams = (
@@ -255,7 +257,7 @@ class SimBridgeNode(CyclicNode):
             return dh_from_kuka(self._command_reader.positions(taken[0]))
         except ValueError as err:
             self.loop_log.warning("command", f"malformed joint command: {err}")
-            return np.full(len(JOINT_NAMES), np.nan)
+            return np.full(len(self._config.joint_names), np.nan)
 
     def _write_sample(self, sample: SimSample) -> None:
         """Write ``sample`` into the serialized /joint_states, /iiwa/ee_pose, /iiwa/ee_wrench."""
@@ -302,7 +304,7 @@ class SimBridgeNode(CyclicNode):
                 "safety_stop",
                 f"FRI safety stop: {reason} at period {period}"
                 f"{': ' + detail if detail else ''}; {before.name} -> {after.name}, holding the "
-                f"measured position until {START_SERVICE} restarts commanding",
+                f"measured position until {self._start_service_name} restarts commanding",
             )
 
     def _publish_ground_truth(self) -> None:

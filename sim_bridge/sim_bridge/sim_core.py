@@ -32,13 +32,20 @@ import numpy as np
 from numpy.typing import NDArray
 
 from iiwa_common.kinematics import (
+    BASE_FRAME,
     KUKA_JOINT_SIGN,
     N_JOINTS,
     RobotModel,
     dh_from_kuka,
     iiwa14_model,
 )
-from iiwa_common.parameters import check_parameters, param, realtime_priority_param
+from iiwa_common.parameters import (
+    check_joint_names,
+    check_parameters,
+    joint_names_param,
+    param,
+    realtime_priority_param,
+)
 
 from .fri import FriConfig, FriSession, SessionState, Transition
 from .limb import DEFAULT_LIMB, HumanLimb, LimbForces, LimbImpedance, ground_truth
@@ -145,6 +152,10 @@ class SimConfig:
         ge=0.0,
     )
     realtime_priority: int = realtime_priority_param()
+    joint_names: tuple[str, ...] = joint_names_param()
+    base_frame: str = param(
+        BASE_FRAME, "frame_id of the end-effector pose and the wrench (the robot's base frame)."
+    )
 
     model: RobotModel = field(init=False, repr=False, compare=False)
     impedance: LimbImpedance = field(init=False, repr=False, compare=False)
@@ -152,6 +163,9 @@ class SimConfig:
 
     def __post_init__(self) -> None:
         check_parameters(self)
+        check_joint_names(self.joint_names)
+        if not self.base_frame:
+            raise ValueError("base_frame must not be empty")
         nyquist_hz = 0.5 / self.period_s
         for name in ("servo_bandwidth_hz", "force_drift_bandwidth_hz"):
             if getattr(self, name) >= nyquist_hz:

@@ -54,10 +54,11 @@ from .perturbation import (
 )
 
 NODE_NAME = "perturbation"
-TARGET_TOPIC = "/teleop/ee_target"
-OFFSET_TOPIC = "/perturbation/offset"
-MEASURED_POSE_TOPIC = "/iiwa/ee_pose"
-DIAGNOSTICS_TOPIC = "/perturbation/diagnostics"
+# Relative: in the node's namespace (in the root namespace, the absolute names of the notes).
+TARGET_TOPIC = "teleop/ee_target"
+OFFSET_TOPIC = "perturbation/offset"
+MEASURED_POSE_TOPIC = "iiwa/ee_pose"
+DIAGNOSTICS_TOPIC = "perturbation/diagnostics"
 #: a loop more ticks late than this (0.1 s at 500 Hz) skips ahead instead of catching up
 MAX_CATCH_UP_TICKS = 50
 
@@ -118,6 +119,11 @@ class PerturbationNode(CyclicNode):
         self._config = config
         self._schedule = config.schedule()
         qos = ros_io.realtime_qos("reliable", config.qos_depth)
+        # the resolved names, for the log
+        self._target_topic, self._offset_topic, self._pose_topic = (
+            self.resolve_topic_name(name)
+            for name in (TARGET_TOPIC, OFFSET_TOPIC, MEASURED_POSE_TOPIC)
+        )
         self._target_pub = self.create_publisher(PoseStamped, TARGET_TOPIC, qos)
         self._offset_pub = self.create_publisher(Vector3Stamped, OFFSET_TOPIC, qos)
         self._diagnostics_pub = self.create_publisher(
@@ -205,7 +211,8 @@ class PerturbationNode(CyclicNode):
         wanted = self._config.wait_for_subscribers
         if wanted:
             self.get_logger().info(
-                f"waiting for {wanted} subscription(s) on {TARGET_TOPIC} and {OFFSET_TOPIC}"
+                f"waiting for {wanted} subscription(s) on {self._target_topic} and "
+                f"{self._offset_topic}"
             )
         while (
             min(pub.get_subscription_count() for pub in (self._target_pub, self._offset_pub))
@@ -215,7 +222,8 @@ class PerturbationNode(CyclicNode):
                 if not self.stopping:
                     self.get_logger().error(
                         f"fewer than wait_for_subscribers={wanted} subscriptions on "
-                        f"{TARGET_TOPIC} / {OFFSET_TOPIC} within start_timeout_s: not starting"
+                        f"{self._target_topic} / {self._offset_topic} within start_timeout_s: "
+                        "not starting"
                     )
                 return False
         return True
@@ -225,7 +233,7 @@ class PerturbationNode(CyclicNode):
         config = self._config
         if config.nominal_source == NominalSource.PARAMETER.value:
             return config.T_nominal
-        self.get_logger().info(f"waiting for the robot: the first pose on {MEASURED_POSE_TOPIC}")
+        self.get_logger().info(f"waiting for the robot: the first pose on {self._pose_topic}")
         waiter = direct_take.SubscriptionWaiter(self._measured_sub, self.context)
         while not self.stopping and time.monotonic() < deadline:
             taken = direct_take.take_newest(self._measured_sub)
@@ -236,26 +244,26 @@ class PerturbationNode(CyclicNode):
             if msg.header.frame_id != config.frame_id:
                 self.loop_log.warning(
                     "frame",
-                    f"{MEASURED_POSE_TOPIC} in frame {msg.header.frame_id!r}, expected "
+                    f"{self._pose_topic} in frame {msg.header.frame_id!r}, expected "
                     f"{config.frame_id!r}: ignored",
                 )
                 continue
             try:
                 T = ros_io.pose_to_matrix(msg.pose)
             except ValueError as err:
-                self.loop_log.warning("pose", f"{MEASURED_POSE_TOPIC}: {err}")
+                self.loop_log.warning("pose", f"{self._pose_topic}: {err}")
                 continue
             if not self._follows_robot:
                 # not needed any more; spare DDS the 500 Hz
                 self.destroy_subscription(self._measured_sub)
                 self._measured_sub = None
             self.get_logger().info(
-                f"nominal position from {MEASURED_POSE_TOPIC}: {np.round(T[:3, 3], 4).tolist()}"
+                f"nominal position from {self._pose_topic}: {np.round(T[:3, 3], 4).tolist()}"
             )
             return T
         if not self.stopping:
             self.get_logger().error(
-                f"no pose on {MEASURED_POSE_TOPIC} within start_timeout_s="
+                f"no pose on {self._pose_topic} within start_timeout_s="
                 f"{config.start_timeout_s} s: not starting"
             )
         return None
@@ -300,7 +308,7 @@ class PerturbationNode(CyclicNode):
             )
             if time.monotonic() - self._last_sample_at > timeout_s:
                 self.get_logger().error(
-                    f"no {MEASURED_POSE_TOPIC} for {timeout_s} s (robot_timeout_s, or "
+                    f"no {self._pose_topic} for {timeout_s} s (robot_timeout_s, or "
                     "start_timeout_s before the first): ending the trial"
                 )
                 self.finish(1)

@@ -41,17 +41,24 @@ FAKE_ROBOT_LAG_S = 0.5
 
 
 class Graph(InProcessGraph):
-    """The IK node, a fake robot that follows its commands, and target/elbow publishers."""
+    """The IK node, a fake robot that follows its commands, and target/elbow publishers, all in
+    the namespace ``namespace`` (None: the root)."""
+
+    namespace: str | None = None
 
     def build(self, **overrides):
         overrides = {"follow_lag_s": FAKE_ROBOT_LAG_S, **overrides}
+        self.joint_names = tuple(overrides.get("joint_names", JOINT_NAMES))
         self.ik = self.add(
             IKNode(
                 context=self.ctx,
+                namespace=self.namespace,
                 parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()],
             )
         )
-        self.robot = self.add(rclpy.create_node("fake_robot", context=self.ctx))
+        self.robot = self.add(
+            rclpy.create_node("fake_robot", context=self.ctx, namespace=self.namespace)
+        )
         qos = ros_io.realtime_qos(self.ik.config.qos_reliability, 100)
         self.target_pub = self.robot.create_publisher(PoseStamped, ik_node.TARGET_TOPIC, qos)
         self.elbow_pub = self.robot.create_publisher(PointStamped, ik_node.ELBOW_TARGET_TOPIC, qos)
@@ -94,7 +101,7 @@ class Graph(InProcessGraph):
         )
 
     def _on_command(self, msg: JointState) -> None:
-        q_kuka = ros_io.joint_positions(msg, JOINT_NAMES)
+        q_kuka = ros_io.joint_positions(msg, self.joint_names)
         self.commands_kuka.append(q_kuka)
         q = dh_from_kuka(q_kuka)
         self.commands.append((ros_io.stamp_to_ns(msg.header.stamp), q))
@@ -103,12 +110,16 @@ class Graph(InProcessGraph):
 
     def _publish_joint_state(self) -> None:
         q_kuka = kuka_from_dh(self.q_robot)
-        msg = JointState(name=[JOINT_NAMES[i] for i in SHUFFLE], position=list(q_kuka[SHUFFLE]))
+        msg = JointState(
+            name=[self.joint_names[i] for i in SHUFFLE], position=list(q_kuka[SHUFFLE])
+        )
         stamp_ns = self.now_ns()
         msg.header.stamp = ros_io.ns_to_stamp(stamp_ns)
         if self.reported_reference is not None:  # first, as the simulator does
             self.reference_pub.publish(
-                ros_io.joint_state(JOINT_NAMES, kuka_from_dh(self.reported_reference), stamp_ns)
+                ros_io.joint_state(
+                    self.joint_names, kuka_from_dh(self.reported_reference), stamp_ns
+                )
             )
         self.joint_pub.publish(msg)
         self.published_states.append(self.q_robot.copy())
@@ -609,3 +620,67 @@ def test_commands_stay_within_the_guard_of_the_position_the_robot_reports(make_g
     assert len(graph.commands) > n
     assert np.max(np.abs(graph.commands[-1][1] - Q_HOME) / reach) > 10  # on its way again
     graph.after_joint_state = None
+
+
+class LbrGraph(Graph):
+    """The graph in lbr_fri_ros2_stack's namespace."""
+
+    namespace = "/lbr"
+
+
+make_lbr_graph = graph_fixture(LbrGraph)
+LBR_JOINT_NAMES = [f"lbr_A{i + 1}" for i in range(7)]
+
+
+def test_in_the_lbr_namespace_with_its_joint_names_the_node_serves_the_stacks_topics(
+    make_lbr_graph,
+):
+    """``-r __ns:=/lbr -p joint_names:=[lbr_A1, ...] -p frame_id:=lbr_link_0``: joint states on
+    /lbr/joint_states are read by those names, targets come on /lbr/teleop/ee_target, commands go
+    to /lbr/iiwa/joint_command and /lbr/forward_position_controller/commands in that order."""
+    graph = make_lbr_graph(
+        joint_names=LBR_JOINT_NAMES,
+        frame_id="lbr_link_0",
+        publish_forward_commands=True,
+        **RELIABLE,
+    )
+    node = graph.ik
+    topics = {name for name, _ in node.get_topic_names_and_types()}
+    assert {
+        "/lbr/joint_states",
+        "/lbr/teleop/ee_target",
+        "/lbr/iiwa/joint_command",
+        "/lbr/forward_position_controller/commands",
+    } <= topics
+    assert graph.spin_until(
+        lambda: graph.robot.count_publishers(ik_node.FORWARD_COMMAND_TOPIC) >= 1
+    )
+    graph.spin_for(0.2)  # let the reliable forward subscription match
+    model = node.config.model
+    target = home_pose(model, (0.0, 0.03, 0.0))
+    graph.after_joint_state = lambda _: graph.send(target, frame_id="lbr_link_0")
+    assert graph.spin_until(lambda: len(graph.forward) >= 30)
+    graph.after_joint_state = None
+    assert node.core.counters["inputs_rejected"] == 0  # no joint state or target refused
+    # the commands (read by the fake robot by the lbr names) go toward the target from home
+    assert (
+        pose_error(forward_kinematics(graph.commands[-1][1], model), target)[0]
+        < pose_error(forward_kinematics(Q_HOME, model), target)[0]
+    )
+    # the forward commands are the same positions, in the order of joint_names
+    published = {q.tobytes() for q in graph.commands_kuka}
+    assert graph.forward[-1].tobytes() in published
+
+
+@pytest.mark.parametrize(
+    "joint_names",
+    [LBR_JOINT_NAMES[:6], [*LBR_JOINT_NAMES[:6], "lbr_A1"], [*LBR_JOINT_NAMES[:6], ""]],
+)
+def test_joint_names_must_be_seven_distinct_names(joint_names):
+    ctx = Context()
+    rclpy.init(context=ctx)
+    try:
+        with pytest.raises(ValueError, match="joint_names"):
+            IKNode(context=ctx, parameter_overrides=[Parameter("joint_names", value=joint_names)])
+    finally:
+        ctx.try_shutdown()

@@ -39,17 +39,23 @@ class Graph(InProcessGraph):
     """The sim node and a test node (command publisher, subscribers, service client), spun in a
     thread (:meth:`spin_once` only waits and takes the fast streams)."""
 
+    namespace: str | None = None  # of the sim node and the test node (None: the root)
+
     def build(self, **overrides):
+        self.joint_names = tuple(overrides.get("joint_names", JOINT_NAMES))
         self.fri_states: list[dict[str, str]] = []
         self.diagnostics: list[tuple[bytes, str, dict[str, str]]] = []  # (level, message, values)
         self.truths: list[dict] = []
         self.sim = self.add(
             SimBridgeNode(
                 context=self.ctx,
+                namespace=self.namespace,
                 parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()],
             )
         )
-        node = self.test_node = self.add(rclpy.create_node("sim_test", context=self.ctx))
+        node = self.test_node = self.add(
+            rclpy.create_node("sim_test", context=self.ctx, namespace=self.namespace)
+        )
         direct = direct_take.DirectTakeCallbackGroup()
         self.streams = {
             topic: node.create_subscription(
@@ -132,7 +138,7 @@ class Graph(InProcessGraph):
         return np.array(self.received[bridge_node.JOINT_STATE_TOPIC][-1].position)
 
     def command(self, q_kuka) -> None:
-        self.command_pub.publish(ros_io.joint_state(JOINT_NAMES, np.asarray(q_kuka), 0))
+        self.command_pub.publish(ros_io.joint_state(self.joint_names, np.asarray(q_kuka), 0))
 
     def start_commanding(self):
         assert self.start_client.wait_for_service(timeout_sec=2.0)
@@ -442,3 +448,30 @@ def test_diagnostics_keep_their_keys(make_graph):
         timing |= {f"{name}_p50_s", f"{name}_p99_s", f"{name}_max_s"}
     assert set(values) == timing | set(graph.sim.core.fri.counters)
     assert int(values["periods"]) >= 200 and 0.0 < float(values["loop_cpu_share"]) <= 1.0
+
+
+class LbrGraph(Graph):
+    namespace = "/lbr"
+
+
+make_lbr_graph = graph_fixture(LbrGraph)
+
+
+def test_in_the_lbr_namespace_with_its_joint_and_frame_names(make_lbr_graph):
+    """``-r __ns:=/lbr -p joint_names:=[lbr_A1, ...] -p base_frame:=lbr_link_0``: every topic and
+    the service under /lbr, joint states and commands by those names, poses in that frame."""
+    names = [f"lbr_A{i + 1}" for i in range(7)]
+    graph = make_lbr_graph(period_s=0.005, joint_names=names, base_frame="lbr_link_0")
+    sim = graph.sim
+    topics = {name for name, _ in sim.get_topic_names_and_types()}
+    assert {"/lbr/joint_states", "/lbr/iiwa/joint_command", "/lbr/iiwa/ee_pose"} <= topics
+    assert "/lbr/iiwa/start_commanding" in {name for name, _ in sim.get_service_names_and_types()}
+    q = graph.activate()  # commands by the lbr names are taken
+    joint_states = graph.received[bridge_node.JOINT_STATE_TOPIC]
+    assert list(joint_states[-1].name) == names
+    assert graph.received[bridge_node.EE_POSE_TOPIC][-1].header.frame_id == "lbr_link_0"
+    target = q + 0.002
+    n = len(joint_states)
+    assert graph.spin_until(lambda: graph.command(target) or len(joint_states) > n + 200)
+    np.testing.assert_allclose(graph.measured_kuka(), target, atol=1e-3)
+    assert graph.state() == "COMMANDING_ACTIVE"

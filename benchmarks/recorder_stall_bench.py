@@ -48,8 +48,8 @@ def main(argv: list[str] | None = None) -> int:
         for hold_s in args.holds:
             for run in range(args.repeat):
                 work = Path(tmp) / f"hold{hold_s:g}_{run}"
-                with TrialGraph(
-                    work, next_domain_id(), duration_s=12.0, rate_hz=RATE_HZ
+                with TrialGraph(  # normal scheduling, as its table was measured
+                    work, next_domain_id(), duration_s=12.0, rate_hz=RATE_HZ, realtime_priority=0
                 ) as system:
                     system.bring_up()
                     loss = stalled_trial(system, hold_s)

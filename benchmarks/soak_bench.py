@@ -16,7 +16,7 @@ finalises its bag) and the table says, per rate:
   the first and the last minute.
 
 Run: ``.venv/bin/python benchmarks/soak_bench.py [--minutes 10] [--rates 500 1000]
-[--flood-hz 1000]``.
+[--flood-hz 1000] [--realtime-priority 0]`` (0, the default: normal scheduling).
 """
 
 from __future__ import annotations
@@ -130,7 +130,9 @@ def missing_robot_samples(bag: Path, published: np.ndarray) -> int:
     return int(np.setdiff1d(published, recorded).size)
 
 
-def soak(rate_hz: float, minutes: float, flood_hz: float, work: Path) -> dict:
+def soak(
+    rate_hz: float, minutes: float, flood_hz: float, work: Path, realtime_priority: int = 0
+) -> dict:
     """One soak at ``rate_hz``; the row of the table."""
     from garbage_flood import GarbageFlood
     from graph_harness import JOINT_STATES, TrialGraph, next_domain_id
@@ -138,7 +140,11 @@ def soak(rate_hz: float, minutes: float, flood_hz: float, work: Path) -> dict:
     duration_s = minutes * 60.0
     # the perturbation outlasts the soak: the trial never ends under it
     with TrialGraph(
-        work, next_domain_id(), duration_s=duration_s + 60.0, rate_hz=rate_hz
+        work,
+        next_domain_id(),
+        duration_s=duration_s + 60.0,
+        rate_hz=rate_hz,
+        realtime_priority=realtime_priority,
     ) as system:
         system.bring_up()
         obs = system.observer
@@ -190,6 +196,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--minutes", type=float, default=10.0)
     parser.add_argument("--rates", type=float, nargs="+", default=[500.0, 1000.0])
     parser.add_argument("--flood-hz", type=float, default=1000.0)
+    parser.add_argument(
+        "--realtime-priority", type=int, default=0, help="of the robot, IK and perturbation"
+    )
     args = parser.parse_args(argv)
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"  # before rclpy is imported
     sys.path.insert(0, str(ROOT / "tests"))
@@ -197,7 +206,13 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     with tempfile.TemporaryDirectory(prefix="soak_") as tmp:
         for rate_hz in args.rates:
-            row = soak(rate_hz, args.minutes, args.flood_hz, Path(tmp) / f"soak{rate_hz:g}")
+            row = soak(
+                rate_hz,
+                args.minutes,
+                args.flood_hz,
+                Path(tmp) / f"soak{rate_hz:g}",
+                args.realtime_priority,
+            )
             print(f"{rate_hz:g} Hz: {row}", flush=True)
             rows.append(row)
     header = (

@@ -309,6 +309,7 @@ class TrialGraph:
         duration_s: float,
         node_overrides: Mapping[str, Mapping[str, Any]] | None = None,
         rate_hz: float = RATE_HZ,
+        realtime_priority: int = REALTIME_PRIORITY,
     ) -> None:
         overrides: dict[str, dict[str, Any]] = {"perturbation": dict(SHORT_TIMELINE)}
         for name, values in (node_overrides or {}).items():
@@ -318,7 +319,7 @@ class TrialGraph:
             duration_s=duration_s,
             rate_hz=rate_hz,
             domain_id=domain_id,
-            realtime_priority=REALTIME_PRIORITY,
+            realtime_priority=realtime_priority,
             node_overrides=overrides,
         )
         self.graph = ProcessGraph(

@@ -10,8 +10,9 @@ finalises its bag) and the table says, per rate:
 * unsafe: commands in the bag outside the joint limits, or a step from the previous command larger
   than the IK node's bound ``velocity_limit_scale * v_max * command_period_s``;
 * stops: the robot's safety stops (``/iiwa/fri_state``);
-* bag missing: robot samples the observer received that the bag lacks, and what the recorder
-  reported lost;
+* bag missing: robot samples the observer received that the bag lacks from the bag's first
+  sample on, what the recorder reported lost, and the samples published before its subscription
+  matched the robot's publisher (before the trial);
 * per process: RSS growth from the first sample after bring-up to the last [MB], and CPU [%] over
   the first and the last minute.
 
@@ -120,14 +121,18 @@ def unsafe_commands(bag: Path, parameters: dict) -> tuple[int, int, int]:
     return len(commands), reseeds, int(np.count_nonzero(outside | over))
 
 
-def missing_robot_samples(bag: Path, published: np.ndarray) -> int:
-    """Robot samples (``/joint_states`` stamps the observer received) the bag lacks."""
+def missing_robot_samples(bag: Path, published: np.ndarray) -> tuple[int, int]:
+    """Robot samples (``/joint_states`` stamps the observer received) the bag lacks: those from
+    the bag's first sample on, and those before it (published before the recorder's subscription
+    matched the robot's publisher, seconds before the trial: not a loss of the recorder)."""
     from iiwa_common import cdr
     from stiffness_node import bag_io
 
     messages, *_ = bag_io._read_messages(bag, ["/joint_states"], recover=False, progress=None)
     recorded = np.array([cdr.stamp_ns_of_cdr(raw) for raw in messages["/joint_states"].raw])
-    return int(np.setdiff1d(published, recorded).size)
+    lacking = np.setdiff1d(published, recorded)
+    before_first = int(np.count_nonzero(lacking < recorded.min()))
+    return lacking.size - before_first, before_first
 
 
 def soak(
@@ -172,6 +177,7 @@ def soak(
         if "safety stop" in line:
             print(f"{rate_hz:g} Hz: {line}", flush=True)
     samples = sampler.samples
+    missing = missing_robot_samples(system.bag_dir, published)
     return {
         "rate_hz": rate_hz,
         "minutes": elapsed_s / 60.0,
@@ -181,7 +187,8 @@ def soak(
         "unsafe": unsafe,
         "stops": int(fri.get("safety_stops", "-1")),
         "stop_reason": fri.get("last_stop_reason", ""),
-        "missing": missing_robot_samples(system.bag_dir, published),
+        "missing": missing[0],
+        "before_match": missing[1],
         "reported_lost": recorder_status.get("lost", "?"),
         "exit_codes": codes,
         "rss_growth_mb": {n: (s.rss_b[-1] - s.rss_b[0]) / 2**20 for n, s in samples.items()},
@@ -217,7 +224,7 @@ def main(argv: list[str] | None = None) -> int:
             rows.append(row)
     header = (
         "| rate | minutes | flood sent | commands | re-seeds | unsafe | stops (last reason) "
-        "| bag missing (reported lost) "
+        "| bag missing (reported lost; before the match) "
         "| RSS growth MB " + " / ".join(NODES) + " | CPU % first -> last minute |"
     )
     print("\n" + header)
@@ -228,7 +235,7 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"| {r['rate_hz']:g} Hz | {r['minutes']:.1f} | {r['flood_sent']} | {r['commands']} "
             f"| {r['reseeds']} | {r['unsafe']} | {r['stops']} ({r['stop_reason'] or '-'}) "
-            f"| {r['missing']} ({r['reported_lost']}) | {rss} "
+            f"| {r['missing']} ({r['reported_lost']}; {r['before_match']}) | {rss} "
             f"| {cpu} |"
         )
     return 0

@@ -412,6 +412,14 @@ def solve_with_config(
     return config.solver.solve(T_target, q_seed, elbow)
 
 
+def _joint_vector(q: NDArray[np.float64] | None) -> NDArray[np.float64] | None:
+    """``q`` as 7 finite float64 joint values, or None if it is not that."""
+    if q is None:
+        return None
+    q = np.asarray(q, dtype=np.float64)
+    return q if q.shape == (N_JOINTS,) and bool(np.all(np.isfinite(q))) else None
+
+
 class CommandWindow:
     """The commands of a recent time window: a robot that follows late is at one of them.
 
@@ -444,9 +452,8 @@ class CommandWindow:
         """
         if self._size == 0:
             return True
-        newest = (self._next - 1) % len(self._ns)
         # the common case, at 1 kHz: the robot is at the newest command, no window search
-        if max(map(abs, (self._q[newest] - q).tolist())) <= tolerance:
+        if self._near(self._next - 1, q, tolerance):
             return True
         recent = self._ns[: self._size] >= since_ns
         kept = self._q[: self._size][recent]
@@ -459,17 +466,18 @@ class CommandWindow:
 
         Oldest first, shape (n, 7); if none issued from ``since_ns`` on is, all of those.
         """
-        capacity = len(self._ns)
         newer = 0  # commands newer than the match, counted from the newest
-        index = self._next
-        for _ in range(self._size):
-            index = (index - 1) % capacity
-            if self._ns[index] < since_ns or max(map(abs, (self._q[index] - q).tolist())) <= (
-                tolerance
-            ):
+        while newer < self._size:
+            index = self._next - 1 - newer
+            if self._ns[index % len(self._ns)] < since_ns or self._near(index, q, tolerance):
                 break
             newer += 1
-        return self._q[(self._next - newer + np.arange(newer)) % capacity]
+        return self._q[(self._next - newer + np.arange(newer)) % len(self._ns)]
+
+    def _near(self, index: int, q: NDArray[np.float64], tolerance: float) -> bool:
+        """Whether kept command ``index`` (mod capacity) is within ``tolerance`` of ``q``."""
+        # plain floats: for 7 values faster than a numpy reduction, and this runs every sample
+        return max(map(abs, (self._q[index % len(self._ns)] - q).tolist())) <= tolerance
 
 
 class IKCore:
@@ -608,8 +616,8 @@ class IKCore:
         than ``reseed_threshold_rad`` from every command of the last ``follow_lag_s`` (a robot
         that follows late is at one of them).
         """
-        q = None if q_measured is None else np.asarray(q_measured, dtype=np.float64)
-        if q is None or q.shape != (N_JOINTS,) or not np.all(np.isfinite(q)):
+        q = _joint_vector(q_measured)
+        if q is None:
             return self._reject("joint_state", Rejection.BAD_JOINT_STATE)
         self._measured = Sample(q, 0, int(now_ns))
         config = self.config
@@ -625,8 +633,8 @@ class IKCore:
         That is the robot's commanded joint position; None or malformed: ignored (the step is then
         bounded against the previous command only).
         """
-        q = None if q_applied is None else np.asarray(q_applied, dtype=np.float64)
-        if q is not None and q.shape == (N_JOINTS,) and np.all(np.isfinite(q)):
+        q = _joint_vector(q_applied)
+        if q is not None:
             self._robot_reference = Sample(q, 0, int(now_ns))
 
     def _within_robot_guard(

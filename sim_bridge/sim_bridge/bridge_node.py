@@ -260,13 +260,13 @@ class SimBridgeNode(CyclicNode):
             return np.full(len(self._config.joint_names), np.nan)
 
     def _write_sample(self, sample: SimSample) -> None:
-        """Write ``sample`` into the serialized /joint_states, /iiwa/ee_pose, /iiwa/ee_wrench."""
+        """Write ``sample`` and the session's reference into the serialized per-period messages."""
         write_topic_values(sample, *self._sample_views)
         # the reference the session holds from now to the next sample's take
         self._commanded_positions[:] = kuka_from_dh(self._core.fri.reference)
 
     def _publish_sample(self, stamp_ns: int) -> None:
-        """Publish the written sample on the three topics, all stamped ``stamp_ns``."""
+        """Publish the written per-period messages, all stamped ``stamp_ns``."""
         for template, publisher in self._sample_streams:
             template.set_stamp(stamp_ns)
             publisher.publish(template.to_bytes())

@@ -13,6 +13,7 @@ from iiwa_common.kinematics import forward_kinematics, pose_error
 from iiwa_common.parameters import config_from_parameters, parameter_fields, parameter_spec
 from iiwa_ik_node import ik_core
 from iiwa_ik_node.ik_core import Command, IKConfig, IKCore, Rejection, Status
+from sim_bridge.fri import FriConfig, FriSession
 
 Q_HOME = np.array([0.1, 0.5, -0.1, -1.2, 0.1, 0.8, 0.2])  # DH, well inside the limits
 PERIOD_NS = 1_000_000
@@ -778,8 +779,6 @@ def run_against_fri_guard(
     full speed toward far targets, its commands reaching the robot late by a number of periods
     drawn from ``delays`` (in order); the robot takes the newest arrived command each period.
     Returns (the session, the core, the robot's references, one per period)."""
-    from sim_bridge.fri import FriConfig, FriSession
-
     rng = np.random.default_rng(seed)
     config = IKConfig(stale_timeout_s=1.0)
     period_ns = int(config.command_period_s * 1e9)

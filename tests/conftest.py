@@ -53,21 +53,28 @@ def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo) -> pytes
 
 @pytest.fixture
 def trial_graph(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Callable[..., Any]]:
-    """Start the trial's graph mid-trial: ``trial_graph(duration_s=30.0, node_overrides=None)``.
+    """Start the trial's graph mid-trial: ``trial_graph(duration_s=30.0, node_overrides=None,
+    domain_id=None)``.
 
     Each call brings up a ``graph_harness.TrialGraph`` in ``tmp_path/graph<n>`` on a domain of
-    its own and returns it (a context manager: a test may close it early). Every graph is
-    closed at teardown; when the test failed, the tails of the node logs are printed.
+    its own (``domain_id``, else a new one) and returns it (a context manager: a test may close it
+    early). Every graph is closed at teardown; when the test failed, the tails of the node logs
+    are printed.
     """
     from graph_harness import TrialGraph, next_domain_id
 
     graphs: list[TrialGraph] = []
 
     def start(
-        duration_s: float = 30.0, node_overrides: Mapping[str, Mapping[str, Any]] | None = None
+        duration_s: float = 30.0,
+        node_overrides: Mapping[str, Mapping[str, Any]] | None = None,
+        domain_id: int | None = None,
     ) -> TrialGraph:
         graph = TrialGraph(
-            tmp_path / f"graph{len(graphs)}", next_domain_id(), duration_s, node_overrides
+            tmp_path / f"graph{len(graphs)}",
+            next_domain_id() if domain_id is None else domain_id,
+            duration_s,
+            node_overrides,
         )
         graphs.append(graph)
         graph.bring_up()

@@ -330,6 +330,11 @@ def run_trial(options: TrialOptions, log: Callable[[str], None] = print) -> Tria
             f"trial {trial_dir}: {options.duration_s:g} s at {options.rate_hz:g} Hz, "
             f"seed {options.seed}"
         )
+        if graph.removed_shm_files:
+            log(
+                f"removed {len(graph.removed_shm_files)} Fast DDS shared-memory files that no "
+                "process used (left by killed processes)"
+            )
         for name in ("recorder", "sim_bridge", "iiwa_ik"):
             graph.start(name)
         ready = {

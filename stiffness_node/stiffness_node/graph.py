@@ -30,6 +30,8 @@ from typing import Any, Mapping, Sequence
 
 import yaml
 
+from iiwa_common.shm_files import remove_unused_fastdds_files
+
 __all__ = [
     "NodeSpec",
     "NodeProcess",
@@ -228,10 +230,21 @@ class NodeProcess:
 
 
 class ProcessGraph:
-    """Start node processes in order and stop them in reverse order; a context manager."""
+    """Start node processes in order and stop them in reverse order; a context manager.
+
+    Before any node starts, the Fast DDS shared-memory files that no process uses are removed
+    (:func:`iiwa_common.shm_files.remove_unused_fastdds_files`, unless ``remove_unused_shm`` is
+    false; the removed files are in ``removed_shm_files``): a node would otherwise reopen a port a
+    killed process left behind, with that process's queue and health check instead of the graph's
+    profile.
+    """
 
     def __init__(
-        self, specs: Sequence[NodeSpec], work_dir: Path, env: Mapping[str, str] | None = None
+        self,
+        specs: Sequence[NodeSpec],
+        work_dir: Path,
+        env: Mapping[str, str] | None = None,
+        remove_unused_shm: bool = True,
     ) -> None:
         names = [spec.node_name for spec in specs]
         if len(set(names)) != len(names):
@@ -246,6 +259,7 @@ class ProcessGraph:
         )
         self.env = dict(graph_environment() if env is None else env)
         self.processes: dict[str, NodeProcess] = {}
+        self.removed_shm_files = remove_unused_fastdds_files() if remove_unused_shm else []
 
     def start(self, node_name: str) -> NodeProcess:
         """Start one node of the graph, also again after it stopped; return its process.

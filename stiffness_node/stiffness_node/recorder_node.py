@@ -48,6 +48,7 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
+import rclpy.logging
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.subscription import Subscription
@@ -55,6 +56,7 @@ from rclpy.subscription import Subscription
 from iiwa_common import direct_take, ros_io
 from iiwa_common.cyclic_node import CyclicNode, run_node
 from iiwa_common.parameters import declare_config
+from iiwa_common.shm_files import remove_unused_fastdds_files
 
 from . import recorder
 from .recorder import (
@@ -308,8 +310,17 @@ class RecorderNode(CyclicNode):
 def main(args=None) -> int:
     """Record until SIGINT / SIGTERM, then finalise the bag; return the exit code.
 
-    1 on invalid parameters, an existing bag or a loop that died.
+    1 on invalid parameters, an existing bag or a loop that died. Fast DDS shared-memory files
+    that no process uses are removed first
+    (:func:`iiwa_common.shm_files.remove_unused_fastdds_files`): the recorder's participant gets
+    ports with the queue of its own profile, not those a killed process left behind.
     """
+    # before its participant exists: a port of a killed process would be reopened as it is
+    removed = remove_unused_fastdds_files()
+    if removed:
+        rclpy.logging.get_logger(NODE_NAME).info(
+            f"removed {len(removed)} Fast DDS shared-memory files that no process used"
+        )
     # SIGINT / SIGTERM stop the node, and so finalise the bag, before the context shuts down
     return run_node(
         RecorderNode, NODE_NAME, args, stop_on_signals=True, startup_errors=(RecorderError,)

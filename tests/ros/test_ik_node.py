@@ -667,9 +667,10 @@ def test_in_the_lbr_namespace_with_its_joint_names_the_node_serves_the_stacks_to
         pose_error(forward_kinematics(graph.commands[-1][1], model), target)[0]
         < pose_error(forward_kinematics(Q_HOME, model), target)[0]
     )
-    # the forward commands are the same positions, in the order of joint_names
-    published = {q.tobytes() for q in graph.commands_kuka}
-    assert graph.forward[-1].tobytes() in published
+    # the forward commands are the same positions, in the order of joint_names (the joint command
+    # of the newest one may still be on its way: the two topics are taken in either order)
+    newest = graph.forward[-1].tobytes()
+    assert graph.spin_until(lambda: newest in {q.tobytes() for q in graph.commands_kuka})
 
 
 @pytest.mark.parametrize(

@@ -12,8 +12,9 @@ exactly what it lost.
 from __future__ import annotations
 
 import numpy as np
-from graph_harness import JOINT_STATES, PERIOD_S
+from graph_harness import JOINT_STATES, PERIOD_S, next_domain_id
 from recorder_stall import MARGIN_S, ROBOT_TOPICS, stalled_trial, stock_profile
+from zombie_ports import leave_zombie_ports
 
 from iiwa_common import cdr
 from stiffness_node import bag_io
@@ -41,6 +42,20 @@ def test_recorder_held_off_the_cpu_for_1s_loses_no_robot_sample(trial_graph):
         f"{loss.missing} of {loss.published}\n{system.logs()}"
     )
     assert loss.recorder_status["lost"] == "0", loss.recorder_status
+
+
+def test_ports_that_killed_processes_left_do_not_shorten_the_recorders_queue(trial_graph):
+    """Stock ports a killed process left on the graph's domain are removed before the graph
+    starts: the recorder's port then has the queue of its profile, and a 1 s hold loses nothing
+    (reopened as they were, such ports lost 18-21 of 400 samples per robot topic)."""
+    domain_id = next_domain_id()
+    zombies = leave_zombie_ports(domain_id, participants=6)
+    system = trial_graph(duration_s=TRIAL_S, node_overrides=NORMAL_SCHEDULING, domain_id=domain_id)
+    assert set(zombies) <= set(system.graph.removed_shm_files)
+    loss = stalled_trial(system, HOLD_S)
+    print(f"\nrecorder held {HOLD_S} s after {len(zombies)} left-over ports: {loss}")
+    assert loss.published >= 0.25 * (HOLD_S + 2 * MARGIN_S) / PERIOD_S, loss
+    assert loss.missing == dict.fromkeys(ROBOT_TOPICS, 0), (loss.missing, system.logs())
 
 
 def test_recorder_reports_exactly_what_a_stock_transport_lost(trial_graph, tmp_path, monkeypatch):

@@ -8,8 +8,9 @@ Notes
 * Standard Denavit-Hartenberg as in the thesis (Table 2.1):
   ``T_i = Rz(q_i) Tz(d_i) Tx(a_i) Rx(alpha_i)``, ``T_base_ee = T_1 ... T_7``. Joint ``i`` turns
   about the z axis of frame ``i - 1``.
-* Frame 0 is the robot base ``iiwa_link_0``; frame 7 is the flange plus the tool length ``L_EE``
-  along its z axis (``iiwa_link_ee``). ``q = 0`` is the arm straight up.
+* Frame 0 is the robot base ``iiwa_link_0``; frame 7 is the thesis's end-effector frame plus the
+  tool length ``L_EE`` along its z axis. The nodes' end effector is KUKA's flange ``iiwa_link_ee``
+  plus a tool (:func:`iiwa14_flange_model`). ``q = 0`` is the arm straight up.
 * Angles in radians, lengths in metres (REP 103).
 * Joint angles here are in the *DH convention of the thesis table*. KUKA's controller, its URDF
   and every joint topic of this project use *KUKA's convention*; :func:`kuka_from_dh` and
@@ -19,8 +20,9 @@ Notes
   positive A4 towards -x). The base ``iiwa_link_0`` is DH frame 0. KUKA's flange
   ``iiwa_link_ee`` lies 0.126 m past the wrist centre, the thesis's frame 7 0.1199 m:
   ``T_base_ee(URDF, q_kuka) = forward_kinematics(dh_from_kuka(q_kuka)) @ T_FLANGE_DH_TO_URDF``
-  with ``T_FLANGE_DH_TO_URDF = Tz(0.0061 m)`` (a tool length of 0.0061 m puts frame 7 on
-  KUKA's flange). Checked against an iiwa 14 URDF in ``tests/unit/test_kuka_convention.py``.
+  with ``T_FLANGE_DH_TO_URDF = Tz(FLANGE_OFFSET_M)``, 0.0061 m (a tool length of that much puts
+  frame 7 on KUKA's flange: :func:`iiwa14_flange_model`). Checked against an iiwa 14 URDF in
+  ``tests/unit/test_kuka_convention.py``.
   The thesis's elbow formula (eq. 3.21) holds for KUKA's q1, q2; with DH angles the elbow is
   ``[-l2 s2 c1, -l2 s2 s1, l1 + l2 c2]``.
 """
@@ -63,10 +65,12 @@ MIN_QUATERNION_NORM = 1e-6
 # Sign s_i with q_dh_i = s_i * q_kuka_i (no offsets: in both conventions q = 0 is straight up).
 KUKA_JOINT_SIGN = np.array([1.0, -1.0, 1.0, -1.0, 1.0, -1.0, 1.0])
 KUKA_JOINT_SIGN.flags.writeable = False
-# Pose of KUKA's flange link iiwa_link_ee in DH frame 7 (tool length 0): 0.126 - 0.1199 m along z.
-T_FLANGE_DH_TO_URDF = np.array(
-    [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0061], [0.0, 0.0, 0.0, 1.0]]
-)
+#: KUKA's flange iiwa_link_ee lies this far past the thesis's frame 7 along its z axis [m]:
+#: 0.126 - 0.1199 m.
+FLANGE_OFFSET_M = 0.0061
+# Pose of KUKA's flange link iiwa_link_ee in DH frame 7 (tool length 0).
+T_FLANGE_DH_TO_URDF = np.eye(4)
+T_FLANGE_DH_TO_URDF[2, 3] = FLANGE_OFFSET_M
 T_FLANGE_DH_TO_URDF.flags.writeable = False
 
 
@@ -175,6 +179,19 @@ def iiwa14_model(tool_length_m: float = 0.0, limit_margin_rad: float = 0.0) -> R
 
 
 IIWA14 = iiwa14_model()
+
+
+def iiwa14_flange_model(tool_length_m: float = 0.0, limit_margin_rad: float = 0.0) -> RobotModel:
+    """Build the iiwa 14 whose end-effector frame is KUKA's flange plus a tool (the nodes' model).
+
+    The end-effector frame is ``iiwa_link_ee`` (``<prefix>link_ee``) moved ``tool_length_m``
+    along its z axis: :func:`iiwa14_model` with the tool length ``FLANGE_OFFSET_M +
+    tool_length_m``. ``tool_length_m`` >= ``-FLANGE_OFFSET_M``; at that bound the frame is the
+    thesis's frame 7. ``limit_margin_rad`` as in :func:`iiwa14_model`.
+    """
+    if not math.isfinite(tool_length_m) or tool_length_m < -FLANGE_OFFSET_M:
+        raise ValueError(f"{tool_length_m=} must be finite and >= {-FLANGE_OFFSET_M}")
+    return iiwa14_model(FLANGE_OFFSET_M + tool_length_m, limit_margin_rad)
 
 
 def kuka_from_dh(q_dh: NDArray[np.float64]) -> NDArray[np.float64]:

@@ -44,9 +44,10 @@ from numpy.typing import NDArray
 
 from iiwa_common.kinematics import (
     BASE_FRAME,
+    FLANGE_OFFSET_M,
     N_JOINTS,
     RobotModel,
-    iiwa14_model,
+    iiwa14_flange_model,
     quaternion_to_matrix,
 )
 from iiwa_common.parameters import (
@@ -101,7 +102,11 @@ class IKConfig:
         ge=0.0,
     )
     tool_length_m: float = param(
-        0.0, "Tool length L_EE along the flange z axis [m].", read_only=False, ge=0.0
+        0.0,
+        "Tool length past KUKA's flange <prefix>link_ee along its z axis [m]: targets are poses "
+        "of that frame (-0.0061 m: the thesis's frame 7).",
+        read_only=False,
+        ge=-FLANGE_OFFSET_M,
     )
     joint_limit_margin_rad: float = param(
         0.05,
@@ -203,7 +208,7 @@ class IKConfig:
             raise ValueError("frame_id must not be empty")
         check_joint_names(self.joint_names)
         try:
-            model = iiwa14_model(self.tool_length_m, self.joint_limit_margin_rad)
+            model = iiwa14_flange_model(self.tool_length_m, self.joint_limit_margin_rad)
         except ValueError as err:
             raise ValueError(
                 f"joint_limit_margin_rad={self.joint_limit_margin_rad!r}: {err}"

@@ -33,11 +33,12 @@ from numpy.typing import NDArray
 
 from iiwa_common.kinematics import (
     BASE_FRAME,
+    FLANGE_OFFSET_M,
     KUKA_JOINT_SIGN,
     N_JOINTS,
     RobotModel,
     dh_from_kuka,
-    iiwa14_model,
+    iiwa14_flange_model,
 )
 from iiwa_common.parameters import (
     check_joint_names,
@@ -86,7 +87,10 @@ class SimConfig:
         DEFAULT_Q_INITIAL_KUKA, "Joint positions at start [rad], KUKA convention, iiwa_joint_1..7."
     )
     tool_length_m: float = param(
-        0.0, "Tool length L_EE along the flange z axis [m] (as the IK node's).", ge=0.0
+        0.0,
+        "Tool length past KUKA's flange <prefix>link_ee along its z axis [m], as the IK node's: "
+        "ee_pose and the hand are at that frame (-0.0061 m: the thesis's frame 7).",
+        ge=-FLANGE_OFFSET_M,
     )
     limb_inertia_kg: tuple[float, ...] = param(
         _flat(DEFAULT_LIMB.inertia), "Hand inertia I [kg], 3x3 row-major, base frame."
@@ -177,7 +181,7 @@ class SimConfig:
             raise ValueError(
                 f"spin_wait_s={self.spin_wait_s!r} must be below period_s={self.period_s!r}"
             )
-        model = iiwa14_model(self.tool_length_m)
+        model = iiwa14_flange_model(self.tool_length_m)
         q_initial = np.array(self.initial_joint_positions, dtype=np.float64)
         if q_initial.shape != (N_JOINTS,) or not model.within_limits(dh_from_kuka(q_initial)):
             raise ValueError(

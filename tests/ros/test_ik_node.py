@@ -20,8 +20,8 @@ from urdf_oracle import URDF  # the URDF oracle (tests/data/iiwa14.urdf)
 
 from iiwa_common import ros_io
 from iiwa_common.kinematics import (
+    FLANGE_OFFSET_M,
     JOINT_NAMES,
-    T_FLANGE_DH_TO_URDF,
     dh_from_kuka,
     elbow_position,
     forward_kinematics,
@@ -180,10 +180,11 @@ def test_stream_of_targets_yields_commands_whose_fk_matches(make_graph):
         graph.ik.core.counters,
         graph.ik.core.last_error,
     )
-    # the published angles are KUKA's: read through the iiwa 14 URDF, the flange is at the target
+    # the published angles are KUKA's and the targets poses of KUKA's flange: read through the
+    # iiwa 14 URDF, iiwa_link_ee is on the target
     last_stamp, _ = graph.commands[-1]
     flange = URDF.link_poses(graph.commands_kuka[-1])["iiwa_link_ee"]
-    position_error, rotation_error = pose_error(flange, sent[last_stamp] @ T_FLANGE_DH_TO_URDF)
+    position_error, rotation_error = pose_error(flange, sent[last_stamp])
     assert position_error < 1e-4 and rotation_error < 1e-3
 
 
@@ -463,9 +464,9 @@ def test_parameter_overrides_and_runtime_changes(make_graph):
     graph = make_graph(method="nr", command_period_s=0.002, tool_length_m=0.05, frame_id="world")
     node = graph.ik
     assert node.config.method == "nr" and node.config.command_period_s == 0.002
-    assert (
-        node.config.model.tool_length_m == 0.05 and node.get_parameter("frame_id").value == "world"
-    )
+    # the tool is past KUKA's flange, itself past the thesis's frame 7
+    assert node.config.model.tool_length_m == pytest.approx(FLANGE_OFFSET_M + 0.05, abs=1e-15)
+    assert node.get_parameter("frame_id").value == "world"
     refused = node.set_parameters([Parameter("velocity_limit_scale", value=2.0)])[0]
     assert not refused.successful and "velocity_limit_scale" in refused.reason
     assert not node.set_parameters([Parameter("qos_depth", value=5)])[0].successful  # read-only
@@ -637,7 +638,8 @@ def test_in_the_lbr_namespace_with_its_joint_names_the_node_serves_the_stacks_to
 ):
     """``-r __ns:=/lbr -p joint_names:=[lbr_A1, ...] -p frame_id:=lbr_link_0``: joint states on
     /lbr/joint_states are read by those names, targets come on /lbr/teleop/ee_target, commands go
-    to /lbr/iiwa/joint_command and /lbr/forward_position_controller/commands in that order."""
+    to /lbr/iiwa/joint_command and /lbr/forward_position_controller/commands in that order, and
+    put lbr_link_ee on the target (read through the URDF)."""
     graph = make_lbr_graph(
         joint_names=LBR_JOINT_NAMES,
         frame_id="lbr_link_0",
@@ -671,6 +673,15 @@ def test_in_the_lbr_namespace_with_its_joint_names_the_node_serves_the_stacks_to
     # of the newest one may still be on its way: the two topics are taken in either order)
     newest = graph.forward[-1].tobytes()
     assert graph.spin_until(lambda: newest in {q.tobytes() for q in graph.commands_kuka})
+    # streamed on, the commands put the flange on the target: the URDF's iiwa_link_ee is the
+    # stack's lbr_link_ee (the same iiwa 14 with another prefix)
+
+    def flange_error() -> float:
+        return pose_error(URDF.link_poses(graph.forward[-1])["iiwa_link_ee"], target)[0]
+
+    graph.after_joint_state = lambda _: graph.send(target, frame_id="lbr_link_0")
+    assert graph.spin_until(lambda: flange_error() < 1e-5, timeout_s=10.0), flange_error()
+    graph.after_joint_state = None
 
 
 @pytest.mark.parametrize(

@@ -22,14 +22,15 @@ from ros_graph import InProcessGraph, graph_fixture
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
+from urdf_oracle import URDF  # the URDF oracle (tests/data/iiwa14.urdf)
 
 from iiwa_common import direct_take, realtime, ros_io
 from iiwa_common.kinematics import (
     JOINT_NAMES,
     KUKA_JOINT_SIGN,
     dh_from_kuka,
-    forward_kinematics,
     geometric_jacobian,
+    iiwa14_flange_model,
 )
 from sim_bridge import bridge_node
 from sim_bridge.bridge_node import SimBridgeNode
@@ -208,12 +209,16 @@ def test_publishes_every_period_with_exact_stamps_and_consistent_fk(make_graph):
         q_dh = dh_from_kuka(np.array(msg.position))
         pose = poses[stamp]
         assert pose.header.frame_id == "iiwa_link_0"
+        # the end effector is KUKA's flange: the URDF's iiwa_link_ee at the published angles
         np.testing.assert_allclose(
-            ros_io.pose_to_matrix(pose.pose), forward_kinematics(q_dh), atol=1e-9
+            ros_io.pose_to_matrix(pose.pose),
+            URDF.link_poses(np.array(msg.position))["iiwa_link_ee"],
+            atol=1e-9,
         )
         force = np.array([getattr(wrenches[stamp].wrench.force, axis) for axis in "xyz"])
         effort_dh = np.array(msg.effort) * KUKA_JOINT_SIGN
-        np.testing.assert_allclose(effort_dh, geometric_jacobian(q_dh)[:3].T @ force, atol=1e-9)
+        jacobian = geometric_jacobian(q_dh, iiwa14_flange_model())[:3]
+        np.testing.assert_allclose(effort_dh, jacobian.T @ force, atol=1e-9)
     assert any(np.any(np.array(m.effort) != 0.0) for m in common)  # the hand is on the handle
 
 

@@ -206,3 +206,28 @@ def test_thesis_elbow_equation_holds_in_kuka_convention():
             assert np.abs(_thesis_elbow(q_dh[0], q_dh[1]) - elbow_dh).max() > 0.01
             mirrored = _thesis_elbow(q_dh[0], q_dh[1]) * np.array([-1.0, -1.0, 1.0])
             np.testing.assert_allclose(mirrored, elbow_dh, atol=ATOL)
+
+
+# --------------------------------------------------------------------- the nodes' end effector
+@pytest.mark.parametrize("tool_length_m", [0.0, 0.05])
+def test_the_nodes_end_effector_is_the_urdf_flange_plus_the_tool(tool_length_m):
+    """iiwa14_flange_model: FK at KUKA angles is the URDF's iiwa_link_ee moved along its z."""
+    model = kin.iiwa14_flange_model(tool_length_m)
+    tool = np.eye(4)
+    tool[2, 3] = tool_length_m
+    for q_kuka in _random_kuka_configs(50, seed=SEED + 7):
+        expected = URDF.link_poses(q_kuka)[EE_LINK] @ tool
+        np.testing.assert_allclose(
+            kin.forward_kinematics(kin.dh_from_kuka(q_kuka), model), expected, atol=ATOL
+        )
+
+
+def test_the_thesis_frame_7_is_the_flange_model_at_its_shortest_tool():
+    q = kin.dh_from_kuka(_random_kuka_configs(5, seed=SEED + 8)[0])
+    shortest = kin.iiwa14_flange_model(-kin.FLANGE_OFFSET_M)
+    assert shortest.tool_length_m == 0.0
+    np.testing.assert_array_equal(
+        kin.forward_kinematics(q, shortest), kin.forward_kinematics(q, kin.IIWA14)
+    )
+    with pytest.raises(ValueError, match="tool_length_m"):
+        kin.iiwa14_flange_model(-kin.FLANGE_OFFSET_M - 1e-4)

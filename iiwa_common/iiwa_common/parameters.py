@@ -30,7 +30,7 @@ from dataclasses import Field, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping, Sequence, TypeVar
 
-from .kinematics import JOINT_NAMES, N_JOINTS
+from .kinematics import FLANGE_OFFSET_M, JOINT_NAMES, N_JOINTS
 
 __all__ = [
     "Range",
@@ -38,6 +38,7 @@ __all__ = [
     "param",
     "realtime_priority_param",
     "joint_names_param",
+    "tool_length_param",
     "check_joint_names",
     "parameter_fields",
     "parameter_spec",
@@ -157,6 +158,20 @@ def joint_names_param() -> Any:
         tuple(JOINT_NAMES),
         "Names of the seven joints, base to flange, in joint states (matched by name) and "
         "commands (in this order); lbr_fri_ros2_stack: lbr_A1 .. lbr_A7.",
+    )
+
+
+def tool_length_param(read_only: bool = True) -> Any:
+    """Return the ``tool_length_m`` parameter: the end effector past KUKA's flange [m].
+
+    The nodes' model is :func:`iiwa_common.kinematics.iiwa14_flange_model` of it.
+    """
+    return param(
+        0.0,
+        "Tool length past KUKA's flange <prefix>link_ee along its z axis [m]: the end effector "
+        "(targets, measured pose, the hand) is that frame (-0.0061: the thesis's frame 7).",
+        read_only=read_only,
+        ge=-FLANGE_OFFSET_M,
     )
 
 

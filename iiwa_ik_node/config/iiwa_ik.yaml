@@ -19,7 +19,7 @@ iiwa_ik:
     weight_orientation: 1.0
     # Cost weight of the elbow error (used only with a fresh elbow target).
     weight_elbow: 0.1
-    # Tool length past KUKA's flange <prefix>link_ee along its z axis [m]: targets are poses of that frame (-0.0061 m: the thesis's frame 7).
+    # Tool length past KUKA's flange <prefix>link_ee along its z axis [m]: the end effector (targets, measured pose, the hand) is that frame (-0.0061: the thesis's frame 7).
     tool_length_m: 0.0
     # Commands stay this far inside every joint limit [rad] (read-only: a change could not be met without a jump). (read-only)
     joint_limit_margin_rad: 0.05

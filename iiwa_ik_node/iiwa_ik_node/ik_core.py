@@ -44,7 +44,6 @@ from numpy.typing import NDArray
 
 from iiwa_common.kinematics import (
     BASE_FRAME,
-    FLANGE_OFFSET_M,
     N_JOINTS,
     RobotModel,
     iiwa14_flange_model,
@@ -56,6 +55,7 @@ from iiwa_common.parameters import (
     joint_names_param,
     param,
     realtime_priority_param,
+    tool_length_param,
 )
 
 from . import solvers
@@ -101,13 +101,7 @@ class IKConfig:
         read_only=False,
         ge=0.0,
     )
-    tool_length_m: float = param(
-        0.0,
-        "Tool length past KUKA's flange <prefix>link_ee along its z axis [m]: targets are poses "
-        "of that frame (-0.0061 m: the thesis's frame 7).",
-        read_only=False,
-        ge=-FLANGE_OFFSET_M,
-    )
+    tool_length_m: float = tool_length_param(read_only=False)
     joint_limit_margin_rad: float = param(
         0.05,
         "Commands stay this far inside every joint limit [rad] (read-only: a change could not be "

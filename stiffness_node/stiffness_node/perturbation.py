@@ -41,12 +41,20 @@ from dataclasses import dataclass, field, fields
 import numpy as np
 from numpy.typing import NDArray
 
-from iiwa_common.kinematics import BASE_FRAME, quaternion_to_matrix
+from iiwa_common.kinematics import (
+    BASE_FRAME,
+    RobotModel,
+    iiwa14_flange_model,
+    quaternion_to_matrix,
+)
 from iiwa_common.parameters import (
+    check_joint_names,
     check_parameters,
     check_range,
+    joint_names_param,
     param,
     realtime_priority_param,
+    tool_length_param,
 )
 
 __all__ = [
@@ -270,8 +278,17 @@ class NominalSource(enum.Enum):
 class ClockSource(enum.Enum):
     """What paces the perturbation node's samples."""
 
-    ROBOT = "robot"  # one target per measured robot sample (/iiwa/ee_pose), stamped with its stamp
+    ROBOT = "robot"  # one target per measured robot sample, stamped with its stamp
     MONOTONIC = "monotonic"  # its own loop on the monotonic clock at sample_rate_hz
+
+
+class MeasuredSource(enum.Enum):
+    """What the robot's measured samples are (the nominal pose, the robot clock)."""
+
+    EE_POSE = "ee_pose"  # geometry_msgs/PoseStamped of the end effector on iiwa/ee_pose
+    # sensor_msgs/JointState on joint_states (KUKA convention, by name): the pose by FK of the
+    # flange plus tool_length_m, as a robot driven by lbr_fri_ros2_stack gives no pose topic
+    JOINT_STATES = "joint_states"
 
 
 class EndAction(enum.Enum):
@@ -291,10 +308,19 @@ class PerturbationNodeConfig(PerturbationSpec):
 
     nominal_source: str = param(
         NominalSource.MEASURED.value,
-        "Nominal pose: measured (the first /iiwa/ee_pose after the start) or parameter "
+        "Nominal pose: measured (the first measured robot sample after the start) or parameter "
         "(nominal_position, nominal_orientation).",
         choices=[e.value for e in NominalSource],
     )
+    measured_source: str = param(
+        MeasuredSource.EE_POSE.value,
+        "The robot's measured samples: ee_pose (PoseStamped on iiwa/ee_pose) or joint_states "
+        "(JointState on joint_states, KUKA convention: the pose by forward kinematics of the "
+        "flange plus tool_length_m).",
+        choices=[e.value for e in MeasuredSource],
+    )
+    joint_names: tuple[str, ...] = joint_names_param()
+    tool_length_m: float = tool_length_param()
     nominal_position: tuple[float, ...] = param(
         (0.5, 0.0, 0.5),
         "Nominal end-effector position x, y, z in frame_id [m] (nominal_source parameter).",
@@ -305,7 +331,7 @@ class PerturbationNodeConfig(PerturbationSpec):
     )
     clock_source: str = param(
         ClockSource.ROBOT.value,
-        "What paces the samples: robot (one target per /iiwa/ee_pose sample, stamped with "
+        "What paces the samples: robot (one target per measured robot sample, stamped with "
         "its stamp: locked to the robot's period, as an FRI client answers each state) or "
         "monotonic (its own loop at sample_rate_hz, stamped with the node clock).",
         choices=[e.value for e in ClockSource],
@@ -320,7 +346,7 @@ class PerturbationNodeConfig(PerturbationSpec):
     )
     robot_timeout_s: float = param(
         2.0,
-        "With clock_source robot: end the trial (exit 1) when no /iiwa/ee_pose came "
+        "With clock_source robot: end the trial (exit 1) when no measured robot sample came "
         "for this long [s].",
         gt=0.0,
     )
@@ -334,7 +360,7 @@ class PerturbationNodeConfig(PerturbationSpec):
     start_timeout_s: float = param(
         15.0,
         "Give up (exit 1) if the subscribers or, with nominal_source measured, "
-        "an /iiwa/ee_pose have not come within this time [s].",
+        "a measured robot sample have not come within this time [s].",
         gt=0.0,
     )
     frame_id: str = param(
@@ -383,10 +409,16 @@ class PerturbationNodeConfig(PerturbationSpec):
             raise ValueError(f"nominal_orientation={self.nominal_orientation!r}: {err}") from err
         if not self.frame_id:
             raise ValueError("frame_id must not be empty")
+        check_joint_names(self.joint_names)
         T = np.eye(4)
         T[:3, :3] = rotation
         T[:3, 3] = self.nominal_position
         object.__setattr__(self, "T_nominal", T)
+
+    @property
+    def model(self) -> RobotModel:
+        """The robot model whose end effector the measured joints give (flange plus tool)."""
+        return iiwa14_flange_model(self.tool_length_m)
 
     @property
     def spec(self) -> PerturbationSpec:

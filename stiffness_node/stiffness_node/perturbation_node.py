@@ -5,8 +5,11 @@ orientation) and ``/perturbation/offset`` (geometry_msgs/Vector3Stamped: the off
 base frame) with the same stamp (the sample's scheduled time on the node clock), both reliable
 keep-last ``qos_depth``; and ``/perturbation/diagnostics`` (diagnostic_msgs/DiagnosticArray:
 phase, elapsed and remaining time, samples published and skipped) at ``diagnostics_rate_hz``.
-With ``nominal_source='measured'`` it first takes the nominal pose from the first
-``/iiwa/ee_pose`` (geometry_msgs/PoseStamped).
+With ``nominal_source='measured'`` it first takes the nominal pose from the first measured robot
+sample: ``/iiwa/ee_pose`` (geometry_msgs/PoseStamped), or with ``measured_source='joint_states'``
+``/joint_states`` (sensor_msgs/JointState, KUKA convention, by ``joint_names``) through forward
+kinematics of KUKA's flange plus ``tool_length_m``, as a robot driven by lbr_fri_ros2_stack
+publishes no pose.
 
 Timeline (:class:`~stiffness_node.perturbation.PerturbationSchedule`): ``start_delay_s`` of the
 nominal pose, the ``duration_s`` perturbation, ``hold_s`` of the nominal pose; then, with
@@ -38,15 +41,18 @@ import time
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped, Vector3Stamped
+from sensor_msgs.msg import JointState
 
 from iiwa_common import cdr, direct_take, ros_io
 from iiwa_common.cyclic_node import CyclicNode, run_node
+from iiwa_common.kinematics import dh_from_kuka, forward_kinematics
 from iiwa_common.pacer import Pacer
 from iiwa_common.parameters import declare_config
 
 from .perturbation import (
     ClockSource,
     EndAction,
+    MeasuredSource,
     NominalSource,
     PerturbationNodeConfig,
     PerturbationSchedule,
@@ -58,6 +64,7 @@ NODE_NAME = "perturbation"
 TARGET_TOPIC = "teleop/ee_target"
 OFFSET_TOPIC = "perturbation/offset"
 MEASURED_POSE_TOPIC = "iiwa/ee_pose"
+JOINT_STATE_TOPIC = "joint_states"
 DIAGNOSTICS_TOPIC = "perturbation/diagnostics"
 #: a loop more ticks late than this (0.1 s at 500 Hz) skips ahead instead of catching up
 MAX_CATCH_UP_TICKS = 50
@@ -119,10 +126,16 @@ class PerturbationNode(CyclicNode):
         self._config = config
         self._schedule = config.schedule()
         qos = ros_io.realtime_qos("reliable", config.qos_depth)
+        self._from_joints = config.measured_source == MeasuredSource.JOINT_STATES.value
+        measured_type, measured_topic = (
+            (JointState, JOINT_STATE_TOPIC)
+            if self._from_joints
+            else (PoseStamped, MEASURED_POSE_TOPIC)
+        )
+        self._model = config.model
         # the resolved names, for the log
         self._target_topic, self._offset_topic, self._pose_topic = (
-            self.resolve_topic_name(name)
-            for name in (TARGET_TOPIC, OFFSET_TOPIC, MEASURED_POSE_TOPIC)
+            self.resolve_topic_name(name) for name in (TARGET_TOPIC, OFFSET_TOPIC, measured_topic)
         )
         self._target_pub = self.create_publisher(PoseStamped, TARGET_TOPIC, qos)
         self._offset_pub = self.create_publisher(Vector3Stamped, OFFSET_TOPIC, qos)
@@ -133,7 +146,7 @@ class PerturbationNode(CyclicNode):
         self._follows_robot = config.clock_source == ClockSource.ROBOT.value
         if config.nominal_source == NominalSource.MEASURED.value or self._follows_robot:
             self._measured_sub = self.create_direct_subscription(
-                PoseStamped, MEASURED_POSE_TOPIC, ros_io.REALTIME_QOS
+                measured_type, measured_topic, ros_io.REALTIME_QOS
             )  # taken by the loop thread
         self.create_timer(1.0 / config.diagnostics_rate_hz, self._publish_diagnostics)
 
@@ -158,6 +171,7 @@ class PerturbationNode(CyclicNode):
             "clock_source",
             "sample_rate_hz",
             "nominal_source",
+            "measured_source",
             "rms_m",
             "start_delay_s",
             "duration_s",
@@ -240,18 +254,10 @@ class PerturbationNode(CyclicNode):
             if taken is None:
                 waiter.wait(min(0.1, max(0.0, deadline - time.monotonic())))
                 continue
-            msg = taken[0]
-            if msg.header.frame_id != config.frame_id:
-                self.loop_log.warning(
-                    "frame",
-                    f"{self._pose_topic} in frame {msg.header.frame_id!r}, expected "
-                    f"{config.frame_id!r}: ignored",
-                )
-                continue
             try:
-                T = ros_io.pose_to_matrix(msg.pose)
+                T = self._measured_pose(taken[0])
             except ValueError as err:
-                self.loop_log.warning("pose", f"{self._pose_topic}: {err}")
+                self.loop_log.warning("pose", f"{self._pose_topic}: {err}: ignored")
                 continue
             if not self._follows_robot:
                 # not needed any more; spare DDS the 500 Hz
@@ -267,6 +273,23 @@ class PerturbationNode(CyclicNode):
                 f"{config.start_timeout_s} s: not starting"
             )
         return None
+
+    def _measured_pose(self, msg: PoseStamped | JointState) -> np.ndarray:
+        """Return the 4x4 end-effector pose in ``frame_id`` of a measured robot sample.
+
+        Raises
+        ------
+        ValueError
+            A pose in another frame or not a pose; joints missing from ``joint_names``.
+        """
+        if isinstance(msg, JointState):  # the base frame of the kinematics is frame_id
+            q = dh_from_kuka(ros_io.joint_positions(msg, self._config.joint_names))
+            return forward_kinematics(q, self._model)
+        if msg.header.frame_id != self._config.frame_id:
+            raise ValueError(
+                f"in frame {msg.header.frame_id!r}, expected {self._config.frame_id!r}"
+            )
+        return ros_io.pose_to_matrix(msg.pose)
 
     def _publish_cycle(self) -> None:
         """Publish tick k at ``start + k * period`` with that time as its stamp (node clock).

@@ -1,7 +1,8 @@
 """Launch-free tests of the perturbation node: real rclpy, private Context, SingleThreadedExecutor.
 
 A listener in the same context takes /teleop/ee_target and /perturbation/offset directly (reliable,
-deep queues: every message counts); a fake robot publishes /iiwa/ee_pose for the measured mode.
+deep queues: every message counts); a fake robot publishes /iiwa/ee_pose (or /joint_states) for
+the measured mode.
 """
 
 from __future__ import annotations
@@ -20,6 +21,8 @@ from geometry_msgs.msg import PoseStamped, Vector3Stamped
 from rclpy.context import Context
 from rclpy.parameter import Parameter
 from ros_graph import InProcessGraph, graph_fixture
+from sensor_msgs.msg import JointState
+from urdf_oracle import URDF  # the URDF oracle (tests/data/iiwa14.urdf)
 
 from iiwa_common import direct_take, ros_io
 from stiffness_node import perturbation_node
@@ -52,10 +55,18 @@ class Graph(InProcessGraph):
     spin_step_s = 0.01
     spin_timeout_s = 10.0
 
-    def build(self, measured_pose: bool = False, robot_rate_hz: float = 100.0, **overrides):
+    def build(
+        self,
+        measured_pose: bool = False,
+        robot_rate_hz: float = 100.0,
+        measured_joints: tuple[list[str], np.ndarray] | None = None,
+        namespace: str | None = None,
+        **overrides,
+    ):
+        """``measured_joints``: the fake robot publishes joint states (names, KUKA positions)."""
         self.targets: list[PoseStamped] = []
         self.offsets: list[Vector3Stamped] = []
-        self.peer = self.add(rclpy.create_node("listener", context=self.ctx))
+        self.peer = self.add(rclpy.create_node("listener", context=self.ctx, namespace=namespace))
         qos = ros_io.realtime_qos("reliable", 5000)
         direct = direct_take.DirectTakeCallbackGroup()
         self.target_sub = self.peer.create_subscription(
@@ -66,22 +77,34 @@ class Graph(InProcessGraph):
         )
         # the fake robot's samples: exactly periodic stamps, as sim_bridge's
         self.robot_stamps: list[int] = []
-        if measured_pose:
-            pose_pub = self.peer.create_publisher(
-                PoseStamped, perturbation_node.MEASURED_POSE_TOPIC, 10
-            )
+        if measured_pose or measured_joints is not None:
+            if measured_joints is None:
+                pub = self.peer.create_publisher(
+                    PoseStamped, perturbation_node.MEASURED_POSE_TOPIC, 10
+                )
+
+                def sample(stamp_ns: int) -> PoseStamped:
+                    return ros_io.pose_stamped(T_MEASURED, "iiwa_link_0", stamp_ns)
+            else:
+                pub = self.peer.create_publisher(
+                    JointState, perturbation_node.JOINT_STATE_TOPIC, 10
+                )
+                names, q_kuka = measured_joints
+
+                def sample(stamp_ns: int) -> JointState:
+                    return ros_io.joint_state(names, q_kuka, stamp_ns)
+
             period_ns, t0_ns = int(1e9 / robot_rate_hz), self.peer.get_clock().now().nanoseconds
 
             def publish_robot_sample():
                 self.robot_stamps.append(t0_ns + len(self.robot_stamps) * period_ns)
-                pose_pub.publish(
-                    ros_io.pose_stamped(T_MEASURED, "iiwa_link_0", self.robot_stamps[-1])
-                )
+                pub.publish(sample(self.robot_stamps[-1]))
 
             self.robot_timer = self.peer.create_timer(1.0 / robot_rate_hz, publish_robot_sample)
         self.node = self.add(
             PerturbationNode(
                 context=self.ctx,
+                namespace=namespace,
                 parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()],
             )
         )
@@ -131,7 +154,7 @@ def test_publishes_nominal_plus_offset_at_its_rate_then_ends(graph_factory, capf
     ]
     assert lines[0].startswith(
         "perturbation started: clock_source=monotonic, sample_rate_hz=500.0, "
-        "nominal_source=parameter, rms_m="
+        "nominal_source=parameter, measured_source=ee_pose, rms_m="
     )
     assert ", axes=xyz, scheduling=normal, publishes " in lines[0]
     assert lines[1:] == [
@@ -226,6 +249,49 @@ def test_measured_nominal_is_the_first_ee_pose(graph_factory):
     )
     T_first = ros_io.pose_to_matrix(g.targets[0].pose)
     np.testing.assert_allclose(T_first[:3, :3], T_MEASURED[:3, :3], atol=1e-12)
+
+
+def test_from_the_lbr_stacks_joint_states_the_nominal_is_the_flange_and_the_robot_the_clock(
+    graph_factory,
+):
+    """measured_source joint_states in /lbr: the nominal pose is KUKA's flange at the joint states
+    (read by name, in any order; checked through the URDF), and each joint state is answered by
+    one target on /lbr/teleop/ee_target, stamped a period after it."""
+    names = [f"lbr_A{i}" for i in (3, 1, 7, 2, 5, 4, 6)]
+    q_kuka = np.array([0.3, 0.7, -0.2, -1.1, 0.4, 1.0, -0.5])  # in the order of lbr_A1..A7
+    order = [int(name[-1]) - 1 for name in names]
+    g = graph_factory(
+        measured_joints=(names, q_kuka[order]),
+        robot_rate_hz=100.0,
+        namespace="/lbr",
+        **SHORT,
+        sample_rate_hz=100.0,
+        measured_source="joint_states",
+        joint_names=[f"lbr_A{i}" for i in range(1, 8)],
+        frame_id="lbr_link_0",
+    )
+    assert g.node.resolve_topic_name(perturbation_node.TARGET_TOPIC) == "/lbr/teleop/ee_target"
+    assert g.spin_until(lambda: g.node.phase is Phase.HOLDING, timeout_s=15.0)
+    g.take()
+    np.testing.assert_allclose(
+        g.node.T_nominal, URDF.link_poses(q_kuka)["iiwa_link_ee"], atol=1e-12
+    )
+    assert g.targets and all(m.header.frame_id == "lbr_link_0" for m in g.targets)
+    target_stamps = stamps(g.targets)
+    assert np.all(np.isin(target_stamps - round(1e9 / 100.0), g.robot_stamps))
+    assert len(np.unique(target_stamps)) == len(target_stamps)
+
+
+def test_joint_states_without_the_named_joints_are_no_nominal(graph_factory):
+    g = graph_factory(
+        measured_joints=([f"iiwa_joint_{i}" for i in range(1, 8)], np.zeros(7)),
+        **SHORT,
+        measured_source="joint_states",
+        joint_names=[f"lbr_A{i}" for i in range(1, 8)],
+        start_timeout_s=0.5,
+    )
+    assert g.spin_until(g.node.finished.is_set, timeout_s=5.0)
+    assert g.node.exit_code == 1 and g.node.T_nominal is None
 
 
 def test_no_measured_pose_ends_with_exit_code_1_and_publishes_nothing(graph_factory):

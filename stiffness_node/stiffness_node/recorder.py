@@ -24,9 +24,9 @@ from __future__ import annotations
 import enum
 import re
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any, Callable, Iterable, Sequence
 
 from rosbags.interfaces import (
     Connection,
@@ -78,7 +78,10 @@ class RecorderError(Exception):
 
 @dataclass(frozen=True)
 class TopicSpec:
-    """A recorded topic: name, type ``pkg/msg/Name`` and whether to subscribe transient local."""
+    """A recorded topic: name, type ``pkg/msg/Name`` and whether to subscribe transient local.
+
+    The name is absolute or relative (resolved in the recorder's namespace).
+    """
 
     topic: str
     msgtype: str
@@ -86,7 +89,7 @@ class TopicSpec:
 
     def __post_init__(self) -> None:
         if not _TOPIC_NAME.fullmatch(self.topic):
-            raise ValueError(f"topic={self.topic!r} is not an absolute ROS topic name")
+            raise ValueError(f"topic={self.topic!r} is not a ROS topic name")
         if self.msgtype not in TYPESTORE.fielddefs:
             raise ValueError(
                 f"type {self.msgtype!r} of {self.topic} is not a message type of rosbags' "
@@ -94,20 +97,30 @@ class TopicSpec:
             )
 
 
-_TOPIC_NAME = re.compile(r"(/[A-Za-z_][A-Za-z0-9_]*)+")
+_TOPIC_NAME = re.compile(r"/?[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*")
 
-#: The experiment's topics (the interface contract); ground truth is latched: transient local.
+#: The experiment's topics (the interface contract), relative: in the root namespace the names of
+#: the notes, beside lbr_fri_ros2_stack (``-r __ns:=/lbr``) the stack's. The last two are the
+#: stack's (ros2_control's forward command controller and its estimated wrench). Ground truth is
+#: latched: transient local.
 EXPERIMENT_TOPICS: tuple[TopicSpec, ...] = (
-    TopicSpec("/teleop/ee_target", "geometry_msgs/msg/PoseStamped"),
-    TopicSpec("/perturbation/offset", "geometry_msgs/msg/Vector3Stamped"),
-    TopicSpec("/iiwa/joint_command", "sensor_msgs/msg/JointState"),
-    TopicSpec("/joint_states", "sensor_msgs/msg/JointState"),
-    TopicSpec("/iiwa/ee_pose", "geometry_msgs/msg/PoseStamped"),
-    TopicSpec("/iiwa/ee_wrench", "geometry_msgs/msg/WrenchStamped"),
-    TopicSpec("/iiwa/fri_state", "diagnostic_msgs/msg/DiagnosticArray"),
-    TopicSpec("/sim_bridge/ground_truth", "std_msgs/msg/String", transient_local=True),
-    TopicSpec("/iiwa_ik/diagnostics", "diagnostic_msgs/msg/DiagnosticArray"),
+    TopicSpec("teleop/ee_target", "geometry_msgs/msg/PoseStamped"),
+    TopicSpec("perturbation/offset", "geometry_msgs/msg/Vector3Stamped"),
+    TopicSpec("iiwa/joint_command", "sensor_msgs/msg/JointState"),
+    TopicSpec("joint_states", "sensor_msgs/msg/JointState"),
+    TopicSpec("iiwa/ee_pose", "geometry_msgs/msg/PoseStamped"),
+    TopicSpec("iiwa/ee_wrench", "geometry_msgs/msg/WrenchStamped"),
+    TopicSpec("iiwa/fri_state", "diagnostic_msgs/msg/DiagnosticArray"),
+    TopicSpec("sim_bridge/ground_truth", "std_msgs/msg/String", transient_local=True),
+    TopicSpec("iiwa_ik/diagnostics", "diagnostic_msgs/msg/DiagnosticArray"),
+    TopicSpec("forward_position_controller/commands", "std_msgs/msg/Float64MultiArray"),
+    TopicSpec("force_torque_broadcaster/wrench", "geometry_msgs/msg/WrenchStamped"),
 )
+
+
+def root_resolved(topic: str) -> str:
+    """Return ``topic`` as resolved in the root namespace."""
+    return topic if topic.startswith("/") else f"/{topic}"
 
 
 def parse_topic_spec(text: str) -> TopicSpec:
@@ -303,13 +316,24 @@ class RecorderConfig:
             extra = tuple(parse_topic_spec(text) for text in self.extra_topics)
         except ValueError as err:
             raise ValueError(f"extra_topics: {err}") from err
-        topics = EXPERIMENT_TOPICS + extra
-        names = [t.topic for t in topics]
+        object.__setattr__(self, "topics", EXPERIMENT_TOPICS + extra)
+        self.resolved_topics(root_resolved)  # the duplicates of the root namespace
+        object.__setattr__(self, "bag_path", Path(self.output_path or default_bag_name()))
+
+    def resolved_topics(self, resolve: Callable[[str], str]) -> tuple[TopicSpec, ...]:
+        """Return :attr:`topics` with their names resolved by ``resolve`` (a node's namespace).
+
+        Raises
+        ------
+        ValueError
+            Two topics resolve to one name (``extra_topics``).
+        """
+        resolved = tuple(replace(t, topic=resolve(t.topic)) for t in self.topics)
+        names = [t.topic for t in resolved]
         twice = sorted({name for name in names if names.count(name) > 1})
         if twice:
             raise ValueError(f"extra_topics: {twice} recorded already")
-        object.__setattr__(self, "topics", topics)
-        object.__setattr__(self, "bag_path", Path(self.output_path or default_bag_name()))
+        return resolved
 
 
 # ------------------------------------------------------------------------------------------ writer

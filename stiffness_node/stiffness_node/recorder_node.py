@@ -1,8 +1,9 @@
 """The ``recorder`` node: the experiment topics into a rosbag2 MCAP bag, in batches, none dropped.
 
 Subscribes, with ``raw=True`` (the exact wire bytes, never deserialised), to the topics of
-:data:`stiffness_node.recorder.EXPERIMENT_TOPICS` plus ``extra_topics``; their types come from
-that table, so no discovery wait is needed. Subscriptions are reliable keep-last ``qos_depth``
+:data:`stiffness_node.recorder.EXPERIMENT_TOPICS` plus ``extra_topics``, relative names resolved
+in the node's namespace (the bag has the full names); their types come from that table, so no
+discovery wait is needed. Subscriptions are reliable keep-last ``qos_depth``
 (1000) and volatile, except ``/sim_bridge/ground_truth``, which is transient local so that the
 late-joining recorder still gets the latched message.
 
@@ -115,17 +116,18 @@ class RecorderNode(CyclicNode):
             chunk_period_s=config.chunk_period_s,
             compression=Compression(config.compression),
         )
+        topics = config.resolved_topics(self.resolve_topic_name)  # recorded by their full names
         self._recorded = [
-            self._subscribe(spec, recorder.RequestedQos.initial(spec)) for spec in config.topics
+            self._subscribe(spec, recorder.RequestedQos.initial(spec)) for spec in topics
         ]
         self._diagnostics_pub = self.create_publisher(
             DiagnosticArray, STATUS_TOPIC, ros_io.DIAGNOSTICS_QOS
         )
         self.create_timer(1.0, self._publish_diagnostics)
-        self._counts_snapshot: dict[str, int] = {spec.topic: 0 for spec in config.topics}
+        self._counts_snapshot: dict[str, int] = {spec.topic: 0 for spec in topics}
         self._gaps = SequenceGaps()
         self._lost_snapshot: dict[str, int] = {}
-        self._matched_snapshot: dict[str, int] = {spec.topic: 0 for spec in config.topics}
+        self._matched_snapshot: dict[str, int] = {spec.topic: 0 for spec in topics}
         self._next_graph_check = 0.0  # monotonic [s]
         # an ordinary thread (no real-time scheduling); finalising a bag may take long
         self.start_loop(
@@ -135,7 +137,7 @@ class RecorderNode(CyclicNode):
             error_pause_s=config.take_period_s,
             join_timeout_s=30.0,
         )
-        self.get_logger().info(f"recording {len(config.topics)} topics into {config.bag_path}")
+        self.get_logger().info(f"recording {len(topics)} topics into {config.bag_path}")
         self.log_start("bag_path", "take_period_s", "chunk_period_s", "compression", "qos_depth")
 
     @property

@@ -35,7 +35,7 @@ from rclpy.serialization import deserialize_message, serialize_message
 from rosbags.highlevel import AnyReader
 from rosbags.interfaces import QosDurability, QosReliability
 from sensor_msgs.msg import JointState
-from std_msgs.msg import String
+from std_msgs.msg import Float64MultiArray, String
 
 from iiwa_common import direct_take, ros_io
 from stiffness_node import recorder_node
@@ -160,6 +160,7 @@ def read_truncated(mcap_path: Path) -> dict[str, list[bytes]]:
     [
         ("/chatter:std_msgs/String", TopicSpec("/chatter", "std_msgs/msg/String")),
         ("/a/b:geometry_msgs/msg/PoseStamped", TopicSpec("/a/b", "geometry_msgs/msg/PoseStamped")),
+        ("a/b:std_msgs/String", TopicSpec("a/b", "std_msgs/msg/String")),  # in the namespace
         (
             "/latched:std_msgs/msg/String:transient_local",
             TopicSpec("/latched", "std_msgs/msg/String", True),
@@ -174,7 +175,8 @@ def test_topic_specs_parse(text, expected):
     "text, match",
     [
         ("/chatter", "must be 'topic:type'"),
-        ("chatter:std_msgs/String", "not an absolute"),
+        ("1chatter:std_msgs/String", "not a ROS topic name"),
+        ("/chat ter:std_msgs/String", "not a ROS topic name"),
         ("/chatter:std_msgs/NoSuchType", "not a message type"),
         ("/x:std_msgs/String:latched", "must be 'topic:type'"),
     ],
@@ -260,7 +262,7 @@ def test_invalid_configs_are_refused_with_the_parameter_name(changes, match):
 def test_config_records_the_table_plus_extra_topics():
     config = RecorderConfig(output_path="bags/x", extra_topics=("/chatter:std_msgs/String",))
     assert config.topics == EXPERIMENT_TOPICS + (TopicSpec("/chatter", "std_msgs/msg/String"),)
-    assert [t.topic for t in config.topics if t.transient_local] == ["/sim_bridge/ground_truth"]
+    assert [t.topic for t in config.topics if t.transient_local] == ["sim_bridge/ground_truth"]
     assert RecorderConfig().bag_path.name.startswith("rosbag2_")
 
 
@@ -318,6 +320,70 @@ def publish_streams(publishers, n: int, rate_hz: float) -> dict[str, list[int]]:
             stamps[topic].append(stamp_ns)
         time.sleep(max(0.0, start + (i + 1) / rate_hz - time.monotonic()))
     return stamps
+
+
+def test_in_the_lbr_namespace_it_records_the_stacks_topics_by_their_full_names(tmp_path):
+    """``-r __ns:=/lbr``: the table's relative names are the stack's (/lbr/joint_states, its
+    forward controller's commands and estimated wrench); an absolute extra topic stays; a relative
+    extra topic that resolves to a table topic is refused."""
+    ctx = Context()
+    rclpy.init(context=ctx)
+    bag = tmp_path / "trial"
+    peer = rclpy.create_node("lbr_stack", context=ctx)
+    recorder = None
+    try:
+        streams = [
+            ("/lbr/joint_states", JointState, joints),
+            ("/lbr/force_torque_broadcaster/wrench", WrenchStamped, wrench),
+            ("/chatter", String, lambda i, _: String(data=str(i))),
+        ]
+        publishers = [peer.create_publisher(cls, topic, RELIABLE_10) for topic, cls, _ in streams]
+        commands = peer.create_publisher(
+            Float64MultiArray, "/lbr/forward_position_controller/commands", RELIABLE_10
+        )
+        recorder = RecorderNode(
+            context=ctx,
+            namespace="/lbr",
+            parameter_overrides=[
+                Parameter("output_path", value=str(bag)),
+                Parameter("extra_topics", value=["/chatter:std_msgs/String"]),
+            ],
+        )
+        assert wait_until(
+            lambda: all(p.get_subscription_count() >= 1 for p in [*publishers, commands]), 5.0
+        )
+        assert wait_until(
+            lambda: min(recorder.matched_publishers[t] for t, *_ in streams) >= 1, 5.0
+        )
+        n = 20
+        for i in range(n):
+            for (_, _, make), publisher in zip(streams, publishers, strict=True):
+                publisher.publish(make(i, time.time_ns()))
+            commands.publish(ros_io.float64_multi_array(np.full(7, 0.01 * i)))
+            time.sleep(0.005)
+        assert wait_until(lambda: all(recorder.counts[t] >= n for t, *_ in streams), 5.0)
+        recorder.destroy_node()
+        recorder = None
+        with pytest.raises(ValueError, match="recorded already"):
+            RecorderNode(
+                context=ctx,
+                namespace="/lbr",
+                parameter_overrides=[
+                    Parameter("output_path", value=str(tmp_path / "refused")),
+                    Parameter("extra_topics", value=["/lbr/joint_states:sensor_msgs/JointState"]),
+                ],
+            )
+    finally:
+        for node in (recorder, peer):
+            if node is not None:
+                node.destroy_node()
+        ctx.try_shutdown()
+    messages = read_bag(bag)
+    for topic, *_ in streams:
+        assert len(messages[topic]) == n, topic
+    forward = messages["/lbr/forward_position_controller/commands"]
+    assert [m.data[0] for _, m in forward] == pytest.approx([0.01 * i for i in range(n)])
+    assert "/joint_states" not in messages and "/iiwa/ee_pose" not in messages
 
 
 def test_round_trip_records_every_message_in_order_with_stamps_and_the_latched_ground_truth(

@@ -12,6 +12,7 @@ CORE_MODULES = [
     "iiwa_common.parameters",
     "iiwa_common.cdr",
     "iiwa_common.pacer",
+    "iiwa_common.shm_files",
     "iiwa_ik_node.solvers",
     "iiwa_ik_node._ik_kernels",
     "iiwa_ik_node.ik_core",

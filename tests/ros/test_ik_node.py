@@ -263,16 +263,19 @@ def test_elbow_target_is_honoured(make_graph):
     assert graph.spin_until(moved, timeout_s=10.0)
     q_before = graph.commands[-1][1]
 
+    steps = []
+
     def still():  # every target is answered, so wait until the answers stop moving
         nonlocal q_before
         graph.send_elbow(elbow_target)
         graph.send(T)
         graph.spin_for(0.02)
-        done = np.max(np.abs(graph.commands[-1][1] - q_before)) < 1e-6
+        steps.append(np.max(np.abs(graph.commands[-1][1] - q_before)))
         q_before = graph.commands[-1][1]
-        return done
+        return steps[-1] < 1e-6
 
-    assert graph.spin_until(still, timeout_s=10.0)
+    # the elbow converges by a step per answered target: a loaded machine answers fewer per second
+    assert graph.spin_until(still, timeout_s=60.0), (len(steps), steps[-5:])
     q = graph.commands[-1][1]
     assert np.linalg.norm(elbow_position(q, model) - elbow_target) < 0.5 * np.linalg.norm(
         elbow_home - elbow_target

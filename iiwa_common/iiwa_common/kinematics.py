@@ -286,6 +286,37 @@ def forward_kinematics(q: NDArray[np.float64], model: RobotModel = IIWA14) -> ND
     return frame_transforms(q, model)[N_JOINTS]
 
 
+def forward_kinematics_many(
+    q: NDArray[np.float64], model: RobotModel = IIWA14
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Return the orientations (n, 3, 3) and origins (n, 3) of frame 7 at DH joint angles (n, 7).
+
+    :func:`forward_kinematics` of every row, vectorised over the rows with numpy (the same
+    products in the same order as the compiled kernel, one joint at a time): for the analysis of
+    a whole recording, where a loop over the kernel would cost more than the products.
+    """
+    q = np.asarray(q, dtype=np.float64)
+    if q.ndim != 2 or q.shape[1] != N_JOINTS:
+        raise ValueError(f"q must have shape (n, {N_JOINTS}), got {q.shape}")
+    n = q.shape[0]
+    rotation = np.broadcast_to(np.eye(3), (n, 3, 3))
+    origin = np.zeros((n, 3))
+    cos_q, sin_q = np.cos(q), np.sin(q)
+    for joint in range(N_JOINTS):
+        # T_joint = Rz(q) Tz(d) Tx(a) Rx(alpha), applied to the columns x, y, z of the frame
+        c, s = cos_q[:, joint, None], sin_q[:, joint, None]
+        x, y, z = rotation[:, :, 0], rotation[:, :, 1], rotation[:, :, 2]
+        x_turned = c * x + s * y
+        y_turned = c * y - s * x
+        origin = origin + model.d[joint] * z + model.a[joint] * x_turned
+        cos_alpha, sin_alpha = model.cos_alpha[joint], model.sin_alpha[joint]
+        rotation = np.stack(
+            [x_turned, cos_alpha * y_turned + sin_alpha * z, cos_alpha * z - sin_alpha * y_turned],
+            axis=2,
+        )
+    return rotation, origin
+
+
 def geometric_jacobian(q: NDArray[np.float64], model: RobotModel = IIWA14) -> NDArray[np.float64]:
     """Return the 6x7 geometric Jacobian of frame 7, base frame: rows v [m/rad], w [rad/rad]."""
     jacobian = np.empty((6, N_JOINTS))

@@ -25,6 +25,7 @@ from numpy.typing import NDArray
 from . import bag_io, spectral
 from . import fit as fit_mod
 from . import report as report_mod
+from .robot_frames import ToolFrame
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -33,6 +34,7 @@ __all__ = [
     "AnalysisError",
     "AnalysisOutputs",
     "AnalysisResult",
+    "ToolFrame",
     "analyse",
     "default_out_dir",
 ]
@@ -42,7 +44,7 @@ DEFAULT_BAND_HZ = (1.0, 20.0)
 DEFAULT_SEGMENT_S = 2.0
 DEFAULT_FORMATS = ("png", "svg")
 REFERENCES = ("displacement", "offset")
-TOPIC_ROLES = ("displacement", "force", "reference", "ground_truth")
+TOPIC_ROLES = ("displacement", "force", "reference", "ground_truth", "joints")
 ProgressCallback = Callable[[int, int], None]
 
 
@@ -108,11 +110,18 @@ class AnalysisResult:
         return report_mod.markdown_report(self.report)
 
     def summary_lines(self) -> list[str]:
-        """Return the lines the ``stiffness`` command prints: K, VAF, recovery, written files."""
+        """Return the lines the ``stiffness`` command prints: K, VAF, frames, recovery, files."""
         lines = [
             f"K [N/m] = {self.report['fit']['stiffness']['value']}",
             f"VAF = {100 * self.report['vaf']['total']:.1f} %",
         ]
+        frames = self.data_quality.frames
+        if frames is not None and (
+            frames.displacement_from != "pose" or frames.force_frame != "base"
+        ):
+            lines.append(
+                "frames: " + report_mod.frames_summary(self.report["data_quality"]["frames"])
+            )
         if self.data_quality.recovered:
             lines.append(
                 "note: the bag was incomplete and recovered up to its last complete chunk "
@@ -137,13 +146,20 @@ def default_out_dir(bag: str | os.PathLike[str]) -> Path:
 def _trial_topics(
     topics: bag_io.TrialTopics | Mapping[str, str | None] | None,
 ) -> bag_io.TrialTopics:
+    """Return the topics of a mapping of roles.
+
+    A joints topic in a mapping without a displacement topic gives the displacement.
+    """
     if topics is None or isinstance(topics, bag_io.TrialTopics):
         return topics or bag_io.TrialTopics()
     unknown = sorted(set(topics) - set(TOPIC_ROLES))
     if unknown:
         raise AnalysisError(f"topics: unknown roles {unknown}; roles are {TOPIC_ROLES}")
+    roles = dict(topics)
+    if roles.get("joints") is not None:
+        roles.setdefault("displacement", None)
     try:
-        return bag_io.TrialTopics(**topics)
+        return bag_io.TrialTopics(**roles)
     except ValueError as err:
         raise AnalysisError(str(err)) from err
 
@@ -155,7 +171,10 @@ def _check_options(
     if reference not in REFERENCES:
         raise AnalysisError(f"reference={reference!r} must be one of {REFERENCES}")
     if reference == "offset" and topics.reference is None:
-        raise AnalysisError("reference='offset' needs a reference topic (topics.reference)")
+        raise AnalysisError(
+            "reference='offset' needs the perturbation offset topic (topics.reference); "
+            "without one use reference='displacement'"
+        )
     if not 0.0 <= overlap < 1.0:
         raise AnalysisError(f"overlap={overlap} must be in [0, 1)")
     if len(band_hz) != 2:
@@ -194,7 +213,7 @@ def _welch_settings(
     quality = trial.quality
     if quality.n_samples < needed:
         raise AnalysisError(
-            f"{trial.path}: topics {topics.displacement}, {topics.force} give "
+            f"{trial.path}: topics {topics.displacement_source}, {topics.force} give "
             f"{quality.n_samples} samples ({quality.duration_s:.3g} s at {fs:.4g} Hz); "
             f"nperseg={settings.nperseg} ({fs / settings.nperseg:.3g} Hz resolution) needs "
             f"{needed} samples for {min_averages} averages"
@@ -215,6 +234,8 @@ def analyse(
     symmetric: bool = False,
     refine: bool = False,
     topics: bag_io.TrialTopics | Mapping[str, str | None] | None = None,
+    tool: ToolFrame | None = None,
+    base_frames: Sequence[str] = (),
     plots: bool = True,
     formats: Sequence[str] = DEFAULT_FORMATS,
     out_dir: str | os.PathLike[str] | None = None,
@@ -238,8 +259,14 @@ def analyse(
     symmetric : constrain K, B and I to be symmetric.
     refine : refine the linear fit by Nelder-Mead (needs ``reference="displacement"``).
     topics : topic names, a :class:`bag_io.TrialTopics` or a mapping from roles
-        (displacement, force, reference, ground_truth) to topics (None: not read) that replaces
-        those roles of the defaults.
+        (displacement, force, reference, ground_truth, joints) to topics (None: not read) that
+        replaces those roles of the defaults. A joints topic (sensor_msgs/JointState, KUKA's
+        convention, joints by name) in a mapping without a displacement topic gives the
+        displacement by forward kinematics; it also turns a force in the flange or tool frame
+        into the base frame (:mod:`stiffness_node.bag_io`, Frames).
+    tool : a frame fixed to KUKA's flange (:class:`ToolFrame`): the displacement from the joints
+        is measured at its origin, and the force topic may be in its frame. None: the flange.
+    base_frames : further names of the robot's base frame beside ``<prefix>link_0``.
     plots : make the figures (``result.figures``; saved when ``out_dir`` is given).
     formats : file formats of the saved figures.
     out_dir : folder to write ``report.json``, ``report.md`` and the figures into (made if
@@ -266,7 +293,12 @@ def analyse(
     use_reference = reference == "offset"
     try:
         trial = bag_io.read_trial(
-            bag, topics=trial_topics, require_reference=use_reference, progress=progress
+            bag,
+            topics=trial_topics,
+            tool=tool,
+            base_frames=tuple(base_frames),
+            require_reference=use_reference,
+            progress=progress,
         )
     except bag_io.BagError as err:
         raise AnalysisError(str(err)) from err
@@ -328,6 +360,8 @@ def analyse(
         "symmetric": symmetric,
         "refine": refine,
         "topics": {role: getattr(trial_topics, role) for role in TOPIC_ROLES},
+        "tool": tool,
+        "base_frames": list(base_frames),
     }
     report = report_mod.build_report(trial, estimate, fit, vaf, ellipse, run_settings)
     timings["total"] = time.perf_counter() - t0

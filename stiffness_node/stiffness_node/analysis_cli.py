@@ -119,8 +119,39 @@ def build_parser() -> argparse.ArgumentParser:
         "--topics",
         nargs="+",
         metavar="ROLE=TOPIC",
-        help="topic names, ROLE in displacement, force, reference, ground_truth "
-        "(e.g. force=/ft/wrench reference=none)",
+        help="topic names, ROLE in displacement, force, reference, ground_truth, joints "
+        "(e.g. force=/ft/wrench reference=none); joints: a sensor_msgs/JointState topic "
+        "(KUKA's convention, iiwa_joint_1..7 or lbr_A1..A7 by name) whose forward kinematics "
+        "gives the displacement when no displacement topic is named, and turns a force in the "
+        "flange or tool frame into the base frame",
+    )
+    parser.add_argument(
+        "--tool-xyz",
+        nargs=3,
+        type=float,
+        metavar=("X", "Y", "Z"),
+        help="origin of a tool frame in KUKA's flange frame <prefix>link_ee [m]: the "
+        "displacement from the joints is measured there (default: at the flange)",
+    )
+    parser.add_argument(
+        "--tool-rpy",
+        nargs=3,
+        type=float,
+        metavar=("R", "P", "Y"),
+        help="orientation of the tool frame in the flange frame [rad], URDF roll-pitch-yaw "
+        "(about the flange's fixed x, y, z axes; default: 0 0 0)",
+    )
+    parser.add_argument(
+        "--tool-frame",
+        metavar="NAME",
+        help="frame_id of the tool frame, for a force topic measured in it (an F/T sensor)",
+    )
+    parser.add_argument(
+        "--base-frame",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="another name of the robot's base frame beside <prefix>link_0 (repeatable)",
     )
     parser.add_argument("--no-plots", action="store_true", help="skip the figures")
     parser.add_argument(
@@ -130,8 +161,28 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _tool(args: argparse.Namespace) -> analysis.ToolFrame | None:
+    """Return the tool frame of ``--tool-xyz``, ``--tool-rpy``, ``--tool-frame`` (or None)."""
+    if args.tool_xyz is None and args.tool_rpy is None and args.tool_frame is None:
+        return None
+    try:
+        return analysis.ToolFrame(
+            name=args.tool_frame,
+            xyz_m=tuple(args.tool_xyz or (0.0, 0.0, 0.0)),
+            rpy_rad=tuple(args.tool_rpy or (0.0, 0.0, 0.0)),
+        )
+    except ValueError as err:
+        raise analysis.AnalysisError(str(err)) from err
+
+
 def options_from_arguments(args: argparse.Namespace) -> dict[str, Any]:
-    """Return the keyword arguments of :func:`analysis.analyse` for the parsed command line."""
+    """Return the keyword arguments of :func:`analysis.analyse` for the parsed command line.
+
+    Raises
+    ------
+    analysis.AnalysisError
+        For a malformed ``--topics`` item or tool frame.
+    """
     return {
         "band_hz": tuple(args.band),
         "nperseg": args.nperseg,
@@ -143,6 +194,8 @@ def options_from_arguments(args: argparse.Namespace) -> dict[str, Any]:
         "symmetric": args.symmetric,
         "refine": args.refine,
         "topics": _parse_topics(args.topics),
+        "tool": _tool(args),
+        "base_frames": tuple(args.base_frame),
         "plots": not args.no_plots,
         "formats": tuple(f.strip() for f in args.formats.split(",") if f.strip()),
         "out_dir": args.out or analysis.default_out_dir(args.bag),

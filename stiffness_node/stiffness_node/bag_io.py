@@ -18,7 +18,27 @@ Each 3-vector signal comes from the first 3-vector field after the ``std_msgs/He
 ``PoseStamped.pose.position``, ``WrenchStamped.wrench.force``, ``Vector3Stamped.vector``,
 ``PointStamped.point``. Times are the header stamps (integer ns), not the bag's log times.
 All signals are interpolated linearly onto one uniform grid whose step is the median stamp
-interval of the displacement topic, over the time span that every signal covers.
+interval of the displacement topic (or of the joints topic when it gives the displacement),
+over the time span that every signal covers.
+
+Frames
+------
+The analysis works in the robot's base frame (:mod:`stiffness_node.robot_frames` names the
+frames). The displacement is the position of a pose topic in the base frame, or, from a
+``sensor_msgs/JointState`` topic (the ``joints`` role: joints found by name, KUKA's convention),
+the origin of KUKA's flange ``<prefix>link_ee`` or of a tool frame fixed to it, by forward
+kinematics at each joint-state stamp. The force topic may be in the base frame, the flange frame
+or the tool frame (its ``header.frame_id``); a force in the flange or tool frame is turned into
+the base frame sample by sample, with the orientation of that frame at the force's own stamp:
+the joint positions are interpolated linearly to the force stamps and the forward kinematics is
+evaluated there, then the base-frame force is resampled like any other signal. Rotating before
+resampling keeps each force sample with the orientation it was measured in (a sensor may run at
+its own rate and clock), and the grid then interpolates the base-frame force, the signal that
+enters the estimate, exactly as for a force recorded in the base frame. Only the force vector is
+read (translational impedance); torques are ignored. The force is the force of the hand on the
+robot in every frame (``-F = Z X``, :mod:`stiffness_node.spectral`). Every message of the force
+and pose topics must carry the same known frame_id; the reference topic's frame is not checked
+(a fixed linear map of the instrument leaves the reference estimate unchanged).
 
 Decoding
 --------
@@ -31,6 +51,7 @@ from __future__ import annotations
 
 import json
 import os
+import struct
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Iterable, Sequence
@@ -39,6 +60,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from iiwa_common import cdr
+
+from . import robot_frames
+from .robot_frames import FrameKind, ToolFrame
 
 if TYPE_CHECKING:
     from rosbags.typesys.store import Typestore
@@ -52,6 +76,10 @@ VECTOR_FIELDS: dict[str, str] = {
     "geometry_msgs/msg/PointStamped": "point",
 }
 GROUND_TRUTH_TYPE = "std_msgs/msg/String"
+JOINT_STATE_TYPE = "sensor_msgs/msg/JointState"
+# plain CDR: the 4-byte encapsulation header, header.stamp (int32, uint32), then frame_id's length
+_FRAME_ID_LENGTH = struct.Struct("<I")
+_FRAME_ID_LENGTH_AT = len(cdr.CDR_HEADER) + 8
 # An interval longer than this many median intervals counts as a gap.
 GAP_FACTOR = 1.5
 ProgressCallback = Callable[[int, int], None]
@@ -81,20 +109,45 @@ class TruncatedBagError(BagError):
     """The file ends early and nothing (or, without recovery, not all) could be read."""
 
 
+class JointNamesError(BagError):
+    """The joints topic does not name the iiwa's seven joints (unknown names, a joint missing)."""
+
+
+class UnknownFrameError(BagError):
+    """A topic's frame_id is no frame the kinematics knows (or changes during the trial)."""
+
+
 @dataclass(frozen=True)
 class TrialTopics:
-    """Topic names of a trial. ``reference`` and ``ground_truth`` are optional (None: not read)."""
+    """Topic names of a trial; None: not read.
 
-    displacement: str = "/iiwa/ee_pose"
+    ``displacement`` is a pose (or point) topic in the base frame. ``joints`` is a
+    ``sensor_msgs/JointState`` topic: with ``displacement=None`` the displacement is the forward
+    kinematics of its joints (flange or tool origin), and it turns a force in the flange or tool
+    frame into the base frame. One of the two is needed. ``reference`` and ``ground_truth`` are
+    read when present.
+    """
+
+    displacement: str | None = "/iiwa/ee_pose"
     force: str = "/iiwa/ee_wrench"
     reference: str | None = "/perturbation/offset"
     ground_truth: str | None = "/sim_bridge/ground_truth"
+    joints: str | None = None
 
     def __post_init__(self) -> None:
-        for name in ("displacement", "force", "reference", "ground_truth"):
+        for name in ("displacement", "force", "reference", "ground_truth", "joints"):
             value = getattr(self, name)
             if value is not None and not (isinstance(value, str) and value.startswith("/")):
                 raise ValueError(f"topic {name}={value!r} must be an absolute topic name")
+        if self.displacement is None and self.joints is None:
+            raise ValueError("topics need a displacement topic or a joints topic")
+
+    @property
+    def displacement_source(self) -> str:
+        """Return the topic the displacement comes from (the pose topic, else the joints)."""
+        source = self.displacement or self.joints
+        assert source is not None  # __post_init__
+        return source
 
 
 @dataclass(frozen=True)
@@ -125,18 +178,37 @@ class RecoveryInfo:
 
 
 @dataclass(frozen=True)
+class SignalFrames:
+    """Where the displacement was measured and in which frame the force came (module docstring).
+
+    ``displacement_from`` is "pose" (the displacement topic's position) or "joints" (forward
+    kinematics of the joints topic); ``displacement_point`` "pose", "flange" or "tool" (the
+    origin the displacement follows). ``force_frame_id`` is the force topic's frame_id and
+    ``force_frame`` what it is ("base", "flange", "tool"); a force not in "base" was rotated into
+    the base frame at each force stamp. ``tool`` is the tool frame given, if any.
+    """
+
+    displacement_from: str
+    displacement_point: str
+    force_frame_id: str
+    force_frame: str
+    tool: ToolFrame | None = None
+
+
+@dataclass(frozen=True)
 class DataQuality:
     """How the trial was read and how good its timing is."""
 
     path: str
     source: str  # "rosbag2" | "mcap" | "recovered"
-    topics: dict[str, TopicQuality]  # by role: displacement, force, reference
+    topics: dict[str, TopicQuality]  # by role: displacement or joints, force, reference
     sample_rate_hz: float
     n_samples: int
     duration_s: float
     recovered: bool
     recovery: RecoveryInfo | None
     notes: tuple[str, ...] = ()
+    frames: SignalFrames | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """Return the fields as nested dicts (for JSON)."""
@@ -149,8 +221,8 @@ class Trial:
 
     ``displacement_m`` is the measured end-effector position minus ``rest_position_m`` (the
     ground truth's rest position when the bag has one, else the mean position), base frame.
-    ``force_n`` is the measured force of the hand on the robot. ``reference_m`` is the commanded
-    perturbation offset (None when not read).
+    ``force_n`` is the measured force of the hand on the robot, base frame. ``reference_m`` is
+    the commanded perturbation offset (None when not read).
     """
 
     path: str
@@ -193,6 +265,60 @@ def decode_vector_stamped(
     return cdr.stamped_values(raw, msgtype, VECTOR_FIELDS[msgtype], typestore)
 
 
+def _stamp_ns(raw: bytes | memoryview, msgtype: str, typestore: Typestore | None) -> int:
+    """Header stamp [ns] of one message (read in place when little endian)."""
+    try:
+        return cdr.stamp_ns_of_cdr(bytes(raw[: _FRAME_ID_LENGTH_AT + 4]))
+    except ValueError:
+        stamp = cdr.deserialize(raw, msgtype, typestore)["header"]["stamp"]
+        return int(stamp["sec"]) * 1_000_000_000 + int(stamp["nanosec"])
+
+
+def decode_joint_states(
+    raw: Sequence[bytes | memoryview], typestore: Typestore | None = None
+) -> tuple[NDArray[np.int64], tuple[str, ...], NDArray[np.float64]]:
+    """Header stamps [ns] (n,), joint names and positions (n, len(names)) of JointState messages.
+
+    The names are the first message's; every message's positions are taken by those names (in
+    any order; messages that name them in the first one's order are read in place). Raises
+    ``ValueError`` naming the message if one lacks a joint, names one twice, has not one
+    position per name, or is no serialized JointState.
+    """
+    if not raw:
+        return np.zeros(0, np.int64), (), np.zeros((0, 0))
+    names = tuple(cdr.deserialize(raw[0], JOINT_STATE_TYPE, typestore)["name"])
+    reader = cdr.JointStateCdrReader(names, typestore)
+    stamps = np.empty(len(raw), np.int64)
+    positions = np.empty((len(raw), len(names)))
+    for i, message in enumerate(raw):
+        try:
+            positions[i] = reader.positions(bytes(message))
+            stamps[i] = _stamp_ns(message, JOINT_STATE_TYPE, typestore)
+        except ValueError as err:
+            raise ValueError(f"message {i}: {err}") from err
+    return stamps, names, positions
+
+
+def frame_ids(
+    raw: Sequence[bytes | memoryview], msgtype: str, typestore: Typestore | None = None
+) -> set[str]:
+    """Return the distinct ``header.frame_id`` of messages of ``msgtype``.
+
+    Read in place from little-endian plain CDR, else decoded in full.
+    """
+    encoded: set[bytes] = set()
+    decoded: set[str] = set()
+    start = _FRAME_ID_LENGTH_AT + _FRAME_ID_LENGTH.size
+    for message in raw:
+        if bytes(message[: len(cdr.CDR_HEADER)]) == cdr.CDR_HEADER and len(message) >= start:
+            (length,) = _FRAME_ID_LENGTH.unpack_from(message, _FRAME_ID_LENGTH_AT)
+            if 1 <= length <= len(message) - start and message[start + length - 1] == 0:
+                encoded.add(bytes(message[start : start + length - 1]))
+                continue
+        decoded.add(cdr.deserialize(message, msgtype, typestore)["header"]["frame_id"])
+    return decoded | {name.decode("utf-8", "replace") for name in encoded}
+
+
 # --------------------------------------------------------------------------------------------
 # reading messages
 
@@ -214,6 +340,7 @@ def _wanted_topics(topics: TrialTopics) -> dict[str, str]:
     """Role -> topic name for the topics to read."""
     roles = {
         "displacement": topics.displacement,
+        "joints": topics.joints,
         "force": topics.force,
         "reference": topics.reference,
         "ground_truth": topics.ground_truth,
@@ -448,10 +575,94 @@ def _parse_ground_truth(
     return last, notes
 
 
+def _single_frame_id(
+    path: Path, role: str, topic: str, topic_data: _TopicData, typestore: Typestore
+) -> str:
+    """Return the one frame_id of a topic's messages; :class:`UnknownFrameError` for several."""
+    try:
+        ids = frame_ids(topic_data.raw, topic_data.msgtype, typestore)
+    except Exception as err:  # noqa: BLE001  rosbags SerdeError and friends
+        raise CorruptBagError(
+            f"{path}: topic {topic}: cannot decode {topic_data.msgtype} "
+            f"({type(err).__name__}: {err})"
+        ) from err
+    if len(ids) != 1:
+        raise UnknownFrameError(
+            f"{path}: {role} topic {topic} changes frame_id during the trial ({sorted(ids)}); "
+            "expected one frame"
+        )
+    return ids.pop()
+
+
+def _joint_states(
+    path: Path, topic: str, topic_data: _TopicData, typestore: Typestore
+) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """Stamps (n,) and joints 1..7 (n, 7) [rad], KUKA's convention, of the joints topic."""
+    if topic_data.msgtype != JOINT_STATE_TYPE:
+        raise CorruptBagError(
+            f"{path}: joints topic {topic} has type {topic_data.msgtype}; "
+            f"expected {JOINT_STATE_TYPE}"
+        )
+    try:
+        stamps, names, positions = decode_joint_states(topic_data.raw, typestore)
+        columns = robot_frames.joint_columns(names)
+    except ValueError as err:
+        # JointNameError, or a later message without the first one's joints
+        raise JointNamesError(f"{path}: joints topic {topic}: {err}") from err
+    except Exception as err:  # noqa: BLE001  rosbags SerdeError and friends
+        raise CorruptBagError(
+            f"{path}: topic {topic}: cannot decode {topic_data.msgtype} "
+            f"({type(err).__name__}: {err})"
+        ) from err
+    _check_stamps(path, topic, stamps)
+    q_kuka = positions[:, list(columns)]
+    if not np.isfinite(q_kuka).all():
+        raise CorruptBagError(f"{path}: topic {topic}: non-finite joint positions")
+    return stamps, q_kuka
+
+
+def _check_frames(
+    path: Path,
+    topics: TrialTopics,
+    data: dict[str, _TopicData],
+    typestore: Typestore,
+    tool: ToolFrame | None,
+    base_frames: Sequence[str],
+) -> tuple[str, FrameKind]:
+    """Check the pose topic is in the base frame; return the force's frame_id and what it is."""
+    base_names = ", or " + ", ".join(base_frames) if base_frames else ""
+    if topics.displacement is not None:
+        pose_frame = _single_frame_id(
+            path, "displacement", topics.displacement, data[topics.displacement], typestore
+        )
+        if robot_frames.classify_frame(pose_frame, None, base_frames) is not FrameKind.BASE:
+            raise UnknownFrameError(
+                f"{path}: displacement topic {topics.displacement} has frame_id {pose_frame!r}; "
+                f"expected the base frame (<prefix>link_0: iiwa_link_0, lbr_link_0{base_names})"
+            )
+    force_frame_id = _single_frame_id(path, "force", topics.force, data[topics.force], typestore)
+    force_frame = robot_frames.classify_frame(force_frame_id, tool, base_frames)
+    if force_frame is None:
+        tool_name = tool.name if tool is not None else None
+        raise UnknownFrameError(
+            f"{path}: force topic {topics.force} has frame_id {force_frame_id!r}; expected "
+            f"{robot_frames.EXPECTED_FRAMES}{base_names} or the tool frame "
+            + (f"{tool_name!r}" if tool_name is not None else "(none given: tool name)")
+        )
+    if force_frame is not FrameKind.BASE and topics.joints is None:
+        raise MissingTopicError(
+            f"{path}: force topic {topics.force} is in the {force_frame.value} frame "
+            f"{force_frame_id!r}: turning it into the base frame needs a joints topic"
+        )
+    return force_frame_id, force_frame
+
+
 def read_trial(
     path: str | os.PathLike[str],
     *,
     topics: TrialTopics = TrialTopics(),
+    tool: ToolFrame | None = None,
+    base_frames: Sequence[str] = (),
     require_reference: bool = False,
     min_samples: int = 2,
     recover: bool = True,
@@ -463,6 +674,10 @@ def read_trial(
     ----------
     path : bag directory or ``.mcap`` file.
     topics : topic names; the reference and ground-truth topics are read when present.
+    tool : a frame fixed to KUKA's flange. With a joints topic and no displacement topic the
+        displacement is measured at its origin (None: at the flange's); the force topic may be in
+        its frame (``tool.name``).
+    base_frames : further names of the base frame, beside ``<prefix>link_0``.
     require_reference : raise :class:`MissingTopicError` when the reference topic is absent.
     min_samples : fewest samples on the uniform grid the caller can use (e.g. what the requested
         spectral resolution needs); fewer raise :class:`InsufficientDataError`.
@@ -473,7 +688,10 @@ def read_trial(
 
     Raises
     ------
-    BagError (one of its subclasses), naming the file and topic.
+    BagError (one of its subclasses), naming the file and topic: :class:`UnknownFrameError` for a
+    force or pose topic in a frame the kinematics does not know, :class:`JointNamesError` for a
+    joints topic without the iiwa's seven joints, :class:`MissingTopicError` also for a force in
+    the flange or tool frame without a joints topic.
     """
     path = Path(path)
     wanted = _wanted_topics(topics)
@@ -481,15 +699,22 @@ def read_trial(
         path, wanted.values(), recover=recover, progress=progress
     )
 
-    required = ["displacement", "force"] + (["reference"] if require_reference else [])
-    for role in required:
+    required = [role for role in ("displacement", "joints", "force") if role in wanted]
+    for role in required + (["reference"] if require_reference else []):
         topic = wanted.get(role)
         if topic is None:
             raise MissingTopicError(f"{path}: no {role} topic configured")
         if topic not in data or not data[topic].raw:
             listing = ", ".join(sorted(available)) or "none"
             what = "has no messages" if topic in available else "is not in the bag"
-            raise MissingTopicError(f"{path}: {role} topic {topic} {what} (topics: {listing})")
+            needed = (
+                ": the offset reference needs it (the displacement reference does not)"
+                if role == "reference"
+                else ""
+            )
+            raise MissingTopicError(
+                f"{path}: {role} topic {topic} {what} (topics: {listing}){needed}"
+            )
 
     signal_roles = [
         r
@@ -518,20 +743,50 @@ def read_trial(
             raise CorruptBagError(f"{path}: topic {topic}: non-finite values")
         quality[role] = stamp_quality(topic, topic_data.msgtype, stamps[role])
 
+    force_frame_id, force_frame = _check_frames(path, topics, data, typestore, tool, base_frames)
+    span = dict(stamps)  # the signals the grid must lie within
+    if topics.joints is not None:
+        joint_stamps, q_kuka = _joint_states(path, topics.joints, data[topics.joints], typestore)
+        quality["joints"] = stamp_quality(topics.joints, data[topics.joints].msgtype, joint_stamps)
+        span["joints"] = joint_stamps
+        T_flange_tool = None if tool is None else tool.transform()
+        if topics.displacement is None:
+            stamps["displacement"] = joint_stamps
+            values["displacement"] = robot_frames.frame_poses(q_kuka, T_flange_tool)[1]
+            signal_roles.insert(0, "displacement")
+        if force_frame is not FrameKind.BASE:
+            # the orientation at each force stamp (module docstring, Frames)
+            q_at_force = robot_frames.interpolate_joint_positions(
+                joint_stamps, q_kuka, stamps["force"]
+            )
+            R_base_force, _ = robot_frames.frame_poses(
+                q_at_force, T_flange_tool if force_frame is FrameKind.TOOL else None
+            )
+            values["force"] = robot_frames.rotate_into_base(values["force"], R_base_force)
+    frames = SignalFrames(
+        displacement_from="pose" if topics.displacement is not None else "joints",
+        displacement_point=(
+            "pose" if topics.displacement is not None else "flange" if tool is None else "tool"
+        ),
+        force_frame_id=force_frame_id,
+        force_frame=force_frame.value,
+        tool=tool,
+    )
+
     ground_truth, notes = None, []
     if "ground_truth" in wanted and wanted["ground_truth"] in data:
         gt_data = data[wanted["ground_truth"]]
         ground_truth, notes = _parse_ground_truth(gt_data.raw, typestore, gt_data.msgtype)
 
     dt_ns = int(round(np.median(np.diff(stamps["displacement"]))))
-    t_start = max(int(s[0]) for s in stamps.values())
-    t_end = min(int(s[-1]) for s in stamps.values())
+    t_start = max(int(s[0]) for s in span.values())
+    t_end = min(int(s[-1]) for s in span.values())
     n_samples = (t_end - t_start) // dt_ns + 1 if t_end > t_start else 0
     rate_hz = 1e9 / dt_ns
     if n_samples < max(min_samples, 2):
         raise InsufficientDataError(
-            f"{path}: topics {', '.join(wanted[r] for r in signal_roles)} overlap for {n_samples} "
-            f"samples ({max(t_end - t_start, 0) * 1e-9:.3g} s at {rate_hz:.4g} Hz); "
+            f"{path}: topics {', '.join(q.topic for q in quality.values())} overlap for "
+            f"{n_samples} samples ({max(t_end - t_start, 0) * 1e-9:.3g} s at {rate_hz:.4g} Hz); "
             f"the requested resolution needs at least {min_samples} samples "
             f"({min_samples / rate_hz:.3g} s)"
         )
@@ -568,6 +823,7 @@ def read_trial(
         recovered=recovery is not None,
         recovery=recovery,
         notes=tuple(notes),
+        frames=frames,
     )
     return Trial(
         path=str(path),
@@ -596,14 +852,19 @@ __all__ = [
     "CorruptBagError",
     "DataQuality",
     "InsufficientDataError",
+    "JointNamesError",
     "MissingTopicError",
     "NonMonotonicStampsError",
     "RecoveryInfo",
+    "SignalFrames",
     "TopicQuality",
     "Trial",
     "TrialTopics",
     "TruncatedBagError",
+    "UnknownFrameError",
+    "decode_joint_states",
     "decode_vector_stamped",
+    "frame_ids",
     "read_trial",
     "required_samples",
     "stamp_quality",

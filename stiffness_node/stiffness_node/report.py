@@ -154,6 +154,27 @@ def build_report(
     return _jsonable(report)
 
 
+def frames_summary(frames: dict[str, Any]) -> str:
+    """Return one line on where the displacement was measured and the force's frame.
+
+    ``frames`` is a :class:`stiffness_node.bag_io.SignalFrames` as a dict (what the report's
+    ``data_quality.frames`` holds).
+    """
+    if frames["displacement_from"] == "pose":
+        displacement = "displacement from the pose topic"
+    else:
+        tool = frames.get("tool")
+        point = "KUKA's flange"
+        if frames["displacement_point"] == "tool" and tool is not None:
+            name = f" {tool['name']!r}" if tool.get("name") else ""
+            point = f"the tool frame{name} (xyz {tool['xyz_m']} m, rpy {tool['rpy_rad']} rad)"
+        displacement = f"displacement of the origin of {point} by forward kinematics of the joints"
+    force = f"force in {frames['force_frame_id']!r} ({frames['force_frame']})"
+    if frames["force_frame"] != "base":
+        force += ", turned into the base frame at each force stamp"
+    return f"{displacement}; {force}"
+
+
 def _matrix_md(value: Any, std: Any) -> str:
     rows = ["| | x | y | z |", "|---|---|---|---|"]
     for axis, row_v, row_s in zip("xyz", value, std, strict=True):
@@ -213,6 +234,9 @@ def markdown_report(report: dict[str, Any]) -> str:
             f"jitter RMS {1e6 * q['jitter_rms_s']:.0f} µs, {q['n_gaps']} gaps "
             f"(longest {1e3 * q['longest_gap_s']:.1f} ms)"
         )
+    frames = dq.get("frames")
+    if frames:
+        lines.append(f"- frames: {frames_summary(frames)}")
     lines += [f"- note: {note}" for note in dq["notes"]]
     gt = report.get("ground_truth")
     if gt:
@@ -242,4 +266,10 @@ def write_report(report: dict[str, Any], out_dir: str | Path) -> tuple[Path, Pat
     return json_path, md_path
 
 
-__all__ = ["build_report", "ground_truth_comparison", "markdown_report", "write_report"]
+__all__ = [
+    "build_report",
+    "frames_summary",
+    "ground_truth_comparison",
+    "markdown_report",
+    "write_report",
+]

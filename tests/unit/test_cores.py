@@ -25,6 +25,7 @@ CORE_MODULES = [
     "stiffness_node.fit",
     "stiffness_node.bag_io",
     "stiffness_node.recorder",
+    "stiffness_node.robot_frames",
 ]
 
 

@@ -168,3 +168,16 @@ def test_kuka_conversion_flips_joints_2_4_6():
     q = np.arange(1.0, 8.0) / 10
     np.testing.assert_array_equal(K.kuka_from_dh(q), q * [1, -1, 1, -1, 1, -1, 1])
     np.testing.assert_array_equal(K.dh_from_kuka(K.kuka_from_dh(q)), q)
+
+
+def test_forward_kinematics_of_many_rows_is_the_kernel_row_by_row():
+    rng = np.random.default_rng(11)
+    model = K.iiwa14_flange_model(0.05)
+    q = rng.uniform(model.q_min, model.q_max, size=(200, 7))
+    rotation, origin = K.forward_kinematics_many(q, model)
+    for row, R, p in zip(q, rotation, origin, strict=True):
+        T = K.forward_kinematics(row, model)
+        np.testing.assert_array_equal(R, T[:3, :3])
+        np.testing.assert_allclose(p, T[:3, 3], atol=1e-15)
+    with pytest.raises(ValueError, match=r"q must have shape \(n, 7\)"):
+        K.forward_kinematics_many(q[:, :6], model)

@@ -44,6 +44,7 @@ from numpy.typing import NDArray
 from iiwa_common.kinematics import (
     BASE_FRAME,
     RobotModel,
+    geometric_jacobian,
     iiwa14_flange_model,
     quaternion_to_matrix,
 )
@@ -61,6 +62,7 @@ __all__ = [
     "AXES",
     "PerturbationSpec",
     "perturbation_signal",
+    "joint_velocity_demand",
     "fade_envelope",
     "full_amplitude_mask",
     "Phase",
@@ -203,6 +205,26 @@ def perturbation_signal(spec: PerturbationSpec) -> tuple[NDArray[np.float64], ND
             x *= spec.rms_m / math.sqrt(float(np.mean(x[full] ** 2)))
         offset_m[:, axis] = x
     return t_s, offset_m
+
+
+def joint_velocity_demand(
+    offset_m: NDArray[np.float64],
+    sample_rate_hz: float,
+    q_dh: NDArray[np.float64],
+    model: RobotModel,
+) -> NDArray[np.float64]:
+    """Return the peak joint speed (7,) the offsets ask for at joints ``q_dh``, over ``v_max``.
+
+    The offsets' velocity (central differences at ``sample_rate_hz``) with the orientation held,
+    mapped to the least-norm joint velocity ``pinv(J) [v; 0]`` of the end effector of ``model``
+    at ``q_dh`` (the posture does not change over millimetres); per joint, the peak of its
+    absolute value over ``model.v_max``. 1 is the robot's velocity limit.
+    """
+    velocity = np.gradient(np.asarray(offset_m, dtype=np.float64), 1.0 / sample_rate_hz, axis=0)
+    twist = np.zeros((6, velocity.shape[0]))
+    twist[:3] = velocity.T
+    qdot = np.linalg.pinv(geometric_jacobian(np.asarray(q_dh, dtype=np.float64), model)) @ twist
+    return np.max(np.abs(qdot), axis=1) / model.v_max
 
 
 class Phase(enum.Enum):

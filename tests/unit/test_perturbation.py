@@ -12,13 +12,17 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from scipy import signal
+from scipy.spatial.transform import Rotation
+from urdf_oracle import URDF
 
+from iiwa_common.kinematics import KUKA_JOINT_SIGN, iiwa14_flange_model
 from stiffness_node.perturbation import (
     PerturbationNodeConfig,
     PerturbationSchedule,
     PerturbationSpec,
     Phase,
     full_amplitude_mask,
+    joint_velocity_demand,
     perturbation_signal,
 )
 
@@ -179,3 +183,36 @@ def test_schedule_phases_and_sample_indices():
     assert schedule.tick_ns(503 * ms) == 504 * ms
     np.testing.assert_array_equal(schedule.offset(-1), np.zeros(3))
     np.testing.assert_array_equal(schedule.offset(7), perturbation_signal(spec)[1][7])
+
+
+def _urdf_jacobian(q_kuka: np.ndarray, h: float = 1e-6) -> np.ndarray:
+    """6x7 Jacobian of the URDF's flange by central differences (KUKA angles)."""
+    columns = []
+    for i in range(7):
+        step = np.zeros(7)
+        step[i] = h
+        plus, minus = (URDF.link_poses(q_kuka + s * step)["iiwa_link_ee"] for s in (1, -1))
+        linear = (plus[:3, 3] - minus[:3, 3]) / (2 * h)
+        angular = Rotation.from_matrix(plus[:3, :3] @ minus[:3, :3].T).as_rotvec() / (2 * h)
+        columns.append(np.concatenate([linear, angular]))
+    return np.array(columns).T
+
+
+def test_joint_velocity_demand_is_the_least_norm_joint_speed_over_the_limit():
+    """Against the URDF's Jacobian by finite differences: the peak |pinv(J) [v; 0]| / v_max."""
+    spec = PerturbationSpec(duration_s=4.0, fade_s=0.5, sample_rate_hz=200.0, cutoff_hz=8.0)
+    _, offset = perturbation_signal(spec)
+    q_kuka = np.array([0.2, 0.6, -0.3, -1.3, 0.4, 1.1, -0.2])
+    model = iiwa14_flange_model()
+    demand = joint_velocity_demand(offset, spec.sample_rate_hz, KUKA_JOINT_SIGN * q_kuka, model)
+    velocity = np.gradient(offset, 1.0 / spec.sample_rate_hz, axis=0)
+    twist = np.hstack([velocity, np.zeros_like(velocity)]).T
+    qdot = np.linalg.pinv(_urdf_jacobian(q_kuka)) @ twist
+    np.testing.assert_allclose(demand, np.abs(qdot).max(axis=1) / model.v_max, rtol=1e-5)
+    assert np.all(demand > 0) and np.all(demand < 1)
+    # linear in the amplitude
+    np.testing.assert_allclose(
+        joint_velocity_demand(2 * offset, spec.sample_rate_hz, KUKA_JOINT_SIGN * q_kuka, model),
+        2 * demand,
+        rtol=1e-12,
+    )

@@ -36,23 +36,102 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
+import numpy as np
+import yaml
+
+from iiwa_common.kinematics import BASE_FRAME, JOINT_NAMES
+
 from .graph import NodeSpec, ProcessGraph, graph_environment
 from .perturbation import DEFAULT_CUTOFF_HZ
 
-__all__ = ["TrialOptions", "trial_node_specs", "run_trial", "main"]
+__all__ = ["RobotProfile", "ROBOTS", "TrialOptions", "trial_node_specs", "run_trial", "main"]
 
-RECORDER_STATUS_TOPIC = "/recorder/status"
-FRI_STATE_TOPIC = "/iiwa/fri_state"
-IK_DIAGNOSTICS_TOPIC = "/iiwa_ik/diagnostics"
-PERTURBATION_DIAGNOSTICS_TOPIC = "/perturbation/diagnostics"
-PERTURBATION_TOPICS = ("/teleop/ee_target", "/perturbation/offset")
+# Relative: in the namespace of the robot profile (in the root namespace, the names of the notes).
+RECORDER_STATUS_TOPIC = "recorder/status"
+FRI_STATE_TOPIC = "iiwa/fri_state"
+IK_DIAGNOSTICS_TOPIC = "iiwa_ik/diagnostics"
+PERTURBATION_DIAGNOSTICS_TOPIC = "perturbation/diagnostics"
+PERTURBATION_TOPICS = ("teleop/ee_target", "perturbation/offset")
 STATUS_TOPICS = (
     RECORDER_STATUS_TOPIC,
     FRI_STATE_TOPIC,
     IK_DIAGNOSTICS_TOPIC,
     PERTURBATION_DIAGNOSTICS_TOPIC,
 )
+
+
+@dataclass(frozen=True)
+class RobotProfile:
+    """The robot a trial runs against: its names and topics, and whether the runner starts it.
+
+    Topic names are relative to ``namespace`` (every node of the trial runs in it).
+    ``simulator``: the ``sim_bridge`` parameters of the robot, or None for a real robot that
+    runs already (the runner starts no simulator).
+    """
+
+    namespace: str
+    joint_names: tuple[str, ...]
+    base_frame: str
+    joint_state_topic: str
+    force_topic: str
+    command_topic: str
+    simulator: Mapping[str, Any] | None
+    #: the robot reports its FRI session (``iiwa/fri_state``, only our simulator does)
+    reports_fri_state: bool
+    #: the robot publishes its end-effector pose (``iiwa/ee_pose``; the stack does not)
+    publishes_pose: bool
+
+    def resolve(self, topic: str) -> str:
+        """Return the full name of a relative topic of the profile."""
+        return f"{self.namespace}/{topic}"
+
+
+LBR_JOINT_NAMES = tuple(f"lbr_A{i + 1}" for i in range(7))
+_LBR_NAMES = {"joint_names": LBR_JOINT_NAMES, "base_frame": "lbr_link_0"}
+#: ``sim``: our simulator with its FRI-like interface; ``lbr``: a real iiwa driven by
+#: lbr_fri_ros2_stack (its ros2_control forward position controller, estimated wrench), started
+#: by the lab; ``lbr_sim``: our simulator emulating the stack (the same interface as ``lbr``).
+ROBOTS: Mapping[str, RobotProfile] = {
+    "sim": RobotProfile(
+        namespace="",
+        joint_names=JOINT_NAMES,
+        base_frame=BASE_FRAME,
+        joint_state_topic="joint_states",
+        force_topic="iiwa/ee_wrench",
+        command_topic="iiwa/joint_command",
+        simulator={},
+        reports_fri_state=True,
+        publishes_pose=True,
+    ),
+    "lbr": RobotProfile(
+        "/lbr",
+        **_LBR_NAMES,
+        joint_state_topic="joint_states",
+        force_topic="force_torque_broadcaster/wrench",
+        command_topic="forward_position_controller/commands",
+        simulator=None,
+        reports_fri_state=False,
+        publishes_pose=False,
+    ),
+    "lbr_sim": RobotProfile(
+        "/lbr",
+        **_LBR_NAMES,
+        joint_state_topic="joint_states",
+        force_topic="force_torque_broadcaster/wrench",
+        command_topic="forward_position_controller/commands",
+        simulator={
+            "interface_profile": "lbr_stack",
+            "joint_names": list(LBR_JOINT_NAMES),
+            "base_frame": "lbr_link_0",
+            "flange_frame": "lbr_link_ee",
+        },
+        reports_fri_state=True,
+        publishes_pose=False,
+    ),
+}
 READY_STATES = ("COMMANDING_WAIT", "COMMANDING_ACTIVE")
+#: the FRI period of the simulated robot behind the emulated lbr_fri_ros2_stack [s]
+STACK_FRI_PERIOD_S = 0.005
 #: lock-step: the longest the simulated robot waits each period for the IK node's answer [s]
 LOCK_STEP_TIMEOUT_S = 0.5
 #: below this duration [s], 2 s Welch segments give fewer than the 11 averages the analysis needs
@@ -85,8 +164,13 @@ class TrialOptions:
     )
     lock_step: bool = False  # the simulated robot steps when the IK node has answered
     node_overrides: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+    robot: str = "sim"  # a key of ROBOTS
 
     def __post_init__(self) -> None:
+        if self.robot not in ROBOTS:
+            raise ValueError(f"robot={self.robot!r} must be one of {sorted(ROBOTS)}")
+        if self.lock_step and self.profile.simulator is None:
+            raise ValueError(f"lock_step needs a simulated robot, not robot={self.robot!r}")
         if not (math.isfinite(self.duration_s) and self.duration_s > 0):
             raise ValueError(f"duration_s={self.duration_s} must be > 0")
         if self.rate_hz not in (100.0, 200.0, 500.0, 1000.0):
@@ -105,9 +189,20 @@ class TrialOptions:
         """The FRI period 1 / rate_hz [s]."""
         return 1.0 / self.rate_hz
 
+    @property
+    def profile(self) -> RobotProfile:
+        """The robot's names and topics (:data:`ROBOTS`)."""
+        return ROBOTS[self.robot]
+
 
 def trial_node_specs(options: TrialOptions) -> list[NodeSpec]:
-    """Return the four nodes of a trial, in start order, with their parameters."""
+    """Return the nodes of a trial, in start order, with their parameters.
+
+    Four with a simulated robot; without ``sim_bridge`` for a real one. Every node runs in the
+    robot's namespace, with its joint names and base frame.
+    """
+    profile = options.profile
+    names = {"joint_names": list(profile.joint_names)}
     perturbation = {
         "sample_rate_hz": options.rate_hz,
         "duration_s": options.duration_s,
@@ -121,12 +216,15 @@ def trial_node_specs(options: TrialOptions) -> list[NodeSpec]:
     }
     if options.cutoff_hz is not None:
         perturbation["cutoff_hz"] = options.cutoff_hz
+    if not profile.publishes_pose:  # the nominal pose and the robot clock from the joints
+        perturbation.update(names, measured_source="joint_states", frame_id=profile.base_frame)
     parameters: dict[str, dict[str, Any]] = {
         "recorder": {"output_path": str(options.trial_dir), "compression": options.compression},
         "sim_bridge": {
             "period_s": options.period_s,
             "seed": options.seed,
             "lock_step_timeout_s": LOCK_STEP_TIMEOUT_S if options.lock_step else 0.0,
+            **(profile.simulator or {}),
         },
         # The IK node answers each robot sample once (FRI style): at most one step per robot
         # period. Its default velocity_limit_scale (0.5) leaves the robot's guard (v_max over the
@@ -143,15 +241,29 @@ def trial_node_specs(options: TrialOptions) -> list[NodeSpec]:
         },
         "perturbation": perturbation,
     }
+    if profile.simulator is None:
+        del parameters["sim_bridge"]
+    elif profile.simulator.get("interface_profile") == "lbr_stack":
+        # the trial's rate is the controller manager's; the robot's FRI period is shorter
+        parameters["sim_bridge"].update(
+            period_s=min(STACK_FRI_PERIOD_S, options.period_s),
+            controller_update_rate_hz=int(options.rate_hz),
+        )
+    if profile.namespace:  # beside the stack: its names, its ros2_control command topic
+        parameters["iiwa_ik"].update(
+            names, frame_id=profile.base_frame, publish_forward_commands=True
+        )
     if options.realtime_priority:
         for name in ("sim_bridge", "iiwa_ik", "perturbation"):
-            parameters[name]["realtime_priority"] = options.realtime_priority
+            if name in parameters:
+                parameters[name]["realtime_priority"] = options.realtime_priority
     for name, values in options.node_overrides.items():
         if name not in parameters:
             raise ValueError(f"override for unknown node {name!r}; nodes: {sorted(parameters)}")
         parameters[name].update(values)
+    remappings = {"__ns": profile.namespace} if profile.namespace else {}
     return [
-        NodeSpec(executable=name, node_name=name, parameters=values)
+        NodeSpec(executable=name, node_name=name, parameters=values, remappings=remappings)
         for name, values in parameters.items()
     ]
 
@@ -164,7 +276,7 @@ class TrialMonitor:
     executor is cheap in the runner's process.
     """
 
-    def __init__(self, domain_id: int | None) -> None:
+    def __init__(self, domain_id: int | None, namespace: str = "") -> None:
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.context import Context
@@ -180,6 +292,7 @@ class TrialMonitor:
         )
         self.node = rclpy.create_node("stiffness_experiment", context=self.context)
         self.latest: dict[str, dict[str, str]] = {}
+        self.received: dict[str, int] = {}  # reports per status topic
         self.fri_states_seen: set[str] = set()
         # Safety stops of the trial. Once the perturbation's targets end, the IK node goes quiet
         # and the robot drops out on its command timeout: that is the end of the trial, not a
@@ -187,10 +300,11 @@ class TrialMonitor:
         self.safety_stops_in_trial = 0
         self._fri_stops_seen = 0
         self.lock = threading.Lock()
-        for topic in STATUS_TOPICS:
+        self.namespace = namespace
+        for topic in STATUS_TOPICS:  # kept by their relative names
             self.node.create_subscription(
                 DiagnosticArray,
-                topic,
+                f"{namespace}/{topic}",
                 lambda msg, topic=topic: self._on_status(topic, msg),
                 ros_io.DIAGNOSTICS_QOS,
             )
@@ -219,6 +333,7 @@ class TrialMonitor:
         )
         with self.lock:
             self.latest[topic] = values
+            self.received[topic] = self.received.get(topic, 0) + 1
             if topic == FRI_STATE_TOPIC:
                 self.fri_states_seen.add(values.get("session_state", status.message))
                 stops = int(values.get("safety_stops", "0"))
@@ -234,6 +349,30 @@ class TrialMonitor:
     def get(self, topic: str) -> dict[str, str]:
         with self.lock:
             return dict(self.latest.get(topic, {}))
+
+    def subscriber_nodes(self, topic: str) -> list[str]:
+        """Return the names of the nodes that subscribe ``topic`` (a full name)."""
+        return [info.node_name for info in self.node.get_subscriptions_info_by_topic(topic)]
+
+    def latest_joint_state(self, topic: str, timeout_s: float) -> Any | None:
+        """Wait up to ``timeout_s`` for one sensor_msgs/JointState on ``topic``; it, or None.
+
+        The subscription lives only for the wait: the runner's executor never takes the
+        robot's stream.
+        """
+        from sensor_msgs.msg import JointState
+
+        from iiwa_common import ros_io
+
+        received: list[Any] = []
+        subscription = self.node.create_subscription(
+            JointState, topic, received.append, ros_io.REALTIME_QOS
+        )
+        deadline = time.monotonic() + timeout_s
+        while not received and time.monotonic() < deadline:
+            time.sleep(0.02)
+        self.node.destroy_subscription(subscription)
+        return received[-1] if received else None
 
     def wait_for(
         self, condition: Callable[[], bool], timeout_s: float, check: Callable[[], None]
@@ -255,7 +394,128 @@ class TrialMonitor:
             pass
 
 
-def progress_line(monitor: TrialMonitor) -> str:
+#: a robot stream may come this much slower than the trial's rate (of the joint states: the rate)
+RATE_TOLERANCE = 0.1
+#: the time over which the pre-trial checks measure the robot's rates [s]
+RATE_WINDOW_S = 2.0
+
+
+def ik_parameters(specs: list[NodeSpec]) -> dict[str, Any]:
+    """Return the IK node's parameters of a trial: its installed defaults, the trial's values."""
+    from iiwa_common.package_files import config_file
+
+    defaults = yaml.safe_load(config_file("iiwa_ik_node", "iiwa_ik.yaml").read_text())
+    values = dict(defaults["iiwa_ik"]["ros__parameters"])
+    values.update(next(spec.parameters for spec in specs if spec.node_name == "iiwa_ik"))
+    return values
+
+
+def pre_trial_checks(
+    options: TrialOptions,
+    specs: list[NodeSpec],
+    monitor: TrialMonitor,
+    check_alive: Callable[[], None],
+) -> list[str]:
+    """Check the robot before it is perturbed; return what was found, a line each.
+
+    A real robot's joint states and force must come at the trial's rate (``RATE_TOLERANCE``;
+    measured from the recorder's counts over ``RATE_WINDOW_S``; a simulated robot's rate is the
+    runner's own, in lock-step not even wall-clock), the measured joints must lie within the
+    IK node's limits (less its margin), and the perturbation must ask at that posture for no more
+    than the robot's velocity limit (:func:`perturbation.joint_velocity_demand`; more than the IK
+    node's ``velocity_limit_scale`` is a warning: its rate limit then smooths the path).
+
+    Raises
+    ------
+    TrialError
+        A check failed; the message has the numbers.
+    """
+    from iiwa_common import ros_io
+    from iiwa_common.kinematics import dh_from_kuka, iiwa14_flange_model
+
+    from .perturbation import (
+        PerturbationNodeConfig,
+        joint_velocity_demand,
+        perturbation_signal,
+    )
+
+    profile = options.profile
+    lines = []
+    if profile.simulator is None:
+        lines.append(_check_robot_rates(options, monitor, check_alive))
+    joint_state_topic = profile.resolve(profile.joint_state_topic)
+
+    msg = monitor.latest_joint_state(joint_state_topic, 5.0)
+    if msg is None:
+        raise TrialError(f"no joint state on {joint_state_topic}")
+    try:
+        q_kuka = ros_io.joint_positions(msg, profile.joint_names)
+    except ValueError as err:
+        raise TrialError(f"{joint_state_topic}: {err}") from err
+    ik = ik_parameters(specs)
+    model = iiwa14_flange_model(ik["tool_length_m"], ik["joint_limit_margin_rad"])
+    q_dh = dh_from_kuka(q_kuka)
+    if not model.within_limits(q_dh):
+        raise TrialError(
+            f"the robot stands outside the joint limits less {ik['joint_limit_margin_rad']} rad: "
+            f"{np.round(q_kuka, 3).tolist()} rad (KUKA convention)"
+        )
+    perturbation = next(s.parameters for s in specs if s.node_name == "perturbation")
+    spec = PerturbationNodeConfig(**perturbation).spec
+    _, offset_m = perturbation_signal(spec)
+    demand = joint_velocity_demand(offset_m, spec.sample_rate_hz, q_dh, model)
+    worst = int(np.argmax(demand))
+    lines.append(
+        f"posture {np.round(q_kuka, 3).tolist()} rad: the perturbation asks joint {worst + 1} for "
+        f"{demand[worst]:.2f} x its velocity limit"
+    )
+    if demand[worst] > 1.0:
+        raise TrialError(
+            f"at this posture the perturbation asks joint {worst + 1} for {demand[worst]:.2f} "
+            "times its velocity limit: lower --rms-mm or --cutoff, or move the robot"
+        )
+    if demand[worst] > ik["velocity_limit_scale"]:
+        lines.append(
+            f"warning: more than the IK node's velocity_limit_scale "
+            f"{ik['velocity_limit_scale']}: its rate limit will smooth the perturbation"
+        )
+    return lines
+
+
+def _check_robot_rates(
+    options: TrialOptions, monitor: TrialMonitor, check_alive: Callable[[], None]
+) -> str:
+    """Measure the robot's joint-state and force rates (:func:`pre_trial_checks`); a line."""
+    profile = options.profile
+    streams = [profile.resolve(t) for t in (profile.joint_state_topic, profile.force_topic)]
+
+    def report() -> tuple[float, dict[str, str]]:
+        seen = monitor.received.get(RECORDER_STATUS_TOPIC, 0)
+        if not monitor.wait_for(
+            lambda: monitor.received.get(RECORDER_STATUS_TOPIC, 0) > seen, 5.0, check_alive
+        ):
+            raise TrialError("the recorder's status stopped")
+        return time.monotonic(), monitor.get(RECORDER_STATUS_TOPIC)
+
+    t0, first = report()
+    while True:
+        t1, last = report()
+        if t1 - t0 >= RATE_WINDOW_S:
+            break
+    rates = {
+        topic: (int(last.get(topic, "0")) - int(first.get(topic, "0"))) / (t1 - t0)
+        for topic in streams
+    }
+    slow = {t: r for t, r in rates.items() if r < (1.0 - RATE_TOLERANCE) * options.rate_hz}
+    if slow:
+        raise TrialError(
+            f"the robot publishes slower than the trial's {options.rate_hz:g} Hz: "
+            + ", ".join(f"{t} {r:.1f} Hz" for t, r in slow.items())
+        )
+    return "robot rates: " + ", ".join(f"{topic} {rate:.1f} Hz" for topic, rate in rates.items())
+
+
+def progress_line(monitor: TrialMonitor, profile: RobotProfile) -> str:
     """Return one line of progress from the nodes' latest reports."""
     recorder, fri, ik, perturbation = (monitor.get(t) for t in STATUS_TOPICS)
     phase = perturbation.get("phase", "starting")
@@ -266,7 +526,7 @@ def progress_line(monitor: TrialMonitor) -> str:
         parts = [phase]
     parts.append(
         f"recorded {recorder.get('messages', '?')} messages "
-        f"({recorder.get('/iiwa/ee_wrench', '?')} force samples)"
+        f"({recorder.get(profile.resolve(profile.force_topic), '?')} force samples)"
     )
     if "solve_time_median_s" in ik:
         parts.append(
@@ -274,9 +534,10 @@ def progress_line(monitor: TrialMonitor) -> str:
             f"{float(ik['solve_time_p99_s']) * 1e6:.0f} us, "
             f"failures {ik.get('solve_failures', '0')}, rejected {ik.get('inputs_rejected', '0')}"
         )
-    parts.append(
-        f"FRI {fri.get('session_state', '?')}, safety stops {fri.get('safety_stops', '?')}"
-    )
+    if profile.reports_fri_state:
+        parts.append(
+            f"FRI {fri.get('session_state', '?')}, safety stops {fri.get('safety_stops', '?')}"
+        )
     if fri.get("last_stop_reason"):
         parts.append(f"last stop: {fri['last_stop_reason']}")
     return " | ".join(parts)
@@ -314,7 +575,8 @@ def run_trial(options: TrialOptions, log: Callable[[str], None] = print) -> Tria
     domain_id = int(env["ROS_DOMAIN_ID"]) if "ROS_DOMAIN_ID" in env else None
     specs = trial_node_specs(options)
     graph = ProcessGraph(specs, staging, env)
-    monitor = TrialMonitor(domain_id)
+    profile = options.profile
+    monitor = TrialMonitor(domain_id, profile.namespace)
     codes: dict[str, int] = {}
     try:
 
@@ -328,22 +590,34 @@ def run_trial(options: TrialOptions, log: Callable[[str], None] = print) -> Tria
 
         log(
             f"trial {trial_dir}: {options.duration_s:g} s at {options.rate_hz:g} Hz, "
-            f"seed {options.seed}"
+            f"seed {options.seed}, robot {options.robot}"
+            + (f" in {profile.namespace}" if profile.namespace else "")
         )
         if graph.removed_shm_files:
             log(
                 f"removed {len(graph.removed_shm_files)} Fast DDS shared-memory files that no "
                 "process used (left by killed processes)"
             )
-        for name in ("recorder", "sim_bridge", "iiwa_ik"):
-            graph.start(name)
+        for spec in specs:
+            if spec.node_name != "perturbation":
+                graph.start(spec.node_name)
+        robot_streams = [
+            profile.resolve(t) for t in (profile.joint_state_topic, profile.force_topic)
+        ]
+        command_topic = profile.resolve(profile.command_topic)
+
+        def robot_ready() -> bool:
+            if profile.reports_fri_state:
+                return monitor.get(FRI_STATE_TOPIC).get("session_state") in READY_STATES
+            # a real robot's controller subscribes the commands (the recorder does too)
+            return any(node != "recorder" for node in monitor.subscriber_nodes(command_topic))
+
         ready = {
-            "recorder records the robot": lambda: (
-                int(monitor.get(RECORDER_STATUS_TOPIC).get("/iiwa/ee_pose", "0")) > 0
+            f"recorder records the robot ({', '.join(robot_streams)})": lambda: all(
+                int(monitor.get(RECORDER_STATUS_TOPIC).get(topic, "0")) > 0
+                for topic in robot_streams
             ),
-            "robot ready for commands": lambda: (
-                monitor.get(FRI_STATE_TOPIC).get("session_state") in READY_STATES
-            ),
+            f"robot ready for commands (a subscriber of {command_topic})": robot_ready,
             "IK node up": lambda: bool(monitor.get(IK_DIAGNOSTICS_TOPIC)),
         }
         for what, condition in ready.items():
@@ -352,13 +626,16 @@ def run_trial(options: TrialOptions, log: Callable[[str], None] = print) -> Tria
                     f"timed out after {options.start_timeout_s:g} s waiting until: {what}"
                 )
         log("graph up: " + ", ".join(f"{p.name} (pid {p.pid})" for p in graph.processes.values()))
+        for line in pre_trial_checks(options, specs, monitor, check_alive):
+            log(line)
 
         perturbation = graph.start("perturbation")
 
         def recorder_matched() -> bool:
             status = monitor.get(RECORDER_STATUS_TOPIC)
             return all(
-                int(status.get(f"{topic} publishers", "0")) > 0 for topic in PERTURBATION_TOPICS
+                int(status.get(f"{profile.resolve(topic)} publishers", "0")) > 0
+                for topic in PERTURBATION_TOPICS
             )
 
         if not monitor.wait_for(recorder_matched, options.start_timeout_s, check_alive):
@@ -382,7 +659,7 @@ def run_trial(options: TrialOptions, log: Callable[[str], None] = print) -> Tria
                     "the perturbation did not end in time; its log:\n" + perturbation.log_tail()
                 )
             if time.monotonic() >= next_report:
-                log(progress_line(monitor))
+                log(progress_line(monitor, profile))
                 next_report += 1.0
             time.sleep(0.05)
         if perturbation.returncode() != 0:
@@ -418,6 +695,15 @@ def analysis_options(options: TrialOptions) -> dict[str, Any]:
     values: dict[str, Any] = {"band_hz": (1.0, float(cutoff_hz))}
     if options.duration_s < SHORT_TRIAL_S:
         values["nperseg"] = int(options.rate_hz)
+    profile = options.profile
+    if not profile.publishes_pose:  # the displacement by FK of the recorded joints
+        values["topics"] = {
+            "displacement": None,
+            "joints": profile.resolve(profile.joint_state_topic),
+            "force": profile.resolve(profile.force_topic),
+            "reference": profile.resolve("perturbation/offset"),
+        }
+        values["base_frames"] = (profile.base_frame,)
     return values
 
 
@@ -468,8 +754,8 @@ def _size_mb(path: Path) -> float:
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
         prog="stiffness_experiment",
-        description="Run a simulated arm-stiffness trial through the ROS graph (sim_bridge, "
-        "iiwa_ik, perturbation, recorder) and analyse the recorded bag.",
+        description="Run an arm-stiffness trial through the ROS graph (sim_bridge or a real "
+        "iiwa, iiwa_ik, perturbation, recorder) and analyse the recorded bag.",
     )
     parser.add_argument(
         "--duration",
@@ -527,6 +813,14 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         f"{LOCK_STEP_TIMEOUT_S:g} s), whatever the machine's load; the trial then takes longer "
         "than its duration on a slow machine",
     )
+    parser.add_argument(
+        "--robot",
+        choices=sorted(ROBOTS),
+        default="sim",
+        help="sim (default): the simulator, FRI-like; lbr: a real iiwa driven by "
+        "lbr_fri_ros2_stack in /lbr, started by you (forward_position_controller active, "
+        "--rate its controller update rate); lbr_sim: the simulator emulating the stack",
+    )
     return parser.parse_args(argv)
 
 
@@ -549,6 +843,7 @@ def main(argv: list[str] | None = None) -> int:
             domain_id=args.domain_id,
             realtime_priority=args.realtime_priority,
             lock_step=args.lock_step,
+            robot=args.robot,
         )
     except ValueError as err:
         print(f"stiffness_experiment: {err}", file=sys.stderr)

@@ -49,12 +49,13 @@ once with numpy (:func:`iiwa_common.cdr.stamped_values`), the ground truth in fu
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import struct
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Iterable, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Iterable, Iterator, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -575,17 +576,31 @@ def _parse_ground_truth(
     return last, notes
 
 
+@contextlib.contextmanager
+def _decoding(path: Path, topic: str, msgtype: str) -> Iterator[None]:
+    """Turn what decoding ``topic`` raises into :class:`CorruptBagError` (ours stay as they are).
+
+    A ``ValueError`` of the decoders names the problem; anything else (rosbags' SerdeError and
+    friends) is a message that does not decode.
+    """
+    try:
+        yield
+    except BagError:
+        raise
+    except ValueError as err:
+        raise CorruptBagError(f"{path}: topic {topic}: {err}") from err
+    except Exception as err:  # noqa: BLE001  rosbags SerdeError and friends
+        raise CorruptBagError(
+            f"{path}: topic {topic}: cannot decode {msgtype} ({type(err).__name__}: {err})"
+        ) from err
+
+
 def _single_frame_id(
     path: Path, role: str, topic: str, topic_data: _TopicData, typestore: Typestore
 ) -> str:
     """Return the one frame_id of a topic's messages; :class:`UnknownFrameError` for several."""
-    try:
+    with _decoding(path, topic, topic_data.msgtype):
         ids = frame_ids(topic_data.raw, topic_data.msgtype, typestore)
-    except Exception as err:  # noqa: BLE001  rosbags SerdeError and friends
-        raise CorruptBagError(
-            f"{path}: topic {topic}: cannot decode {topic_data.msgtype} "
-            f"({type(err).__name__}: {err})"
-        ) from err
     if len(ids) != 1:
         raise UnknownFrameError(
             f"{path}: {role} topic {topic} changes frame_id during the trial ({sorted(ids)}); "
@@ -603,17 +618,13 @@ def _joint_states(
             f"{path}: joints topic {topic} has type {topic_data.msgtype}; "
             f"expected {JOINT_STATE_TYPE}"
         )
-    try:
-        stamps, names, positions = decode_joint_states(topic_data.raw, typestore)
-        columns = robot_frames.joint_columns(names)
-    except ValueError as err:
-        # JointNameError, or a later message without the first one's joints
-        raise JointNamesError(f"{path}: joints topic {topic}: {err}") from err
-    except Exception as err:  # noqa: BLE001  rosbags SerdeError and friends
-        raise CorruptBagError(
-            f"{path}: topic {topic}: cannot decode {topic_data.msgtype} "
-            f"({type(err).__name__}: {err})"
-        ) from err
+    with _decoding(path, topic, topic_data.msgtype):
+        try:
+            stamps, names, positions = decode_joint_states(topic_data.raw, typestore)
+            columns = robot_frames.joint_columns(names)
+        except ValueError as err:
+            # JointNameError, or a later message without the first one's joints
+            raise JointNamesError(f"{path}: joints topic {topic}: {err}") from err
     _check_stamps(path, topic, stamps)
     q_kuka = positions[:, list(columns)]
     if not np.isfinite(q_kuka).all():
@@ -727,17 +738,10 @@ def read_trial(
     for role in signal_roles:
         topic = wanted[role]
         topic_data = data[topic]
-        try:
+        with _decoding(path, topic, topic_data.msgtype):
             stamps[role], values[role] = decode_vector_stamped(
                 topic_data.raw, topic_data.msgtype, typestore
             )
-        except ValueError as err:
-            raise CorruptBagError(f"{path}: topic {topic}: {err}") from err
-        except Exception as err:  # noqa: BLE001  rosbags SerdeError and friends
-            raise CorruptBagError(
-                f"{path}: topic {topic}: cannot decode {topic_data.msgtype} "
-                f"({type(err).__name__}: {err})"
-            ) from err
         _check_stamps(path, topic, stamps[role])
         if not np.isfinite(values[role]).all():
             raise CorruptBagError(f"{path}: topic {topic}: non-finite values")

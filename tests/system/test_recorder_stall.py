@@ -21,8 +21,8 @@ from stiffness_node import bag_io
 
 HOLD_S = 1.0
 #: The stall's subject is the recorder and the transport, measured with normal scheduling
-#: (benchmarks/README.md); with the robot, IK and perturbation in real-time mode one fresh-clone
-#: run of three lost 19 of 400 samples in the hold, the cause not established (issue 15's notes).
+#: (benchmarks/README.md). The 19-22 of 400 samples that runs lost in the hold at times were
+#: ports killed processes had left, reopened with a 512-entry queue (the test below).
 NORMAL_SCHEDULING = {
     name: {"realtime_priority": 0} for name in ("sim_bridge", "iiwa_ik", "perturbation")
 }

@@ -53,3 +53,21 @@ sim_bridge:
     joint_names: ["iiwa_joint_1", "iiwa_joint_2", "iiwa_joint_3", "iiwa_joint_4", "iiwa_joint_5", "iiwa_joint_6", "iiwa_joint_7"]
     # frame_id of the end-effector pose and the wrench (the robot's base frame).
     base_frame: "iiwa_link_0"
+    # The interface: 'fri' (iiwa/joint_command in; joint_states, iiwa/ee_pose, iiwa/ee_wrench, iiwa/commanded_joint_states every period) or 'lbr_stack' (lbr_fri_ros2_stack's ros2_control: forward_position_controller/commands in, joint_states and force_torque_broadcaster/wrench at the controller rate, command smoothing, the stack's command guard; the lbr_stack parameters below).
+    interface_profile: "fri"
+    # lbr_stack: controller manager update_rate [Hz]: joint states and the wrench are published, and the newest forward command becomes the target, at this rate; it divides the FRI rate 1/period_s.
+    controller_update_rate_hz: 100
+    # lbr_stack: time constant of the stack's command smoothing at every FRI sample [s] (joint_position_tau; 0: none).
+    joint_position_tau_s: 0.04
+    # lbr_stack: the servos saturate at this times the joint velocity limits (fri: at the limits), so that commands too fast for the robot show in the measured velocity that the stack's command guard checks.
+    drive_velocity_limit_scale: 1.5
+    # lbr_stack: cut-off of the stack's low-pass of the external joint torque at every FRI sample [Hz] (external_torque_cutoff_frequency), below the Nyquist frequency.
+    external_torque_cutoff_hz: 10.0
+    # lbr_stack: update rate of the estimated force-torque sensor [Hz]; it divides controller_update_rate_hz.
+    ft_update_rate_hz: 100
+    # lbr_stack: damping of the flange Jacobian's damped pseudo-inverse in the wrench estimate.
+    ft_damping: 0.2
+    # lbr_stack: soft deadband of the estimated wrench, per component in the base frame: force x, y, z [N], torque x, y, z [Nm].
+    ft_thresholds: [2.0, 2.0, 2.0, 0.5, 0.5, 0.5]
+    # lbr_stack: frame_id of the estimated wrench, KUKA's flange; '': base_frame's prefix and link_ee (lbr_link_0 -> lbr_link_ee).
+    flange_frame: ""

@@ -1,13 +1,26 @@
 """The ``sim_bridge`` node: a simulated iiwa behind an FRI-like session, with a hand on its handle.
 
-Subscribes ``/iiwa/joint_command`` (sensor_msgs/JointState, KUKA convention, best effort keep-last
-1, taken directly by the loop); publishes every period ``/joint_states`` (position, velocity,
-effort = external joint torque ``J^T F``, KUKA convention), ``/iiwa/ee_pose`` (PoseStamped, FK of
-the measured joints) and ``/iiwa/ee_wrench`` (WrenchStamped: measured force of the hand on the
-robot, base frame, torque zero) and ``/iiwa/commanded_joint_states`` (JointState, position only:
-the joint position the servos are commanded to at the sample, i.e. the FRI session's reference,
-FRI's commanded joint position, published first), all four with the same stamp, the sample time
-``t_0 + k * period_s`` (``t_0`` = node clock when the loop starts); ``/iiwa/fri_state``
+Two interface profiles (``interface_profile``): ``fri`` (below) and ``lbr_stack``, after
+lbr_fri_ros2_stack's ros2_control interface (:mod:`.lbr_stack`): it subscribes
+``forward_position_controller/commands`` (std_msgs/Float64MultiArray, 7 positions in the order
+of ``joint_names``, KUKA convention; reliable keep-last 10 as ros2_controllers' forward command
+controller; taken directly by the loop at controller updates, the newest with 7 values) and
+publishes at every controller update (``controller_update_rate_hz``) ``joint_states``
+(measured positions, their finite difference, the low-passed external torque) and
+``force_torque_broadcaster/wrench`` (WrenchStamped, the stack's estimate in ``flange_frame``),
+stamped with the sample time; ``iiwa/fri_state``, the ground truth and the diagnostics as in the
+fri profile; service ``~/restart`` (std_srvs/Trigger: after a stop of the stack's command guard,
+what restarting the robot app on the smartPAD does). No ``iiwa/ee_pose``, ``iiwa/ee_wrench``,
+``iiwa/commanded_joint_states`` nor ``iiwa/joint_command`` there; no lock-step.
+
+fri profile: subscribes ``/iiwa/joint_command`` (sensor_msgs/JointState, KUKA convention, best
+effort keep-last 1, taken directly by the loop); publishes every period ``/joint_states``
+(position, velocity, effort = external joint torque ``J^T F``, KUKA convention), ``/iiwa/ee_pose``
+(PoseStamped, FK of the measured joints) and ``/iiwa/ee_wrench`` (WrenchStamped: measured force of
+the hand on the robot, base frame, torque zero) and ``/iiwa/commanded_joint_states`` (JointState,
+position only: the joint position the servos are commanded to at the sample, i.e. the FRI session's
+reference, FRI's commanded joint position, published first), all four with the same stamp, the
+sample time ``t_0 + k * period_s`` (``t_0`` = node clock when the loop starts); ``/iiwa/fri_state``
 (DiagnosticArray, on every change and at 10 Hz), ``/sim_bridge/ground_truth`` (std_msgs/String,
 JSON, transient local: at start and when the rest position is set) and ``/sim_bridge/diagnostics``
 (loop timing, 1 Hz). Service ``/iiwa/start_commanding`` (std_srvs/Trigger) restarts commanding.
@@ -54,15 +67,16 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped, WrenchStamped
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
-from std_msgs.msg import String
+from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import Trigger
 
 from iiwa_common import cdr, direct_take, ros_io
 from iiwa_common.cyclic_node import CyclicNode, run_node
-from iiwa_common.kinematics import dh_from_kuka, kuka_from_dh
+from iiwa_common.kinematics import N_JOINTS, dh_from_kuka, kuka_from_dh
 from iiwa_common.pacer import LoopTiming, Pacer
 from iiwa_common.parameters import declare_config
 
+from .lbr_stack import write_readout_values
 from .sim_core import SimConfig, SimCore, SimSample, compile_kernels, write_topic_values
 
 # Relative: in the node's namespace (in the root namespace, the absolute names of the notes).
@@ -75,6 +89,18 @@ FRI_STATE_TOPIC = "iiwa/fri_state"
 GROUND_TRUTH_TOPIC = "sim_bridge/ground_truth"
 DIAGNOSTICS_TOPIC = "sim_bridge/diagnostics"
 START_SERVICE = "iiwa/start_commanding"
+# lbr_stack profile
+FORWARD_COMMAND_TOPIC = "forward_position_controller/commands"
+STACK_WRENCH_TOPIC = "force_torque_broadcaster/wrench"
+RESTART_SERVICE = "~/restart"
+#: ros2_controllers' forward command controller subscribes with SystemDefaultsQoS: reliable,
+#: keep-last 10, volatile (a best-effort publisher does not connect)
+FORWARD_COMMAND_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=10,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
 FRI_STATE_RATE_HZ = 10.0
 DIAGNOSTICS_RATE_HZ = 1.0
 MAX_CATCH_UP_PERIODS = 20
@@ -120,31 +146,74 @@ class SimBridgeNode(CyclicNode):
         )
 
         qos = ros_io.realtime_qos("reliable", config.qos_depth)
-        # taken by the loop as bytes, the positions read in place
-        self._command_sub = self.create_direct_subscription(
-            JointState, COMMAND_TOPIC, ros_io.REALTIME_QOS, raw=True
-        )
-        self._command_reader = cdr.JointStateCdrReader(config.joint_names)
+        self._stack = config.stack is not None
         self._joint_state_pub = self.create_publisher(JointState, JOINT_STATE_TOPIC, qos)
-        self._commanded_pub = self.create_publisher(JointState, COMMANDED_TOPIC, qos)
-        self._pose_pub = self.create_publisher(PoseStamped, EE_POSE_TOPIC, qos)
-        self._wrench_pub = self.create_publisher(WrenchStamped, EE_WRENCH_TOPIC, qos)
+        joint_state_cdr = cdr.joint_state_template(config.joint_names)
+        joint_state_views = tuple(
+            joint_state_cdr.view(name) for name in ("position", "velocity", "effort")
+        )
+        if self._stack:
+            self._build_stack_interface(qos, joint_state_cdr, joint_state_views)
+        else:
+            self._build_fri_interface(qos, joint_state_cdr, joint_state_views)
         self._fri_pub = self.create_publisher(DiagnosticArray, FRI_STATE_TOPIC, qos)
         self._truth_pub = self.create_publisher(String, GROUND_TRUTH_TOPIC, GROUND_TRUTH_QOS)
         self._diagnostics_pub = self.create_publisher(
             DiagnosticArray, DIAGNOSTICS_TOPIC, ros_io.DIAGNOSTICS_QOS
         )
-        self._service = self.create_service(Trigger, START_SERVICE, self._on_start_commanding)
-        self._start_service_name = self.resolve_service_name(START_SERVICE)
+        service, on_request = (
+            (RESTART_SERVICE, self._on_restart)
+            if self._stack
+            else (START_SERVICE, self._on_start_commanding)
+        )
+        self._service = self.create_service(Trigger, service, on_request)
+        self._start_service_name = self.resolve_service_name(service)
         # the 10 Hz and 1 Hz reports are sent by the loop: an executor timer's wake-up would hold
         # the GIL, jitter of the loop
         self._fri_state_every = max(1, round(1.0 / (FRI_STATE_RATE_HZ * config.period_s)))
         self._diagnostics_every = max(1, round(1.0 / (DIAGNOSTICS_RATE_HZ * config.period_s)))
 
+        self._published_fri_version = -1
+        self._fri_state_cdr: cdr.CdrTemplate | None = None
+        self._published_truth_version = -1
+        self._publish_ground_truth()
+
+        self._t0_stamp_ns = 0  # node clock at the loop's start: the stamp of sample 0
+        self._last_applied_ns = 0  # when the last command the FRI session applied was taken
+        self._commands_applied = 0
+        self._logged_transitions = 0
+        profile_fields = (
+            ("controller_update_rate_hz", "joint_position_tau_s", "ft_update_rate_hz")
+            if self._stack
+            else ("command_timeout_periods",)
+        )
+        self.log_start(
+            "interface_profile",
+            "period_s",
+            "auto_start_commanding",
+            *profile_fields,
+            "joint_stiffness_nm_per_rad",
+            "qos_depth",
+            mode="lock-step" if self._lock_step else "real time",
+        )
+        self.start_loop(self._cycle, name="FRI loop", realtime_priority=config.realtime_priority)
+
+    def _build_fri_interface(
+        self, qos: QoSProfile, joint_state_cdr: cdr.CdrTemplate, joint_state_views: tuple
+    ) -> None:
+        """Make the fri profile's command subscription, per-period publishers and messages."""
+        config = self._config
+        # taken by the loop as bytes, the positions read in place
+        self._command_sub = self.create_direct_subscription(
+            JointState, COMMAND_TOPIC, ros_io.REALTIME_QOS, raw=True
+        )
+        self._command_reader = cdr.JointStateCdrReader(config.joint_names)
+        self._commanded_pub = self.create_publisher(JointState, COMMANDED_TOPIC, qos)
+        self._pose_pub = self.create_publisher(PoseStamped, EE_POSE_TOPIC, qos)
+        self._wrench_pub = self.create_publisher(WrenchStamped, EE_WRENCH_TOPIC, qos)
         # the per-period messages, serialized once; each period rewrites their numbers and stamps
         pose, wrench = PoseStamped(), WrenchStamped()
         pose.header.frame_id = wrench.header.frame_id = config.base_frame
-        joint_state_cdr = cdr.joint_state_template(config.joint_names)
         pose_cdr, wrench_cdr = cdr.CdrTemplate(pose), cdr.CdrTemplate(wrench)
         commanded_cdr = cdr.joint_state_template(config.joint_names, ("position",))
         self._commanded_positions = commanded_cdr.view("position")
@@ -156,30 +225,28 @@ class SimBridgeNode(CyclicNode):
             (wrench_cdr, self._wrench_pub),
         )
         self._sample_views = (
-            joint_state_cdr.view("position"),
-            joint_state_cdr.view("velocity"),
-            joint_state_cdr.view("effort"),
+            *joint_state_views,
             pose_cdr.view("pose"),
             wrench_cdr.view("wrench.force"),
         )
-        self._published_fri_version = -1
-        self._fri_state_cdr: cdr.CdrTemplate | None = None
-        self._published_truth_version = -1
-        self._publish_ground_truth()
 
-        self._t0_stamp_ns = 0  # node clock at the loop's start: the stamp of sample 0
-        self._last_applied_ns = 0  # when the last command the FRI session applied was taken
-        self._commands_applied = 0
-        self._logged_transitions = 0
-        self.log_start(
-            "period_s",
-            "auto_start_commanding",
-            "command_timeout_periods",
-            "joint_stiffness_nm_per_rad",
-            "qos_depth",
-            mode="lock-step" if self._lock_step else "real time",
+    def _build_stack_interface(
+        self, qos: QoSProfile, joint_state_cdr: cdr.CdrTemplate, joint_state_views: tuple
+    ) -> None:
+        """Make the lbr_stack profile's forward command subscription, broadcasters, messages."""
+        # taken by the loop at controller updates (deserialized: 100 Hz)
+        self._command_sub = self.create_direct_subscription(
+            Float64MultiArray, FORWARD_COMMAND_TOPIC, FORWARD_COMMAND_QOS
         )
-        self.start_loop(self._cycle, name="FRI loop", realtime_priority=config.realtime_priority)
+        self._wrench_pub = self.create_publisher(WrenchStamped, STACK_WRENCH_TOPIC, qos)
+        wrench = WrenchStamped()
+        wrench.header.frame_id = self._config.wrench_frame
+        wrench_cdr = cdr.CdrTemplate(wrench)
+        self._sample_streams = (
+            (joint_state_cdr, self._joint_state_pub),
+            (wrench_cdr, self._wrench_pub),
+        )
+        self._sample_views = (*joint_state_views, wrench_cdr.view("wrench"))
 
     @property
     def core(self) -> SimCore:
@@ -210,14 +277,17 @@ class SimBridgeNode(CyclicNode):
             # stamps' time), on the reference in force
             self._write_sample(core.advance(pacer.skipped_now))
         stamp_ns = self._t0_stamp_ns + k * self._period_ns
-        self._publish_sample(stamp_ns)
+        # fri: every period; lbr_stack: the controller updates publish, and take the command
+        due = core.controller_update_due()
+        if due:
+            self._publish_sample(stamp_ns)
         if self._lock_step and core.fri.commanding:
             # the robot steps when the client has answered: time is counted in periods
             command = self._take_command(self._config.lock_step_timeout_s)
             taken_ns = time.monotonic_ns()
             sample = core.step(command, True, None)
         else:
-            command = self._take_command()
+            command = self._take_command() if due else None
             # the guard's time between applied commands runs from take to take: a stall between
             # the wake-up and the take (in the publish, say) lets the client move on meanwhile
             taken_ns = time.monotonic_ns()
@@ -239,8 +309,11 @@ class SimBridgeNode(CyclicNode):
     def _take_command(self, wait_s: float = 0.0) -> np.ndarray | None:
         """Take the newest command, in DH (NaN if malformed: the guard stops on it), or None.
 
-        With ``wait_s`` > 0, wait up to that long for one to arrive.
+        With ``wait_s`` > 0, wait up to that long for one to arrive. lbr_stack: the newest forward
+        command of 7 values (the forward controller refuses the others: warned, throttled).
         """
+        if self._stack:
+            return self._take_forward_command()
         taken = direct_take.take_newest(self._command_sub)
         deadline_ns = time.monotonic_ns() + int(wait_s * 1e9)
         while (
@@ -259,11 +332,33 @@ class SimBridgeNode(CyclicNode):
             self.loop_log.warning("command", f"malformed joint command: {err}")
             return np.full(len(self._config.joint_names), np.nan)
 
+    def _take_forward_command(self) -> np.ndarray | None:
+        """Take the newest valid forward command, in DH, or None (lbr_stack)."""
+        newest = None
+        for msg, _ in direct_take.take_all(self._command_sub):
+            values = np.asarray(msg.data, dtype=np.float64)
+            if values.shape == (N_JOINTS,):
+                newest = values
+            else:
+                self.loop_log.warning(
+                    "command",
+                    f"forward command of {values.size} values ignored: {N_JOINTS} expected",
+                )
+        return None if newest is None else dh_from_kuka(newest)
+
     def _write_sample(self, sample: SimSample) -> None:
-        """Write ``sample`` and the session's reference into the serialized per-period messages."""
+        """Write ``sample`` and the session's reference into the serialized per-period messages.
+
+        lbr_stack: at controller updates, what the stack's broadcasters publish.
+        """
+        core = self._core
+        if core.stack is not None:
+            if core.controller_update_due():
+                write_readout_values(core.stack.readout, *self._sample_views)
+            return
         write_topic_values(sample, *self._sample_views)
         # the reference the session holds from now to the next sample's take
-        self._commanded_positions[:] = kuka_from_dh(self._core.fri.reference)
+        self._commanded_positions[:] = kuka_from_dh(core.fri.reference)
 
     def _publish_sample(self, stamp_ns: int) -> None:
         """Publish the written per-period messages, all stamped ``stamp_ns``."""
@@ -315,6 +410,7 @@ class SimBridgeNode(CyclicNode):
         values = self.timing.summary_and_reset()
         values.update(
             self._core.fri.counters,
+            **(self._core.stack.counters if self._core.stack is not None else {}),
             loop_scheduling=self.loop_scheduling,
             loop_timer_slack=self.loop_timer_slack,
         )
@@ -327,6 +423,12 @@ class SimBridgeNode(CyclicNode):
         self, request: Trigger.Request, response: Trigger.Response
     ) -> Trigger.Response:
         response.success, response.message = self._core.request_commanding()
+        return response
+
+    def _on_restart(
+        self, request: Trigger.Request, response: Trigger.Response
+    ) -> Trigger.Response:
+        response.success, response.message = self._core.restart()
         return response
 
 

@@ -30,7 +30,14 @@ COMMANDING_ACTIVE
       elapsed = time since the previous applied command);
     * ``command_timeout``: no command for ``command_timeout_periods`` periods (and, with a
       clock, for that long).
+
+    With ``FriConfig.motion_checks`` False only the first two checks run: the client guards the
+    motion itself (the lbr_stack profile, :mod:`.lbr_stack`), and answers every period.
 COMMANDING_WAIT, COMMANDING_ACTIVE
+    ``cycle`` with ``client_stop=(reason, detail)``: the client's own command guard refused to
+    send (lbr_fri_ros2_stack's, on its command and the measured joints) -> MONITORING_READY, a
+    safety stop with that reason (``joint_limit``, ``measured_velocity_limit``:
+    :class:`.lbr_stack.GuardReason`) and detail.
     ``request_commanding()``: unchanged; returns (True, "already commanding").
 IDLE, MONITORING_WAIT
     ``request_commanding()``: unchanged; returns (False, reason).
@@ -150,6 +157,8 @@ class FriConfig:
     max_command_deviation_rad : in COMMANDING_ACTIVE, a command this far [rad] from the measured
         joints is a jump.
     model : joint and velocity limits.
+    motion_checks : False: no ``jump``, ``velocity_limit`` or ``command_timeout`` checks (a
+        client that guards the motion itself and answers every period: the lbr_stack profile).
     """
 
     period_s: float = 0.002
@@ -157,6 +166,7 @@ class FriConfig:
     start_tolerance_rad: float = 0.05
     max_command_deviation_rad: float = 0.2
     model: RobotModel = IIWA14
+    motion_checks: bool = True
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.period_s) and self.period_s > 0.0):
@@ -305,11 +315,11 @@ class FriSession:
             return f"joint {joint + 1}: {command[joint]}"
         return ""
 
-    def _stop(self, reason: StopReason, q_measured: NDArray[np.float64]) -> None:
+    def _stop(self, reason: str, q_measured: NDArray[np.float64]) -> None:
         self._reference = np.array(q_measured, dtype=np.float64)
         self.safety_stops += 1
-        self.last_stop_reason = reason.value
-        self._go(SessionState.MONITORING_READY, reason.value)
+        self.last_stop_reason = reason
+        self._go(SessionState.MONITORING_READY, reason)
 
     def check_command(
         self, q_command: NDArray[np.float64], q_measured: NDArray[np.float64], elapsed_s: float
@@ -317,7 +327,8 @@ class FriSession:
         """Return the first guard check ``q_command`` fails in COMMANDING_ACTIVE (None: none)."""
         if q_command.shape != (N_JOINTS,):
             return StopReason.NON_FINITE
-        model = self.config.model
+        config = self.config
+        model = config.model
         code = _guard_kernel(
             q_command,
             np.asarray(q_measured, dtype=np.float64),
@@ -325,8 +336,8 @@ class FriSession:
             model.q_min,
             model.q_max,
             model.v_max,
-            elapsed_s * (1.0 + _VELOCITY_SLACK),
-            self.config.max_command_deviation_rad,
+            elapsed_s * (1.0 + _VELOCITY_SLACK) if config.motion_checks else math.inf,
+            config.max_command_deviation_rad if config.motion_checks else math.inf,
         )
         return None if code < 0 else _GUARD_REASONS[code]
 
@@ -336,6 +347,7 @@ class FriSession:
         q_measured: NDArray[np.float64],
         on_time: bool = True,
         elapsed_s: float | None = None,
+        client_stop: tuple[str, str] | None = None,
     ) -> NDArray[np.float64]:
         """One period: take the newest command (None if none arrived), return the servo reference.
 
@@ -346,14 +358,33 @@ class FriSession:
         on_time : False if the loop ran late this period (lowers the quality).
         elapsed_s : time since the previous applied command if known from a clock; the velocity
             check uses the larger of it and the periods counted here.
+        client_stop : ``(reason, detail)`` if the client's own guard refused to send a command
+            this period: in COMMANDING_WAIT or COMMANDING_ACTIVE a safety stop for that reason
+            (``last_stop_reason``).
         """
         self.period_index += 1
         self._periods_in_state += 1
         self._elapsed_since_applied_s += self.config.period_s
         command = None if q_command is None else np.asarray(q_command, dtype=np.float64)
         state = self.state
-        if state is SessionState.COMMANDING_ACTIVE:
-            if command is None:
+        commanding = state in (SessionState.COMMANDING_WAIT, SessionState.COMMANDING_ACTIVE)
+        if client_stop is not None and commanding:
+            self.last_stop_detail = client_stop[1]
+            self._stop(client_stop[0], q_measured)
+        elif state is SessionState.COMMANDING_ACTIVE:
+            if command is not None:
+                elapsed = (
+                    self._elapsed_since_applied_s
+                    if elapsed_s is None
+                    else max(elapsed_s, self._elapsed_since_applied_s)
+                )
+                reason = self.check_command(command, q_measured, elapsed)
+                if reason is None:
+                    self._apply(command)
+                else:
+                    self.last_stop_detail = self._stop_detail(reason, command, q_measured, elapsed)
+                    self._stop(reason.value, q_measured)
+            elif self.config.motion_checks:  # else the client answers every period
                 self._idle_periods += 1
                 # Counted periods and, when the caller knows it, the time on its clock: a loop that
                 # runs late periods back to back (after a stall of its own) finds no new command in
@@ -365,19 +396,7 @@ class FriSession:
                     self._idle_periods >= self.config.command_timeout_periods
                     and silent_s >= self.config.command_timeout_periods * self.config.period_s
                 ):
-                    self._stop(StopReason.COMMAND_TIMEOUT, q_measured)
-            else:
-                elapsed = (
-                    self._elapsed_since_applied_s
-                    if elapsed_s is None
-                    else max(elapsed_s, self._elapsed_since_applied_s)
-                )
-                reason = self.check_command(command, q_measured, elapsed)
-                if reason is None:
-                    self._apply(command)
-                else:
-                    self.last_stop_detail = self._stop_detail(reason, command, q_measured, elapsed)
-                    self._stop(reason, q_measured)
+                    self._stop(StopReason.COMMAND_TIMEOUT.value, q_measured)
         elif state is SessionState.COMMANDING_WAIT and command is not None:
             if (
                 command.shape == (N_JOINTS,)

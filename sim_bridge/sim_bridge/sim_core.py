@@ -3,16 +3,21 @@
 :class:`SimConfig` holds every ROS parameter of the node (:mod:`iiwa_common.parameters`: field
 name = parameter name; ``config/sim_bridge.yaml`` is generated from it). :class:`SimCore`
 composes the robot (:mod:`.robot`), the FRI session (:mod:`.fri`) and the hand (:mod:`.limb`);
-the node calls :meth:`SimCore.step` once per period.
+the node calls :meth:`SimCore.step` once per period. In the ``lbr_stack`` interface profile the
+client of the FRI session is the emulated lbr_fri_ros2_stack (:mod:`.lbr_stack`): the command
+given to :meth:`SimCore.step` is the forward controller's newest message, the stack smooths and
+guards it and answers every period.
 
 One period ``k`` (sample time ``t_k = t_0 + k * period_s``)
 -------------------------------------------------------
 1. the FRI session takes the newest command (or none) and the measured joints of ``t_{k-1}``
-   and gives the servo reference;
+   and gives the servo reference (lbr_stack: the stack holds the newest forward command, writes
+   it as its target at controller updates, and sends its smoothed, guarded command);
 2. the robot steps from ``t_{k-1}`` to ``t_k`` (with the hand acting back on a compliant servo);
 3. the hand's force at ``t_k`` from the end-effector position, velocity and acceleration;
 4. the encoders measure ``q(t_k)`` (plus noise); the pose is the FK of the measured joints;
-   the external joint torque is ``J^T F_measured``.
+   the external joint torque is ``J^T F_measured`` (lbr_stack: low-passed by the stack; at
+   controller updates :attr:`SimCore.stack` ``.readout`` holds what its broadcasters publish).
 
 Joint angles in the DH convention (the node converts to KUKA's at the topic boundary, with
 :func:`write_topic_values`, straight into the serialized messages). The rest
@@ -48,13 +53,18 @@ from iiwa_common.parameters import (
     realtime_priority_param,
 )
 
+from . import lbr_stack
 from .fri import FriConfig, FriSession, SessionState, Transition
+from .lbr_stack import LbrStackClient, StackConfig
 from .limb import DEFAULT_LIMB, HumanLimb, LimbForces, LimbImpedance, ground_truth
 from .robot import SUPPORTED_PERIODS_S, HandCoupling, SimulatedRobot
 
 #: A comfortable pose in front of the robot, KUKA convention: flange 0.62 m out, 0.46 m up,
 #: pointing down.
 DEFAULT_Q_INITIAL_KUKA = (0.0, 0.6, 0.0, -1.3, 0.0, 1.2, 0.0)
+#: The interfaces the simulator speaks (``interface_profile``).
+FRI_PROFILE, LBR_STACK_PROFILE = "fri", "lbr_stack"
+INTERFACE_PROFILES = (FRI_PROFILE, LBR_STACK_PROFILE)
 
 
 def _flat(matrix: NDArray[np.float64]) -> tuple[float, ...]:
@@ -160,10 +170,73 @@ class SimConfig:
     base_frame: str = param(
         BASE_FRAME, "frame_id of the end-effector pose and the wrench (the robot's base frame)."
     )
+    interface_profile: str = param(
+        FRI_PROFILE,
+        "The interface: 'fri' (iiwa/joint_command in; joint_states, iiwa/ee_pose, "
+        "iiwa/ee_wrench, iiwa/commanded_joint_states every period) or 'lbr_stack' "
+        "(lbr_fri_ros2_stack's ros2_control: forward_position_controller/commands in, "
+        "joint_states and force_torque_broadcaster/wrench at the controller rate, command "
+        "smoothing, the stack's command guard; the lbr_stack parameters below).",
+        choices=INTERFACE_PROFILES,
+    )
+    controller_update_rate_hz: int = param(
+        lbr_stack.DEFAULT_CONTROLLER_UPDATE_RATE_HZ,
+        "lbr_stack: controller manager update_rate [Hz]: joint states and the wrench are "
+        "published, and the newest forward command becomes the target, at this rate; it divides "
+        "the FRI rate 1/period_s.",
+        ge=1,
+    )
+    joint_position_tau_s: float = param(
+        lbr_stack.DEFAULT_JOINT_POSITION_TAU_S,
+        "lbr_stack: time constant of the stack's command smoothing at every FRI sample [s] "
+        "(joint_position_tau; 0: none).",
+        ge=0.0,
+    )
+    drive_velocity_limit_scale: float = param(
+        1.5,
+        "lbr_stack: the servos saturate at this times the joint velocity limits (fri: at the "
+        "limits), so that commands too fast for the robot show in the measured velocity that "
+        "the stack's command guard checks.",
+        ge=1.0,
+    )
+    external_torque_cutoff_hz: float = param(
+        lbr_stack.DEFAULT_EXTERNAL_TORQUE_CUTOFF_HZ,
+        "lbr_stack: cut-off of the stack's low-pass of the external joint torque at every FRI "
+        "sample [Hz] (external_torque_cutoff_frequency), below the Nyquist frequency.",
+        gt=0.0,
+    )
+    ft_update_rate_hz: int = param(
+        lbr_stack.DEFAULT_FT_UPDATE_RATE_HZ,
+        "lbr_stack: update rate of the estimated force-torque sensor [Hz]; it divides "
+        "controller_update_rate_hz.",
+        ge=1,
+    )
+    ft_damping: float = param(
+        lbr_stack.DEFAULT_FT_DAMPING,
+        "lbr_stack: damping of the flange Jacobian's damped pseudo-inverse in the wrench "
+        "estimate.",
+        gt=0.0,
+    )
+    ft_thresholds: tuple[float, ...] = param(
+        lbr_stack.DEFAULT_FT_THRESHOLDS,
+        "lbr_stack: soft deadband of the estimated wrench, per component in the base frame: "
+        "force x, y, z [N], torque x, y, z [Nm].",
+    )
+    flange_frame: str = param(
+        "",
+        "lbr_stack: frame_id of the estimated wrench, KUKA's flange; '': base_frame's prefix "
+        "and link_ee (lbr_link_0 -> lbr_link_ee).",
+    )
 
     model: RobotModel = field(init=False, repr=False, compare=False)
     impedance: LimbImpedance = field(init=False, repr=False, compare=False)
     q_initial_dh: NDArray[np.float64] = field(init=False, repr=False, compare=False)
+    #: the servos' limits: ``model``, or its velocity limits scaled (lbr_stack)
+    drive_model: RobotModel = field(init=False, repr=False, compare=False)
+    #: the lbr_stack profile's configuration (None in the fri profile)
+    stack: StackConfig | None = field(init=False, repr=False, compare=False)
+    #: frame_id of the estimated wrench (lbr_stack; '' in the fri profile)
+    wrench_frame: str = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         check_parameters(self)
@@ -204,6 +277,46 @@ class SimConfig:
         object.__setattr__(self, "model", model)
         object.__setattr__(self, "impedance", impedance)
         object.__setattr__(self, "q_initial_dh", dh_from_kuka(q_initial))
+        stack, drive_model, wrench_frame = None, model, ""
+        if self.interface_profile == LBR_STACK_PROFILE:
+            stack, wrench_frame = self._stack_config(model)
+            drive_model = replace(model, v_max=model.v_max * self.drive_velocity_limit_scale)
+        object.__setattr__(self, "stack", stack)
+        object.__setattr__(self, "drive_model", drive_model)
+        object.__setattr__(self, "wrench_frame", wrench_frame)
+
+    def _stack_config(self, model: RobotModel) -> tuple[StackConfig, str]:
+        """Validate the lbr_stack parameters; ``(StackConfig, frame_id of the wrench)``."""
+        if self.lock_step_timeout_s > 0.0:
+            raise ValueError(
+                f"lock_step_timeout_s={self.lock_step_timeout_s!r}: lock-step is not available "
+                "in the lbr_stack profile (it runs in real time only)"
+            )
+        wrench_frame = self.flange_frame
+        if not wrench_frame:
+            prefix, found, rest = self.base_frame.rpartition("link_0")
+            if not found or rest:
+                raise ValueError(
+                    f"flange_frame='' takes base_frame's prefix, but base_frame="
+                    f"{self.base_frame!r} does not end in link_0: set flange_frame"
+                )
+            wrench_frame = f"{prefix}link_ee"
+        try:
+            stack = StackConfig(
+                period_s=self.period_s,
+                controller_update_rate_hz=self.controller_update_rate_hz,
+                ft_update_rate_hz=self.ft_update_rate_hz,
+                joint_position_tau_s=self.joint_position_tau_s,
+                external_torque_cutoff_hz=self.external_torque_cutoff_hz,
+                ft_damping=self.ft_damping,
+                ft_thresholds=self.ft_thresholds,
+                model=model,
+                flange_model=iiwa14_flange_model(),
+                joint_names=self.joint_names,
+            )
+        except ValueError as err:
+            raise ValueError(f"interface_profile='lbr_stack': {err}") from err
+        return stack, wrench_frame
 
     def replace(self, **changes: Any) -> SimConfig:
         """Return a validated copy with ``changes`` applied."""
@@ -217,6 +330,7 @@ class SimConfig:
             start_tolerance_rad=self.start_tolerance_rad,
             max_command_deviation_rad=self.max_command_deviation_rad,
             model=self.model,
+            motion_checks=self.stack is None,  # lbr_stack: the stack's guard
         )
 
 
@@ -328,8 +442,12 @@ def write_topic_values(
 class SimCore:
     """Robot + FRI session + hand, one :meth:`step` per period.
 
+    ``stack`` is the emulated lbr_fri_ros2_stack (:class:`~.lbr_stack.LbrStackClient`) in the
+    lbr_stack profile, else None.
+
     Thread safety: :meth:`step` (the cyclic loop) and :meth:`request_commanding` /
-    :meth:`fri_status` / :meth:`ground_truth` (executor: service, diagnostics) take one lock.
+    :meth:`restart` / :meth:`fri_status` / :meth:`ground_truth` (executor: service, diagnostics)
+    take one lock.
     """
 
     def __init__(self, config: SimConfig) -> None:
@@ -343,7 +461,7 @@ class SimCore:
             config.joint_stiffness_nm_per_rad,
             config.position_noise_std_rad,
             seeds[0],
-            config.model,
+            config.drive_model,
         )
         self.limb = HumanLimb(
             config.impedance,
@@ -360,7 +478,18 @@ class SimCore:
         self._hand: HandCoupling | None = None
         self._q_measured = self.robot.measured_positions()
         self._lock = threading.Lock()
+        self.stack = (
+            None if config.stack is None else LbrStackClient(config.stack, self._q_measured)
+        )
         self.fri.open(self._q_measured)
+
+    def controller_update_due(self) -> bool:
+        """Tell whether the newest sample is a controller update (fri profile: every sample).
+
+        lbr_stack: the node publishes the joint states and the wrench of such a sample and then
+        takes the newest forward command.
+        """
+        return self.stack is None or self.stack.is_controller_update(self.index)
 
     def step(
         self,
@@ -368,39 +497,62 @@ class SimCore:
         on_time: bool = True,
         elapsed_s: float | None = None,
     ) -> SimSample:
-        """One period with the newest command (DH, or None); see the module notes for the order."""
+        """One period with the newest command (DH, or None); see the module notes for the order.
+
+        lbr_stack: ``q_command`` is a new forward command (held until the next), ``elapsed_s`` is
+        not used.
+        """
         with self._lock:
-            fri = self.fri
-            was_active = fri.commanding
+            return self._step(q_command, on_time, elapsed_s)
+
+    def _step(
+        self, q_command: NDArray[np.float64] | None, on_time: bool, elapsed_s: float | None
+    ) -> SimSample:
+        """:meth:`step` with the lock held."""
+        fri, stack = self.fri, self.stack
+        was_active = fri.commanding
+        if stack is None:
             reference = fri.cycle(q_command, self._q_measured, on_time, elapsed_s)
-            if self._auto_start_pending and fri.state is SessionState.MONITORING_READY:
-                self._auto_start_pending = False
-                fri.request_commanding()
-            robot, limb = self.robot, self.limb
-            if fri.commanding and not was_active:
-                rest = robot.ee_position.copy()
-                limb.start(rest)
-                impedance = limb.impedance
-                self._hand = HandCoupling(
-                    impedance.inertia,
-                    impedance.viscosity,
-                    impedance.stiffness,
-                    rest,
-                    limb.drift.copy(),
-                )
-                self.ground_truth_version += 1
-            return self._physics_step(reference)
+        else:
+            if q_command is not None:
+                stack.receive(q_command)
+            command, stop = stack.cycle(self.index, fri.state, self._q_measured)
+            client_stop = None if stop is None else (stop.reason.value, stop.detail)
+            reference = fri.cycle(command, self._q_measured, on_time, None, client_stop)
+        if self._auto_start_pending and fri.state is SessionState.MONITORING_READY:
+            self._auto_start_pending = False
+            fri.request_commanding()
+        robot, limb = self.robot, self.limb
+        if fri.commanding and not was_active:
+            rest = robot.ee_position.copy()
+            limb.start(rest)
+            impedance = limb.impedance
+            self._hand = HandCoupling(
+                impedance.inertia,
+                impedance.viscosity,
+                impedance.stiffness,
+                rest,
+                limb.drift.copy(),
+            )
+            self.ground_truth_version += 1
+        return self._physics_step(reference)
 
     def advance(self, periods: int) -> SimSample:
         """Run ``periods`` periods of physics on the reference in force; the last sample.
 
         For periods the simulator's own loop missed (it was held off the CPU): the robot and the
         hand go on in simulated time, so that every sample's state belongs to its stamp; the FRI
-        session does not count them (no client missed a cycle).
+        session does not count them (no client missed a cycle). lbr_stack: the emulated stack
+        is part of the robot's side and runs those periods too (as :meth:`step` without a new
+        forward command): only the messages of their controller updates are missing.
         """
         if periods < 1:
             raise ValueError(f"periods={periods} must be >= 1")
         with self._lock:
+            if self.stack is not None:
+                for _ in range(periods):
+                    sample = self._step(None, True, None)
+                return sample
             reference = self.fri.reference
             for _ in range(periods):
                 sample = self._physics_step(reference)
@@ -417,12 +569,15 @@ class SimCore:
         self._q_measured = q_measured
         T = robot.T_base_ee if robot.position_noise_std_rad == 0.0 else robot.pose_of(q_measured)
         self.index += 1
+        tau_external = robot.external_torque(forces.measured)
+        if self.stack is not None:
+            self.stack.measure(self.index, q_measured, tau_external)
         return SimSample(
             self.index,
             robot.q,
             robot.qdot,
             q_measured,
-            robot.external_torque(forces.measured),
+            tau_external,
             T,
             robot.ee_position,
             robot.ee_velocity,
@@ -434,6 +589,21 @@ class SimCore:
         """(Re)start commanding (the ``/iiwa/start_commanding`` service)."""
         with self._lock:
             return self.fri.request_commanding()
+
+    def restart(self) -> tuple[bool, str]:
+        """lbr_stack: restart the robot app after a stop (the ``~/restart`` service).
+
+        Outside COMMANDING_WAIT / COMMANDING_ACTIVE the stack forgets its held command and its
+        guard's memory (:meth:`~.lbr_stack.LbrStackClient.restart`: the robot holds its
+        measured position until the next forward command), then commanding starts again
+        (:meth:`~.fri.FriSession.request_commanding`).
+        """
+        with self._lock:
+            fri = self.fri
+            active = fri.state in (SessionState.COMMANDING_WAIT, SessionState.COMMANDING_ACTIVE)
+            if self.stack is not None and not active:
+                self.stack.restart()
+            return fri.request_commanding()
 
     def fri_status(self) -> tuple[int, str, dict[str, str]]:
         """``(version, session state name, contract values)`` of the FRI session."""
@@ -477,6 +647,9 @@ def compile_kernels(config: SimConfig) -> None:
     scratch = SimCore(config)
     sample = scratch.step(None)
     scratch.fri.check_command(sample.q_measured, sample.q_measured, config.period_s)
+    if scratch.stack is not None:  # the client's command, guard, filter and estimate
+        scratch.stack.cycle(0, SessionState.COMMANDING_WAIT, sample.q_measured)
+        scratch.stack.measure(0, sample.q_measured, sample.tau_external)
     scratch.limb.start(sample.ee_position)
     scratch.limb.step(sample.ee_position, sample.ee_velocity, sample.ee_acceleration)
     write_topic_values(sample, *(np.empty(n) for n in (N_JOINTS, N_JOINTS, N_JOINTS, 7, 3)))

@@ -169,8 +169,8 @@ class TrialOptions:
     def __post_init__(self) -> None:
         if self.robot not in ROBOTS:
             raise ValueError(f"robot={self.robot!r} must be one of {sorted(ROBOTS)}")
-        if self.lock_step and self.profile.simulator is None:
-            raise ValueError(f"lock_step needs a simulated robot, not robot={self.robot!r}")
+        if self.lock_step and self.robot != "sim":
+            raise ValueError(f"lock_step needs the FRI-like simulator, not robot={self.robot!r}")
         if not (math.isfinite(self.duration_s) and self.duration_s > 0):
             raise ValueError(f"duration_s={self.duration_s} must be > 0")
         if self.rate_hz not in (100.0, 200.0, 500.0, 1000.0):

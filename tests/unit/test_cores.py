@@ -20,6 +20,7 @@ CORE_MODULES = [
     "sim_bridge.fri",
     "sim_bridge.limb",
     "sim_bridge.sim_core",
+    "sim_bridge.lbr_stack",
     "stiffness_node.perturbation",
     "stiffness_node.spectral",
     "stiffness_node.fit",

@@ -74,8 +74,9 @@ def test_the_analysis_of_a_stack_trial_reads_joints_and_the_estimated_wrench():
 
 
 def test_a_real_robot_cannot_run_in_lock_step_and_unknown_robots_are_refused():
-    with pytest.raises(ValueError, match="lock_step"):
-        TrialOptions(trial_dir=Path("/tmp/t"), robot="lbr", lock_step=True)
+    for robot in ("lbr", "lbr_sim"):
+        with pytest.raises(ValueError, match="lock_step"):
+            TrialOptions(trial_dir=Path("/tmp/t"), robot=robot, lock_step=True)
     with pytest.raises(ValueError, match="robot="):
         TrialOptions(trial_dir=Path("/tmp/t"), robot="ur5")
 

@@ -15,7 +15,7 @@ sim_bridge:
     joint_stiffness_nm_per_rad: 0.0
     # Joint positions at start [rad], KUKA convention, iiwa_joint_1..7.
     initial_joint_positions: [0.0, 0.6, 0.0, -1.3, 0.0, 1.2, 0.0]
-    # Tool length past KUKA's flange <prefix>link_ee along its z axis [m], as the IK node's: ee_pose and the hand are at that frame (-0.0061 m: the thesis's frame 7).
+    # Tool length past KUKA's flange <prefix>link_ee along its z axis [m]: the end effector (targets, measured pose, the hand) is that frame (-0.0061: the thesis's frame 7).
     tool_length_m: 0.0
     # Hand inertia I [kg], 3x3 row-major, base frame.
     limb_inertia_kg: [1.5, -0.4, 0.05, -0.4, 1.2, 0.0, 0.05, 0.0, 1.0]

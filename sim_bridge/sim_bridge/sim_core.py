@@ -38,7 +38,6 @@ from numpy.typing import NDArray
 
 from iiwa_common.kinematics import (
     BASE_FRAME,
-    FLANGE_OFFSET_M,
     KUKA_JOINT_SIGN,
     N_JOINTS,
     RobotModel,
@@ -51,6 +50,7 @@ from iiwa_common.parameters import (
     joint_names_param,
     param,
     realtime_priority_param,
+    tool_length_param,
 )
 
 from . import lbr_stack
@@ -96,12 +96,7 @@ class SimConfig:
     initial_joint_positions: tuple[float, ...] = param(
         DEFAULT_Q_INITIAL_KUKA, "Joint positions at start [rad], KUKA convention, iiwa_joint_1..7."
     )
-    tool_length_m: float = param(
-        0.0,
-        "Tool length past KUKA's flange <prefix>link_ee along its z axis [m], as the IK node's: "
-        "ee_pose and the hand are at that frame (-0.0061 m: the thesis's frame 7).",
-        ge=-FLANGE_OFFSET_M,
-    )
+    tool_length_m: float = tool_length_param()  # as the IK node's
     limb_inertia_kg: tuple[float, ...] = param(
         _flat(DEFAULT_LIMB.inertia), "Hand inertia I [kg], 3x3 row-major, base frame."
     )

@@ -127,13 +127,21 @@ def node_command(executable: str) -> list[str]:
     return [sys.executable, "-c", f"import sys; from {module} import main; sys.exit(main())"]
 
 
+class _ParameterFileDumper(yaml.SafeDumper):
+    """YAML without anchors and aliases: rcl's parameter-file parser refuses them."""
+
+    def ignore_aliases(self, data: Any) -> bool:
+        return True
+
+
 def write_parameter_file(path: Path, parameters: Mapping[str, Mapping[str, Any]]) -> Path:
     """Write one ROS 2 parameter file for all nodes and return its path.
 
-    The layout is ``{node_name: {ros__parameters: {...}}}``.
+    The layout is ``{node_name: {ros__parameters: {...}}}``; a value shared by several nodes is
+    written out at each.
     """
     document = {name: {"ros__parameters": dict(values)} for name, values in parameters.items()}
-    path.write_text(yaml.safe_dump(document, sort_keys=False))
+    path.write_text(yaml.dump(document, Dumper=_ParameterFileDumper, sort_keys=False))
     return path
 
 

@@ -154,6 +154,15 @@ class NodeSpec:
     parameters: Mapping[str, Any] = field(default_factory=dict)
     remappings: Mapping[str, str] = field(default_factory=dict)
 
+    @property
+    def parameter_key(self) -> str:
+        """The node's key in a parameter file: its name, under its namespace (``__ns``) if any.
+
+        rcl matches a key without a namespace to the root namespace only.
+        """
+        namespace = self.remappings.get("__ns", "").rstrip("/")
+        return f"{namespace}/{self.node_name}" if namespace else self.node_name
+
     def argv(self, parameter_file: Path | None) -> list[str]:
         """Return the command line of the node: its executable, name, parameters, remappings."""
         ros_args = ["--ros-args", "-r", f"__node:={self.node_name}"]
@@ -263,7 +272,7 @@ class ProcessGraph:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.parameter_file = write_parameter_file(
             self.work_dir / "parameters.yaml",
-            {spec.node_name: spec.parameters for spec in self.specs},
+            {spec.parameter_key: spec.parameters for spec in self.specs},
         )
         self.env = dict(graph_environment() if env is None else env)
         self.processes: dict[str, NodeProcess] = {}

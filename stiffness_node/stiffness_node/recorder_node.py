@@ -70,7 +70,7 @@ from .recorder import (
 )
 
 NODE_NAME = "recorder"
-STATUS_TOPIC = "/recorder/status"
+STATUS_TOPIC = "recorder/status"  # relative: in the node's namespace
 GRAPH_CHECK_PERIOD_S = 0.5  # how often publisher counts are compared (QoS adaptation)
 _RELIABILITY = {
     recorder.Reliability.RELIABLE: ReliabilityPolicy.RELIABLE,

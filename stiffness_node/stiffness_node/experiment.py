@@ -702,6 +702,7 @@ def analysis_options(options: TrialOptions) -> dict[str, Any]:
             "joints": profile.resolve(profile.joint_state_topic),
             "force": profile.resolve(profile.force_topic),
             "reference": profile.resolve("perturbation/offset"),
+            "ground_truth": profile.resolve("sim_bridge/ground_truth"),  # a simulator's
         }
         values["base_frames"] = (profile.base_frame,)
     return values

@@ -69,6 +69,7 @@ def test_the_analysis_of_a_stack_trial_reads_joints_and_the_estimated_wrench():
         "joints": "/lbr/joint_states",
         "force": "/lbr/force_torque_broadcaster/wrench",
         "reference": "/lbr/perturbation/offset",
+        "ground_truth": "/lbr/sim_bridge/ground_truth",
     }
     assert "topics" not in analysis_options(TrialOptions(trial_dir=Path("/tmp/t")))
 

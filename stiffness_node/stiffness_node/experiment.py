@@ -130,8 +130,6 @@ ROBOTS: Mapping[str, RobotProfile] = {
     ),
 }
 READY_STATES = ("COMMANDING_WAIT", "COMMANDING_ACTIVE")
-#: the FRI period of the simulated robot behind the emulated lbr_fri_ros2_stack [s]
-STACK_FRI_PERIOD_S = 0.005
 #: lock-step: the longest the simulated robot waits each period for the IK node's answer [s]
 LOCK_STEP_TIMEOUT_S = 0.5
 #: below this duration [s], 2 s Welch segments give fewer than the 11 averages the analysis needs
@@ -244,11 +242,8 @@ def trial_node_specs(options: TrialOptions) -> list[NodeSpec]:
     if profile.simulator is None:
         del parameters["sim_bridge"]
     elif profile.simulator.get("interface_profile") == "lbr_stack":
-        # the trial's rate is the controller manager's; the robot's FRI period is shorter
-        parameters["sim_bridge"].update(
-            period_s=min(STACK_FRI_PERIOD_S, options.period_s),
-            controller_update_rate_hz=int(options.rate_hz),
-        )
+        # the trial's rate is the controller manager's, and the FRI send period must match it
+        parameters["sim_bridge"]["controller_update_rate_hz"] = int(options.rate_hz)
     if profile.namespace:  # beside the stack: its names, its ros2_control command topic
         parameters["iiwa_ik"].update(
             names, frame_id=profile.base_frame, publish_forward_commands=True

@@ -58,7 +58,8 @@ def test_the_stack_emulation_starts_the_simulator_in_its_stack_profile():
     specs = specs_by_name(TrialOptions(trial_dir=Path("/tmp/t"), robot="lbr_sim", rate_hz=100.0))
     sim = specs["sim_bridge"].parameters
     assert sim["interface_profile"] == "lbr_stack" and sim["joint_names"] == LBR_NAMES
-    assert sim["controller_update_rate_hz"] == 100 and sim["period_s"] <= 0.01
+    # the FRI send period matches the controller manager's update_rate, as the stack asks
+    assert sim["controller_update_rate_hz"] == 100 and sim["period_s"] == 0.01
     assert specs["sim_bridge"].remappings == {"__ns": "/lbr"}
 
 

@@ -142,6 +142,8 @@ def soak(
     from garbage_flood import GarbageFlood
     from graph_harness import JOINT_STATES, TrialGraph, next_domain_id
 
+    from stiffness_node.experiment import RECORDER_STATUS_TOPIC
+
     duration_s = minutes * 60.0
     # the perturbation outlasts the soak: the trial never ends under it
     with TrialGraph(
@@ -167,7 +169,7 @@ def soak(
         sampler.stop.set()
         sampler.join()
         fri = system.fri()
-        recorder_status = obs.latest("/recorder/status")
+        recorder_status = obs.latest(RECORDER_STATUS_TOPIC)
         published = np.unique(obs.joint_stream(JOINT_STATES)["stamp"])
         ik_parameters = next(s.parameters for s in system.graph.specs if s.node_name == "iiwa_ik")
         codes = system.close()

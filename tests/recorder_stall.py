@@ -19,7 +19,7 @@ from graph_harness import JOINT_STATES, WAIT_TIMEOUT_S, TrialGraph
 
 from iiwa_common import cdr
 from stiffness_node import bag_io
-from stiffness_node.experiment import PERTURBATION_DIAGNOSTICS_TOPIC
+from stiffness_node.experiment import PERTURBATION_DIAGNOSTICS_TOPIC, RECORDER_STATUS_TOPIC
 
 #: the robot's streams, all stamped with the sample time
 ROBOT_TOPICS = (JOINT_STATES, "/iiwa/ee_pose", "/iiwa/ee_wrench")
@@ -108,7 +108,7 @@ def stalled_trial(system: TrialGraph, hold_s: float) -> StallLoss:
         "the robot publishes past the window",
     )
     time.sleep(CATCH_UP_S)
-    status = system.observer.latest("/recorder/status")
+    status = system.observer.latest(RECORDER_STATUS_TOPIC)
     system.check_alive()
     codes = system.close()
     assert codes.get("recorder") == 0, f"recorder exit {codes}\n{system.logs()}"

@@ -271,7 +271,9 @@ class TrialMonitor:
     executor is cheap in the runner's process.
     """
 
-    def __init__(self, domain_id: int | None, namespace: str = "") -> None:
+    def __init__(
+        self, domain_id: int | None, namespace: str = "", joint_state_topic: str | None = None
+    ) -> None:
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.context import Context
@@ -302,6 +304,21 @@ class TrialMonitor:
                 f"{namespace}/{topic}",
                 lambda msg, topic=topic: self._on_status(topic, msg),
                 ros_io.DIAGNOSTICS_QOS,
+            )
+        # the robot's joint states are taken, never spun (they come at its rate): the newest
+        # waits in DDS; made here, as an entity must not be made while the executor spins
+        self._joint_states = None
+        if joint_state_topic is not None:
+            from sensor_msgs.msg import JointState
+
+            from iiwa_common import direct_take
+
+            self._joint_states = self.node.create_subscription(
+                JointState,
+                joint_state_topic,
+                lambda msg: None,
+                ros_io.REALTIME_QOS,
+                callback_group=direct_take.DirectTakeCallbackGroup(),
             )
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
@@ -349,25 +366,20 @@ class TrialMonitor:
         """Return the names of the nodes that subscribe ``topic`` (a full name)."""
         return [info.node_name for info in self.node.get_subscriptions_info_by_topic(topic)]
 
-    def latest_joint_state(self, topic: str, timeout_s: float) -> Any | None:
-        """Wait up to ``timeout_s`` for one sensor_msgs/JointState on ``topic``; it, or None.
+    def latest_joint_state(self, timeout_s: float) -> Any | None:
+        """Wait up to ``timeout_s`` for a joint state; the newest, or None."""
+        from iiwa_common import direct_take
 
-        The subscription lives only for the wait: the runner's executor never takes the
-        robot's stream.
-        """
-        from sensor_msgs.msg import JointState
-
-        from iiwa_common import ros_io
-
-        received: list[Any] = []
-        subscription = self.node.create_subscription(
-            JointState, topic, received.append, ros_io.REALTIME_QOS
-        )
+        if self._joint_states is None:
+            raise ValueError("this monitor was made without a joint_state_topic")
         deadline = time.monotonic() + timeout_s
-        while not received and time.monotonic() < deadline:
+        while True:
+            taken = direct_take.take_newest(self._joint_states)
+            if taken is not None:
+                return taken[0]
+            if time.monotonic() > deadline:
+                return None
             time.sleep(0.02)
-        self.node.destroy_subscription(subscription)
-        return received[-1] if received else None
 
     def wait_for(
         self, condition: Callable[[], bool], timeout_s: float, check: Callable[[], None]
@@ -440,7 +452,7 @@ def pre_trial_checks(
         lines.append(_check_robot_rates(options, monitor, check_alive))
     joint_state_topic = profile.resolve(profile.joint_state_topic)
 
-    msg = monitor.latest_joint_state(joint_state_topic, 5.0)
+    msg = monitor.latest_joint_state(5.0)
     if msg is None:
         raise TrialError(f"no joint state on {joint_state_topic}")
     try:
@@ -571,7 +583,9 @@ def run_trial(options: TrialOptions, log: Callable[[str], None] = print) -> Tria
     specs = trial_node_specs(options)
     graph = ProcessGraph(specs, staging, env)
     profile = options.profile
-    monitor = TrialMonitor(domain_id, profile.namespace)
+    monitor = TrialMonitor(
+        domain_id, profile.namespace, profile.resolve(profile.joint_state_topic)
+    )
     codes: dict[str, int] = {}
     try:
 

@@ -260,7 +260,9 @@ def test_elbow_target_is_honoured(make_graph):
             elbow_position(graph.commands[-1][1], model) - elbow_target
         ) < 0.5 * np.linalg.norm(elbow_home - elbow_target)
 
-    assert graph.spin_until(moved, timeout_s=10.0)
+    # the elbow goes by a step per answered target (about 480 here; 2-4 s on an idle machine): a
+    # loaded machine answers fewer per second, so the waits are long and end on the condition
+    assert graph.spin_until(moved, timeout_s=60.0), len(graph.commands)
     q_before = graph.commands[-1][1]
 
     steps = []
@@ -274,7 +276,6 @@ def test_elbow_target_is_honoured(make_graph):
         q_before = graph.commands[-1][1]
         return steps[-1] < 1e-6
 
-    # the elbow converges by a step per answered target: a loaded machine answers fewer per second
     assert graph.spin_until(still, timeout_s=60.0), (len(steps), steps[-5:])
     q = graph.commands[-1][1]
     assert np.linalg.norm(elbow_position(q, model) - elbow_target) < 0.5 * np.linalg.norm(

@@ -112,7 +112,7 @@ class FakeMonitor:
             time.sleep(0.01)
         return condition()
 
-    def latest_joint_state(self, topic: str, timeout_s: float):
+    def latest_joint_state(self, timeout_s: float):
         return self.joint_state
 
     def close(self) -> None:

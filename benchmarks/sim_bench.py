@@ -35,6 +35,8 @@ from bench_common import bench_env, cpu_seconds, require_realtime_priority
 
 WARM_UP_S = 3.0  # after the first sample: commanding starts, the first windows settle
 QUICK_WARM_UP_S = 1.0
+#: the client's step bound, of joint 1's velocity limit over one period (its sine needs 0.1)
+CLIENT_STEP_SCALE = 0.3
 
 
 def percentiles_ms(samples_ns: np.ndarray) -> str:
@@ -87,7 +89,7 @@ def bench_node(
     from sensor_msgs.msg import JointState
 
     from iiwa_common import direct_take, ros_io
-    from iiwa_common.kinematics import JOINT_NAMES
+    from iiwa_common.kinematics import IIWA14, JOINT_NAMES
 
     period_s = 1.0 / rate_hz
     period_ns = int(round(period_s * 1e9))
@@ -135,19 +137,22 @@ def bench_node(
             first = taken[-1][0] if taken else None
             time.sleep(0.01)
         q0 = np.array(first.position)
+        # each command moves joint 1 at most this far from the last one [rad]: a command that a
+        # stall delayed and the next one may reach the robot within one period, and even three
+        # stay below its velocity limit
+        max_step = CLIENT_STEP_SCALE * IIWA14.v_max[0] * period_s
 
         def publish_commands() -> None:
             started = time.monotonic()
             k = 0
+            q = q0.copy()
             while not stop.is_set():
-                # after a stall of this process, go on from the current sample: a burst of the
-                # missed ones would reach the robot within one of its periods (a velocity-limit
-                # stop, rightly)
+                # after a stall of this process, go on from the current sample (one bounded step)
                 k = max(k + 1, int((time.monotonic() - started) / period_s))
                 t = k * period_s
                 time.sleep(max(0.0, started + t - time.monotonic()))
-                q = q0.copy()
-                q[0] += 0.05 * np.sin(2 * np.pi * 0.5 * t)
+                target = q0[0] + 0.05 * np.sin(2 * np.pi * 0.5 * t)
+                q[0] += np.clip(target - q[0], -max_step, max_step)
                 command_pub.publish(ros_io.joint_state(JOINT_NAMES, q, 0))
 
         publisher = threading.Thread(target=publish_commands, daemon=True)

@@ -9,7 +9,9 @@ simulator's stack settings of the row:
   the wrench);
 * ``tau``: ``joint_position_tau``, the exponential smoothing of the commands [s];
 * ``deadband``: the wrench estimator's force / torque thresholds [N, Nm];
-* ``damping``: the estimator's damped pseudo-inverse.
+* ``damping``: the estimator's damped pseudo-inverse;
+* ``torque filter``: the cutoff of the low-pass on the external joint torque before the estimate
+  (the wrench comes at the update rate).
 
 The table gives the relative Frobenius errors of K, B and I against the simulated arm's truth,
 the mean band coherence of the three force axes, and the robot's safety stops. The first row is
@@ -29,13 +31,19 @@ from pathlib import Path
 
 from bench_common import bench_env
 
-#: name -> (update_rate [Hz], tau [s], force and torque deadband, damping)
+#: name -> (update_rate [Hz], tau [s], force and torque deadband, damping, torque cutoff [Hz])
 ROWS = {
-    "stack defaults": (100.0, 0.04, (2.0, 0.5), 0.2),
-    "no deadband": (100.0, 0.04, (0.0, 0.0), 0.2),
-    "no deadband, no damping": (100.0, 0.04, (0.0, 0.0), 0.0),
-    "no deadband, no damping, tau 0.005": (100.0, 0.005, (0.0, 0.0), 0.0),
-    "recommended: 500 Hz, tau 0.005, no deadband, no damping": (500.0, 0.005, (0.0, 0.0), 0.0),
+    "stack defaults": (100.0, 0.04, (2.0, 0.5), 0.2, 10.0),
+    "no deadband, damping 0.01": (100.0, 0.04, (0.0, 0.0), 0.01, 10.0),
+    "and the torque filter at 40 Hz": (100.0, 0.04, (0.0, 0.0), 0.01, 40.0),
+    "and tau 0.005 s": (100.0, 0.005, (0.0, 0.0), 0.01, 40.0),
+    "recommended: 500 Hz, tau 0.005 s, no deadband, damping 0.01, torque filter 200 Hz": (
+        500.0,
+        0.005,
+        (0.0, 0.0),
+        0.01,
+        200.0,
+    ),
 }
 
 
@@ -43,9 +51,9 @@ def run_row(name: str, duration_s: float, seed: int, work_dir: Path) -> dict[str
     """Run the trial of row ``name``; its errors, coherence and stops."""
     from stiffness_node.experiment import TrialOptions, run_trial
 
-    rate_hz, tau_s, (force_th, torque_th), damping = ROWS[name]
+    rate_hz, tau_s, (force_th, torque_th), damping, torque_cutoff_hz = ROWS[name]
     options = TrialOptions(
-        trial_dir=work_dir / name.split(":")[0].replace(" ", "_").replace(",", ""),
+        trial_dir=work_dir / f"row{list(ROWS).index(name)}",
         duration_s=duration_s,
         rate_hz=rate_hz,
         seed=seed,
@@ -55,6 +63,8 @@ def run_row(name: str, duration_s: float, seed: int, work_dir: Path) -> dict[str
                 "joint_position_tau_s": tau_s,
                 "ft_thresholds": [force_th] * 3 + [torque_th] * 3,
                 "ft_damping": damping,
+                "external_torque_cutoff_hz": torque_cutoff_hz,
+                "ft_update_rate_hz": int(rate_hz),
             }
         },
     )
@@ -83,16 +93,17 @@ def main() -> int:
     names = list(ROWS)
     if args.rows != "all":
         names = [names[int(i)] for i in args.rows.split(",")]
-    with tempfile.TemporaryDirectory(prefix="lbr_stack_bench_") as tmp:
-        rows = [run_row(name, args.duration, args.seed, Path(tmp)) for name in names]
     print(f"\n{args.duration:g} s trials, seed {args.seed}, robot lbr_sim\n")
     print("| stack settings | K error | B error | I error | mean coherence | safety stops |")
-    print("|---|---|---|---|---|---|")
-    for row in rows:
-        print(
-            f"| {row['row']} | {100 * row['K']:.1f} % | {100 * row['B']:.1f} % | "
-            f"{100 * row['I']:.1f} % | {row['coherence']:.2f} | {row['stops']} |"
-        )
+    print("|---|---|---|---|---|---|", flush=True)
+    with tempfile.TemporaryDirectory(prefix="lbr_stack_bench_") as tmp:
+        for name in names:
+            row = run_row(name, args.duration, args.seed, Path(tmp))
+            print(
+                f"| {row['row']} | {100 * row['K']:.1f} % | {100 * row['B']:.1f} % | "
+                f"{100 * row['I']:.1f} % | {row['coherence']:.2f} | {row['stops']} |",
+                flush=True,
+            )
     return 0
 
 

@@ -130,6 +130,15 @@ ROBOTS: Mapping[str, RobotProfile] = {
     ),
 }
 READY_STATES = ("COMMANDING_WAIT", "COMMANDING_ACTIVE")
+#: the pre-trial's perturbation beside the stack [s] (the band's 1 Hz needs 1 s segments)
+PRE_TRIAL_S = 6.0
+#: the queues of the runner's pre-trial subscriptions: all of a pre-trial at 1 kHz
+PRE_TRIAL_QUEUE = 20_000
+#: the pre-trial's own topics (its offsets and diagnostics stay out of the trial's)
+PRE_TRIAL_TOPICS = {
+    "perturbation/offset": "pre_trial/offset",
+    "perturbation/diagnostics": "pre_trial/diagnostics",
+}
 #: lock-step: the longest the simulated robot waits each period for the IK node's answer [s]
 LOCK_STEP_TIMEOUT_S = 0.5
 #: below this duration [s], 2 s Welch segments give fewer than the 11 averages the analysis needs
@@ -163,10 +172,15 @@ class TrialOptions:
     lock_step: bool = False  # the simulated robot steps when the IK node has answered
     node_overrides: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
     robot: str = "sim"  # a key of ROBOTS
+    #: the short perturbation before the trial that measures how far the robot follows [s];
+    #: None: PRE_TRIAL_S beside the stack, 0 (none) with the FRI-like simulator
+    pre_trial_s: float | None = None
 
     def __post_init__(self) -> None:
         if self.robot not in ROBOTS:
             raise ValueError(f"robot={self.robot!r} must be one of {sorted(ROBOTS)}")
+        if self.pre_trial_s is not None and not 0 <= self.pre_trial_s <= 60:
+            raise ValueError(f"pre_trial_s={self.pre_trial_s} must be within 0..60 s")
         if self.lock_step and self.robot != "sim":
             raise ValueError(f"lock_step needs the FRI-like simulator, not robot={self.robot!r}")
         if not (math.isfinite(self.duration_s) and self.duration_s > 0):
@@ -186,6 +200,13 @@ class TrialOptions:
     def period_s(self) -> float:
         """The FRI period 1 / rate_hz [s]."""
         return 1.0 / self.rate_hz
+
+    @property
+    def pre_trial_duration_s(self) -> float:
+        """The pre-trial's perturbation [s] (0: none)."""
+        if self.pre_trial_s is not None:
+            return self.pre_trial_s
+        return 0.0 if self.robot == "sim" else PRE_TRIAL_S
 
     @property
     def profile(self) -> RobotProfile:
@@ -257,10 +278,23 @@ def trial_node_specs(options: TrialOptions) -> list[NodeSpec]:
             raise ValueError(f"override for unknown node {name!r}; nodes: {sorted(parameters)}")
         parameters[name].update(values)
     remappings = {"__ns": profile.namespace} if profile.namespace else {}
-    return [
+    specs = [
         NodeSpec(executable=name, node_name=name, parameters=values, remappings=remappings)
         for name, values in parameters.items()
     ]
+    if options.pre_trial_duration_s > 0:  # the same perturbation, short, another seed
+        pre_trial = dict(parameters["perturbation"])
+        pre_trial.update(
+            duration_s=options.pre_trial_duration_s,
+            seed=options.seed + 1,
+            start_delay_s=0.5,
+            hold_s=0.5,
+            fade_s=0.5,
+        )
+        specs.append(
+            NodeSpec("perturbation", "pre_trial", pre_trial, {**remappings, **PRE_TRIAL_TOPICS})
+        )
+    return specs
 
 
 # ----------------------------------------------------------------------------------------- monitor
@@ -272,14 +306,20 @@ class TrialMonitor:
     """
 
     def __init__(
-        self, domain_id: int | None, namespace: str = "", joint_state_topic: str | None = None
+        self,
+        domain_id: int | None,
+        namespace: str = "",
+        joint_state_topic: str | None = None,
+        pre_trial: bool = False,
     ) -> None:
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
+        from geometry_msgs.msg import Vector3Stamped
         from rclpy.context import Context
         from rclpy.executors import SingleThreadedExecutor
+        from sensor_msgs.msg import JointState
 
-        from iiwa_common import ros_io
+        from iiwa_common import direct_take, ros_io
 
         self._rclpy = rclpy
         self.context = Context()
@@ -307,18 +347,26 @@ class TrialMonitor:
             )
         # the robot's joint states are taken, never spun (they come at its rate): the newest
         # waits in DDS; made here, as an entity must not be made while the executor spins
-        self._joint_states = None
+        # (the pre-trial's offsets likewise, and then every joint state of it: a deep queue)
+        self._joint_states = self._pre_trial_offsets = None
+        direct = direct_take.DirectTakeCallbackGroup()
         if joint_state_topic is not None:
-            from sensor_msgs.msg import JointState
-
-            from iiwa_common import direct_take
-
             self._joint_states = self.node.create_subscription(
                 JointState,
                 joint_state_topic,
                 lambda msg: None,
-                ros_io.REALTIME_QOS,
-                callback_group=direct_take.DirectTakeCallbackGroup(),
+                ros_io.realtime_qos("reliable", PRE_TRIAL_QUEUE)
+                if pre_trial
+                else ros_io.REALTIME_QOS,
+                callback_group=direct,
+            )
+        if pre_trial:
+            self._pre_trial_offsets = self.node.create_subscription(
+                Vector3Stamped,
+                f"{namespace}/{PRE_TRIAL_TOPICS['perturbation/offset']}",
+                lambda msg: None,
+                ros_io.realtime_qos("reliable", PRE_TRIAL_QUEUE),
+                callback_group=direct,
             )
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
@@ -380,6 +428,17 @@ class TrialMonitor:
             if time.monotonic() > deadline:
                 return None
             time.sleep(0.02)
+
+    def take_pre_trial(self) -> tuple[list[Any], list[Any]]:
+        """Take the joint states and the pre-trial's offsets queued since the last take."""
+        from iiwa_common import direct_take
+
+        if self._joint_states is None or self._pre_trial_offsets is None:
+            raise ValueError("this monitor was made without the pre-trial's subscriptions")
+        return (
+            [msg for msg, _ in direct_take.take_all(self._joint_states)],
+            [msg for msg, _ in direct_take.take_all(self._pre_trial_offsets)],
+        )
 
     def wait_for(
         self, condition: Callable[[], bool], timeout_s: float, check: Callable[[], None]
@@ -489,6 +548,79 @@ def pre_trial_checks(
     return lines
 
 
+def run_pre_trial(
+    options: TrialOptions,
+    specs: list[NodeSpec],
+    graph: ProcessGraph,
+    monitor: TrialMonitor,
+    check_alive: Callable[[], None],
+) -> list[str]:
+    """Run the pre-trial: a short perturbation whose offsets the runner compares with the motion.
+
+    The ``pre_trial`` node perturbs as the trial will (another seed, ``pre_trial_duration_s``);
+    its offsets go to ``pre_trial/offset`` (not recorded), the robot's joint states give the
+    flange's motion (forward kinematics), and :func:`perturbation.following_bandwidth` says up to
+    which frequency the robot follows. A bandwidth below the perturbation's cutoff is a warning:
+    the analysis uses the measured motion, whose power there is smaller. Returns the lines.
+
+    Raises
+    ------
+    TrialError
+        The pre-trial did not run to its end, or gave too few samples.
+    """
+    from iiwa_common import ros_io
+    from iiwa_common.kinematics import dh_from_kuka, forward_kinematics_many, iiwa14_flange_model
+
+    from .perturbation import following_bandwidth
+
+    profile = options.profile
+    spec = next(s for s in specs if s.node_name == "pre_trial")
+    monitor.take_pre_trial()  # from now on
+    process = graph.start("pre_trial")
+    deadline = time.monotonic() + options.pre_trial_duration_s + options.start_timeout_s
+    while process.returncode() is None:
+        check_alive(("pre_trial",))
+        if time.monotonic() > deadline:
+            raise TrialError("the pre-trial did not end in time:\n" + process.log_tail())
+        time.sleep(0.05)
+    if process.returncode() != 0:
+        raise TrialError(
+            f"the pre-trial exited with {process.returncode()}:\n{process.log_tail()}"
+        )
+    joint_states, offsets = monitor.take_pre_trial()
+    if len(offsets) < 2 * options.rate_hz or len(joint_states) < 2 * options.rate_hz:
+        raise TrialError(
+            f"the pre-trial gave {len(offsets)} offsets and {len(joint_states)} joint states"
+        )
+    offset_ns = np.array([ros_io.stamp_to_ns(m.header.stamp) for m in offsets])
+    commanded = np.array([[m.vector.x, m.vector.y, m.vector.z] for m in offsets])
+    joint_ns = np.array([ros_io.stamp_to_ns(m.header.stamp) for m in joint_states])
+    q_kuka = np.array([ros_io.joint_positions(m, profile.joint_names) for m in joint_states])
+    ik = ik_parameters(specs)
+    _, position = forward_kinematics_many(
+        dh_from_kuka(q_kuka), iiwa14_flange_model(ik["tool_length_m"])
+    )
+    order = np.argsort(joint_ns)
+    measured = np.stack(
+        [np.interp(offset_ns, joint_ns[order], position[order, axis]) for axis in range(3)],
+        axis=1,
+    )
+    cutoff_hz = float(spec.parameters.get("cutoff_hz", DEFAULT_CUTOFF_HZ))
+    bandwidth_hz, _, gain = following_bandwidth(
+        commanded, measured - measured.mean(axis=0), options.rate_hz, cutoff_hz
+    )
+    lines = [
+        f"pre-trial ({options.pre_trial_duration_s:g} s): the robot follows the commanded offset "
+        f"to {bandwidth_hz:.0f} Hz (gain {gain[-1]:.2f} at the perturbation's {cutoff_hz:g} Hz)"
+    ]
+    if bandwidth_hz < cutoff_hz:
+        lines.append(
+            "warning: the robot follows less than the perturbation's band (joint_position_tau, "
+            "update_rate); the analysis uses the measured motion, smaller above that"
+        )
+    return lines
+
+
 def _check_robot_rates(
     options: TrialOptions, monitor: TrialMonitor, check_alive: Callable[[], None]
 ) -> str:
@@ -584,12 +716,15 @@ def run_trial(options: TrialOptions, log: Callable[[str], None] = print) -> Tria
     graph = ProcessGraph(specs, staging, env)
     profile = options.profile
     monitor = TrialMonitor(
-        domain_id, profile.namespace, profile.resolve(profile.joint_state_topic)
+        domain_id,
+        profile.namespace,
+        profile.resolve(profile.joint_state_topic),
+        pre_trial=options.pre_trial_duration_s > 0,
     )
     codes: dict[str, int] = {}
     try:
 
-        def check_alive(allowed: tuple[str, ...] = ()) -> None:
+        def check_alive(allowed: tuple[str, ...] = ("pre_trial",)) -> None:
             for name, code in graph.exited().items():
                 if name not in allowed:
                     raise TrialError(
@@ -608,7 +743,7 @@ def run_trial(options: TrialOptions, log: Callable[[str], None] = print) -> Tria
                 "process used (left by killed processes)"
             )
         for spec in specs:
-            if spec.node_name != "perturbation":
+            if spec.executable != "perturbation":
                 graph.start(spec.node_name)
         robot_streams = [
             profile.resolve(t) for t in (profile.joint_state_topic, profile.force_topic)
@@ -637,6 +772,9 @@ def run_trial(options: TrialOptions, log: Callable[[str], None] = print) -> Tria
         log("graph up: " + ", ".join(f"{p.name} (pid {p.pid})" for p in graph.processes.values()))
         for line in pre_trial_checks(options, specs, monitor, check_alive):
             log(line)
+        if options.pre_trial_duration_s > 0:
+            for line in run_pre_trial(options, specs, graph, monitor, check_alive):
+                log(line)
 
         perturbation = graph.start("perturbation")
 
@@ -831,6 +969,15 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "lbr_fri_ros2_stack in /lbr, started by you (forward_position_controller active, "
         "--rate its controller update rate); lbr_sim: the simulator emulating the stack",
     )
+    parser.add_argument(
+        "--pre-trial",
+        type=float,
+        default=None,
+        metavar="SECONDS",
+        help=f"a short perturbation before the trial that measures up to which frequency the "
+        f"robot follows (default {PRE_TRIAL_S:g} s beside the stack, none with --robot sim; 0: "
+        "none)",
+    )
     return parser.parse_args(argv)
 
 
@@ -854,6 +1001,7 @@ def main(argv: list[str] | None = None) -> int:
             realtime_priority=args.realtime_priority,
             lock_step=args.lock_step,
             robot=args.robot,
+            pre_trial_s=args.pre_trial,
         )
     except ValueError as err:
         print(f"stiffness_experiment: {err}", file=sys.stderr)

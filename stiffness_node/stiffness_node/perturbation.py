@@ -63,6 +63,7 @@ __all__ = [
     "PerturbationSpec",
     "perturbation_signal",
     "joint_velocity_demand",
+    "following_bandwidth",
     "fade_envelope",
     "full_amplitude_mask",
     "Phase",
@@ -225,6 +226,46 @@ def joint_velocity_demand(
     twist[:3] = velocity.T
     qdot = np.linalg.pinv(geometric_jacobian(np.asarray(q_dh, dtype=np.float64), model)) @ twist
     return np.max(np.abs(qdot), axis=1) / model.v_max
+
+
+#: the gain below which the robot no longer follows the commanded offset (-3 dB)
+FOLLOWING_GAIN = 1.0 / math.sqrt(2.0)
+
+
+def following_bandwidth(
+    commanded_m: NDArray[np.float64],
+    measured_m: NDArray[np.float64],
+    sample_rate_hz: float,
+    cutoff_hz: float,
+    segment_s: float = 1.0,
+) -> tuple[float, NDArray[np.float64], NDArray[np.float64]]:
+    """Return how far in frequency the measured motion follows the commanded offset.
+
+    ``commanded_m``, ``measured_m``: (n, 3) on one uniform grid at ``sample_rate_hz``. Per axis
+    the gain ``|H1| = |G_cm| / G_cc`` (Welch, ``segment_s`` segments, means removed), averaged
+    over the perturbed axes (those the command moves). Returns ``(bandwidth_hz, f_hz, gain)``:
+    the highest frequency up to ``cutoff_hz`` below which the gain stays at least
+    :data:`FOLLOWING_GAIN` (0 when it starts below), and the gain over ``0 < f <= cutoff_hz``.
+    """
+    from scipy import signal
+
+    nperseg = max(8, int(round(segment_s * sample_rate_hz)))
+    commanded = np.asarray(commanded_m, dtype=np.float64)
+    measured = np.asarray(measured_m, dtype=np.float64)
+    axes = [a for a in range(commanded.shape[1]) if np.ptp(commanded[:, a]) > 0]
+    gains = []
+    for axis in axes:
+        f_hz, g_cc = signal.welch(commanded[:, axis], sample_rate_hz, nperseg=nperseg)
+        _, g_cm = signal.csd(
+            commanded[:, axis], measured[:, axis], sample_rate_hz, nperseg=nperseg
+        )
+        gains.append(np.abs(g_cm) / g_cc)
+    band = (f_hz > 0) & (f_hz <= cutoff_hz)
+    gain = np.mean(gains, axis=0)[band]
+    f_band = f_hz[band]
+    below = np.flatnonzero(gain < FOLLOWING_GAIN)
+    bandwidth = float(cutoff_hz if below.size == 0 else (f_band[below[0] - 1] if below[0] else 0))
+    return bandwidth, f_band, gain
 
 
 class Phase(enum.Enum):

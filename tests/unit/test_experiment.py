@@ -36,7 +36,7 @@ def specs_by_name(options: TrialOptions) -> dict:
 
 def test_the_simulated_trial_runs_four_nodes_in_the_root_namespace():
     specs = specs_by_name(TrialOptions(trial_dir=Path("/tmp/t")))
-    assert list(specs) == ["recorder", "sim_bridge", "iiwa_ik", "perturbation"]
+    assert list(specs) == ["recorder", "sim_bridge", "iiwa_ik", "perturbation"]  # no pre-trial
     assert all(spec.remappings == {} for spec in specs.values())
     assert "measured_source" not in specs["perturbation"].parameters  # the pose topic
     assert "joint_names" not in specs["iiwa_ik"].parameters  # the defaults: iiwa_joint_1..7
@@ -44,14 +44,28 @@ def test_the_simulated_trial_runs_four_nodes_in_the_root_namespace():
 
 def test_beside_the_lbr_stack_no_simulator_runs_and_every_node_speaks_the_stack():
     specs = specs_by_name(TrialOptions(trial_dir=Path("/tmp/t"), robot="lbr", rate_hz=100.0))
-    assert list(specs) == ["recorder", "iiwa_ik", "perturbation"]
-    assert all(spec.remappings == {"__ns": "/lbr"} for spec in specs.values())
+    assert list(specs) == ["recorder", "iiwa_ik", "perturbation", "pre_trial"]
+    assert all(spec.remappings["__ns"] == "/lbr" for spec in specs.values())
     assert all("__ns:=/lbr" in spec.argv(None) for spec in specs.values())
     ik, perturbation = specs["iiwa_ik"].parameters, specs["perturbation"].parameters
     assert ik["joint_names"] == LBR_NAMES and ik["frame_id"] == "lbr_link_0"
     assert ik["publish_forward_commands"] is True and ik["command_period_s"] == 0.01
     assert perturbation["measured_source"] == "joint_states"
     assert perturbation["joint_names"] == LBR_NAMES and perturbation["frame_id"] == "lbr_link_0"
+    # the pre-trial: the same perturbation, short, another seed, its offsets on a topic of its own
+    pre_trial = specs["pre_trial"]
+    assert pre_trial.executable == "perturbation"
+    assert pre_trial.parameters["duration_s"] == experiment.PRE_TRIAL_S
+    assert pre_trial.parameters["seed"] != perturbation["seed"]
+    assert pre_trial.remappings["perturbation/offset"] == "pre_trial/offset"
+    assert pre_trial.parameters == {
+        **perturbation,
+        "duration_s": experiment.PRE_TRIAL_S,
+        "seed": perturbation["seed"] + 1,
+        "start_delay_s": 0.5,
+        "hold_s": 0.5,
+        "fade_s": 0.5,
+    }
 
 
 def test_the_stack_emulation_starts_the_simulator_in_its_stack_profile():

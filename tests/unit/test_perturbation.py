@@ -21,6 +21,7 @@ from stiffness_node.perturbation import (
     PerturbationSchedule,
     PerturbationSpec,
     Phase,
+    following_bandwidth,
     full_amplitude_mask,
     joint_velocity_demand,
     perturbation_signal,
@@ -216,3 +217,24 @@ def test_joint_velocity_demand_is_the_least_norm_joint_speed_over_the_limit():
         2 * demand,
         rtol=1e-12,
     )
+
+
+@pytest.mark.parametrize("tau_s", [0.04, 0.01])
+def test_following_bandwidth_of_the_stacks_smoothing_is_its_corner(tau_s):
+    """A robot that follows its command through the stack's exponential smoothing (time constant
+    tau): the gain is that filter's, and it follows to its corner, about 1 / (2 pi tau)."""
+    rate_hz = 500.0
+    spec = PerturbationSpec(duration_s=20.0, fade_s=0.5, sample_rate_hz=rate_hz, cutoff_hz=20.0)
+    _, commanded = perturbation_signal(spec)
+    alpha = 1.0 - np.exp(-1.0 / (rate_hz * tau_s))
+    measured = signal.lfilter([alpha], [1.0, alpha - 1.0], commanded, axis=0)
+    bandwidth, f_hz, gain = following_bandwidth(commanded, measured, rate_hz, 20.0)
+    # the filter's own gain at the bins, by its transfer function
+    z = np.exp(2j * np.pi * f_hz / rate_hz)
+    expected = np.abs(alpha / (1.0 - (1.0 - alpha) / z))
+    np.testing.assert_allclose(gain, expected, rtol=0.05)
+    corner_hz = 1.0 / (2 * np.pi * tau_s)
+    assert abs(bandwidth - corner_hz) <= 1.0 + 0.05 * corner_hz  # to the bin (1 Hz)
+    # a robot that follows exactly follows to the cutoff; one that hardly moves, not at all
+    assert following_bandwidth(commanded, commanded, rate_hz, 20.0)[0] == 20.0
+    assert following_bandwidth(commanded, 0.1 * commanded, rate_hz, 20.0)[0] == 0.0

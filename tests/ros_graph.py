@@ -8,8 +8,9 @@ that hands graphs out and closes them after the test.
 
 from __future__ import annotations
 
+import threading
 import time
-from typing import Any, Callable
+from typing import Any, Callable, Iterable
 
 import pytest
 import rclpy
@@ -69,6 +70,50 @@ class InProcessGraph:
         while self._nodes:
             self._nodes.pop().destroy_node()
         self.ctx.try_shutdown()
+
+
+class ThreadSpunGraph(InProcessGraph):
+    """A graph whose executor a thread of its own spins; :meth:`spin_once` only waits and takes.
+
+    For a node whose loop publishes at a robot's rate: its fast streams are subscribed with
+    :meth:`subscribe_streams` (taken directly into ``received``, never spun), the rest (services,
+    diagnostics) is served by the thread from :meth:`start_spinning` on.
+    """
+
+    def subscribe_streams(self, node: Any, topics: Iterable[tuple[str, type]]) -> None:
+        """Subscribe ``(topic, type)`` on ``node`` to take directly: ``streams``, ``received``."""
+        from iiwa_common import direct_take, ros_io
+
+        direct = direct_take.DirectTakeCallbackGroup()
+        self.streams = {
+            topic: node.create_subscription(
+                kind, topic, lambda m: None, ros_io.RECORDER_QOS, callback_group=direct
+            )
+            for topic, kind in topics
+        }
+        self.received: dict[str, list] = {topic: [] for topic in self.streams}
+
+    def start_spinning(self) -> None:
+        """Spin the executor in a daemon thread until the context shuts down."""
+        threading.Thread(target=self._spin, daemon=True).start()
+
+    def _spin(self) -> None:
+        while self.ctx.ok():
+            try:
+                self.executor.spin_once(timeout_sec=0.05)
+            except Exception:  # noqa: BLE001 - the context shut down under the spin
+                return
+
+    def take(self) -> None:
+        """Take what the streams have queued into ``received``."""
+        from iiwa_common import direct_take
+
+        for topic, subscription in self.streams.items():
+            self.received[topic].extend(msg for msg, _ in direct_take.take_all(subscription))
+
+    def spin_once(self) -> None:
+        time.sleep(self.spin_step_s)  # the spinner thread serves the executor
+        self.take()
 
 
 def graph_fixture(graph_class: type[InProcessGraph]) -> Any:

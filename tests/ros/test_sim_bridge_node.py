@@ -8,7 +8,6 @@ ground truth and the service client.
 from __future__ import annotations
 
 import json
-import threading
 import time
 
 import numpy as np
@@ -18,13 +17,13 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseStamped, WrenchStamped
 from rclpy.context import Context
 from rclpy.parameter import Parameter
-from ros_graph import InProcessGraph, graph_fixture
+from ros_graph import ThreadSpunGraph, graph_fixture
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 from urdf_oracle import URDF  # the URDF oracle (tests/data/iiwa14.urdf)
 
-from iiwa_common import direct_take, realtime, ros_io
+from iiwa_common import realtime, ros_io
 from iiwa_common.kinematics import (
     JOINT_NAMES,
     KUKA_JOINT_SIGN,
@@ -36,7 +35,7 @@ from sim_bridge import bridge_node
 from sim_bridge.bridge_node import SimBridgeNode
 
 
-class Graph(InProcessGraph):
+class Graph(ThreadSpunGraph):
     """The sim node and a test node (command publisher, subscribers, service client), spun in a
     thread (:meth:`spin_once` only waits and takes the fast streams)."""
 
@@ -57,19 +56,15 @@ class Graph(InProcessGraph):
         node = self.test_node = self.add(
             rclpy.create_node("sim_test", context=self.ctx, namespace=self.namespace)
         )
-        direct = direct_take.DirectTakeCallbackGroup()
-        self.streams = {
-            topic: node.create_subscription(
-                kind, topic, lambda m: None, ros_io.RECORDER_QOS, callback_group=direct
-            )
-            for topic, kind in (
+        self.subscribe_streams(
+            node,
+            (
                 (bridge_node.JOINT_STATE_TOPIC, JointState),
                 (bridge_node.EE_POSE_TOPIC, PoseStamped),
                 (bridge_node.EE_WRENCH_TOPIC, WrenchStamped),
                 (bridge_node.COMMANDED_TOPIC, JointState),
-            )
-        }
-        self.received: dict[str, list] = {topic: [] for topic in self.streams}
+            ),
+        )
         node.create_subscription(
             DiagnosticArray,
             bridge_node.FRI_STATE_TOPIC,
@@ -86,20 +81,13 @@ class Graph(InProcessGraph):
             JointState, bridge_node.COMMAND_TOPIC, ros_io.RELIABLE_REALTIME_QOS
         )
         self.start_client = node.create_client(Trigger, bridge_node.START_SERVICE)
-        threading.Thread(target=self._spin, daemon=True).start()
+        self.start_spinning()
         assert self.spin_until(
             lambda: (
                 self.command_pub.get_subscription_count() >= 1
                 and all(s.get_publisher_count() >= 1 for s in self.streams.values())
             )
         )
-
-    def _spin(self):
-        while self.ctx.ok():
-            try:
-                self.executor.spin_once(timeout_sec=0.05)
-            except Exception:  # noqa: BLE001 - the context shut down under the spin
-                return
 
     def _on_fri_state(self, msg: DiagnosticArray) -> None:
         status = msg.status[0]
@@ -122,14 +110,6 @@ class Graph(InProcessGraph):
             lambda m: self.truths.append(json.loads(m.data)),
             bridge_node.GROUND_TRUTH_QOS,
         )
-
-    def take(self) -> None:
-        for topic, sub in self.streams.items():
-            self.received[topic].extend(msg for msg, _ in direct_take.take_all(sub))
-
-    def spin_once(self) -> None:
-        time.sleep(self.spin_step_s)  # the spinner thread serves the executor
-        self.take()
 
     def state(self) -> str:
         return self.fri_states[-1]["session_state"] if self.fri_states else ""

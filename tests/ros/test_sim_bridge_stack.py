@@ -8,7 +8,6 @@ restart client.
 
 from __future__ import annotations
 
-import threading
 import time
 
 import numpy as np
@@ -18,13 +17,13 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import WrenchStamped
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
-from ros_graph import InProcessGraph, graph_fixture
+from ros_graph import ThreadSpunGraph, graph_fixture
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 from urdf_oracle import URDF  # tests/data/iiwa14.urdf, KUKA's joint convention, its own FK
 
-from iiwa_common import direct_take, ros_io
+from iiwa_common import ros_io
 from sim_bridge import bridge_node
 from sim_bridge.bridge_node import SimBridgeNode
 from sim_bridge.lbr_stack import DEFAULT_FT_THRESHOLDS
@@ -40,7 +39,7 @@ STACK = {
 }
 
 
-class StackGraph(InProcessGraph):
+class StackGraph(ThreadSpunGraph):
     """The sim node under /lbr and a test node there: forward commands out, streams in."""
 
     def build(self, **overrides):
@@ -56,17 +55,10 @@ class StackGraph(InProcessGraph):
         node = self.test_node = self.add(
             rclpy.create_node("stack_client", context=self.ctx, namespace="/lbr")
         )
-        direct = direct_take.DirectTakeCallbackGroup()
-        self.streams = {
-            topic: node.create_subscription(
-                kind, topic, lambda m: None, ros_io.RECORDER_QOS, callback_group=direct
-            )
-            for topic, kind in (
-                ("joint_states", JointState),
-                ("force_torque_broadcaster/wrench", WrenchStamped),
-            )
-        }
-        self.received: dict[str, list] = {topic: [] for topic in self.streams}
+        self.subscribe_streams(
+            node,
+            (("joint_states", JointState), ("force_torque_broadcaster/wrench", WrenchStamped)),
+        )
         node.create_subscription(
             DiagnosticArray, "iiwa/fri_state", self._on_fri_state, ros_io.DIAGNOSTICS_QOS
         )
@@ -75,7 +67,7 @@ class StackGraph(InProcessGraph):
             Float64MultiArray, "forward_position_controller/commands", 10
         )
         self.restart_client = node.create_client(Trigger, "sim_bridge/restart")
-        threading.Thread(target=self._spin, daemon=True).start()
+        self.start_spinning()
         assert self.spin_until(
             lambda: (
                 self.command_pub.get_subscription_count() >= 1
@@ -83,20 +75,8 @@ class StackGraph(InProcessGraph):
             )
         )
 
-    def _spin(self):
-        while self.ctx.ok():
-            try:
-                self.executor.spin_once(timeout_sec=0.05)
-            except Exception:  # noqa: BLE001 - the context shut down under the spin
-                return
-
     def _on_fri_state(self, msg: DiagnosticArray) -> None:
         self.fri_states.append({kv.key: kv.value for kv in msg.status[0].values})
-
-    def spin_once(self) -> None:
-        time.sleep(self.spin_step_s)  # the spinner thread serves the executor
-        for topic, sub in self.streams.items():
-            self.received[topic].extend(msg for msg, _ in direct_take.take_all(sub))
 
     def state(self) -> str:
         return self.fri_states[-1]["session_state"] if self.fri_states else ""

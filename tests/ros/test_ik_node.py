@@ -620,10 +620,10 @@ def test_commands_stay_within_the_guard_of_the_position_the_robot_reports(make_g
     assert np.all(np.abs(held - Q_HOME) <= reach + 1e-12)
     assert np.max(np.abs(held - Q_HOME) / reach) > 0.9  # it went to the edge of the guard
     graph.reported_reference = None
-    n = len(graph.commands)
-    graph.spin_for(0.3)
-    assert len(graph.commands) > n
-    assert np.max(np.abs(graph.commands[-1][1] - Q_HOME) / reach) > 10  # on its way again
+    # on its way again (as fast as the node answers the stream: a loaded machine answers less)
+    assert graph.spin_until(
+        lambda: np.max(np.abs(graph.commands[-1][1] - Q_HOME) / reach) > 10, timeout_s=20.0
+    )
     graph.after_joint_state = None
 
 

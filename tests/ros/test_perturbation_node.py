@@ -225,9 +225,15 @@ def test_a_failing_tick_is_counted_reported_and_the_trial_goes_on_to_exit_code_1
     g.settle()
     assert node.loop_errors == 1 and node.exit_code == 1
     # the loop went on: the ticks after the failed one were published, the failed one is missing
+    # (the next one is the tick after it, unless a stall of the loop made it skip ticks there)
     target_stamps = stamps(g.targets)
     assert failed[0] not in target_stamps and target_stamps[-1] > failed[0] + 0.5e9
-    assert np.sum(np.diff(target_stamps) == 2 * round(1e9 / RATE_HZ)) >= 1
+    following = target_stamps[target_stamps > failed[0]][0]
+    period_ns = round(1e9 / RATE_HZ)
+    assert following - failed[0] == period_ns or node.pacer.skipped_ticks > 0, (
+        following - failed[0],
+        node.pacer.skipped_ticks,
+    )
     assert g.spin_until(lambda: reports and reports[-1].level == DiagnosticStatus.ERROR)
     messages = [r.message for r in reports if r.level == DiagnosticStatus.ERROR]
     assert (

@@ -28,8 +28,8 @@ Frames
 Forward kinematics of many samples
 ----------------------------------
 :func:`frame_poses` uses :func:`iiwa_common.kinematics.forward_kinematics_many` (numpy, vectorised
-over the samples) with the thesis's model :data:`iiwa_common.kinematics.IIWA14` and the flange
-offset, then the tool.
+over the samples) with the nodes' model :func:`iiwa_common.kinematics.iiwa14_flange_model` (its end
+effector is the flange), then the tool.
 """
 
 from __future__ import annotations
@@ -230,21 +230,22 @@ def frame_poses(
 
     Notes
     -----
-    ``T_base_frame = forward_kinematics(dh_from_kuka(q)) @ T_FLANGE_DH_TO_URDF @ T_flange_frame``
-    for every sample, with the DH rows of ``kinematics.IIWA14`` (thesis frame 7, no tool).
+    ``T_base_frame = forward_kinematics(dh_from_kuka(q), iiwa14_flange_model()) @ T_flange_frame``
+    for every sample (the nodes' model, whose end effector is the flange).
     """
     import iiwa_common.kinematics as kinematics
 
     q_kuka = np.asarray(q_kuka, dtype=np.float64)
     if q_kuka.ndim != 2 or q_kuka.shape[1] != kinematics.N_JOINTS:
         raise ValueError(f"q_kuka must have shape (n, {kinematics.N_JOINTS}), got {q_kuka.shape}")
+    # the nodes' model: its end effector is the flange
     rotation, origin = kinematics.forward_kinematics_many(
-        kinematics.dh_from_kuka(q_kuka), kinematics.IIWA14
+        kinematics.dh_from_kuka(q_kuka), kinematics.iiwa14_flange_model()
     )
-    T_dh7_frame = kinematics.T_FLANGE_DH_TO_URDF @ (
-        np.eye(4) if T_flange_frame is None else np.asarray(T_flange_frame, dtype=np.float64)
-    )
-    return rotation @ T_dh7_frame[:3, :3], origin + rotation @ T_dh7_frame[:3, 3]
+    if T_flange_frame is None:
+        return rotation, origin
+    T = np.asarray(T_flange_frame, dtype=np.float64)
+    return rotation @ T[:3, :3], origin + rotation @ T[:3, 3]
 
 
 def rotate_into_base(
